@@ -1,0 +1,152 @@
+"""The ``tz3d`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from tz3d.params import SiteError, load_site
+
+
+class Progress:
+    """A tqdm progress bar on stderr (silent with --quiet)."""
+
+    def __init__(self, quiet: bool, desc: str, unit: str = "step") -> None:
+        self.bar = None
+        if not quiet:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=0, desc=desc, unit=unit, file=sys.stderr, leave=False)
+
+    def __call__(self, done: float, total: float, postfix: str | None = None) -> None:
+        if self.bar is None:
+            return
+        self.bar.total = total
+        self.bar.n = done
+        if postfix:
+            self.bar.set_postfix_str(postfix, refresh=False)
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def log(args: argparse.Namespace, msg: str) -> None:
+    if not getattr(args, "quiet", False):
+        print(msg, file=sys.stderr)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tz3d.reports.runs import write_passby
+    from tz3d.simulate import simulate_passby
+
+    site = load_site(args.config)
+    bar = Progress(args.quiet, f"{args.model} pass-by")
+    ds = simulate_passby(site, args.model, dt=args.dt, progress=bar)
+    bar.close()
+    summary = write_passby(ds, Path(args.out), args.plots)
+    log(args, f"pass-by: {summary['steps']} steps of {summary['dt_s']:g} s, {summary['dofs']} dofs, "
+              f"{summary['wall_time_s']:.2f} s -> {args.out}/result.nc")
+    return 0
+
+
+def cmd_receptance(args: argparse.Namespace) -> int:
+    from tz3d.reports.runs import write_receptance
+    from tz3d.simulate import compute_receptance
+
+    site = load_site(args.config)
+    ds = compute_receptance(site, args.at, args.model)
+    summary = write_receptance(ds, Path(args.out), args.plots)
+    log(args, f"receptance at sleeper {args.at}: peaks {summary['point_peaks_hz']} Hz -> {args.out}/result.nc")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tz3d.reports.demo import run_demo
+
+    run_demo(load_site(args.config), Path(args.out), quiet=args.quiet)
+    return 0
+
+
+def cmd_effects(args: argparse.Namespace) -> int:
+    from tz3d.effects import describe_effects
+
+    print(describe_effects())
+    return 0
+
+
+def cmd_site(args: argparse.Namespace) -> int:
+    from tz3d.params import save_site
+
+    site = load_site(args.config)
+    if args.write:
+        save_site(site, args.write)
+        log(args, f"site written to {args.write}")
+    else:
+        import tomli_w
+
+        print(tomli_w.dumps(site.to_dict()))
+    return 0
+
+
+def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True) -> None:
+    p.add_argument("--config", help="site TOML file (default: the built-in default site)")
+    if model:
+        p.add_argument("--model", default="2d", choices=["2d"], help="model to run")
+    if out:
+        p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tz3d", description="Railway transition zones: simulate, "
+                                     "predict settlement, compare with measurements.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    commands: dict[str, Callable[[argparse.Namespace], int]] = {}
+
+    p = sub.add_parser("run", help="one pass-by of the two bogies")
+    common(p)
+    p.add_argument("--dt", type=float, default=None, help="time step [s] (default: the site's)")
+    p.add_argument("--plots", action="store_true", help="write PNG plots next to the results")
+    commands["run"] = cmd_run
+
+    p = sub.add_parser("receptance", help="rail receptance of the unloaded track")
+    common(p)
+    p.add_argument("--at", type=int, required=True, help="sleeper / rail seat number")
+    p.add_argument("--plots", action="store_true")
+    commands["receptance"] = cmd_receptance
+
+    p = sub.add_parser("demo", help="the main job: pass-by, receptances, settlement and report")
+    common(p, model=False)
+    commands["demo"] = cmd_demo
+
+    p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")
+    commands["effects"] = cmd_effects
+
+    p = sub.add_parser("site", help="print or write the (default) site file")
+    common(p, model=False, out=False)
+    p.add_argument("--write", help="write the site TOML to this file")
+    commands["site"] = cmd_site
+
+    parser.set_defaults(_commands=commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args._commands[args.command](args)
+    except SiteError as exc:
+        print(f"tz3d: error: {exc}", file=sys.stderr)
+        return 2
+    except (ValueError, RuntimeError) as exc:
+        print(f"tz3d: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Figures (matplotlib, headless) and reports. Nothing in the library imports this package."""

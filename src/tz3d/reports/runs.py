@@ -1,0 +1,58 @@
+"""Outputs of the CLI's run commands: result files, summaries, plots and the demo report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from tz3d.results import atomic_write_bytes, atomic_write_json, peak_summary, write_netcdf
+
+
+def passby_summary(ds: xr.Dataset) -> dict:
+    a = ds.attrs
+    return {"model": a["model"], "wall_time_s": a["wall_time_s"], "dofs": a["dofs"], "steps": a["steps"],
+            "dt_s": a["dt_s"], "travel_m": a["travel_m"], "parameter_digest": a["parameter_digest"],
+            "speed_m_per_s": a["speed_m_per_s"], "axle_load_kg": a["axle_load_kg"],
+            "tz3d_version": a["tz3d_version"], "peaks": peak_summary(ds)}
+
+
+def write_passby(ds: xr.Dataset, out: Path, plots: bool) -> dict:
+    write_netcdf(ds, out / "result.nc")
+    summary = passby_summary(ds)
+    atomic_write_json(out / "summary.json", summary)
+    if plots:
+        from tz3d.reports.plots import plot_time_histories
+
+        plot_time_histories(ds, out / "passby_sleepers_5_11.png",
+                            title=f"{ds.attrs['model']} pass-by, {ds.attrs['speed_m_per_s'] * 3.6:.0f} km/h")
+    return summary
+
+
+def receptance_peaks(f: np.ndarray, mag: np.ndarray) -> list[float]:
+    from scipy.signal import find_peaks
+
+    idx, _ = find_peaks(np.log(mag), prominence=0.05)
+    return [float(f[i]) for i in idx]
+
+
+def write_receptance(ds: xr.Dataset, out: Path, plots: bool) -> dict:
+    write_netcdf(ds, out / "result.nc")
+    f = ds.frequency.values
+    summary = {"model": ds.attrs["model"], "at_sleeper": ds.attrs["at_sleeper"],
+               "wall_time_s": ds.attrs["wall_time_s"], "dofs": ds.attrs["dofs"],
+               "frequencies": int(f.size),
+               "point_peaks_hz": receptance_peaks(f, ds.receptance_magnitude.sel(response="point").values)}
+    atomic_write_json(out / "summary.json", summary)
+    if plots:
+        from tz3d.reports.plots import plot_receptances
+
+        curves = [(f"{r} ({ds.attrs['model']})", f, ds.receptance_magnitude.sel(response=r).values)
+                  for r in ("point", "cross_railseat")]
+        plot_receptances(curves, out / "receptance.png", title=f"rail receptance at sleeper {ds.attrs['at_sleeper']}")
+    return summary
+
+
+def write_markdown(path: Path, lines: list[str]) -> Path:
+    return atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())

@@ -1,0 +1,85 @@
+"""The shared result schema (``tz-results/1``): one xarray layout for every model.
+
+Names are those of the measurement spec; every variable carries ``units`` and
+``long_name``. docs/results.md is the human version of :data:`QUANTITIES`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+import tz3d
+
+SCHEMA = "tz-results/1"
+
+# name -> (units, long name)
+QUANTITIES: dict[str, tuple[str, str]] = {
+    "sleeper_displacement": ("m", "vertical sleeper displacement (top block under the rail seat on the slab side), downward"),
+    "sleeper_acceleration": ("m/s^2", "vertical sleeper acceleration, downward"),
+    "sleeper_ballast_force": ("N", "sleeper-ballast contact force, compression positive (NaN on the slab side)"),
+    "rail_displacement": ("m", "rail vertical displacement above the sleeper / rail seat, downward"),
+    "rail_displacement_midspan": ("m", "rail vertical displacement at the midspan next to the sleeper, downward"),
+    "rail_bending_moment": ("N m", "rail bending moment above the sleeper / rail seat, sagging positive"),
+    "rail_bending_moment_midspan": ("N m", "rail bending moment at the midspan next to the sleeper, sagging positive"),
+    "wheel_rail_force": ("N", "wheel-rail contact force, compression positive"),
+    "wheel_position": ("m", "x of the wheel-rail contact point"),
+    "receptance_magnitude": ("m/N", "rail receptance magnitude |u/F|"),
+    "receptance_phase": ("rad", "rail receptance phase"),
+    "force_transmissibility": ("-", "|sleeper-ballast force / rail force|"),
+    "static_sleeper_displacement": ("m", "sleeper displacement under gravity (initial state), downward"),
+    "settlement": ("m", "permanent unloaded sleeper position relative to the virgin track, downward"),
+    "ballast_settlement": ("m", "accumulated ballast/subgrade settlement Delta_i (Eq. 8)"),
+    "threshold_force": ("N", "settlement threshold F_th,i (Eq. 9)"),
+    "max_sleeper_ballast_force": ("N", "maximum sleeper-ballast force during the passage of each wheel"),
+    "void_gap": ("m", "gap between sleeper and ballast in the unloaded track"),
+    "traffic_cycles": ("cycles", "accumulated load cycles (axle passages)"),
+}
+
+COORDS: dict[str, tuple[str, str]] = {
+    "time": ("s", "time"),
+    "sleeper": ("-", "sleeper number (ballasted i > 0 from the transition, slab rail seats i < 0)"),
+    "x": ("m", "position along the track, 0 at the transition, ballasted side x > 0"),
+    "wheel": ("-", "wheel number, 1 = leading"),
+    "frequency": ("Hz", "frequency"),
+    "traffic_mgt": ("MGT", "accumulated traffic"),
+    "response": ("-", "receptance response point"),
+}
+
+
+def annotate(ds: xr.Dataset) -> xr.Dataset:
+    """Attach units and long names of the schema to every known variable and coordinate."""
+    for name, var in list(ds.variables.items()):
+        table = QUANTITIES if name in QUANTITIES else COORDS
+        if name in table:
+            var.attrs.setdefault("units", table[name][0])
+            var.attrs.setdefault("long_name", table[name][1])
+    return ds
+
+
+def run_metadata(model: str, site_digest: str, wall_time_s: float, dofs: int, steps: int,
+                 **extra: Any) -> dict[str, Any]:
+    return {"schema": SCHEMA, "model": model, "parameter_digest": site_digest,
+            "wall_time_s": float(wall_time_s), "dofs": int(dofs), "steps": int(steps),
+            "tz3d_version": tz3d.__version__,
+            "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
+
+
+def peak_summary(ds: xr.Dataset) -> dict[str, dict[str, float]]:
+    """Peak absolute value of each time-history variable, overall and at sleepers 5 and 11."""
+    out: dict[str, dict[str, float]] = {}
+    for name in ds.data_vars:
+        var = ds[name]
+        if "time" not in var.dims or name == "wheel_position":
+            continue
+        entry = {"max_abs": float(np.nanmax(np.abs(var.values))) if np.isfinite(var.values).any() else float("nan")}
+        if "sleeper" in var.dims:
+            for s in (5, 11):
+                if s in ds.sleeper:
+                    vals = var.sel(sleeper=s).values
+                    entry[f"max_abs_sleeper_{s}"] = float(np.nanmax(np.abs(vals))) if np.isfinite(vals).any() else float("nan")
+        out[name] = entry
+    return out

@@ -1,0 +1,144 @@
+"""The thin pipeline: site -> track system -> solver -> result schema.
+
+``simulate_passby`` and ``compute_receptance`` are what the CLI, the settlement loop and the
+comparison workflow call; they work for any model that assembles a TrackSystem.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import scipy.sparse as sp
+import xarray as xr
+
+from tz3d.params import Site
+from tz3d.results.schema import annotate, run_metadata
+from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static, unilateral_dynamic_force
+from tz3d.system import TrackSystem
+from tz3d.vehicle import build_irregularity, build_vehicle
+
+MODELS = ("2d",)
+
+
+def assemble(site: Site, model: str = "2d") -> TrackSystem:
+    if model == "2d":
+        from tz3d.track2d import assemble_track_2d
+
+        return assemble_track_2d(site)
+    raise ValueError(f"unknown model {model!r}; available: {', '.join(MODELS)}")
+
+
+def midspan_x(system: TrackSystem) -> np.ndarray:
+    lay = system.layout
+    return np.array([lay.midspan_position(int(i)) for i in system.probes.sleeper])
+
+
+def passby_span(site: Site) -> tuple[float, float]:
+    """Leading-wheel x at the start and the end of a pass-by."""
+    v = site.vehicle
+    span = 2 * v.wheelbase_m + v.bogie_gap_m
+    start = site.layout.ballasted_length_m - site.analysis.lead_in_m - span
+    end = -site.layout.slab_length_m + site.analysis.lead_out_m
+    return start, end
+
+
+def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
+                    dt: float | None = None,
+                    progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
+    """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset."""
+    t0 = time.perf_counter()
+    system = assemble(site, model) if system is None else system
+    vehicle = build_vehicle(site)
+    irr = build_irregularity(site)
+    pr = system.probes
+    n = system.n_dof
+    ns = pr.sleeper.size
+    rail = system.rail
+    mid = midspan_x(system)
+    sel = sp.csr_matrix((np.ones(ns), (np.arange(ns), pr.sleeper_dof)), shape=(ns, n))
+    observe = sp.vstack([
+        sel,
+        rail.shape_matrix(pr.sleeper_x, n),
+        rail.shape_matrix(mid, n),
+        rail.moment_matrix(pr.sleeper_x, n),
+        rail.moment_matrix(mid, n),
+    ]).tocsr()
+    x_start, x_end = passby_span(site)
+    a = site.analysis
+    dt = a.time_step_s if dt is None else dt
+    h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
+                               beta=a.newmark_beta, gamma=a.newmark_gamma, observe=observe,
+                               observe_acc=sel, progress=progress)
+    o = h.observed
+    parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
+        ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",
+         "rail_bending_moment", "rail_bending_moment_midspan"])}
+    uni = system.unilateral
+    fsb = unilateral_dynamic_force(h.unilateral_d, h.unilateral_v, uni.stiffness, uni.damping, uni.gap)
+    force = np.full((h.time.size, ns), np.nan)
+    idx = pr.unilateral_index
+    force[:, idx >= 0] = fsb[:, idx[idx >= 0]]
+    static = solve_static(system).u[pr.sleeper_dof]
+    dims = ("time", "sleeper")
+    ds = xr.Dataset(
+        {**{k: (dims, v) for k, v in parts.items()},
+         "sleeper_acceleration": (dims, h.accel_observed),
+         "sleeper_ballast_force": (dims, force),
+         "wheel_rail_force": (("time", "wheel"), h.wheel_rail_force),
+         "wheel_position": (("time", "wheel"), h.wheel_x),
+         "static_sleeper_displacement": (("sleeper",), static)},
+        coords={"time": h.time, "sleeper": pr.sleeper, "wheel": np.arange(1, 5),
+                "x": ("sleeper", pr.sleeper_x)},
+    )
+    ds.attrs.update(run_metadata(
+        model, site.digest(), time.perf_counter() - t0, n + 8, h.time.size - 1, kind="passby",
+        dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,
+        axle_load_kg=site.vehicle.axle_load_kg, site_name=site.name,
+        newton_iterations=h.newton_iterations, solver_wall_time_s=h.wall_time_s,
+        initial_state="static equilibrium under gravity with the vehicle at its start position"))
+    return annotate(ds)
+
+
+def frequencies(site: Site) -> np.ndarray:
+    a = site.analysis
+    n = int(np.floor((a.receptance_max_hz - a.receptance_min_hz) / a.receptance_step_hz + 1e-9)) + 1
+    return a.receptance_min_hz + a.receptance_step_hz * np.arange(n)
+
+
+def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackSystem | None = None,
+                       freqs: np.ndarray | None = None, excitation: str = "midspan") -> xr.Dataset:
+    """Point receptance at the midspan next to sleeper ``at`` (or its rail seat), cross
+    receptance at the rail seat, and force transmissibility to every sleeper-ballast spring."""
+    t0 = time.perf_counter()
+    system = assemble(site, model) if system is None else system
+    freqs = frequencies(site) if freqs is None else np.asarray(freqs, dtype=float)
+    lay = system.layout
+    x_mid = lay.midspan_position(at)
+    x_seat = lay.sleeper_position(at)
+    x_exc = x_mid if excitation == "midspan" else x_seat
+    n = system.n_dof
+    rail = system.rail
+    force = np.asarray(rail.shape_matrix([x_exc], n).todense()).ravel()
+    uni = system.unilateral
+    B = uni.selector(n)
+    observe = sp.vstack([rail.shape_matrix([x_exc, x_seat, x_mid], n), B.T]).tocsr()
+    H = harmonic_response(system, freqs, force, observe)
+    w = 2 * np.pi * freqs
+    state = solve_static(system)
+    kc = np.where(state.closed, 1.0, 0.0)[:, None]
+    trans = kc * (uni.stiffness[:, None] + 1j * w[None, :] * uni.damping[:, None]) * H[3:]  # Eq. 19
+    names = ["point", "cross_railseat", "midspan"]
+    ds = xr.Dataset(
+        {"receptance_magnitude": (("response", "frequency"), np.abs(H[:3])),
+         "receptance_phase": (("response", "frequency"), np.angle(H[:3])),
+         "force_transmissibility": (("sleeper", "frequency"), np.abs(trans))},
+        coords={"frequency": freqs, "response": names,
+                "sleeper": uni.sleeper,
+                "response_x": ("response", [x_exc, x_seat, x_mid])},
+    )
+    ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, freqs.size,
+                                 kind="receptance", at_sleeper=int(at), excitation=excitation,
+                                 excitation_x_m=x_exc, site_name=site.name))
+    return annotate(ds)

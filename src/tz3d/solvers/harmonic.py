@@ -1,0 +1,38 @@
+"""Harmonic response of the unloaded linear track: (K + i w C - w^2 M) u = f.
+
+The contact state is that of the gravity equilibrium (a sleeper hanging in a void is open).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from tz3d.solvers.linear import factorize
+from tz3d.solvers.static import solve_static
+from tz3d.system import TrackSystem
+
+
+def linearised_matrices(system: TrackSystem) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+    """K, C, M with the unilateral elements open where the gravity state has them open."""
+    state = solve_static(system)
+    uni = system.unilateral
+    B = uni.selector(system.n_dof)
+    open_ = ~state.closed
+    K = system.K - B @ sp.diags(np.where(open_, uni.stiffness, 0.0)) @ B.T
+    C = system.C - B @ sp.diags(np.where(open_, uni.damping, 0.0)) @ B.T
+    return K.tocsc(), C.tocsc(), system.M
+
+
+def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
+                      observe: sp.spmatrix) -> np.ndarray:
+    """Complex responses ``observe @ u`` (n_obs x n_freq) to a unit-amplitude force vector."""
+    K, C, M = linearised_matrices(system)
+    K, C, M = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+    out = np.empty((observe.shape[0], frequencies.size), dtype=complex)
+    f = force.astype(complex)
+    for k, fr in enumerate(frequencies):
+        w = 2 * np.pi * fr
+        u = factorize(K + 1j * w * C - w * w * M).solve(f)
+        out[:, k] = observe @ u
+    return out

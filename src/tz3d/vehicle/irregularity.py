@@ -1,0 +1,56 @@
+"""Wheel and rail irregularities entering the contact penetration.
+
+penetration = z_wheel - w_rail(x) - rail_dip(x) + wheel_radius_deviation(s)
+(all positive downward / outward; zero in the baseline).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tz3d.params import Site
+
+
+@dataclass(frozen=True)
+class Irregularity:
+    rail_dips: tuple[tuple[float, float, float], ...] = ()  # (center_x, length, depth)
+    wheel_oor: tuple[tuple[int, float, float, float], ...] = ()  # (wheel index 0..3, wavelength, amp, phase)
+    n_wheels: int = 4
+    _unused: dict = field(default_factory=dict, repr=False)
+
+    def rail(self, x: np.ndarray) -> np.ndarray:
+        """Rail level dip [m, downward] at positions x (cosine-shaped)."""
+        out = np.zeros_like(np.asarray(x, dtype=float))
+        for xc, length, depth in self.rail_dips:
+            s = (x - xc) / length
+            inside = np.abs(s) < 0.5
+            out = out + np.where(inside, 0.5 * depth * (1 + np.cos(2 * np.pi * s)), 0.0)
+        return out
+
+    def wheel(self, rolled: float) -> np.ndarray:
+        """Radial deviation [m, outward] of each wheel after rolling a distance ``rolled``."""
+        out = np.zeros(self.n_wheels)
+        for n, lam, amp, phase in self.wheel_oor:
+            out[n] += amp * np.cos(2 * np.pi * rolled / lam + phase)
+        return out
+
+    def penetration_offset(self, x: np.ndarray, rolled: float) -> np.ndarray:
+        """What irregularities add to the penetration z_w - w_rail."""
+        return self.wheel(rolled) - self.rail(x)
+
+    @property
+    def is_zero(self) -> bool:
+        return not self.rail_dips and not self.wheel_oor
+
+
+def build_irregularity(site: Site) -> Irregularity:
+    dips, oor = [], []
+    for e in site.effects:
+        p = e.parameters
+        if e.kind == "rail_irregularity":
+            dips.append((p["center_x_m"], p["length_m"], p["depth_m"]))
+        elif e.kind == "wheel_out_of_roundness":
+            oor.append((p["wheel"] - 1, p["wavelength_m"], p["amplitude_m"], p["phase_rad"]))
+    return Irregularity(tuple(dips), tuple(oor))

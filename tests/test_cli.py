@@ -1,0 +1,46 @@
+import json
+import subprocess
+import sys
+
+import xarray as xr
+
+from tz3d.cli import main
+
+
+def test_run_writes_result_and_summary(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "--model", "2d", "--out", str(out), "--quiet", "--plots", "--dt", "0.001"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("wall_time_s", "dofs", "steps", "dt_s", "travel_m", "peaks"):
+        assert key in summary
+    assert summary["dt_s"] == 0.001
+    assert summary["peaks"]["sleeper_ballast_force"]["max_abs_sleeper_5"] > 30e3
+    ds = xr.open_dataset(out / "result.nc")
+    assert "rail_bending_moment" in ds and ds.attrs["model"] == "2d"
+    assert (out / "passby_sleepers_5_11.png").stat().st_size > 10_000
+    assert not list(out.glob(".*"))  # no temporary files left
+
+
+def test_receptance_cli(tmp_path):
+    out = tmp_path / "rec"
+    assert main(["receptance", "--model", "2d", "--at", "25", "--out", str(out), "--quiet"]) == 0
+    ds = xr.open_dataset(out / "result.nc")
+    assert ds.receptance_magnitude.sel(response="point").size == 500
+
+
+def test_bad_config_is_a_clear_error(tmp_path):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[rail]\nbending_stiffness_n_m2 = -1.0\n")
+    r = subprocess.run([sys.executable, "-m", "tz3d.cli", "run", "--config", str(cfg), "--out",
+                        str(tmp_path / "o"), "--quiet"], capture_output=True, text=True)
+    assert r.returncode == 2
+    assert str(cfg) in r.stderr and "rail.bending_stiffness_n_m2" in r.stderr and "allowed range" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_effects_listing(capsys):
+    assert main(["effects"]) == 0
+    text = capsys.readouterr().out
+    for kind in ("voided_sleepers", "ballast_shear_coupling", "support_stiffness_variation",
+                 "under_sleeper_pads", "wheel_out_of_roundness", "rail_irregularity"):
+        assert kind in text

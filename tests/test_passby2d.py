@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from tz3d.results import QUANTITIES
+from tz3d.simulate import simulate_passby
+
+from .conftest import uniform_ballasted_site
+
+
+def test_time_step_convergence(site):
+    """Halving the time step changes the peak sleeper-ballast force by less than 1 %."""
+    dt = site.analysis.time_step_s
+    coarse = simulate_passby(site, dt=2 * dt)
+    fine = simulate_passby(site, dt=dt)
+    for s in (5, 11, 25):
+        a = coarse.sleeper_ballast_force.sel(sleeper=s).max()
+        b = fine.sleeper_ballast_force.sel(sleeper=s).max()
+        assert abs(float(a / b) - 1) < 0.01
+    assert abs(float(coarse.wheel_rail_force.max() / fine.wheel_rail_force.max()) - 1) < 0.01
+
+
+def test_schema_outputs_at_sensor_sleepers(passby):
+    for name in ("sleeper_displacement", "sleeper_ballast_force", "rail_displacement",
+                 "rail_bending_moment", "sleeper_acceleration", "rail_displacement_midspan",
+                 "rail_bending_moment_midspan"):
+        var = passby[name]
+        assert var.dims == ("time", "sleeper")
+        assert var.attrs["units"] == QUANTITIES[name][0]
+        for s in (5, 11):
+            assert np.isfinite(var.sel(sleeper=s).values).all()
+    assert passby.wheel_rail_force.dims == ("time", "wheel")
+    assert np.isnan(passby.sleeper_ballast_force.sel(sleeper=-5)).all()
+    for key in ("model", "parameter_digest", "wall_time_s", "dofs", "steps", "tz3d_version"):
+        assert key in passby.attrs
+    # signs: sleeper moves down and ballast is compressed under the wheels; sagging under a wheel
+    assert passby.sleeper_displacement.sel(sleeper=11).max() > 1e-3
+    assert passby.sleeper_ballast_force.sel(sleeper=11).max() > 30e3
+    assert passby.rail_bending_moment.sel(sleeper=11).max() > 10e3
+
+
+def test_static_wheel_load_recovered_on_uniform_track():
+    s = uniform_ballasted_site()
+    ds = simulate_passby(s)
+    P = s.wheel_load_n
+    mean = ds.wheel_rail_force.isel(time=slice(len(ds.time) // 10, None)).mean("time")
+    np.testing.assert_allclose(mean.values, P, rtol=0.01)
+    # total vertical equilibrium at rest: the initial state carries the vehicle exactly
+    np.testing.assert_allclose(ds.wheel_rail_force.isel(time=0).values, P, rtol=1e-6)
+
+
+def test_void_carries_no_force_and_no_tension(site):
+    from tz3d.params import Effect
+
+    voided = site.with_effects(Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0015,)}))
+    ds = simulate_passby(voided)
+    f = ds.sleeper_ballast_force.sel(sleeper=11).values
+    d = ds.sleeper_displacement.sel(sleeper=11).values
+    assert (f >= 0).all()
+    assert f[0] == 0.0  # hanging at rest
+    assert f.max() > 10e3  # closes under the wheels
+    base = simulate_passby(site)
+    assert d.max() > base.sleeper_displacement.sel(sleeper=11).max() + 0.5e-3
+    # load goes to the neighbours
+    assert ds.sleeper_ballast_force.sel(sleeper=10).max() > base.sleeper_ballast_force.sel(sleeper=10).max()
+
+
+@pytest.mark.parametrize("kind, params", [
+    ("rail_irregularity", {"center_x_m": 12.0, "length_m": 1.2, "depth_m": 0.002}),
+    ("wheel_out_of_roundness", {"wheel": 2, "wavelength_m": 0.5, "amplitude_m": 0.0002, "phase_rad": 0.0}),
+])
+def test_irregularities_raise_dynamic_force(site, kind, params):
+    from tz3d.params import Effect
+
+    base = simulate_passby(site)
+    ds = simulate_passby(site.with_effects(Effect(kind, params)))
+    assert ds.wheel_rail_force.max() > base.wheel_rail_force.max() + 5e3

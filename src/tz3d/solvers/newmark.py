@@ -23,11 +23,11 @@ from scipy.linalg import lapack
 from tz3d.solvers.linear import factorize
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
-from tz3d.vehicle import Irregularity, VehicleModel, hertz_force, hertz_stiffness
+from tz3d.vehicle import Irregularity, VehicleModel
 from tz3d.vehicle.contact import hertz_penetration
 
 
-FREEZE_AFTER = 12  # Newton iterations after which the unilateral states of a step are frozen
+MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 
 
 @dataclass(frozen=True)
@@ -154,13 +154,24 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
 
     d_cur, dv_cur, da_cur = BT @ u, np.zeros(uni.size), np.zeros(uni.size)
     record(0, d_cur, dv_cur)
-    active = np.flatnonzero(gap > 0)  # unilateral elements carried as unknowns
-    r_act = -kb[active] * gap[active]
+    st0 = BT @ u
+    closed0 = st0 > gap
+    active = np.flatnonzero((gap > 0) | ~closed0)  # elements whose correction is not zero
+    closed_a = closed0[active]
+    r_act = np.zeros(active.size)
     total_iter = 0
     shape = system.rail.shape
     irr_zero = irr.is_zero
     eye4 = np.eye(4)
-    tol = 1e-9 * vehicle.wheel_load_n
+    tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
+    n_rail = rail_dofs.size
+    GRR_flat = GRR.ravel()
+    top, bot = uni.dof_top, uni.dof_bottom
+    all_bot = bool((bot >= 0).all())
+    Hv = Kv_inv @ np.hstack([a0 * vehicle.M + a1 * vehicle.C, a2 * vehicle.M + a4 * vehicle.C,
+                             a3 * vehicle.M + a5 * vehicle.C])
+    qv_const = Kv_inv @ fv
+    qz = np.empty(24)
     n_rows = np.repeat(np.arange(4), 4)
     n_cols = np.arange(16)
     Nblk = np.zeros((4, 16))
@@ -174,87 +185,80 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     F_prev = F.copy()
     for k in range(1, n_steps + 1):
         u_lin = lu.solve(f_ext + H @ z)
-        q_lin = Kv_inv @ (fv + vehicle.M @ (a0 * q + a2 * qd + a3 * qdd)
-                          + vehicle.C @ (a1 * q + a4 * qd + a5 * qdd))
+        qz[:8], qz[8:16], qz[16:] = q, qd, qdd
+        q_lin = qv_const + Hv @ qz
         vals = vals_all[k]
         flat = dofs_all[k].ravel()
         cflat = cols_all[k].ravel()
         Nblk[n_rows, n_cols] = vals.ravel()
-        W = Nblk @ GRR[np.ix_(cflat, cflat)] @ Nblk.T
+        W = Nblk @ GRR_flat.take(cflat[:, None] * n_rail + cflat) @ Nblk.T
         V = Nblk @ GB[flat]  # (4, nb): rail displacement at the wheels per unit correction
         w_lin = Nblk @ u_lin[flat]
         delta_lin = q_lin[:4] - w_lin
         if offsets is not None:
             delta_lin += offsets[k]
         F, F_prev = 2 * F - F_prev, F  # linear extrapolation as the Newton start
-        d_lin = BT @ u_lin
+        d_lin = u_lin[top] - u_lin[bot] if all_bot else BT @ u_lin
         vel_const = -a1 * d_cur - a4 * dv_cur - a5 * da_cur  # d' = a1 d + vel_const
         A_DW = Dv + W
 
-        for outer in range(10):
-            if active.size == 0:  # all unilateral elements closed, no gap: 4 Hertz unknowns
-                for _it in range(50):
-                    total_iter += 1
-                    delta = delta_lin - A_DW @ F
-                    k_h = hertz_stiffness(delta, c_h)
-                    step = dgesv(eye4 + k_h[:, None] * A_DW, F - hertz_force(delta, c_h))[2]
-                    F = F - step
-                    if np.max(np.abs(step)) < tol:
-                        break
-                else:
-                    raise RuntimeError(f"Newton did not converge at step {k} (t = {times[k]:.4f} s)")
-                d_all = d_lin + V.T @ F
-            else:
+        # Outer loop: contact state of the unilateral elements. For a fixed state the
+        # corrections are linear, r_A = D d_A + e (open: D = -(k + c a1), e = -c v0; closed with
+        # a gap: D = 0, e = -k gap), so they are eliminated exactly and Newton runs on the four
+        # Hertz forces only.
+        for outer in range(MAX_STATE_SWEEPS):
+            if active.size:
                 Va = V[:, active]
                 Sa = S_BB[:, active]
-                Saa = Sa[active]
                 ka, ca, ga = kb[active], cb[active], gap[active]
-                na = active.size
-                eye_a = np.eye(na)
-                J = np.empty((4 + na, 4 + na))
-                for it in range(60):
-                    total_iter += 1
-                    delta = delta_lin - A_DW @ F + Va @ r_act
-                    da = d_lin[active] + Va.T @ F - Saa @ r_act
-                    vel = a1 * da + vel_const[active]
-                    if it < FREEZE_AFTER:
-                        closed = (da > ga) & (ka * (da - ga) + ca * vel > 0)
-                    # else: the damper makes the force jump where a gap closes with speed, and
-                    # the state can cycle; it is then frozen and Newton finishes the Hertz part.
-                    r_target = np.where(closed, -ka * ga, -(ka * da + ca * vel))
-                    dr_dd = np.where(closed, 0.0, -(ka + ca * a1))
-                    k_h = hertz_stiffness(delta, c_h)
-                    res = np.concatenate([F - hertz_force(delta, c_h), r_act - r_target])
-                    J[:4, :4] = eye4 + k_h[:, None] * A_DW
-                    J[:4, 4:] = -k_h[:, None] * Va
-                    J[4:, :4] = -dr_dd[:, None] * Va.T
-                    J[4:, 4:] = eye_a + dr_dd[:, None] * Saa
-                    step = dgesv(J, res)[2]
-                    F = F - step[:4]
-                    r_act = r_act - step[4:]
-                    if np.max(np.abs(step)) < tol:
-                        break
-                else:
-                    raise RuntimeError(f"Newton did not converge at step {k} (t = {times[k]:.4f} s)")
+                Dg = np.where(closed_a, 0.0, -(ka + ca * a1))
+                e = np.where(closed_a, -ka * ga, -ca * vel_const[active])
+                Mx = np.eye(active.size) + Dg[:, None] * Sa[active]
+                rhs_r = np.empty((active.size, 5))
+                rhs_r[:, 0] = Dg * d_lin[active] + e
+                rhs_r[:, 1:] = Dg[:, None] * Va.T
+                sol = dgesv(Mx, rhs_r)[2]
+                r0, R1 = sol[:, 0], sol[:, 1:]
+                dl = delta_lin + Va @ r0
+                A_eff = A_DW - Va @ R1
+            else:
+                dl, A_eff = delta_lin, A_DW
+            for _it in range(50):
+                total_iter += 1
+                delta = np.maximum(dl - A_eff @ F, 0.0)
+                root = np.sqrt(delta)
+                step = dgesv(eye4 + (1.5 * c_h * root)[:, None] * A_eff, F - c_h * delta * root)[2]
+                F = F - step
+                if step @ step < tol2:  # Hertz law, inline: F = C_H d^1.5, dF/dd = 1.5 C_H d^0.5
+                    break
+            else:
+                raise RuntimeError(f"Newton did not converge at step {k} (t = {times[k]:.4f} s)")
+            if active.size:
+                r_act = r0 + R1 @ F
                 d_all = d_lin + V.T @ F - Sa @ r_act
-            # elements outside the active set must be closed with zero gap
+            else:
+                d_all = d_lin + V.T @ F
             vel_all = a1 * d_all + vel_const
             closed_all = (d_all > gap) & (kb * (d_all - gap) + cb * vel_all > 0)
-            if closed_all.all() or outer == 9:
+            if active.size:
+                state_ok = np.array_equal(closed_all[active], closed_a)
+            else:
+                state_ok = True
+            outside = np.ones(kb.size, dtype=bool)
+            outside[active] = False
+            state_ok &= bool(closed_all[outside].all())
+            if state_ok or outer == MAX_STATE_SWEEPS - 1:
+                # (after MAX_STATE_SWEEPS the state is kept: the damper makes the force jump where
+                # a gap closes with speed, and the state can then cycle between two neighbours)
                 break
-            opened = ~closed_all
-            opened[active] = False
-            if not opened.any():
-                break
-            newly = np.flatnonzero(opened)
-            r_new = -(kb[newly] * d_all[newly] + cb[newly] * vel_all[newly])
-            order = np.argsort(np.concatenate([active, newly]))
-            active = np.concatenate([active, newly])[order]
-            r_act = np.concatenate([r_act, r_new])[order]
+            active = np.flatnonzero((gap > 0) | ~closed_all)
+            closed_a = closed_all[active]
         # the new state
         u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
         if active.size:
             u_new -= GB[:, active] @ r_act
+        else:
+            r_act = np.zeros(0)
         acc_new = a0 * (u_new - u) - a2 * v - a3 * acc
         v += dt * ((1 - gamma) * acc + gamma * acc_new)
         u[:] = u_new
@@ -267,11 +271,10 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         da_new = a0 * (d_all - d_cur) - a2 * dv_cur - a3 * da_cur
         dv_cur = dv_cur + dt * ((1 - gamma) * da_cur + gamma * da_new)
         d_cur, da_cur = d_all, da_new
-        # drop elements that are closed again with zero gap (keeps the active set small)
+        # the next step starts from this step's state (elements closed without a gap leave)
         if active.size:
-            d_a, v_a = d_cur[active], dv_cur[active]
-            back = (gap[active] == 0) & (d_a > 0) & (kb[active] * d_a + cb[active] * v_a > 0)
-            active, r_act = active[~back], r_act[~back]
+            keep = (gap[active] > 0) | ~closed_a
+            active, closed_a = active[keep], closed_a[keep]
         record(k, d_cur, dv_cur)
         if progress is not None and (k % 200 == 0 or k == n_steps):
             progress(k, n_steps)

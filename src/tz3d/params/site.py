@@ -39,6 +39,8 @@ class Layout:
 
 @dataclass(frozen=True)
 class Rail:
+    """The rail (one rail line of the half track), Euler-Bernoulli beam."""
+
     bending_stiffness_n_m2: float = quantity(6.4e6, "N m^2", "EI of one rail", low=0, low_open=True)
     mass_per_length_kg_per_m: float = quantity(60.0, "kg/m", "rail mass per length", low=0, low_open=True)
 
@@ -99,6 +101,8 @@ class Vehicle:
 
 @dataclass(frozen=True)
 class Analysis:
+    """Time integration of the pass-by and the receptance sweep."""
+
     time_step_s: float = quantity(5e-4, "s", "Newmark time step of the pass-by", low=1e-6, high=0.01)
     lead_in_m: float = quantity(3.0, "m", "distance from the rail end to the rear wheel at the start", low=0.3, high=100)
     lead_out_m: float = quantity(3.0, "m", "distance from the leading wheel to the far rail end at the end", low=0.3, high=100)
@@ -197,6 +201,9 @@ class Site:
 def check_site(site: Site, where: str) -> Site:
     """Cross-field checks; ``where`` names the source (file) in errors."""
     lay = site.layout
+    if lay.elements_per_bay % 2:
+        raise SiteError(f"{where}: layout.elements_per_bay = {lay.elements_per_bay} must be even "
+                        "(sleepers sit at mid-bay of the rail mesh)")
     for key, length in (("ballasted_length_m", lay.ballasted_length_m), ("slab_length_m", lay.slab_length_m)):
         n = length / lay.sleeper_spacing_m
         if abs(n - round(n)) > 1e-6:

@@ -1,0 +1,32 @@
+"""Every script in examples/ runs (small settings) and gives its physical number."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = sorted((Path(__file__).parents[1] / "examples").glob("*.py"))
+
+
+def load(path):
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_every_example_is_checked():
+    assert {p.stem for p in EXAMPLES} <= set(CHECKS), "add a check for each new example"
+
+
+CHECKS = {
+    "passby_2d": lambda r: (r["voided_peak_displacement_s11_m"] > r["baseline_peak_displacement_s11_m"] + 5e-4
+                            and r["voided_peak_force_s10_n"] > r["baseline_peak_force_s10_n"]),
+}
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+def test_example(path, tmp_path):
+    result = load(path).main(fast=True, out=tmp_path)
+    assert CHECKS[path.stem](result)
+    assert list(tmp_path.glob("*.png"))

@@ -22,6 +22,7 @@ def test_every_example_is_checked():
 CHECKS = {
     "passby_2d": lambda r: (r["voided_peak_displacement_s11_m"] > r["baseline_peak_displacement_s11_m"] + 5e-4
                             and r["voided_peak_force_s10_n"] > r["baseline_peak_force_s10_n"]),
+    "settlement_2d": lambda r: 3 <= r["peak_sleeper"] <= 12 and r["differential_kw120_m"] > r["differential_kw0_m"],
 }
 
 

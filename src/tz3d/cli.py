@@ -64,6 +64,35 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_settle(args: argparse.Namespace) -> int:
+    from tz3d.reports.runs import write_settlement
+    from tz3d.settlement import accumulate_settlement
+
+    site = load_site(args.config)
+    out = Path(args.out)
+    bar = Progress(args.quiet, f"{args.model} settlement", unit="MGT")
+    ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
+                               progress=bar)
+    bar.close()
+    summary = write_settlement(ds, out, sleepers=parse_ints(args.sleepers), at_mgt=parse_floats(args.at_mgt))
+    log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {out}/result.nc")
+    return 0
+
+
+def parse_ints(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"expected comma-separated sleeper numbers, got {text!r}") from None
+
+
+def parse_floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tz3d.reports.demo import run_demo
 
@@ -118,6 +147,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--at", type=int, required=True, help="sleeper / rail seat number")
     p.add_argument("--plots", action="store_true")
     commands["receptance"] = cmd_receptance
+
+    p = sub.add_parser("settle", help="long-term differential settlement (checkpointed, resumable)")
+    common(p)
+    p.add_argument("--traffic-mgt", type=float, required=True, help="accumulated traffic to reach [MGT]")
+    p.add_argument("--restart", action="store_true", help="discard an existing run in --out")
+    p.add_argument("--sleepers", default="5,11", help="sleepers for the settlement-versus-traffic plot")
+    p.add_argument("--at-mgt", default="1,4,8,12", help="traffic points for the longitudinal-level plot")
+    commands["settle"] = cmd_settle
 
     p = sub.add_parser("demo", help="the main job: pass-by, receptances, settlement and report")
     common(p, model=False)

@@ -45,9 +45,13 @@ def passby_span(site: Site) -> tuple[float, float]:
 
 
 def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
-                    dt: float | None = None,
+                    dt: float | None = None, x_lead_end: float | None = None,
                     progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
-    """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset."""
+    """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset.
+
+    ``x_lead_end`` stops the run early (leading-wheel x); default: ``lead_out_m`` before the
+    slab-side rail end.
+    """
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
     vehicle = build_vehicle(site)
@@ -66,6 +70,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         rail.moment_matrix(mid, n),
     ]).tocsr()
     x_start, x_end = passby_span(site)
+    x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
     a = site.analysis
     dt = a.time_step_s if dt is None else dt
     h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,

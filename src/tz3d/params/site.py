@@ -108,6 +108,9 @@ class Analysis:
     lead_out_m: float = quantity(3.0, "m", "distance from the leading wheel to the far rail end at the end", low=0.3, high=100)
     newmark_beta: float = quantity(0.25, "-", "Newmark beta (0.25 = average acceleration)", low=0, high=0.5, low_open=True)
     newmark_gamma: float = quantity(0.5, "-", "Newmark gamma", low=0.5, high=1.0)
+    settlement_time_step_s: float = quantity(
+        1e-3, "s", "time step of the pass-bys inside the settlement loop (peak forces converge to "
+        "0.01 % at 1 ms, see docs/assumptions.md)", low=1e-6, high=0.01)
     receptance_min_hz: float = quantity(1.0, "Hz", "receptance sweep start", low=0, low_open=True)
     receptance_max_hz: float = quantity(500.0, "Hz", "receptance sweep end", low=0, high=5000, low_open=True)
     receptance_step_hz: float = quantity(1.0, "Hz", "receptance sweep step", low=0, low_open=True)

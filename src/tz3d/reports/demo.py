@@ -5,15 +5,20 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import numpy as np
-
 from tz3d.params import Site
 from tz3d.reports.plots import plot_receptances, plot_time_histories
-from tz3d.reports.runs import receptance_peaks, write_markdown, write_passby, write_receptance
+from tz3d.reports.runs import (
+    receptance_peaks,
+    write_markdown,
+    write_passby,
+    write_receptance,
+    write_settlement,
+)
 
 
 def run_demo(site: Site, out: Path, quiet: bool = False) -> Path:
     from tz3d.cli import Progress
+    from tz3d.settlement import accumulate_settlement
     from tz3d.simulate import compute_receptance, simulate_passby
 
     out.mkdir(parents=True, exist_ok=True)
@@ -34,6 +39,10 @@ def run_demo(site: Site, out: Path, quiet: bool = False) -> Path:
         ("slab, cross (rail seat -16)", f, rec_s.receptance_magnitude.sel(response="cross_railseat").values),
     ], out / "receptances.png", title="2D model, unloaded track")
     plot_time_histories(ds, out / "passby_sleepers_5_11.png", title="2D pass-by at sleepers 5 and 11")
+    bar = Progress(quiet, "2d settlement", unit="MGT")
+    settle = accumulate_settlement(site, 12.0, out=out / "settlement", progress=bar)
+    bar.close()
+    ssum = write_settlement(settle, out / "settlement", sleepers=[5, 11], at_mgt=[1, 4, 8, 12])
     peaks = summary["peaks"]
     pb = receptance_peaks(f, rec_b.receptance_magnitude.sel(response="point").values)
     ps = receptance_peaks(f, rec_s.receptance_magnitude.sel(response="point").values)
@@ -61,8 +70,15 @@ def run_demo(site: Site, out: Path, quiet: bool = False) -> Path:
         f"slab: {', '.join(f'{p:.0f}' for p in ps)} Hz "
         "(measured in the source: about 30, 290 Hz ballasted; 20 and 90 Hz slab).", "",
         "![receptances](receptances.png)", "",
+        "## Long-term settlement (threshold model, Eqs. 7-9)", "",
+        f"{ssum['steps']} steps to {ssum['traffic_mgt']:g} MGT (source: 46): settlement "
+        f"{ssum['settlement_sleeper_5_m'] * 1e3:.2f} mm at sleeper 5 and {ssum['settlement_sleeper_11_m'] * 1e3:.2f} mm "
+        f"at sleeper 11; largest {ssum['max_settlement_m'] * 1e3:.2f} mm at sleeper {ssum['max_settlement_sleeper']}; "
+        f"differential settlement {ssum['differential_settlement_m'] * 1e3:.2f} mm.", "",
+        "![settlement](settlement/settlement_vs_traffic.png)", "",
+        "![longitudinal level](settlement/longitudinal_level.png)", "",
         f"Total demo time {time.perf_counter() - t0:.1f} s. Results: `passby/result.nc`, "
-        "`receptance_ballasted/result.nc`, `receptance_slab/result.nc` (schema in docs/results.md).",
+        "`receptance_ballasted/result.nc`, `receptance_slab/result.nc`, `settlement/result.nc` "
+        "(schema in docs/results.md).",
     ]
-    np.seterr(all="warn")
     return write_markdown(out / "report.md", lines)

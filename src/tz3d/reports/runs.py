@@ -56,3 +56,34 @@ def write_receptance(ds: xr.Dataset, out: Path, plots: bool) -> dict:
 
 def write_markdown(path: Path, lines: list[str]) -> Path:
     return atomic_write_bytes(path, ("\n".join(lines) + "\n").encode())
+
+
+def settlement_summary(ds: xr.Dataset) -> dict:
+    from tz3d.settlement import differential_settlement
+
+    last = ds.isel(traffic_mgt=-1)
+    out = {"model": ds.attrs["model"], "steps": ds.attrs["steps"], "traffic_mgt": float(ds.traffic_mgt[-1]),
+           "wall_time_s": ds.attrs["wall_time_s"], "parameter_digest": ds.attrs["parameter_digest"],
+           "max_settlement_m": float(last.settlement.max()),
+           "max_settlement_sleeper": int(last.settlement.idxmax()),
+           "differential_settlement_m": float(differential_settlement(ds)[-1])}
+    for s in (5, 11):
+        if s in ds.sleeper:
+            out[f"settlement_sleeper_{s}_m"] = float(last.settlement.sel(sleeper=s))
+    return out
+
+
+def write_settlement(ds: xr.Dataset, out: Path, sleepers: list[int], at_mgt: list[float]) -> dict:
+    from tz3d.reports.plots import plot_profile
+
+    summary = settlement_summary(ds)
+    atomic_write_json(out / "summary.json", summary)
+    mgt = ds.traffic_mgt.values
+    plot_profile(mgt, [(f"sleeper {s}", ds.settlement.sel(sleeper=s).values * 1e3) for s in sleepers],
+                 out / "settlement_vs_traffic.png", "settlement [mm]", title="settlement versus traffic",
+                 xlabel="traffic_mgt [MGT]")
+    points = [t for t in at_mgt if t <= mgt[-1] + 1e-9] or [float(mgt[-1])]
+    plot_profile(ds.sleeper.values, [(f"{t:g} MGT", ds.settlement.interp(traffic_mgt=t).values * 1e3)
+                                     for t in points],
+                 out / "longitudinal_level.png", "settlement [mm]", title="longitudinal level along the track")
+    return summary

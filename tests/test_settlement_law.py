@@ -1,0 +1,111 @@
+"""The threshold law (Eqs. 7-9) and the loop's integration of it, against hand calculations."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from tz3d.params import SiteError, default_site
+from tz3d.settlement import TrackResponse, accumulate_settlement, settlement_per_passage, threshold_force
+
+
+def constant_force_model(force, n_sleepers=48, n_wheels=4):
+    def respond(delta):
+        return TrackResponse(np.full((n_wheels, n_sleepers), force), delta.copy(), np.zeros(n_sleepers))
+
+    return respond
+
+
+def site_with(**settlement):
+    return default_site().replace(settlement=settlement)
+
+
+def test_closed_form_hardening_beta_1():
+    """beta = 1: d Delta/dN = a (F - F_inf + B exp(-gamma Delta)) has the closed form
+    exp(gamma Delta) = (1 + B/c) exp(a gamma c N) - B/c, c = F - F_inf, B = F_inf - F_th0."""
+    alpha = 4e-9
+    site = site_with(alpha_m_per_cycle=[alpha], beta=[1.0], max_increment_m=2e-6)
+    F = 60e3
+    law = site.settlement
+    ds = accumulate_settlement(site, 0.5, force_model=constant_force_model(F))
+    N = ds.traffic_cycles.values[-1]
+    a = alpha / law.reference_force_n  # per cycle: the N_w wheels of a passage are N_w cycles
+    c = F - law.threshold_final_n
+    B = law.threshold_final_n - law.threshold_initial_n
+    y = (1 + B / c) * np.exp(a * law.hardening_rate_per_m * c * N) - B / c
+    exact = np.log(y) / law.hardening_rate_per_m
+    got = ds.ballast_settlement.isel(traffic_mgt=-1).values
+    np.testing.assert_allclose(got, exact, rtol=0.01)
+    assert exact > 1e-3  # a real amount of settlement was integrated
+
+
+def test_calibrated_law_against_quadrature():
+    """beta = 2.8 (calibrated): traffic needed to reach the computed Delta, by quadrature of
+    dN = dDelta / rate(Delta), equals the traffic the loop ran (within 1 %)."""
+    site = site_with(max_increment_m=5e-6)
+    law = site.settlement
+    F = 60e3
+    ds = accumulate_settlement(site, 0.3, force_model=constant_force_model(F))
+    delta = float(ds.ballast_settlement.isel(traffic_mgt=-1, sleeper=0))
+
+    def rate(d):
+        return law.alpha_m_per_cycle[0] * ((F - threshold_force(d, law)) / law.reference_force_n) ** law.beta[0]
+
+    n_needed, _ = quad(lambda d: 1.0 / rate(d), 0.0, delta)
+    assert n_needed == pytest.approx(ds.traffic_cycles.values[-1], rel=0.01)
+
+
+def test_shakedown_limit_and_threshold():
+    """With F < F_th,inf settlement stops at Delta* = ln(B / (F_inf - F)) / gamma, where F = F_th."""
+    site = site_with(alpha_m_per_cycle=[1e-8])
+    law = site.settlement
+    F = 60e3
+    ds = accumulate_settlement(site, 12.0, force_model=constant_force_model(F))
+    limit = np.log((law.threshold_final_n - law.threshold_initial_n) / (law.threshold_final_n - F)) / law.hardening_rate_per_m
+    final = float(ds.ballast_settlement.isel(traffic_mgt=-1, sleeper=0))
+    assert final == pytest.approx(limit, rel=0.01)
+    assert final <= limit * 1.0 + law.max_increment_m
+    assert float(ds.threshold_force.isel(traffic_mgt=-1, sleeper=0)) == pytest.approx(F, rel=0.01)
+
+
+def test_no_settlement_below_threshold():
+    ds = accumulate_settlement(default_site(), 5.0, force_model=constant_force_model(30e3))
+    assert float(ds.ballast_settlement.max()) == 0.0
+    # full steps of max_cycles_per_step when nothing settles
+    assert ds.attrs["steps"] == int(np.ceil(5.0 * default_site().cycles_per_mgt / 1e5))
+
+
+def test_polynomial_terms_add():
+    law = site_with(alpha_m_per_cycle=[1e-10, 3e-12], beta=[2.0, 3.0]).settlement
+    fmax = np.array([[50e3, 40e3], [45e3, 30e3]])
+    got = settlement_per_passage(fmax, np.array([35e3, 35e3]), law)
+    x = np.array([[15.0, 5.0], [10.0, 0.0]])
+    expect = (1e-10 * x**2 + 3e-12 * x**3).sum(axis=0)
+    np.testing.assert_allclose(got, expect)
+
+
+def test_step_cap_is_respected():
+    site = site_with(max_increment_m=0.1e-3)
+    ds = accumulate_settlement(site, 0.2, force_model=constant_force_model(70e3))
+    steps = np.diff(ds.ballast_settlement.values, axis=0)
+    assert steps.max() <= 0.1e-3 * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("table, words", [
+    ({"max_increment_m": 0.0}, ["settlement.max_increment_m", "(0, 0.01]"]),
+    ({"threshold_initial_n": 95e3}, ["threshold_final_n", "threshold_initial_n"]),
+])
+def test_invalid_settlement_inputs(tmp_path, table, words):
+    from tz3d.params import load_site
+
+    lines = "\n".join(f"{k} = {v}" for k, v in table.items())
+    p = tmp_path / "s.toml"
+    p.write_text(f"[settlement]\n{lines}\n")
+    with pytest.raises(SiteError) as err:
+        load_site(p)
+    for w in words:
+        assert w in str(err.value)
+
+
+def test_negative_traffic_is_refused():
+    with pytest.raises(SiteError, match="traffic_mgt"):
+        accumulate_settlement(default_site(), -1.0, force_model=constant_force_model(60e3))

@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from tz3d.measurements import BundleError
 from tz3d.params import SiteError, load_site
 
 
@@ -93,6 +94,105 @@ def parse_floats(text: str) -> list[float]:
         raise ValueError(f"expected comma-separated numbers, got {text!r}") from None
 
 
+def cmd_compare(args: argparse.Namespace) -> int:
+    from tz3d.compare.workflow import run_compare
+
+    site = load_site(args.config)
+    cmp, bd = run_compare(site, args.data, Path(args.out), history=Path(args.history) if args.history else None,
+                          revision=args.revision)
+    log(args, f"total error {cmp.total:.2f} x noise; worst channel {bd['channels'][0]['id']} "
+              f"({bd['channels'][0]['normalised']:.2f}) -> {args.out}/report.html")
+    return 0
+
+
+def cmd_diagnose(args: argparse.Namespace) -> int:
+    import json
+
+    from tz3d.compare.diagnose import apply_diagnosis, diagnose
+    from tz3d.measurements import read_bundle
+    from tz3d.params import save_site
+    from tz3d.reports.diagnosis_report import write_diagnosis
+
+    site = load_site(args.config)
+    bundle = read_bundle(args.data)
+    kinds = tuple(args.kinds.split(",")) if args.kinds else None
+    diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler)
+    out = Path(args.out)
+    write_diagnosis(diag, bundle, out)
+    if args.apply:
+        new = apply_diagnosis(site, diag, bundle)
+        path = save_site(new, out / "site.toml")
+        log(args, f"updated site with {len(diag.significant)} effect(s) -> {path}")
+    if args.json:
+        print(json.dumps({k: v for k, v in diag.to_json().items() if k in ("baseline_error", "effects")}))
+    else:
+        sig = ", ".join(f.kind for f in diag.significant) or "none"
+        log(args, f"baseline error {diag.baseline.error:.2f}; significant: {sig} -> {out}/report.html")
+    return 0
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.params import Effect, parse_effect
+
+    site = load_site(args.config)
+    effects: list[Effect] = []
+    for k, (kind, sets) in enumerate(args.effects):
+        table: dict = {"kind": kind}
+        for item in sets:
+            key, _, value = item.partition("=")
+            if not _:
+                raise ValueError(f"--set {item!r}: expected key=value")
+            import tomllib
+
+            try:
+                table[key.strip()] = tomllib.loads(f"v = {value}")["v"]
+            except tomllib.TOMLDecodeError:
+                raise ValueError(f"--set {item!r}: value must be a number or a list like [5, 6]") from None
+        effects.append(parse_effect(table, f"--effect #{k + 1}"))
+    channels = default_channels()
+    if args.no_settlement:
+        channels = [c for c in channels if c.kind != "settlement"]
+    out = synthesize(site, effects, Path(args.out), noise=args.noise, seed=args.seed, channels=channels)
+    log(args, f"bundle with {len(effects)} hidden effect(s) -> {out}")
+    return 0
+
+
+class EffectAction(argparse.Action):
+    """--effect KIND starts an effect; following --set key=value apply to it."""
+
+    def __call__(self, parser, ns, values, option_string=None):
+        effects = getattr(ns, "effects", None) or []
+        if option_string == "--effect":
+            effects.append((values, []))
+        else:
+            if not effects:
+                parser.error("--set must follow an --effect")
+            effects[-1][1].append(values)
+        ns.effects = effects
+
+
+def cmd_history(args: argparse.Namespace) -> int:
+    from tz3d.reports.compare_report import plot_history
+
+    folder = Path(args.history)
+    if not (folder / "history.json").exists():
+        raise ValueError(f"{folder}: no history.json (run tz3d compare first)")
+    out = plot_history(folder, Path(args.out) if args.out else folder / "history.png")
+    log(args, f"history plot -> {out}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tz3d.compare.workflow import calibrate
+
+    site = load_site(args.config)
+    _new, summary = calibrate(site, args.data, Path(args.out), max_evaluations=args.max_evaluations)
+    log(args, f"receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
+              f"{summary['evaluations']} runs -> {args.out}/calibrated_site.toml")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tz3d.reports.demo import run_demo
 
@@ -160,6 +260,43 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, model=False)
     commands["demo"] = cmd_demo
 
+    p = sub.add_parser("compare", help="compare the model with a measurement bundle")
+    common(p, model=False)
+    p.add_argument("--data", required=True, help="measurement bundle folder")
+    p.add_argument("--history", help="history folder (default: the parent of --out)")
+    p.add_argument("--revision", help="name of this model revision in the history (default: site name)")
+    commands["compare"] = cmd_compare
+
+    p = sub.add_parser("diagnose", help="find which physical effect the model is missing")
+    common(p, model=False)
+    p.add_argument("--data", required=True, help="measurement bundle folder")
+    p.add_argument("--json", action="store_true", help="print the ranking as one JSON object on stdout")
+    p.add_argument("--apply", action="store_true", help="write DIR/site.toml with the significant effects")
+    p.add_argument("--kinds", help="comma-separated subset of effect kinds")
+    p.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
+    commands["diagnose"] = cmd_diagnose
+
+    p = sub.add_parser("synth", help="synthetic bundle with hidden effects and realistic noise")
+    common(p, model=False)
+    p.add_argument("--effect", action=EffectAction, dest="effects", default=[], help="effect kind to hide")
+    p.add_argument("--set", action=EffectAction, dest="effects", help="key=value for the last --effect")
+    p.add_argument("--noise", type=float, default=0.03, help="noise level (fraction of each channel's range)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-settlement", action="store_true", help="leave out the settlement channels (fast)")
+    commands["synth"] = cmd_synth
+
+    p = sub.add_parser("history", help="plot the error over the model revisions")
+    p.add_argument("--history", required=True, help="folder holding history.json")
+    p.add_argument("--out", help="PNG file (default: HISTORY/history.png)")
+    p.add_argument("--quiet", action="store_true")
+    commands["history"] = cmd_history
+
+    p = sub.add_parser("calibrate", help="Nelder-Mead calibration on the receptances (source Sec. 4)")
+    common(p, model=False)
+    p.add_argument("--data", required=True, help="measurement bundle folder")
+    p.add_argument("--max-evaluations", type=int, default=400)
+    commands["calibrate"] = cmd_calibrate
+
     p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")
     commands["effects"] = cmd_effects
 
@@ -178,6 +315,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args._commands[args.command](args)
     except SiteError as exc:
+        print(f"tz3d: error: {exc}", file=sys.stderr)
+        return 2
+    except BundleError as exc:
         print(f"tz3d: error: {exc}", file=sys.stderr)
         return 2
     except (ValueError, RuntimeError) as exc:

@@ -26,13 +26,19 @@ def linearised_matrices(system: TrackSystem) -> tuple[sp.csc_matrix, sp.csc_matr
 
 def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
                       observe: sp.spmatrix) -> np.ndarray:
-    """Complex responses ``observe @ u`` (n_obs x n_freq) to a unit-amplitude force vector."""
+    """Complex responses ``observe @ u`` to unit-amplitude force vectors.
+
+    ``force`` is one vector (result n_obs x n_freq) or a matrix of them, one per column (result
+    n_obs x n_freq x n_forces): each frequency is factorised once for all of them.
+    """
     K, C, M = linearised_matrices(system)
     K, C, M = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
-    out = np.empty((observe.shape[0], frequencies.size), dtype=complex)
-    f = force.astype(complex)
+    f = np.asarray(force, dtype=complex)
+    single = f.ndim == 1
+    f2 = f[:, None] if single else f
+    out = np.empty((observe.shape[0], frequencies.size, f2.shape[1]), dtype=complex)
     for k, fr in enumerate(frequencies):
         w = 2 * np.pi * fr
-        u = factorize(K + 1j * w * C - w * w * M).solve(f)
-        out[:, k] = observe @ u
-    return out
+        u = factorize(K + 1j * w * C - w * w * M).solve(f2)
+        out[:, k, :] = observe @ u
+    return out[:, :, 0] if single else out

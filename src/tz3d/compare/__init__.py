@@ -1,0 +1,1 @@
+"""Model versus measurements: predictions, metrics, where-it-fails, diagnosis, calibration."""

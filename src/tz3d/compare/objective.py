@@ -1,0 +1,114 @@
+"""The objective of fits: residuals of the model against a bundle, in noise units.
+
+r = concat over channels of (model - data) / sigma_ch / sqrt(n_ch), so ||r||^2 = J is the sum
+over channels of the mean squared normalised residual (J ~ number of channels when the model
+explains the data down to the noise). Settlement channels are scored, not fitted (a settlement
+loop per evaluation would cost ~50 pass-bys).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tz3d.compare.metrics import Comparison, align, compare_prediction, noise_level
+from tz3d.compare.predict import Fidelity, predict
+from tz3d.measurements import Bundle
+from tz3d.params import Site
+from tz3d.params.site import SECTIONS
+
+FIT_KINDS = ("receptance", "time_history")
+NUISANCE_BOUNDS = (0.65, 1.5)  # nuisance factors: nominal parameters uncertain by about +-20 %
+
+
+@dataclass(frozen=True)
+class Nuisance:
+    """Multiplicative factors on the uncertain nominal parameters (log space)."""
+
+    keys: tuple[str, ...]  # "section.key"
+    log_factors: np.ndarray
+
+    def apply(self, site: Site) -> Site:
+        changes: dict[str, dict] = {}
+        for key, lf in zip(self.keys, self.log_factors, strict=True):
+            section, name = key.split(".")
+            changes.setdefault(section, {})[name] = getattr(getattr(site, section), name) * float(np.exp(lf))
+        return site.replace(**changes) if changes else site
+
+    def factors(self) -> dict[str, float]:
+        return {k: float(np.exp(v)) for k, v in zip(self.keys, self.log_factors, strict=True)}
+
+
+def nuisance_keys(site: Site) -> tuple[str, ...]:
+    from tz3d.measurements.synth import NUISANCE
+
+    return tuple(f"{s}.{k}" for s, k in NUISANCE if getattr(getattr(site, s), k) != 0)
+
+
+class Objective:
+    """Residual vector of a site against a bundle (fit channels only)."""
+
+    def __init__(self, bundle: Bundle, fidelity: Fidelity = Fidelity(settlement=False), model: str = "2d",
+                 kinds: tuple[str, ...] = FIT_KINDS) -> None:
+        import dataclasses
+
+        bundle = dataclasses.replace(bundle, channels=tuple(c for c in bundle.channels if c.kind in kinds))
+        self.bundle = bundle
+        self.fidelity = fidelity
+        self.model = model
+        self.channels = list(bundle.channels)
+        self.sigma = {}
+        for c in self.channels:
+            self.sigma[c.id] = noise_level(np.log10(c.y) if c.kind == "receptance" else c.y)
+        self.evaluations = 0
+        self.shifts: dict[str, float] = {}
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.channels)
+
+    def residual(self, site: Site, fixed_shift: bool = False) -> np.ndarray:
+        self.evaluations += 1
+        pred = predict(site, self.bundle, self.fidelity, self.model)
+        parts = []
+        for c in self.channels:
+            if c.kind == "receptance":
+                idx = np.searchsorted(c.x, pred.x[c.id])
+                res = np.log10(pred.y[c.id]) - np.log10(c.y[idx])
+            else:
+                t, y = pred.t[c.id], pred.y[c.id]
+                if fixed_shift and c.id in self.shifts:
+                    ym = np.interp(c.x + self.shifts[c.id], t, y)
+                else:
+                    shift, ym = align(t, y, c.x, c.y)
+                    if not fixed_shift:
+                        self.shifts[c.id] = shift
+                res = ym - c.y
+            parts.append(res / self.sigma[c.id] / np.sqrt(res.size))
+        return np.concatenate(parts)
+
+    def split(self, r: np.ndarray) -> dict[str, float]:
+        """Per-channel J contributions (mean squared normalised residual) of a residual vector."""
+        out, k = {}, 0
+        for c in self.channels:
+            n = self._size(c)
+            out[c.id] = float(np.sum(r[k:k + n] ** 2))
+            k += n
+        return out
+
+    def _size(self, c) -> int:
+        from tz3d.compare.predict import receptance_frequencies
+
+        return receptance_frequencies(c, self.fidelity.max_frequencies).size if c.kind == "receptance" else c.x.size
+
+    def score(self, J: float) -> float:
+        """Total error in noise units (1 = down to the noise)."""
+        return float(np.sqrt(J / max(self.n_channels, 1)))
+
+
+def full_comparison(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d") -> Comparison:
+    return compare_prediction(bundle, predict(site, bundle, fidelity, model))
+
+
+__all__ = ["Objective", "Nuisance", "nuisance_keys", "full_comparison", "NUISANCE_BOUNDS", "SECTIONS"]

@@ -1,0 +1,44 @@
+"""Independent model runs on Dask (local cluster by default, or an external scheduler)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Callable, Iterator, Sequence
+
+import numpy as np
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator:
+    """A Dask client: on ``scheduler`` if given, else on a local cluster of single-threaded
+    worker processes (forked, so a user's unguarded script is not re-imported)."""
+    import dask
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        with Client(scheduler) as client:
+            yield client
+        return
+    n = workers or os.cpu_count() or 1
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                         silence_logs=40, env=env) as cluster, Client(cluster) as client:
+        yield client
+
+
+def map_parallel(fn: Callable, args: Sequence[tuple], client=None) -> list:
+    """``[fn(*a) for a in args]``, on Dask when a client is given."""
+    if client is None:
+        return [fn(*a) for a in args]
+    return client.gather([client.submit(fn, *a, pure=False) for a in args])
+
+
+def forward_difference_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, f0: np.ndarray,
+                                step: float, upper: np.ndarray, client=None) -> np.ndarray:
+    """Columns (fun(x + h e_i) - f0) / h evaluated in parallel; steps backwards at the upper bound."""
+    hs = np.where(x + step <= upper, step, -step)
+    points = [x + h * np.eye(x.size)[i] for i, h in enumerate(hs)]
+    cols = map_parallel(fun, [(p,) for p in points], client)
+    return np.stack([(c - f0) / h for c, h in zip(cols, hs, strict=True)], axis=1)

@@ -1,0 +1,116 @@
+"""Model predictions for the channels of a bundle, in the channels' own units and grids.
+
+Only what the channels need is run: one receptance solve per distinct excitation point at the
+channels' frequencies, one pass-by (ending when the rear wheel is past the last sensor) for all
+time histories, one settlement loop for the settlement channels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tz3d.measurements import Bundle, Channel
+from tz3d.params import Site
+
+# settlement loops inside comparisons run at a coarser fidelity than `tz3d settle`
+SETTLEMENT_FIDELITY = {"analysis": {"settlement_time_step_s": 2e-3}, "settlement": {"max_increment_m": 0.4e-3}}
+
+
+@dataclass(frozen=True)
+class Fidelity:
+    """How accurately to predict: time step of the pass-by and at most how many receptance
+    frequencies per channel (subsampled log-uniformly inside the valid band)."""
+
+    dt: float = 1e-3
+    max_frequencies: int = 80
+    settlement: bool = True
+
+
+@dataclass
+class Prediction:
+    """Model values per channel: receptance magnitude at ``x``; time histories as a model time
+    series (``t``, ``y``) to be aligned; settlement at the data's traffic points."""
+
+    x: dict[str, np.ndarray] = field(default_factory=dict)
+    y: dict[str, np.ndarray] = field(default_factory=dict)
+    t: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def site_for_bundle(site: Site, bundle: Bundle) -> Site:
+    """The site with the bundle's train (speed, axle load) where the bundle gives one."""
+    if bundle.train:
+        return site.replace(vehicle={"speed_m_per_s": float(bundle.train["speed_m_per_s"]),
+                                     "axle_load_kg": float(bundle.train["axle_load_kg"])})
+    return site
+
+
+def receptance_frequencies(ch: Channel, max_n: int) -> np.ndarray:
+    """Indices of the channel's frequencies used for comparison (valid band, subsampled)."""
+    lo, hi = ch.valid_hz if ch.valid_hz else (ch.x[0], ch.x[-1])
+    idx = np.flatnonzero((ch.x >= lo) & (ch.x <= hi) & (ch.x > 0))
+    if idx.size > max_n:
+        pick = np.unique(np.round(np.geomspace(1, idx.size, max_n)).astype(int) - 1)
+        idx = idx[pick]
+    return idx
+
+
+def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d") -> Prediction:
+    from tz3d.simulate import assemble, simulate_passby
+    from tz3d.solvers import harmonic_response
+
+    site = site_for_bundle(site, bundle)
+    system = assemble(site, model)
+    lay = system.layout
+    pred = Prediction()
+
+    rec = bundle.of_kind("receptance")
+    if rec:
+        n = system.n_dof
+        exc_x = sorted({lay.point_x(c.excitation) for c in rec})
+        resp_x = sorted({lay.point_x(c.response) for c in rec})
+        idx = {c.id: receptance_frequencies(c, fidelity.max_frequencies) for c in rec}
+        freqs = np.unique(np.concatenate([c.x[idx[c.id]] for c in rec]))
+        forces = system.rail.shape_matrix(exc_x, n).T.toarray()  # one column per excitation point
+        obs = system.rail.shape_matrix(resp_x, n)
+        H = np.abs(harmonic_response(system, freqs, forces, obs))  # (response, frequency, excitation)
+        for c in rec:
+            f = c.x[idx[c.id]]
+            h = H[resp_x.index(lay.point_x(c.response)), :, exc_x.index(lay.point_x(c.excitation))]
+            pred.x[c.id] = f
+            pred.y[c.id] = np.interp(f, freqs, h)
+
+    th = bundle.of_kind("time_history")
+    if th:
+        # the whole span: near the transition the track still responds while the wheels run
+        # on the slab, and the data's window is unknown
+        ds = simulate_passby(site, model, system=system, dt=fidelity.dt)
+        for c in th:
+            pred.t[c.id] = ds.time.values
+            pred.y[c.id] = model_time_history(ds, c, lay)
+
+    st = bundle.of_kind("settlement")
+    if st and fidelity.settlement:
+        from tz3d.settlement import accumulate_settlement
+
+        mgt = max(float(c.x[-1]) for c in st)
+        sds = accumulate_settlement(site.replace(**SETTLEMENT_FIDELITY), mgt, model=model)
+        for c in st:
+            pred.x[c.id] = c.x
+            pred.y[c.id] = sds.settlement.sel(sleeper=c.sleeper).interp(traffic_mgt=c.x).values
+    return pred
+
+
+def model_time_history(ds, ch: Channel, lay) -> np.ndarray:
+    """The model's series for a time-history channel (quantity at its location)."""
+    q, loc = ch.quantity, ch.location
+    if q == "wheel_rail_force":
+        return ds.wheel_rail_force.sel(wheel=loc["wheel"]).values
+    if q in ("sleeper_displacement", "sleeper_acceleration", "sleeper_ballast_force"):
+        return ds[q].sel(sleeper=loc["sleeper"]).values
+    if "x_m" in loc:
+        raise ValueError(f"channel {ch.id!r}: rail points by x_m are not supported for time histories yet; "
+                         "use {{ sleeper = i, at = ... }}")
+    name = q if loc.get("at", "railseat") == "railseat" else f"{q}_midspan"
+    return ds[name].sel(sleeper=loc["sleeper"]).values

@@ -1,0 +1,143 @@
+"""compare / history / calibrate: the user-facing steps around the diagnosis."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tz3d.compare.breakdown import breakdown
+from tz3d.compare.metrics import Comparison, compare_prediction, extrema_weights
+from tz3d.compare.predict import Fidelity, Prediction, predict, site_for_bundle
+from tz3d.measurements import Bundle, read_bundle
+from tz3d.params import Site
+from tz3d.results import atomic_write_bytes
+
+TABLE4_BOUNDS = {  # source Table 4: calibration bounds of the 2D ballasted track
+    "rail_pad_stiffness_n_per_m": (10e6, 1000e6), "rail_pad_damping_ns_per_m": (5e3, 1000e3),
+    "ballast_stiffness_n_per_m": (10e6, 1000e6), "ballast_damping_ns_per_m": (5e3, 1000e3),
+    "ballast_mass_kg": (10.0, 1000.0), "subgrade_stiffness_n_per_m": (10e6, 1000e6),
+    "subgrade_damping_ns_per_m": (5e3, 1000e3), "shear_stiffness_n_per_m": (10e6, 1000e6),
+    "shear_damping_ns_per_m": (5e3, 1000e3),
+}
+
+
+def bundle_digest(bundle: Bundle) -> str:
+    h = hashlib.sha256()
+    for c in bundle.channels:
+        h.update(c.id.encode())
+        h.update(np.ascontiguousarray(c.x).tobytes())
+        h.update(json.dumps([c.kind, c.quantity, c.location, c.excitation, c.response, c.valid_hz]).encode())
+    return h.hexdigest()[:16]
+
+
+def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path | None) -> Prediction:
+    """Predictions cached by the digest of the site, the bundle's channels and the fidelity."""
+    if cache is None:
+        return predict(site, bundle, fidelity)
+    key = hashlib.sha256(f"{site.digest()}|{bundle_digest(bundle)}|{fidelity}".encode()).hexdigest()[:20]
+    path = cache / f"{key}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            pred = Prediction()
+            for name in z.files:
+                part, cid = name.split(":", 1)
+                getattr(pred, part)[cid] = z[name]
+            return pred
+    pred = predict(site, bundle, fidelity)
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **{f"{part}:{cid}": v for part in ("x", "y", "t") for cid, v in getattr(pred, part).items()})
+    atomic_write_bytes(path, buf.getvalue())
+    return pred
+
+
+def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path | None = None,
+                revision: str | None = None, fidelity: Fidelity = Fidelity()) -> tuple[Comparison, dict]:
+    from tz3d.layout import build_layout
+    from tz3d.reports.compare_report import append_history, write_comparison
+
+    t0 = time.perf_counter()
+    bundle = read_bundle(bundle_path)
+    site = site_for_bundle(site, bundle)
+    out = Path(out)
+    history = out.resolve().parent if history is None else Path(history)
+    pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache")
+    cmp = compare_prediction(bundle, pred)
+    bd = breakdown(cmp, site, build_layout(site))
+    meta = {"site_name": site.name, "site_digest": site.digest(), "bundle": str(bundle.path),
+            "bundle_site": bundle.site.get("name"), "wall_time_s": time.perf_counter() - t0}
+    write_comparison(cmp, bd, out, f"{site.name} versus {bundle.site.get('name')}", meta)
+    append_history(history, {"revision": revision or site.name, "site_digest": site.digest(),
+                             "total_error": cmp.total, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                             "channels": {c.id: c.normalised for c in cmp.channels}, "out": str(out)})
+    return cmp, bd
+
+
+def receptance_objective(site: Site, bundle: Bundle) -> float:
+    """Sum over the receptance channels of Phi = e^T Q e (Eqs. 17-18) inside valid_hz."""
+    pred = predict(site, bundle, Fidelity(max_frequencies=10_000, settlement=False))
+    total = 0.0
+    for c in bundle.of_kind("receptance"):
+        idx = np.searchsorted(c.x, pred.x[c.id])
+        logd = np.log10(c.y[idx])
+        e = logd - np.log10(pred.y[c.id])
+        total += float(e @ (extrema_weights(logd) * e))
+    return total
+
+
+def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: int = 400) -> tuple[Site, dict]:
+    """The source's procedure: Nelder-Mead in the bounds of its Table 4 (ballasted track), and
+    the slab's pad and foundation within a factor 5, on the receptance error."""
+    import dataclasses
+
+    from scipy.optimize import minimize
+
+    bundle = read_bundle(bundle_path)
+    rec = dataclasses.replace(bundle, channels=tuple(bundle.of_kind("receptance")))
+    if not rec.channels:
+        raise ValueError(f"{bundle.path}: calibration needs receptance channels; the bundle has none")
+    slab_rec = any((c.excitation.get("sleeper", 1) < 0) for c in rec.channels if "sleeper" in c.excitation)
+    params = [("ballasted", k, lo, hi) for k, (lo, hi) in TABLE4_BOUNDS.items()]
+    if slab_rec:
+        for key in ("rail_pad_stiffness_n_per_m", "rail_pad_damping_ns_per_m",
+                    "foundation_bed_modulus_n_per_m3", "foundation_damping_ns_per_m2"):
+            v = getattr(site.slab, key)
+            params.append(("slab", key, v / 5, v * 5))
+    x0 = np.array([math.log(max(getattr(getattr(site, s), k), lo)) for s, k, lo, _ in params])
+    bounds = [(math.log(lo), math.log(hi)) for *_, lo, hi in params]
+
+    def site_of(x: np.ndarray) -> Site:
+        ch: dict[str, dict] = {}
+        for (s, k, *_), v in zip(params, x, strict=True):
+            ch.setdefault(s, {})[k] = float(math.exp(v))
+        return site.replace(**ch)
+
+    before = receptance_objective(site, rec)
+    res = minimize(lambda x: receptance_objective(site_of(x), rec), x0, method="Nelder-Mead", bounds=bounds,
+                   options={"maxfev": max_evaluations, "xatol": 1e-3, "fatol": 1e-4 * before})
+    new = dataclasses.replace(site_of(res.x), name=f"{site.name} (calibrated)")
+    after = receptance_objective(new, rec)
+    out = Path(out)
+    from tz3d.params import save_site
+    from tz3d.reports.plots import plot_receptances
+
+    save_site(new, out / "calibrated_site.toml")
+    p0, p1 = predict(site, rec, Fidelity(max_frequencies=10_000)), predict(new, rec, Fidelity(max_frequencies=10_000))
+    curves = []
+    for c in rec.channels:
+        curves += [(f"{c.id} data", c.x, c.y), (f"{c.id} before", p0.x[c.id], p0.y[c.id]),
+                   (f"{c.id} after", p1.x[c.id], p1.y[c.id])]
+    plot_receptances(curves, out / "calibration.png", title=f"calibration: Phi {before:.3g} -> {after:.3g}")
+    summary = {"objective_before": before, "objective_after": after, "evaluations": int(res.nfev),
+               "message": str(res.message),
+               "parameters": {f"{s}.{k}": float(math.exp(v)) for (s, k, *_), v in zip(params, res.x, strict=True)}}
+    from tz3d.results import atomic_write_json
+
+    atomic_write_json(out / "calibration.json", summary)
+    return new, summary

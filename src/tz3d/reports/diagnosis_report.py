@@ -1,0 +1,74 @@
+"""The diagnosis report: ranking, significance, and each significant effect in plain words."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+
+from tz3d.effects import CATALOGUE
+from tz3d.results import atomic_write_bytes, atomic_write_json
+
+
+def describe_parameters(kind: str, p: dict) -> str:
+    if kind == "voided_sleepers":
+        return ", ".join(f"sleeper {s}: gap {g * 1e3:.2f} mm" for s, g in zip(p["sleepers"], p["gaps_m"], strict=True))
+    if kind == "ballast_shear_coupling":
+        return f"k_w = {p['k_w_n_per_m'] / 1e6:.0f} MN/m, c_w = {p['c_w_ns_per_m'] / 1e3:.0f} kNs/m"
+    if kind == "support_stiffness_variation":
+        s = p["sleepers"]
+        what = "soft" if p["factor"] < 1 else "hard"
+        return f"{what} spot at sleepers {s[0]}-{s[-1]}: stiffness x {p['factor']:.2f}"
+    if kind == "under_sleeper_pads":
+        return f"pads of {p['k_n_per_m'] / 1e6:.0f} MN/m per sleeper"
+    if kind == "wheel_out_of_roundness":
+        return (f"wheel {p['wheel']}: wavelength {p['wavelength_m']:.2f} m, amplitude {p['amplitude_m'] * 1e3:.2f} mm")
+    if kind == "rail_irregularity":
+        return (f"dip of {p['depth_m'] * 1e3:.2f} mm over {p['length_m']:.2f} m centred at x = {p['center_x_m']:.2f} m")
+    return str(p)
+
+
+def explanation(fit, diag) -> str:
+    info = CATALOGUE[fit.kind]
+    gained = {c: diag.baseline.per_channel.get(c, 0) - fit.per_channel.get(c, 0) for c in fit.explains}
+    where = ", ".join(f"{c} (misfit {diag.baseline.per_channel[c]:.1f} -> {fit.per_channel[c]:.1f})"
+                      for c in sorted(gained, key=lambda c: -gained[c]))
+    return (f"<p><b>{html.escape(fit.kind)}</b>: {html.escape(describe_parameters(fit.kind, fit.parameters))}. "
+            f"Physically: {html.escape(info.meaning)}. In the data it shows as: "
+            f"{html.escape(info.time_history)}; in receptances: {html.escape(info.receptance)}. "
+            f"What points to it here: it explains {html.escape(where or 'the misfit spread over many channels')}; "
+            f"the total error falls from {diag.baseline.error:.2f} to {fit.error:.2f} times the noise.</p>")
+
+
+def write_diagnosis(diag, bundle, out: Path) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(out / "diagnosis.json", diag.to_json())
+    rows = "".join(
+        f"<tr><td>{k + 1}</td><td>{html.escape(f.kind)}</td><td>{html.escape(describe_parameters(f.kind, f.parameters)) if f.parameters else html.escape(f.message)}</td>"
+        f"<td>{f.error:.2f}</td><td>{'yes' if f.significant else 'no'}</td><td>{html.escape(', '.join(f.explains))}</td>"
+        f"<td>{f.evaluations}</td></tr>" for k, f in enumerate(diag.fits))
+    sig = [f for f in diag.significant if f.alternative_to is None]
+    alts = [f for f in diag.significant if f.alternative_to is not None]
+    if sig:
+        words = "".join(explanation(f, diag) for f in sig)
+        words += "".join(
+            f"<p><i>Alternative:</i> {html.escape(f.kind)} ({html.escape(describe_parameters(f.kind, f.parameters))}) "
+            f"explains the same channels as {html.escape(f.alternative_to)} almost as well (error {f.error:.2f}); "
+            "the data favour the latter, a measurement at the neighbouring sleepers would separate them.</p>"
+            for f in alts)
+    else:
+        words = ("<p><b>No effect is significant.</b> After the uncertain nominal parameters were fitted, no "
+                 "effect of the catalogue removes enough misfit above the noise to be told apart from it: "
+                 f"the baseline model explains the data to {diag.baseline.error:.2f} times its noise.</p>")
+    nuis = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.3f}</td></tr>" for k, v in diag.baseline.nuisance.items())
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diagnosis</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}</style></head><body>
+<h1>Which physical effect is missing? ({html.escape(str(bundle.site.get('name')))})</h1>
+<p>Baseline error {diag.baseline.error:.2f} times the noise ({diag.n_channels} channels fitted; settlement
+channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {diag.wall_time_s:.0f} s.</p>
+<h2>Verdict</h2>{words}
+<h2>Ranking</h2><table><tr><th>#</th><th>effect</th><th>fitted</th><th>error [x noise]</th>
+<th>significant</th><th>explains</th><th>model runs</th></tr>{rows}</table>
+<h2>Nuisance factors of the baseline fit</h2><table><tr><th>parameter</th><th>factor</th></tr>{nuis}</table>
+</body></html>"""
+    atomic_write_bytes(out / "report.html", page.encode())

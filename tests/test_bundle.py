@@ -1,0 +1,114 @@
+"""The bundle reader follows shared/spec/measurements.md and rejects malformed bundles clearly."""
+
+import hashlib
+import shutil
+
+import pytest
+
+from tz3d.measurements import BundleError, read_bundle
+
+MANIFEST = """schema = "tz-measurements/1"
+[site]
+name = "test"
+[train]
+speed_m_per_s = 16.67
+axle_load_kg = 31500
+[[channels]]
+id = "rec-b"
+kind = "receptance"
+file = "rec.csv"
+excitation = { sleeper = 25, at = "midspan" }
+response = { sleeper = 25, at = "midspan" }
+valid_hz = [20.0, 500.0]
+[[channels]]
+id = "disp-s5"
+kind = "time_history"
+quantity = "sleeper_displacement"
+location = { sleeper = 5 }
+file = "disp.csv"
+[[channels]]
+id = "settle-s5"
+kind = "settlement"
+location = { sleeper = 5 }
+file = "settle.csv"
+"""
+FILES = {
+    "rec.csv": "frequency_hz,magnitude_m_per_n,coherence\n10,1.5e-8,0.9\n20,1.6e-8,0.95\n30,1.7e-8,0.99\n",
+    "disp.csv": "time_s,value,low,high\n0.0,0.0001,0.00009,0.00011\n0.001,0.0002,0.00018,0.00022\n0.002,0.0003,0.0002,0.0004\n",
+    "settle.csv": "traffic_mgt,settlement_m\n0.5,0.001\n1.0,0.0015\n",
+}
+
+
+@pytest.fixture
+def bundle(tmp_path):
+    d = tmp_path / "b"
+    d.mkdir()
+    (d / "bundle.toml").write_text(MANIFEST)
+    for k, v in FILES.items():
+        (d / k).write_text(v)
+    return d
+
+
+def test_reads_the_spec_layout(bundle):
+    b = read_bundle(bundle)
+    assert [c.id for c in b.channels] == ["rec-b", "disp-s5", "settle-s5"]
+    rec = b.channel("rec-b")
+    assert rec.valid_hz == (20.0, 500.0) and rec.coherence is not None
+    disp = b.channel("disp-s5")
+    assert disp.quantity == "sleeper_displacement" and disp.low is not None and disp.sleeper == 5
+    assert b.train["axle_load_kg"] == 31500
+
+
+def digest(folder):
+    h = hashlib.sha256()
+    for p in sorted(folder.rglob("*")):
+        if p.is_file():
+            h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+CASES = [
+    ("missing file", lambda d: (d / "disp.csv").unlink(), ["disp.csv", "disp-s5", "file not found"]),
+    ("bad header", lambda d: (d / "rec.csv").write_text("freq,mag\n1,2\n3,4\n"), ["rec.csv", "rec-b", "row 1", "header"]),
+    ("unknown quantity", lambda d: edit(d, 'quantity = "sleeper_displacement"', 'quantity = "sleeper_mood"'),
+     ["bundle.toml", "disp-s5", "unknown quantity", "sleeper_mood"]),
+    ("non-monotone time", lambda d: (d / "disp.csv").write_text("time_s,value\n0.0,1\n0.002,2\n0.001,3\n"),
+     ["disp.csv", "disp-s5", "row 4", "increase"]),
+    ("non-monotone frequency", lambda d: (d / "rec.csv").write_text("frequency_hz,magnitude_m_per_n\n10,1e-8\n10,2e-8\n"),
+     ["rec.csv", "rec-b", "row 3", "increase"]),
+    ("NaN", lambda d: (d / "settle.csv").write_text("traffic_mgt,settlement_m\n0.5,0.001\n1.0,nan\n"),
+     ["settle.csv", "settle-s5", "row 3", "settlement_m"]),
+    ("duplicate id", lambda d: edit(d, 'id = "settle-s5"', 'id = "disp-s5"'), ["bundle.toml", "disp-s5", "duplicate"]),
+    ("wrong schema", lambda d: edit(d, "tz-measurements/1", "tz-measurements/9"), ["bundle.toml", "schema"]),
+    ("no train", lambda d: edit(d, "[train]\nspeed_m_per_s = 16.67\naxle_load_kg = 31500\n", ""), ["bundle.toml", "[train]"]),
+    ("text in data", lambda d: (d / "disp.csv").write_text("time_s,value\n0,1\n0.001,abc\n"), ["disp.csv", "row 3", "abc"]),
+    ("bad location", lambda d: edit(d, "location = { sleeper = 5 }\nfile = \"disp.csv\"", "location = { wheel = 2 }\nfile = \"disp.csv\""),
+     ["disp-s5", "location"]),
+]
+
+
+def edit(folder, old, new):
+    p = folder / "bundle.toml"
+    text = p.read_text()
+    assert old in text
+    p.write_text(text.replace(old, new, 1))
+
+
+@pytest.mark.parametrize("name, mutate, words", CASES, ids=[c[0] for c in CASES])
+def test_malformed_bundles_are_rejected(bundle, name, mutate, words):
+    mutate(bundle)
+    before = digest(bundle)
+    with pytest.raises(BundleError) as err:
+        read_bundle(bundle)
+    for w in words:
+        assert w in str(err.value), (w, str(err.value))
+    assert digest(bundle) == before
+
+
+def test_cli_reports_bundle_errors(bundle, tmp_path, capsys):
+    from tz3d.cli import main
+
+    (bundle / "disp.csv").write_text("time_s,value\n0,1\n0,2\n")
+    assert main(["compare", "--data", str(bundle), "--out", str(tmp_path / "c"), "--quiet"]) == 2
+    assert "disp-s5" in capsys.readouterr().err
+    shutil.rmtree(tmp_path / "c", ignore_errors=True)

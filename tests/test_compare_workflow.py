@@ -1,0 +1,103 @@
+"""synth -> compare -> diagnose -> apply -> compare again: the error falls."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tz3d.cli import main
+from tz3d.compare.diagnose import diagnose
+from tz3d.compare.workflow import run_compare
+from tz3d.measurements import read_bundle
+from tz3d.measurements.synth import default_channels, synthesize
+from tz3d.params import Effect, default_site, load_site
+
+NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
+
+
+@pytest.fixture(scope="module")
+def void_bundle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bundles") / "void"
+    return synthesize(default_site(), [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
+                      out, noise=0.03, seed=11, channels=NO_SETTLEMENT)
+
+
+@pytest.fixture(scope="module")
+def null_bundle(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bundles") / "none"
+    return synthesize(default_site(), [], out, noise=0.03, seed=12, channels=NO_SETTLEMENT)
+
+
+def folder_digest(folder):
+    import hashlib
+
+    return hashlib.sha256(b"".join(p.name.encode() + p.read_bytes() for p in sorted(folder.iterdir()))).hexdigest()
+
+
+def test_synth_differs_from_the_model_like_field_data(void_bundle):
+    import tomllib
+
+    truth = tomllib.loads((void_bundle / "truth.toml").read_text())
+    factors = np.array(list(truth["parameter_factors"].values()))
+    assert len(factors) == 13 and np.all(np.abs(factors - 1) <= 0.2) and np.std(factors) > 0.05
+    b = read_bundle(void_bundle)
+    disp = b.channel("disp-s11")
+    assert disp.low is not None and (disp.high > disp.low).all()
+    assert abs(disp.x[0]) > 1e-6  # arbitrary time origin
+    assert truth["time_step_s"] < default_site().analysis.time_step_s
+
+
+def test_compare_report_and_history(void_bundle, tmp_path):
+    before = folder_digest(void_bundle)
+    cmp, bd = run_compare(default_site(), void_bundle, tmp_path / "r0", revision="baseline")
+    assert (tmp_path / "r0" / "report.html").stat().st_size > 2000
+    data = json.loads((tmp_path / "r0" / "comparison.json").read_text())
+    assert {c["id"] for c in data["channels"]} == {c.id for c in read_bundle(void_bundle).channels}
+    assert data["breakdown"]["bands"] and data["breakdown"]["windows"] and data["breakdown"]["location"]
+    # the void is local: sleeper 11 is the worst location
+    worst = max(bd["location"], key=lambda d: d["normalised"])
+    assert worst["sleeper"] == 11
+    history = json.loads((tmp_path / "history.json").read_text())
+    assert history[-1]["revision"] == "baseline" and history[-1]["total_error"] == pytest.approx(cmp.total)
+    assert folder_digest(void_bundle) == before
+
+
+def test_diagnose_finds_the_void_and_applying_it_halves_the_error(void_bundle, tmp_path):
+    before = folder_digest(void_bundle)
+    out = tmp_path / "diag"
+    assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
+                 "--kinds", "voided_sleepers,rail_irregularity,under_sleeper_pads"]) == 0
+    report = json.loads((out / "diagnosis.json").read_text())
+    first = report["effects"][0]
+    assert first["kind"] == "voided_sleepers" and first["significant"]
+    assert first["parameters"]["sleepers"] == [11]
+    assert first["parameters"]["gaps_m"][0] == pytest.approx(0.0012, rel=0.25)
+    assert "disp-s11" in first["explains"]
+    assert not any(e["significant"] for e in report["effects"][1:] if e["kind"] != "voided_sleepers")
+    new = load_site(out / "site.toml")
+    assert new.effects[0].kind == "voided_sleepers"
+    c0, _ = run_compare(default_site(), void_bundle, tmp_path / "h" / "r0", revision="baseline")
+    c1, _ = run_compare(new, void_bundle, tmp_path / "h" / "r1", revision="+ voided_sleepers")
+    assert c1.total <= 0.5 * c0.total
+    assert main(["history", "--history", str(tmp_path / "h"), "--quiet"]) == 0
+    assert (tmp_path / "h" / "history.png").stat().st_size > 5000
+    assert folder_digest(void_bundle) == before
+
+
+def test_nothing_significant_without_a_hidden_effect(null_bundle):
+    diag = diagnose(default_site(), null_bundle,
+                    kinds=("voided_sleepers", "support_stiffness_variation", "under_sleeper_pads"))
+    assert diag.significant == [], [(f.kind, f.error, diag.baseline.error) for f in diag.fits]
+    assert diag.baseline.error < 1.3
+
+
+def test_synth_cli(tmp_path):
+    out = tmp_path / "b"
+    assert main(["synth", "--effect", "rail_irregularity", "--set", "center_x_m=6.0", "--set", "length_m=1.2",
+                 "--set", "depth_m=0.001", "--noise", "0.02", "--seed", "3", "--no-settlement", "--out", str(out),
+                 "--quiet"]) == 0
+    b = read_bundle(out)
+    assert len(b.channels) == 12
+    assert "rail_irregularity" in (out / "truth.toml").read_text()
+    with pytest.raises(SystemExit):  # --set without an --effect is a usage error
+        main(["synth", "--set", "x=1", "--out", str(tmp_path / "c"), "--quiet"])

@@ -54,7 +54,27 @@ def bench_settlement() -> list[tuple[str, float, str, str]]:
              f"{ds.attrs['steps']} steps; settlement s5 {s5:.2f} mm, s11 {s11:.2f} mm")]
 
 
-CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement}
+def bench_diagnosis() -> list[tuple[str, float, str, str]]:
+    import tempfile
+    from pathlib import Path
+
+    from tz3d.compare.diagnose import diagnose
+    from tz3d.measurements.synth import synthesize
+    from tz3d.params import Effect
+
+    site = default_site()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = synthesize(site, [Effect("voided_sleepers", {"sleepers": (5,), "gaps_m": (0.001,)})],
+                          Path(tmp) / "bundle", noise=0.03, seed=5)
+        t, diag = timed(lambda: diagnose(site, path), repeat=1)
+    first = diag.fits[0]
+    return [("diagnosis, whole catalogue (4 rec + 8 th + 2 settlement)", t, "< 300 s",
+             f"{diag.baseline.evaluations + sum(f.evaluations for f in diag.fits)} model runs; first: "
+             f"{first.kind} significant={first.significant}")]
+
+
+CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
+         "diagnosis": bench_diagnosis}
 
 
 def main() -> int:

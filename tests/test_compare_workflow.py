@@ -62,25 +62,20 @@ def test_compare_report_and_history(void_bundle, tmp_path):
     assert folder_digest(void_bundle) == before
 
 
-def test_diagnose_finds_the_void_and_applying_it_halves_the_error(void_bundle, tmp_path):
+def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
+    """The CLI contract (--json on stdout, --apply writes a site); the physics of the diagnosis
+    itself is checked by examples/diagnosis_tutorial.py and tests/test_diagnosis_catalogue.py."""
     before = folder_digest(void_bundle)
     out = tmp_path / "diag"
     assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
-                 "--kinds", "voided_sleepers,rail_irregularity,under_sleeper_pads"]) == 0
-    report = json.loads((out / "diagnosis.json").read_text())
-    first = report["effects"][0]
-    assert first["kind"] == "voided_sleepers" and first["significant"]
-    assert first["parameters"]["sleepers"] == [11]
-    assert first["parameters"]["gaps_m"][0] == pytest.approx(0.0012, rel=0.25)
-    assert "disp-s11" in first["explains"]
-    assert not any(e["significant"] for e in report["effects"][1:] if e["kind"] != "voided_sleepers")
-    new = load_site(out / "site.toml")
-    assert new.effects[0].kind == "voided_sleepers"
-    c0, _ = run_compare(default_site(), void_bundle, tmp_path / "h" / "r0", revision="baseline")
-    c1, _ = run_compare(new, void_bundle, tmp_path / "h" / "r1", revision="+ voided_sleepers")
-    assert c1.total <= 0.5 * c0.total
-    assert main(["history", "--history", str(tmp_path / "h"), "--quiet"]) == 0
-    assert (tmp_path / "h" / "history.png").stat().st_size > 5000
+                 "--kinds", "voided_sleepers"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"baseline_error", "effects"}
+    e = printed["effects"][0]
+    assert {"kind", "parameters", "error", "significant", "explains"} <= set(e)
+    assert e["kind"] == "voided_sleepers" and e["significant"] and e["parameters"]["sleepers"] == [11]
+    assert load_site(out / "site.toml").effects[0].kind == "voided_sleepers"
+    assert (out / "report.html").stat().st_size > 1000
     assert folder_digest(void_bundle) == before
 
 

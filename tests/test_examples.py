@@ -22,6 +22,9 @@ def test_every_example_is_checked():
 CHECKS = {
     "passby_2d": lambda r: (r["voided_peak_displacement_s11_m"] > r["baseline_peak_displacement_s11_m"] + 5e-4
                             and r["voided_peak_force_s10_n"] > r["baseline_peak_force_s10_n"]),
+    "diagnosis_tutorial": lambda r: (r["found"] == "voided_sleepers" and r["parameters"]["sleepers"] == [11]
+                                     and abs(r["parameters"]["gaps_m"][0] / 0.0012 - 1) < 0.25
+                                     and r["after"] <= 0.5 * r["before"]),
     "settlement_2d": lambda r: 3 <= r["peak_sleeper"] <= 12 and r["differential_kw120_m"] > r["differential_kw0_m"],
 }
 
@@ -30,4 +33,4 @@ CHECKS = {
 def test_example(path, tmp_path):
     result = load(path).main(fast=True, out=tmp_path)
     assert CHECKS[path.stem](result)
-    assert list(tmp_path.glob("*.png"))
+    assert list(tmp_path.rglob("*.png"))

@@ -1,0 +1,59 @@
+"""Tutorial: from a first comparison to the corrected model.
+
+A track engineer has hammer-test receptances and pass-by records (sleeper displacement and rail
+bending moment at sleepers 2, 5, 11 and 20) of a transition. Here the "field" bundle is made by
+tz3d itself, with a 1.2 mm void hidden under sleeper 11, nominal parameters perturbed by up to
+20 %, a finer time step, an arbitrary clock and 3 % noise: the model has to earn its answer.
+
+1. compare the built-in default site with the data: see where it fails;
+2. diagnose: which effect of the catalogue is missing, where, how large, is it significant;
+3. apply it and compare again: watch the error fall in the history.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from tz3d.compare.diagnose import apply_diagnosis, diagnose
+from tz3d.compare.workflow import run_compare
+from tz3d.measurements import read_bundle
+from tz3d.measurements.synth import default_channels, synthesize
+from tz3d.params import Effect, default_site, save_site
+from tz3d.reports.compare_report import plot_history
+from tz3d.reports.diagnosis_report import write_diagnosis
+
+
+def main(fast: bool = False, out: Path = Path("out/examples/diagnosis_tutorial")) -> dict:
+    out = Path(out)
+    site = default_site()
+    channels = [c for c in default_channels() if c.kind != "settlement" or not fast]
+    bundle_path = synthesize(site, [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
+                             out / "field-bundle", noise=0.03, seed=11, channels=channels)
+
+    # 1. where does the default model fail?
+    first, where = run_compare(site, bundle_path, out / "runs" / "r0-default", revision="default site")
+    print(f"default site: total error {first.total:.2f} x noise; worst: "
+          + ", ".join(f"{c['id']} ({c['normalised']:.1f})" for c in where["channels"][:3]))
+
+    # 2. which effect is missing? (fast: three candidates instead of the whole catalogue)
+    kinds = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity") if fast else None
+    diag = diagnose(site, bundle_path, kinds=kinds)
+    write_diagnosis(diag, read_bundle(bundle_path), out / "runs" / "diagnosis")
+    for f in diag.fits:
+        print(f"  {f.kind:28s} error {f.error:5.2f}  significant {f.significant}  {f.parameters}")
+
+    # 3. add it and compare again
+    better = apply_diagnosis(site, diag, read_bundle(bundle_path))
+    save_site(better, out / "runs" / "site-with-effect.toml")
+    second, _ = run_compare(better, bundle_path, out / "runs" / "r1-with-effect",
+                            revision="+ " + ", ".join(e.kind for e in better.effects))
+    plot_history(out / "runs", out / "history.png")
+    print(f"with the effect: total error {second.total:.2f} x noise (was {first.total:.2f})")
+    best = diag.fits[0]
+    return {"before": first.total, "after": second.total, "found": best.kind if best.significant else None,
+            "parameters": best.parameters}
+
+
+if __name__ == "__main__":
+    main(fast="--fast" in sys.argv)

@@ -82,8 +82,8 @@ CASES = [
     ("wrong schema", lambda d: edit(d, "tz-measurements/1", "tz-measurements/9"), ["bundle.toml", "schema"]),
     ("no train", lambda d: edit(d, "[train]\nspeed_m_per_s = 16.67\naxle_load_kg = 31500\n", ""), ["bundle.toml", "[train]"]),
     ("text in data", lambda d: (d / "disp.csv").write_text("time_s,value\n0,1\n0.001,abc\n"), ["disp.csv", "row 3", "abc"]),
-    ("bad location", lambda d: edit(d, "location = { sleeper = 5 }\nfile = \"disp.csv\"", "location = { wheel = 2 }\nfile = \"disp.csv\""),
-     ["disp-s5", "location"]),
+    ("bad location", lambda d: edit(d, 'location = { sleeper = 5 }\nfile = "disp.csv"',
+                                    'location = { wheel = 2 }\nfile = "disp.csv"'), ["disp-s5", "location"]),
 ]
 
 

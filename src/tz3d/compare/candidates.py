@@ -66,16 +66,23 @@ def voided_sleepers(site: Site, bundle: Bundle) -> list[Proposal]:
                      scaled(th0, 0)) for s in cands]
 
 
-def ballast_shear_coupling(site: Site, bundle: Bundle) -> list[Proposal]:
-    if site.ballasted.shear_stiffness_n_per_m > 0:
-        return []  # already in the model (its stiffness is a nuisance parameter)
+def stiffness_proposals(kind: str, k_key: str, c_key: str, ratio: float, starts_log10: tuple[float, ...],
+                        bounds_log10: tuple[float, float]) -> list[Proposal]:
+    """One stiffness (log10, fitted) with its damping following it (c = ratio * k)."""
 
     def build(th: np.ndarray) -> Effect:
         k = 10 ** float(th[0])
-        return Effect("ballast_shear_coupling", {"k_w_n_per_m": k, "c_w_ns_per_m": k * SHEAR_DAMPING_RATIO})
+        return Effect(kind, {k_key: k, c_key: k * ratio})
 
-    return [Proposal(f"k_w {10**v / 1e6:.0f} MN/m", build, np.array([v]), np.array([6.0]), np.array([9.0]))
-            for v in (7.5, 8.1, 8.6)]
+    return [Proposal(f"k {10**v / 1e6:.0f} MN/m", build, np.array([v]), np.array([bounds_log10[0]]),
+                     np.array([bounds_log10[1]])) for v in starts_log10]
+
+
+def ballast_shear_coupling(site: Site, bundle: Bundle) -> list[Proposal]:
+    if site.ballasted.shear_stiffness_n_per_m > 0:
+        return []  # already in the model (its stiffness is a nuisance parameter)
+    return stiffness_proposals("ballast_shear_coupling", "k_w_n_per_m", "c_w_ns_per_m", SHEAR_DAMPING_RATIO,
+                               (7.5, 8.1, 8.6), (6.0, 9.0))
 
 
 def support_stiffness_variation(site: Site, bundle: Bundle) -> list[Proposal]:
@@ -94,12 +101,8 @@ def support_stiffness_variation(site: Site, bundle: Bundle) -> list[Proposal]:
 
 
 def under_sleeper_pads(site: Site, bundle: Bundle) -> list[Proposal]:
-    def build(th: np.ndarray) -> Effect:
-        k = 10 ** float(th[0])
-        return Effect("under_sleeper_pads", {"k_n_per_m": k, "c_ns_per_m": k * USP_DAMPING_RATIO})
-
-    return [Proposal(f"k {10**v / 1e6:.0f} MN/m", build, np.array([v]), np.array([7.0]), np.array([9.5]))
-            for v in (7.4, 7.9, 8.4)]
+    return stiffness_proposals("under_sleeper_pads", "k_n_per_m", "c_ns_per_m", USP_DAMPING_RATIO,
+                               (7.4, 7.9, 8.4), (7.0, 9.5))
 
 
 def wheel_out_of_roundness(site: Site, bundle: Bundle) -> list[Proposal]:

@@ -3,10 +3,10 @@
 from tz3d.params.effects import EFFECT_KEYS, Effect, parse_effect
 from tz3d.params.fields import SiteError
 from tz3d.params.site import (
-    G,
     SECTIONS,
     Analysis,
     Ballasted,
+    G,
     Layout,
     Rail,
     Settlement,

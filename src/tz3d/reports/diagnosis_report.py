@@ -39,13 +39,17 @@ def explanation(fit, diag) -> str:
             f"the total error falls from {diag.baseline.error:.2f} to {fit.error:.2f} times the noise.</p>")
 
 
+def ranking_row(k: int, f) -> str:
+    fitted = describe_parameters(f.kind, f.parameters) if f.parameters else f.message
+    verdict = ("yes" if f.significant else "no") + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
+    cells = [str(k + 1), f.kind, fitted, f"{f.error:.2f}", verdict, ", ".join(f.explains), str(f.evaluations)]
+    return "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>"
+
+
 def write_diagnosis(diag, bundle, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json())
-    rows = "".join(
-        f"<tr><td>{k + 1}</td><td>{html.escape(f.kind)}</td><td>{html.escape(describe_parameters(f.kind, f.parameters)) if f.parameters else html.escape(f.message)}</td>"
-        f"<td>{f.error:.2f}</td><td>{'yes' if f.significant else 'no'}</td><td>{html.escape(', '.join(f.explains))}</td>"
-        f"<td>{f.evaluations}</td></tr>" for k, f in enumerate(diag.fits))
+    rows = "".join(ranking_row(k, f) for k, f in enumerate(diag.fits))
     sig = [f for f in diag.significant if f.alternative_to is None]
     alts = [f for f in diag.significant if f.alternative_to is not None]
     if sig:

@@ -26,7 +26,6 @@ from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
 from tz3d.vehicle.contact import hertz_penetration
 
-
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 
 
@@ -130,7 +129,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
 
     n_obs = 0 if observe is None else observe.shape[0]
     n_acc = 0 if observe_acc is None else observe_acc.shape[0]
-    observe = None if observe is None else observe.tocsc().tocsr()
+    observe = None if observe is None else observe.tocsr()
     observe_acc = None if observe_acc is None else observe_acc.tocsr()
     d_hist = np.empty((n_steps + 1, uni.size))
     v_hist = np.empty((n_steps + 1, uni.size))
@@ -154,8 +153,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
 
     d_cur, dv_cur, da_cur = BT @ u, np.zeros(uni.size), np.zeros(uni.size)
     record(0, d_cur, dv_cur)
-    st0 = BT @ u
-    closed0 = st0 > gap
+    closed0 = d_cur > gap
     active = np.flatnonzero((gap > 0) | ~closed0)  # elements whose correction is not zero
     closed_a = closed0[active]
     r_act = np.zeros(active.size)

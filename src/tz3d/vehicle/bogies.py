@@ -50,9 +50,9 @@ class VehicleModel:
 
 def build_vehicle(site: Site) -> VehicleModel:
     v = site.vehicle
-    l, gap = v.wheelbase_m, v.bogie_gap_m
-    offsets = np.array([0.0, l, l + gap, 2 * l + gap])
-    lever = np.array([-l / 2, l / 2, -l / 2, l / 2])
+    base, gap = v.wheelbase_m, v.bogie_gap_m
+    offsets = np.array([0.0, base, base + gap, 2 * base + gap])
+    lever = np.array([-base / 2, base / 2, -base / 2, base / 2])
     M = np.diag([v.wheel_mass_kg] * 4 + [v.bogie_mass_kg, v.bogie_pitch_inertia_kg_m2] * 2)
     K = np.zeros((8, 8))
     C = np.zeros((8, 8))

@@ -41,8 +41,10 @@ CASES = [
     ("ballast_shear_coupling", {"k_w_n_per_m": 120e6, "c_w_ns_per_m": 90e3}, KW0),
     ("support_stiffness_variation", {"sleepers": (10, 11, 12), "factor": 0.5}, None),
     ("under_sleeper_pads", {"k_n_per_m": 40e6, "c_ns_per_m": 30e3}, None),
-    ("wheel_out_of_roundness", {"wheel": 2, "wavelength_m": 0.6, "amplitude_m": 0.0005, "phase_rad": 0.5}, None),
-    ("rail_irregularity", {"center_x_m": 6.0, "length_m": 1.2, "depth_m": 0.0015}, None),
+    # 0.35 m: 48 Hz at 60 km/h (0.6 m would coincide with the sleeper-passing frequency)
+    ("wheel_out_of_roundness", {"wheel": 2, "wavelength_m": 0.35, "amplitude_m": 0.0005, "phase_rad": 0.5}, None),
+    # a dipped weld, 2.5 mm over 0.6 m (1.5 mm stays within 1.15 x the noise of these sensors)
+    ("rail_irregularity", {"center_x_m": 6.0, "length_m": 0.6, "depth_m": 0.0025}, None),
 ]
 
 
@@ -67,7 +69,7 @@ def test_hidden_effect_is_found(tmp_path, kind, params, base):
 def test_two_hidden_effects_are_both_significant(tmp_path):
     site = default_site()
     effects = [Effect("voided_sleepers", {"sleepers": (5,), "gaps_m": (0.001,)}),
-               Effect("rail_irregularity", {"center_x_m": 11.5, "length_m": 1.2, "depth_m": 0.0015})]
+               Effect("rail_irregularity", {"center_x_m": 11.5, "length_m": 0.6, "depth_m": 0.0025})]
     path = synthesize(site, effects, tmp_path / "two", noise=0.03, seed=21, channels=CHANNELS)
     diag = diagnose(site, path)
     kinds = {f.kind for f in diag.significant}

@@ -35,6 +35,7 @@ class Proposal:
     basis: tuple[np.ndarray, ...] = ()
     coef_bounds: tuple[float, float] = (-np.inf, np.inf)
     start_from: Callable[[np.ndarray], np.ndarray] | None = None
+    family: str | None = None  # variants at one location (refined together when it wins the screening)
 
 
 def scaled(theta0: np.ndarray, index: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -82,7 +83,7 @@ def ballast_shear_coupling(site: Site, bundle: Bundle) -> list[Proposal]:
     if site.ballasted.shear_stiffness_n_per_m > 0:
         return []  # already in the model (its stiffness is a nuisance parameter)
     return stiffness_proposals("ballast_shear_coupling", "k_w_n_per_m", "c_w_ns_per_m", SHEAR_DAMPING_RATIO,
-                               (7.5, 8.1, 8.6), (6.0, 9.0))
+                               (7.2, 7.6, 8.0, 8.4, 8.8), (6.0, 9.0))
 
 
 def support_stiffness_variation(site: Site, bundle: Bundle) -> list[Proposal]:
@@ -96,19 +97,27 @@ def support_stiffness_variation(site: Site, bundle: Bundle) -> list[Proposal]:
 
             for f0 in (0.4, 2.5):
                 out.append(Proposal(f"sleepers {sl[0]}-{sl[-1]} x{f0}", build, np.array([math.log(f0)]),
-                                    np.array([math.log(0.05)]), np.array([math.log(20.0)])))
+                                    np.array([math.log(0.05)]), np.array([math.log(20.0)]),
+                                    family=f"sleeper {s} {'soft' if f0 < 1 else 'hard'}"))
     return out
 
 
 def under_sleeper_pads(site: Site, bundle: Bundle) -> list[Proposal]:
     return stiffness_proposals("under_sleeper_pads", "k_n_per_m", "c_ns_per_m", USP_DAMPING_RATIO,
-                               (7.4, 7.9, 8.4), (7.0, 9.5))
+                               (7.2, 7.5, 7.8, 8.1, 8.5), (7.0, 9.5))
 
 
-def wheel_out_of_roundness(site: Site, bundle: Bundle) -> list[Proposal]:
+def wheel_out_of_roundness(site: Site, bundle: Bundle, wavelengths: list[float] | None = None) -> list[Proposal]:
+    """Each wheel at a few wavelengths: those of the residual's periodic content when known
+    (and +-1.5 % around them: the phase must hold over the whole record), else a coarse grid."""
+    if wavelengths:
+        lams = sorted({round(lam * f, 4) for lam in wavelengths for f in (0.985, 1.0, 1.015)
+                       if 0.05 <= lam * f <= 3.2})
+    else:
+        lams = list(np.geomspace(0.25, 3.0, 10))
     out = []
     for wheel in (1, 2, 3, 4):
-        for lam in np.geomspace(0.25, 3.0, 10):
+        for lam in lams:
             def build(th: np.ndarray, wheel=wheel) -> Effect:
                 return Effect("wheel_out_of_roundness", {"wheel": wheel, "wavelength_m": float(th[0]),
                                                          "amplitude_m": float(th[1]) * 1e-3,

@@ -22,12 +22,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare.candidates import PROPOSERS, Proposal
-from tz3d.compare.objective import NUISANCE_BOUNDS, Nuisance, Objective, nuisance_keys
+from tz3d.compare.objective import NUISANCE_BOUNDS, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Effect, Site
 
-TOP_NUISANCE = 3  # nuisance factors refitted alongside each candidate
+TOP_NUISANCE = 2  # nuisance factors refitted alongside each candidate: the most sensitive ...
+TOP_MOVED = 2  # ... and those the baseline fit moved furthest from nominal
 PENALTY_PER_PARAMETER = 0.25  # J (noise variances) charged per fitted effect parameter
 MIN_EXCESS_SHARE = 0.3  # share of the baseline's misfit above the noise floor a candidate must explain
 MIN_DELTA_J = 2.0  # ... and at least this much misfit (two channels' worth of noise variance)
@@ -52,6 +53,7 @@ class Fit:
     wall_time_s: float
     location: str = ""
     message: str = ""
+    J_data: float = float("nan")  # data misfit alone (J includes the nuisance prior)
     error: float = float("nan")
     significant: bool = False
     explains: list[str] = field(default_factory=list)
@@ -65,7 +67,7 @@ class _NuisanceResidual:
         self.site, self.obj, self.keys = site, obj, keys
 
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        return self.obj.residual(Nuisance(self.keys, v).apply(self.site))
+        return np.concatenate([self.obj.residual(Nuisance(self.keys, v).apply(self.site)), prior_residual(v)])
 
 
 def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit, np.ndarray]:
@@ -94,10 +96,10 @@ def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit
     nuis = Nuisance(keys, res.x)
     sens = np.linalg.norm(res.jac, axis=0)
     r = fun(res.x)
-    J = float(r @ r)
-    fit = Fit("baseline", {}, J, obj.split(r), nuis.factors(), len(keys),
+    J = float(r @ r)  # data misfit plus the nuisance prior
+    fit = Fit("baseline", {}, J, obj.split(r[:-len(keys)]), nuis.factors(), len(keys),
               obj.evaluations + rec.evaluations + runs["n"], time.perf_counter() - t0,
-              message=f"least squares: {res.message}")
+              message=f"least squares: {res.message}", J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
     return nuis, fit, sens
 
 
@@ -116,13 +118,43 @@ def _screen(obj: Objective, site: Site, r_base: np.ndarray, prop: Proposal) -> t
     return J, prop.start_from(sol.x)
 
 
+def periodic_wavelengths(obj: Objective, site: Site, n: int = 3) -> list[float]:
+    """Wavelengths v / f of the strongest periodic content (5-150 Hz) of the time-history
+    residuals: where a wheel defect would put its frequency."""
+    r = obj.residual(site)
+    k = 0
+    f_grid = np.arange(5.0, 150.0, 0.25)
+    power = np.zeros(f_grid.size)
+    for c in obj.channels:
+        m = obj._size(c)
+        if c.kind == "time_history":
+            res = r[k:k + m]
+            dt = float(np.median(np.diff(c.x)))
+            spec = np.abs(np.fft.rfft((res - res.mean()) * np.hanning(res.size))) ** 2
+            f = np.fft.rfftfreq(res.size, dt)
+            power += np.interp(f_grid, f, spec / (spec.sum() or 1.0))
+        k += m
+    v = site.vehicle.speed_m_per_s
+    peaks = []
+    for i in np.argsort(-power):
+        if all(abs(f_grid[i] - p) > 2.0 for p in peaks):
+            peaks.append(float(f_grid[i]))
+        if len(peaks) == n:
+            break
+    return [v / p for p in peaks]
+
+
 def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, sensitivity: np.ndarray,
-                  fidelity: Fidelity, max_nfev: int = 5, n_refine: int = 2) -> Fit:
+                  fidelity: Fidelity, max_nfev: int = 8, n_refine: int = 2) -> Fit:
     """Fit one effect kind (with nuisance) to the bundle."""
     t0 = time.perf_counter()
     obj = Objective(bundle, fidelity)
     base_site = baseline.apply(site)
     props = PROPOSERS[kind](site, bundle)
+    if kind == "wheel_out_of_roundness":
+        from tz3d.compare.candidates import wheel_out_of_roundness
+
+        props = wheel_out_of_roundness(site, bundle, periodic_wavelengths(obj, base_site))
     if not props:
         return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="already part of the model")
     # screening: effects a hammer test cannot see are screened on the time histories alone
@@ -130,12 +162,22 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, sen
     r_base = scr.residual(base_site)  # also fixes the alignment shifts for the screening
     screened = sorted(((*_screen(scr, base_site, r_base, p), k) for k, p in enumerate(props)),
                       key=lambda t: t[0])
-    top = np.argsort(-sensitivity)[:TOP_NUISANCE]
+    # refit the factors the data is most sensitive to and those the baseline moved most (they
+    # may be compensating for the very effect fitted here)
+    moved = np.argsort(-np.abs(baseline.log_factors))[:TOP_MOVED]
+    top = np.unique(np.concatenate([np.argsort(-sensitivity)[:TOP_NUISANCE], moved]))
     keys = baseline.keys
     best: Fit | None = None
-    for rank, (J_est, theta0, k) in enumerate(screened[:n_refine]):
-        if rank and J_est > screened[0][0] + 0.2 * (r_base @ r_base - screened[0][0]) + 1.0:
-            break  # the runner-up of the screening is clearly worse: refine the best only
+    chosen = [screened[0]]
+    family = props[screened[0][2]].family
+    for cand in screened[1:]:
+        if len(chosen) >= n_refine:
+            break
+        same_family = family is not None and props[cand[2]].family == family
+        close = cand[0] <= screened[0][0] + 0.2 * (r_base @ r_base - screened[0][0]) + 1.0
+        if same_family or (close and family is None):
+            chosen.append(cand)  # another variant at the same place (e.g. the spot's extent)
+    for J_est, theta0, k in chosen:
         prop = props[k]
         theta0 = np.clip(theta0, prop.lower, prop.upper)
         n_th = theta0.size
@@ -149,8 +191,10 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, sen
             lf[top] = x[n_th:]
             return Nuisance(keys, lf).apply(site).with_effects(prop.build(x[:n_th]))
 
-        def fun(x: np.ndarray, site_of=site_of) -> np.ndarray:
-            return obj.residual(site_of(x))
+        def fun(x: np.ndarray, site_of=site_of, n_th=n_th) -> np.ndarray:
+            lf = baseline.log_factors.copy()
+            lf[top] = x[n_th:]
+            return np.concatenate([obj.residual(site_of(x)), prior_residual(lf)])
 
         span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
         res = least_squares(fun, x0, bounds=(lo, hi), diff_step=0.01, max_nfev=max_nfev, x_scale=0.1 * span)
@@ -160,9 +204,10 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, sen
             eff = prop.build(res.x[:n_th])
             lf = baseline.log_factors.copy()
             lf[top] = res.x[n_th:]
-            best = Fit(kind, eff.to_dict(), J, obj.split(r), Nuisance(keys, lf).factors(), n_th,
+            best = Fit(kind, eff.to_dict(), J, obj.split(r[:-len(keys)]), Nuisance(keys, lf).factors(), n_th,
                        obj.evaluations, 0.0, location=prop.label,
-                       message=f"screened {len(props)} proposals; refined {prop.label}: {res.message}")
+                       message=f"screened {len(props)} proposals; refined {prop.label}: {res.message}",
+                       J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
     best.wall_time_s = time.perf_counter() - t0
     best.evaluations = obj.evaluations + (scr.evaluations if scr is not obj else 0)
     best.parameters.pop("kind", None)
@@ -176,9 +221,9 @@ def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     MIN_DELTA_J of misfit and at least MIN_EXCESS_SHARE of the baseline's misfit above the noise
     floor (J = n_channels for a model exact to the noise).
     """
-    excess = baseline.J - NOISE_FLOOR * n_channels
+    excess = baseline.J_data - NOISE_FLOOR * n_channels  # misfit above the noise (data alone)
     for f in fits:
-        f.error = math.sqrt(f.J / n_channels) if np.isfinite(f.J) else float("inf")
+        f.error = math.sqrt(f.J_data / n_channels) if np.isfinite(f.J) else float("inf")
         gain = baseline.J - f.J - PENALTY_PER_PARAMETER * f.n_parameters
         f.significant = bool(np.isfinite(f.J) and gain >= MIN_DELTA_J and gain >= MIN_EXCESS_SHARE * excess)
         f.explains = sorted(c for c, j in f.per_channel.items()
@@ -234,7 +279,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     with (dask_client(scheduler) if parallel else contextlib.nullcontext()) as client:
         log(f"diagnose: {obj.n_channels} channels fitted; baseline nuisance fit ...")
         nuis, base, sens = fit_baseline(site, obj, client)
-        base.error = math.sqrt(base.J / obj.n_channels)
+        base.error = math.sqrt(base.J_data / obj.n_channels)
         log(f"diagnose: baseline error {base.error:.2f} (noise units) after {base.evaluations} runs, "
             f"{base.wall_time_s:.0f} s")
         fits = map_parallel(fit_candidate, [(k, site, bundle, nuis, sens, fidelity) for k in kinds], client)

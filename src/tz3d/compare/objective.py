@@ -20,6 +20,12 @@ from tz3d.params.site import SECTIONS
 
 FIT_KINDS = ("receptance", "time_history")
 NUISANCE_BOUNDS = (0.65, 1.5)  # nuisance factors: nominal parameters uncertain by about +-20 %
+NUISANCE_PRIOR_SIGMA = 0.12  # log-factor std of that uncertainty (uniform +-20 % has std 0.115)
+
+
+def prior_residual(log_factors: np.ndarray) -> np.ndarray:
+    """Prior on the nuisance factors: a fit may move a nominal parameter, at a price."""
+    return np.asarray(log_factors) / NUISANCE_PRIOR_SIGMA
 
 
 @dataclass(frozen=True)

@@ -96,3 +96,21 @@ def test_synth_cli(tmp_path):
     assert "rail_irregularity" in (out / "truth.toml").read_text()
     with pytest.raises(SystemExit):  # --set without an --effect is a usage error
         main(["synth", "--set", "x=1", "--out", str(tmp_path / "c"), "--quiet"])
+
+
+def test_calibrate_lowers_the_receptance_error(tmp_path):
+    from tz3d.compare.workflow import calibrate
+
+    chans = [c for c in default_channels() if c.kind == "receptance"]
+    path = synthesize(default_site(), [], tmp_path / "rec", noise=0.02, seed=4, channels=chans,
+                      parameter_spread=0.4)
+    new, summary = calibrate(default_site(), path, tmp_path / "cal", max_evaluations=60)
+    assert summary["objective_after"] < 0.7 * summary["objective_before"], summary
+    assert load_site(tmp_path / "cal" / "calibrated_site.toml").digest() == new.digest()
+    assert (tmp_path / "cal" / "calibration.png").stat().st_size > 10_000
+    for key, value in summary["parameters"].items():
+        if key.startswith("ballasted."):
+            from tz3d.compare.workflow import TABLE4_BOUNDS
+
+            lo, hi = TABLE4_BOUNDS[key.split(".")[1]]
+            assert lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9)

@@ -143,14 +143,16 @@ def rail_irregularity(site: Site, bundle: Bundle) -> list[Proposal]:
     lo = max(lay.x_start + 3.0, min(xs) - 2.4)
     hi = min(lay.x_end - 8.0, max(xs) + 2.4)
     out = []
-    for xc in np.arange(lo, hi + 1e-9, site.layout.sleeper_spacing_m):
-        def build(th: np.ndarray) -> Effect:
-            return Effect("rail_irregularity", {"center_x_m": float(th[0]), "length_m": float(th[1]),
-                                                "depth_m": float(th[2]) * 1e-3})
+    def build(th: np.ndarray) -> Effect:
+        return Effect("rail_irregularity", {"center_x_m": float(th[0]), "length_m": float(th[1]),
+                                            "depth_m": float(th[2]) * 1e-3})
 
-        th0 = np.array([xc, 1.2, 1.0])
-        out.append(Proposal(f"x {xc:.1f} m", build, th0, np.array([xc - 1.5, 0.3, -10.0]),
-                            np.array([xc + 1.5, 6.0, 10.0]), (th0,), (-6.0, 6.0), scaled(th0, 2)))
+    for xc in np.arange(lo, hi + 1e-9, site.layout.sleeper_spacing_m):
+        for length in (0.6, 1.8):  # short (weld) and long dips excite different frequencies
+            th0 = np.array([xc, length, 1.0])
+            out.append(Proposal(f"x {xc:.1f} m, {length:g} m long", build, th0, np.array([xc - 1.0, 0.3, -10.0]),
+                                np.array([xc + 1.0, 6.0, 10.0]), (th0,), (-6.0, 6.0), scaled(th0, 2),
+                                family=f"x {xc:.1f}"))
     return out
 
 

@@ -177,7 +177,7 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, sen
         close = cand[0] <= screened[0][0] + 0.2 * (r_base @ r_base - screened[0][0]) + 1.0
         if same_family or (close and family is None):
             chosen.append(cand)  # another variant at the same place (e.g. the spot's extent)
-    for J_est, theta0, k in chosen:
+    for _j_est, theta0, k in chosen:
         prop = props[k]
         theta0 = np.clip(theta0, prop.lower, prop.upper)
         n_th = theta0.size

@@ -79,9 +79,12 @@ def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path
     return cmp, bd
 
 
+CALIBRATION_FREQUENCIES = 120  # per channel, log-spaced in valid_hz
+
+
 def receptance_objective(site: Site, bundle: Bundle) -> float:
     """Sum over the receptance channels of Phi = e^T Q e (Eqs. 17-18) inside valid_hz."""
-    pred = predict(site, bundle, Fidelity(max_frequencies=10_000, settlement=False))
+    pred = predict(site, bundle, Fidelity(max_frequencies=CALIBRATION_FREQUENCIES, settlement=False))
     total = 0.0
     for c in bundle.of_kind("receptance"):
         idx = np.searchsorted(c.x, pred.x[c.id])

@@ -221,8 +221,10 @@ def cmd_site(args: argparse.Namespace) -> int:
     return 0
 
 
-def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True) -> None:
+def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, data: bool = False) -> None:
     p.add_argument("--config", help="site TOML file (default: the built-in default site)")
+    if data:
+        p.add_argument("--data", required=True, help="measurement bundle folder")
     if model:
         p.add_argument("--model", default="2d", choices=["2d"], help="model to run")
     if out:
@@ -261,15 +263,13 @@ def build_parser() -> argparse.ArgumentParser:
     commands["demo"] = cmd_demo
 
     p = sub.add_parser("compare", help="compare the model with a measurement bundle")
-    common(p, model=False)
-    p.add_argument("--data", required=True, help="measurement bundle folder")
+    common(p, model=False, data=True)
     p.add_argument("--history", help="history folder (default: the parent of --out)")
     p.add_argument("--revision", help="name of this model revision in the history (default: site name)")
     commands["compare"] = cmd_compare
 
     p = sub.add_parser("diagnose", help="find which physical effect the model is missing")
-    common(p, model=False)
-    p.add_argument("--data", required=True, help="measurement bundle folder")
+    common(p, model=False, data=True)
     p.add_argument("--json", action="store_true", help="print the ranking as one JSON object on stdout")
     p.add_argument("--apply", action="store_true", help="write DIR/site.toml with the significant effects")
     p.add_argument("--kinds", help="comma-separated subset of effect kinds")
@@ -292,8 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands["history"] = cmd_history
 
     p = sub.add_parser("calibrate", help="Nelder-Mead calibration on the receptances (source Sec. 4)")
-    common(p, model=False)
-    p.add_argument("--data", required=True, help="measurement bundle folder")
+    common(p, model=False, data=True)
     p.add_argument("--max-evaluations", type=int, default=400)
     commands["calibrate"] = cmd_calibrate
 

@@ -168,12 +168,6 @@ class Comparison:
         vals = [c.normalised for c in self.channels]
         return float(np.sqrt(np.mean(np.square(vals)))) if vals else float("nan")
 
-    def total_without(self, kinds: tuple[str, ...]) -> float:
-        vals = [c.normalised for c in self.channels if c.kind not in kinds]
-        return float(np.sqrt(np.mean(np.square(vals)))) if vals else float("nan")
-
-    def by_id(self) -> dict[str, ChannelError]:
-        return {c.id: c for c in self.channels}
 
 
 def compare_prediction(bundle: Bundle, pred) -> Comparison:

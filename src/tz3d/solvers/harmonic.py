@@ -9,13 +9,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from tz3d.solvers.linear import factorize
-from tz3d.solvers.static import solve_static
+from tz3d.solvers.static import StaticState, solve_static
 from tz3d.system import TrackSystem
 
 
-def linearised_matrices(system: TrackSystem) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
+def linearised_matrices(system: TrackSystem, state: StaticState | None = None
+                        ) -> tuple[sp.csc_matrix, sp.csc_matrix, sp.csc_matrix]:
     """K, C, M with the unilateral elements open where the gravity state has them open."""
-    state = solve_static(system)
+    state = solve_static(system) if state is None else state
     uni = system.unilateral
     B = uni.selector(system.n_dof)
     open_ = ~state.closed
@@ -25,13 +26,14 @@ def linearised_matrices(system: TrackSystem) -> tuple[sp.csc_matrix, sp.csc_matr
 
 
 def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
-                      observe: sp.spmatrix) -> np.ndarray:
+                      observe: sp.spmatrix, state: StaticState | None = None) -> np.ndarray:
     """Complex responses ``observe @ u`` to unit-amplitude force vectors.
 
     ``force`` is one vector (result n_obs x n_freq) or a matrix of them, one per column (result
-    n_obs x n_freq x n_forces): each frequency is factorised once for all of them.
+    n_obs x n_freq x n_forces): each frequency is factorised once for all of them. ``state`` is
+    the gravity state if the caller has it already.
     """
-    K, C, M = linearised_matrices(system)
+    K, C, M = linearised_matrices(system, state)
     K, C, M = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
     f = np.asarray(force, dtype=complex)
     single = f.ndim == 1

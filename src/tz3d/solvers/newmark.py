@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time as _time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,7 +56,6 @@ class PassbyHistory:
     vehicle: np.ndarray  # (nt, 8)
     newton_iterations: int
     wall_time_s: float
-    info: dict = field(default_factory=dict)
 
 
 def unilateral_dynamic_force(d, v, k, c, gap):

@@ -6,7 +6,7 @@ penetration = z_wheel - w_rail(x) - rail_dip(x) + wheel_radius_deviation(s)
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -18,7 +18,6 @@ class Irregularity:
     rail_dips: tuple[tuple[float, float, float], ...] = ()  # (center_x, length, depth)
     wheel_oor: tuple[tuple[int, float, float, float], ...] = ()  # (wheel index 0..3, wavelength, amp, phase)
     n_wheels: int = 4
-    _unused: dict = field(default_factory=dict, repr=False)
 
     def rail(self, x: np.ndarray) -> np.ndarray:
         """Rail level dip [m, downward] at positions x (cosine-shaped)."""

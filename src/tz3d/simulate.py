@@ -19,14 +19,19 @@ from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import build_irregularity, build_vehicle
 
-MODELS = ("2d",)
+MODELS = ("2d", "3d")
 
 
-def assemble(site: Site, model: str = "2d") -> TrackSystem:
+def assemble(site: Site, model: str = "2d", *, mesh_size: float | None = None, progress=None) -> TrackSystem:
+    """The site's TrackSystem: the reduced 2D model, or the 3D solid-FE model (``mesh_size`` in m)."""
     if model == "2d":
         from tz3d.track2d import assemble_track_2d
 
         return assemble_track_2d(site)
+    if model == "3d":
+        from tz3d.fe3d import assemble_track_3d
+
+        return assemble_track_3d(site, mesh_size, progress=progress)
     raise ValueError(f"unknown model {model!r}; available: {', '.join(MODELS)}")
 
 
@@ -83,8 +88,8 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     uni = system.unilateral
     fsb = unilateral_dynamic_force(h.unilateral_d, h.unilateral_v, uni.stiffness, uni.damping, uni.gap)
     force = np.full((h.time.size, ns), np.nan)
-    idx = pr.unilateral_index
-    force[:, idx >= 0] = fsb[:, idx[idx >= 0]]
+    numbers, S = uni.per_sleeper()
+    force[:, np.searchsorted(pr.sleeper, numbers)] = (S @ fsb.T).T
     static = solve_static(system).u[pr.sleeper_dof]
     dims = ("time", "sleeper")
     ds = xr.Dataset(
@@ -133,14 +138,15 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     H = harmonic_response(system, freqs, force, observe, state)
     w = 2 * np.pi * freqs
     kc = np.where(state.closed, 1.0, 0.0)[:, None]
-    trans = kc * (uni.stiffness[:, None] + 1j * w[None, :] * uni.damping[:, None]) * H[3:]  # Eq. 19
+    numbers, S = uni.per_sleeper()
+    trans = S @ (kc * (uni.stiffness[:, None] + 1j * w[None, :] * uni.damping[:, None]) * H[3:])  # Eq. 19
     names = ["point", "cross_railseat", "midspan"]
     ds = xr.Dataset(
         {"receptance_magnitude": (("response", "frequency"), np.abs(H[:3])),
          "receptance_phase": (("response", "frequency"), np.angle(H[:3])),
          "force_transmissibility": (("sleeper", "frequency"), np.abs(trans))},
         coords={"frequency": freqs, "response": names,
-                "sleeper": uni.sleeper,
+                "sleeper": numbers,
                 "response_x": ("response", [x_exc, x_seat, x_mid])},
     )
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, freqs.size,

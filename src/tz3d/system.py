@@ -42,6 +42,13 @@ class Unilateral:
             raise ValueError(f"gap needs {self.gap.size} values, got {gap.size}")
         return dataclasses.replace(self, gap=gap)
 
+    def per_sleeper(self) -> tuple[np.ndarray, sp.csr_matrix]:
+        """Sleeper numbers and the matrix S (n_sleepers x n_el) summing element values per sleeper
+        (the identity in 2D, one row per sleeper over its contact nodes in 3D)."""
+        numbers, col = np.unique(self.sleeper, return_inverse=True)
+        S = sp.csr_matrix((np.ones(self.size), (col, np.arange(self.size))), shape=(numbers.size, self.size))
+        return numbers, S
+
     def selector(self, n_dof: int) -> sp.csc_matrix:
         """B (n_dof x n_el) with d = B^T u."""
         cols = np.arange(self.size)
@@ -116,7 +123,6 @@ class Probes:
     sleeper_x: np.ndarray
     sleeper_dof: np.ndarray  # sleeper (ballasted) or top-block node under the rail seat (slab)
     rail_node: np.ndarray  # rail node above each support
-    unilateral_index: np.ndarray  # index into TrackSystem.unilateral, -1 on the slab side
 
 
 @dataclass(frozen=True)
@@ -130,6 +136,8 @@ class TrackSystem:
     unilateral: Unilateral
     probes: Probes
     layout: Layout
+    backend: str = "superlu"  # sparse direct solver for this system's size (solvers.linear)
+    solid: object = None  # the 3D model's mesh and dof maps (fe3d.SolidModel); None in 2D
 
     @property
     def n_dof(self) -> int:

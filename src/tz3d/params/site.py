@@ -17,6 +17,7 @@ from typing import Any
 
 from tz3d.params.effects import Effect, parse_effect
 from tz3d.params.fields import SiteError, build_section, choice, quantity, section_to_dict
+from tz3d.params.solid import Materials3D, Settlement3D, Solid3D
 
 G = 9.81
 
@@ -136,6 +137,7 @@ class Settlement:
 SECTIONS: dict[str, type] = {
     "layout": Layout, "rail": Rail, "ballasted": Ballasted, "slab": Slab,
     "vehicle": Vehicle, "analysis": Analysis, "settlement": Settlement,
+    "solid3d": Solid3D, "materials3d": Materials3D, "settlement3d": Settlement3D,
 }
 
 
@@ -151,6 +153,9 @@ class Site:
     vehicle: Vehicle = field(default_factory=Vehicle)
     analysis: Analysis = field(default_factory=Analysis)
     settlement: Settlement = field(default_factory=Settlement)
+    solid3d: Solid3D = field(default_factory=Solid3D)
+    materials3d: Materials3D = field(default_factory=Materials3D)
+    settlement3d: Settlement3D = field(default_factory=Settlement3D)
     effects: tuple[Effect, ...] = ()
 
     # --- derived quantities -------------------------------------------------
@@ -237,6 +242,23 @@ def check_site(site: Site, where: str) -> Site:
     if a.lead_in_m + a.lead_out_m + wheelset_span >= lay.ballasted_length_m + lay.slab_length_m:
         raise SiteError(f"{where}: the track ({lay.ballasted_length_m + lay.slab_length_m:g} m) is too short "
                         f"for the vehicle ({wheelset_span:g} m) plus analysis.lead_in_m and lead_out_m")
+    so = site.solid3d
+    half_block = site.slab.top_block_width_m / 2
+    for ok, msg in (
+        (so.sleeper_width_m < lay.sleeper_spacing_m,
+         f"solid3d.sleeper_width_m = {so.sleeper_width_m:g} m must be less than layout.sleeper_spacing_m"),
+        (so.rail_offset_m < so.sleeper_length_m / 2,
+         f"solid3d.rail_offset_m = {so.rail_offset_m:g} m must lie on the sleeper (< sleeper_length_m / 2)"),
+        (so.rail_offset_m - half_block > 0 and so.rail_offset_m + half_block < so.base_slab_half_width_m,
+         "the top block (slab.top_block_width_m centred at solid3d.rail_offset_m) must lie on the base slab "
+         "(0 < y < solid3d.base_slab_half_width_m)"),
+        (max(so.sleeper_length_m / 2, so.base_slab_half_width_m) < so.lateral_extent_m,
+         f"solid3d.lateral_extent_m = {so.lateral_extent_m:g} m must exceed the sleeper and base slab half widths"),
+        (so.top_block_gap_m < lay.sleeper_spacing_m,
+         "solid3d.top_block_gap_m must leave the rail seats on the top blocks"),
+    ):
+        if not ok:
+            raise SiteError(f"{where}: {msg}")
     for i, e in enumerate(site.effects):
         for key in ("sleepers",):
             for sl in e.parameters.get(key, ()):

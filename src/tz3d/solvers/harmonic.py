@@ -41,6 +41,6 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
     out = np.empty((observe.shape[0], frequencies.size, f2.shape[1]), dtype=complex)
     for k, fr in enumerate(frequencies):
         w = 2 * np.pi * fr
-        u = factorize(K + 1j * w * C - w * w * M).solve(f2)
+        u = factorize(K + 1j * w * C - w * w * M, system.backend).solve(f2)
         out[:, k, :] = observe @ u
     return out[:, :, 0] if single else out

@@ -57,13 +57,68 @@ class BandedCholeskyFactor:
         return out
 
 
+class PardisoFactor:
+    """Intel MKL PARDISO through pypardiso, for the 3D model (the fastest that installs here).
+
+    Symmetric matrices only, the upper triangle: real SPD (mtype 2), real symmetric indefinite
+    with pivoting (``indefinite=True``, mtype -2) or complex symmetric (a complex matrix, mtype 6,
+    for harmonic solves). pypardiso's own ``solve`` hashes the whole matrix on every call and
+    accepts real matrices only; this class factorises once and calls PARDISO's phases directly.
+    """
+
+    def __init__(self, A: sp.spmatrix, indefinite: bool = False) -> None:
+        try:
+            from pypardiso import PyPardisoSolver
+        except ImportError:
+            raise RuntimeError("the 'pardiso' backend needs pypardiso (pip install 'tz3d[fe3d]')") from None
+        self.dtype = complex if np.iscomplexobj(A.data if sp.issparse(A) else A) else float
+        self._A = sp.triu(A, format="csr").astype(self.dtype)
+        self._A.sort_indices()
+        mtype = 6 if self.dtype is complex else (-2 if indefinite else 2)
+        self._ps = PyPardisoSolver(mtype=mtype)
+        self._ps.set_iparm(12, 0)
+        self._ps.set_phase(12)
+        self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asfortranarray(np.asarray(b, dtype=self.dtype))
+        self._ps.set_phase(33)
+        return self._ps._call_pardiso(self._A, b)
+
+    def __del__(self) -> None:
+        ps = getattr(self, "_ps", None)
+        if ps is not None:
+            try:
+                ps.set_phase(-1)
+                ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+            except Exception:  # noqa: BLE001 - interpreter shutdown
+                pass
+
+
 BACKENDS: dict[str, Callable[[sp.spmatrix], Factor]] = {
-    "superlu": SuperLUFactor, "banded-cholesky": BandedCholeskyFactor,
+    "superlu": SuperLUFactor, "banded-cholesky": BandedCholeskyFactor, "pardiso": PardisoFactor,
 }
 
 
-def factorize(A: sp.spmatrix, backend: str = "superlu") -> Factor:
+def pardiso_available() -> bool:
     try:
-        return BACKENDS[backend](A)
+        import pypardiso  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_backend(name: str) -> str:
+    """'auto' is PARDISO where pypardiso is installed, else SuperLU."""
+    if name == "auto":
+        return "pardiso" if pardiso_available() else "superlu"
+    return name
+
+
+def factorize(A: sp.spmatrix, backend: str = "superlu", **options) -> Factor:
+    backend = resolve_backend(backend)
+    try:
+        cls = BACKENDS[backend]
     except KeyError:
         raise ValueError(f"unknown linear solver backend {backend!r}; available: {', '.join(BACKENDS)}") from None
+    return cls(A, **options)

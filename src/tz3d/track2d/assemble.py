@@ -148,6 +148,5 @@ def assemble_track_2d(site: Site) -> TrackSystem:
     probes = Probes(
         sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=support_dof,
         rail_node=lay.node_at(lay.sleeper_x),
-        unilateral_index=np.where(lay.sleeper > 0, lay.sleeper - 1, -1),
     )
     return TrackSystem("2d", matrix(t.k), matrix(t.m), matrix(t.c), f[free], rail, uni, probes, lay)

@@ -1,0 +1,347 @@
+"""Assembly of the 3D solid-FE transition model into a :class:`TrackSystem` (scikit-fem).
+
+Trilinear hexahedra with per-material Lame parameters, consistent mass, Rayleigh damping per
+material (C = alpha M + beta K, Table 2), Lysmer viscous dashpots on the lateral and end
+boundaries, the bottom fixed, u_y = 0 on the symmetry plane (track centre). The rail is the 2D
+model's Euler-Bernoulli beam on the same rail pads, tied to the sleeper-top or top-block node
+under each rail seat. Sleepers rest on the ballast through node-to-node penalty contact:
+unilateral normal springs (the TrackSystem's unilateral elements, gap = void) and permanent
+tangential ties (the crib ballast holding the sleeper in plan). Coordinates: x along the track,
+y lateral, z depth (positive downward, as every displacement in tz3d).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
+from tz3d.layout import build_layout
+from tz3d.params import G, Site
+from tz3d.params.solid import GEOMATERIALS, MATERIALS, material
+from tz3d.system import Probes, Rail, TrackSystem, Unilateral
+from tz3d.track2d.elements import Triplets
+
+SUPPORTED_EFFECTS_3D = ("voided_sleepers", "wheel_out_of_roundness", "rail_irregularity")
+
+
+def lame(E: float, nu: float) -> tuple[float, float]:
+    """Lame parameters (lambda, mu) of an isotropic material."""
+    return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
+
+
+def wave_speeds(E: float, nu: float, rho: float) -> tuple[float, float]:
+    """P- and S-wave speeds c_p = sqrt((lambda + 2 mu) / rho), c_s = sqrt(mu / rho)."""
+    lam, mu = lame(E, nu)
+    return np.sqrt((lam + 2 * mu) / rho), np.sqrt(mu / rho)
+
+
+@dataclass(frozen=True)
+class SolidModel:
+    """What the 3D post-processing needs besides K, M, C: mesh, dof maps, materials."""
+
+    tmesh: TransitionMesh
+    n_solid_dofs: int  # full (unconstrained) solid dofs, scikit-fem numbering
+    free: np.ndarray  # full dof index of each free dof
+    index: np.ndarray  # full dof -> free dof (-1 constrained)
+    nodal_dofs: np.ndarray  # (3, n_nodes) full solid dofs of each node (x, y, z)
+    material_properties: dict  # name -> Table 2 properties
+    contact_pairs: np.ndarray  # (n, 2) nodes (sleeper bottom, ballast top)
+    seat_nodes: np.ndarray  # solid node under each rail seat, per probe support
+    sleeper_centre_nodes: np.ndarray  # sleeper-top node at the track centre, per ballasted sleeper
+    matrices: dict  # per material: (K_m, M_m) over free dofs (for energy checks and Rayleigh)
+
+    @property
+    def mesh(self):
+        return self.tmesh.mesh
+
+    def solid_vector(self, u_free: np.ndarray) -> np.ndarray:
+        """The full solid dof vector (scikit-fem numbering, constrained dofs 0) of a free-dof vector."""
+        full = np.zeros(self.index.size)
+        full[self.free] = u_free
+        return full[:self.n_solid_dofs]
+
+    def nodal_field(self, u_free: np.ndarray) -> np.ndarray:
+        """(n_nodes, 3) displacement of every mesh node (x, y, z = down) from a free-dof vector."""
+        return self.solid_vector(u_free)[self.nodal_dofs].T
+
+
+def _vector_basis(mesh, elements=None):
+    from skfem import Basis, ElementHex1, ElementVector
+
+    return Basis(mesh, ElementVector(ElementHex1()), intorder=3, elements=elements)
+
+
+def _forms():
+    from skfem import BilinearForm, LinearForm
+    from skfem.helpers import ddot, dot, eye, sym_grad, trace
+
+    @BilinearForm
+    def stiffness(u, v, w):
+        eps_u, eps_v = sym_grad(u), sym_grad(v)
+        sig = 2.0 * w["mu"] * eps_u + w["lam"] * eye(trace(eps_u), 3)
+        return ddot(sig, eps_v)
+
+    @BilinearForm
+    def mass(u, v, w):
+        return w["rho"] * dot(u, v)
+
+    @LinearForm
+    def weight(v, w):
+        return w["rho"] * G * v[2]  # gravity along +z (depth)
+
+    @BilinearForm
+    def lysmer(u, v, w):
+        n = w.n
+        un, vn = dot(u, n), dot(v, n)
+        return w["rho"] * (w["cp"] * un * vn + w["cs"] * (dot(u, v) - un * vn))
+
+    return stiffness, mass, weight, lysmer
+
+
+def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "end_slab", "end_ballasted")):
+    """K, M, C (Rayleigh + Lysmer), gravity load over the full solid dofs; per-material K_m, M_m."""
+    from skfem import FacetBasis, asm
+
+    mesh = tmesh.mesh
+    stiffness, mass, weight, lysmer = _forms()
+    basis = _vector_basis(mesh)
+    n = basis.N
+    K = sp.csr_matrix((n, n))
+    M = sp.csr_matrix((n, n))
+    C = sp.csr_matrix((n, n))
+    f = np.zeros(n)
+    per_material = {}
+    props = {}
+    for k, name in enumerate(MATERIALS):
+        elems = np.flatnonzero(tmesh.material_of_element == k)
+        if elems.size == 0:
+            continue
+        p = material(mats, name)
+        props[name] = p
+        lam, mu = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
+        b = _vector_basis(mesh, elems)
+        Km = asm(stiffness, b, lam=lam, mu=mu)
+        Mm = asm(mass, b, rho=p["density_kg_per_m3"])
+        f += asm(weight, b, rho=p["density_kg_per_m3"])
+        K = K + Km
+        M = M + Mm
+        C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km
+        per_material[name] = (Km, Mm)
+    from skfem import ElementHex1, ElementVector
+
+    facets = np.concatenate([tmesh.boundaries[b] for b in absorbing]) if absorbing else np.zeros(0, dtype=int)
+    if facets.size:
+        owner = tmesh.material_of_element[mesh.f2t[0, facets]]
+        for k, name in enumerate(MATERIALS):
+            sel = facets[owner == k]
+            if sel.size == 0:
+                continue
+            p = props[name]
+            cp, cs = wave_speeds(p["youngs_modulus_pa"], p["poisson_ratio"], p["density_kg_per_m3"])
+            fb = FacetBasis(mesh, ElementVector(ElementHex1()), facets=sel, intorder=3)
+            C = C + asm(lysmer, fb, rho=p["density_kg_per_m3"], cp=cp, cs=cs)
+    return basis, K.tocsr(), M.tocsr(), C.tocsr(), f, per_material, props
+
+
+def nodal_areas(mesh, facets: np.ndarray) -> np.ndarray:
+    """Tributary area of every node on ``facets``: the integral of its hat function."""
+    from skfem import ElementHex1, FacetBasis, LinearForm, asm
+
+    if facets.size == 0:
+        return np.zeros(mesh.p.shape[1])
+
+    @LinearForm
+    def one(v, w):
+        return v
+
+    return asm(one, FacetBasis(mesh, ElementHex1(), facets=facets, intorder=3))
+
+
+def _match_nodes(p: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+    """For each node in ``a``, the node in ``b`` at the same coordinates."""
+    from scipy.spatial import cKDTree
+
+    dist, j = cKDTree(p[:, b].T).query(p[:, a].T)
+    if np.any(dist > tol):
+        raise RuntimeError(f"{int((dist > tol).sum())} interface nodes have no partner (mesh not conformal)")
+    return b[j]
+
+
+def _check_effects(site: Site) -> None:
+    for e in site.effects:
+        if e.kind not in SUPPORTED_EFFECTS_3D:
+            raise ValueError(f"effect {e.kind!r} is not modelled in the 3D model yet; the 3D model takes "
+                             f"{', '.join(SUPPORTED_EFFECTS_3D)}")
+
+
+def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,
+                      progress=None) -> TrackSystem:
+    """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh)."""
+    from tz3d.solvers.linear import resolve_backend
+
+    _check_effects(site)
+    tmesh = transition_mesh(site, mesh_size, progress=progress) if tmesh is None else tmesh
+    mesh = tmesh.mesh
+    geom = tmesh.geometry
+    if progress:
+        progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
+    basis, Ks, Ms, Cs, fs, per_mat, props = solid_matrices(tmesh, site.materials3d)
+    n_solid = basis.N
+    nodal = basis.nodal_dofs  # (3, n_nodes)
+    p = mesh.p
+    t = Triplets()
+    t.n = n_solid
+
+    # sleeper-ballast contact: sleeper bottom nodes against the coincident ballast-top nodes
+    contact_facets = tmesh.boundaries["contact"]
+    areas = nodal_areas(mesh, contact_facets)
+    ballast_k = MATERIALS.index("ballast")
+    sl_nodes = np.unique(mesh.facets[:, contact_facets])
+    ballast_nodes = np.unique(mesh.t[:, tmesh.material_of_element == ballast_k])
+    ballast_top = ballast_nodes[np.abs(p[2, ballast_nodes]) < 1e-9]
+    partner = _match_nodes(p, sl_nodes, ballast_top) if sl_nodes.size else np.zeros(0, dtype=int)
+    h_below = geom.layer_divisions[0][0] * (geom.layer_depths[1] - geom.layer_depths[0])
+    k_n = site.solid3d.contact_penalty_factor * props["ballast"]["youngs_modulus_pa"] * areas[sl_nodes] / h_below
+    sleeper_of_node = _sleeper_of(p[0, sl_nodes], geom)
+    k_usp = site.solid3d.under_sleeper_pad_stiffness_n_per_m
+    if k_usp > 0:  # pads in series with the penalty, spread over each sleeper by tributary area
+        share = areas[sl_nodes] / np.bincount(sleeper_of_node, areas[sl_nodes])[sleeper_of_node]
+        k_n = 1.0 / (1.0 / k_n + 1.0 / (k_usp * share))
+    for axis in (0, 1):  # tangential ties
+        t.spring(nodal[axis, sl_nodes], nodal[axis, partner], k_n, np.zeros_like(k_n))
+    gap = np.zeros(sl_nodes.size)
+    for e in site.effects:
+        if e.kind == "voided_sleepers":
+            for s, g in zip(e.parameters["sleepers"], e.parameters["gaps_m"], strict=True):
+                gap[sleeper_of_node == s] += g
+
+    # rail on rail pads, tied to the node under each rail seat
+    lay = build_layout(site)
+    nn = lay.n_nodes
+    rail_dofs = t.new_dofs(2 * nn).reshape(nn, 2)
+    rw, rth = rail_dofs[:, 0], rail_dofs[:, 1]
+    t.beam_chain(rw, rth, site.rail.bending_stiffness_n_m2, site.rail.mass_per_length_kg_per_m, lay.element_length, G)
+    z_top = np.where(lay.sleeper > 0, -geom.sleeper_height, -(geom.pad_thickness + geom.block_height))
+    seat_pts = np.stack([lay.sleeper_x, np.full(lay.sleeper.size, geom.rail_offset), z_top])
+    seat_nodes = _nodes_at(p, seat_pts)
+    centre_pts = np.stack([lay.sleeper_x[lay.sleeper > 0], np.zeros(int((lay.sleeper > 0).sum())),
+                           np.full(int((lay.sleeper > 0).sum()), -geom.sleeper_height)])
+    centre_nodes = _nodes_at(p, centre_pts)
+    ballasted = lay.sleeper > 0
+    k_rp = np.where(ballasted, site.ballasted.rail_pad_stiffness_n_per_m, site.slab.rail_pad_stiffness_n_per_m)
+    c_rp = np.where(ballasted, site.ballasted.rail_pad_damping_ns_per_m, site.slab.rail_pad_damping_ns_per_m)
+    # each pad spreads over the nodes along the rail within the sleeper width (trapezoidal
+    # weights): a single-node tie would leave a lifted sleeper free to pitch about it
+    rail_at_seat = rw[lay.node_at(lay.sleeper_x)]
+    for k, (xc, zt) in enumerate(zip(lay.sleeper_x, z_top, strict=True)):
+        nodes, weights = _pad_patch(p, xc, geom.rail_offset, zt, geom.sleeper_half_width)
+        t.spring(np.full(nodes.size, rail_at_seat[k]), nodal[2, nodes], k_rp[k] * weights, c_rp[k] * weights)
+
+    # constraints: fixed bottom, u_y = 0 on the symmetry plane, rail-end slopes (as in 2D)
+    fixed = [nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel(),
+             nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])], np.array([rth[0], rth[-1]])]
+    if site.layout.rail_end_condition == "clamped":
+        fixed.append(np.array([rw[0], rw[-1]]))
+    n_full = t.n
+    free = np.setdiff1d(np.arange(n_full), np.concatenate(fixed))
+    index = -np.ones(n_full, dtype=int)
+    index[free] = np.arange(free.size)
+
+    def full(A, store):
+        extra = _coo(store, n_full)
+        A = sp.csr_matrix((A.data, A.indices, A.indptr), shape=(n_solid, n_solid))
+        A = sp.block_diag([A, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr") + extra
+        return A[free][:, free].tocsc()
+
+    # unilateral normal contact is part of K (closed state)
+    uni_top, uni_bot = nodal[2, sl_nodes], nodal[2, partner]
+    t.spring(uni_top, uni_bot, k_n, np.zeros_like(k_n))
+    K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
+    f = np.concatenate([fs, np.zeros(n_full - n_solid)])
+    for d, val in t.load:
+        np.add.at(f, d, val)
+    # geostatic state: rollers on the absorbing boundaries; their reactions become constant
+    # boundary tractions, so that the dashpot-bounded model rests in that state under gravity
+    rollers = np.concatenate([nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["lateral"]])],
+                              nodal[0, np.unique(mesh.facets[:, np.concatenate([tmesh.boundaries["end_slab"],
+                                                                                tmesh.boundaries["end_ballasted"]])])]])
+    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], resolve_backend(site.solid3d.linear_solver))
+    uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_n, damping=np.zeros_like(k_n),
+                     gap=gap, sleeper=sleeper_of_node)
+    rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
+    probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
+                    rail_node=lay.node_at(lay.sleeper_x))
+    per_mat_free = {k: (_restrict(Km, free, n_full), _restrict(Mm, free, n_full)) for k, (Km, Mm) in per_mat.items()}
+    solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
+                       seat_nodes, centre_nodes, per_mat_free)
+    return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay,
+                       backend=resolve_backend(site.solid3d.linear_solver), solid=solid)
+
+
+def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend: str) -> np.ndarray:
+    """Gravity load plus the reactions of normal rollers at ``rollers`` (free-dof indices).
+
+    Solves K_OO u_O = f_O with u = 0 on the rollers; K u = f + r then holds for the unconstrained K
+    with r the roller reactions, so the returned f + r makes the roller state the equilibrium.
+    """
+    from tz3d.solvers.linear import factorize
+
+    rollers = rollers[rollers >= 0]
+    other = np.setdiff1d(np.arange(K.shape[0]), rollers)
+    K = K.tocsr()
+    u_o = factorize(K[other][:, other], backend).solve(f[other])
+    out = f.copy()
+    out[rollers] = K[rollers][:, other] @ u_o
+    return out
+
+
+def _restrict(A, free, n_full):
+    n = A.shape[0]
+    A = sp.block_diag([A, sp.csr_matrix((n_full - n, n_full - n))], format="csr")
+    return A[free][:, free].tocsr()
+
+
+def _coo(store: list, n: int) -> sp.csr_matrix:
+    if not store:
+        return sp.csr_matrix((n, n))
+    r = np.concatenate([s[0] for s in store])
+    c = np.concatenate([s[1] for s in store])
+    v = np.concatenate([s[2] for s in store])
+    return sp.csr_matrix((v, (r, c)), shape=(n, n))
+
+
+def _nodes_at(p: np.ndarray, pts: np.ndarray, tol: float = 1e-7) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    dist, j = cKDTree(p.T).query(pts.T)
+    if np.any(dist > tol):
+        bad = pts[:, np.argmax(dist)]
+        raise RuntimeError(f"no mesh node at ({bad[0]:.3f}, {bad[1]:.3f}, {bad[2]:.3f}) m")
+    return j
+
+
+def _pad_patch(p: np.ndarray, xc: float, y: float, z: float, half: float) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes on the line (y, z) within |x - xc| <= half, and their trapezoidal weights (sum 1)."""
+    on = np.flatnonzero((np.abs(p[1] - y) < 1e-7) & (np.abs(p[2] - z) < 1e-7) & (np.abs(p[0] - xc) <= half + 1e-7))
+    on = on[np.argsort(p[0, on])]
+    x = p[0, on]
+    if on.size == 1:
+        return on, np.ones(1)
+    w = np.zeros(on.size)
+    dx = np.diff(x)
+    w[:-1] += dx / 2
+    w[1:] += dx / 2
+    return on, w / w.sum()
+
+
+def _sleeper_of(x: np.ndarray, geom) -> np.ndarray:
+    out = np.zeros(x.size, dtype=int)
+    for i, f in enumerate(geom.sleepers, start=1):
+        out[(x >= f.x0 - 1e-9) & (x <= f.x1 + 1e-9)] = i
+    return out
+
+
+__all__ = ["assemble_track_3d", "SolidModel", "lame", "wave_speeds", "solid_matrices", "GEOMATERIALS"]

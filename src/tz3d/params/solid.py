@@ -1,0 +1,121 @@
+"""Parameters of the 3D solid-FE model: geometry and mesh, materials (Table 2), 3D settlement (Table 5).
+
+The source gives no layer thicknesses, sleeper or slab dimensions for its 3D model; the defaults
+here are chosen and explained in docs/assumptions.md ("3D model").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, make_dataclass
+
+from tz3d.params.fields import quantity
+
+#: materials of the 3D model, in the order of their physical groups
+MATERIALS = ("ballast", "sub_ballast", "soil_1", "soil_2", "sleeper", "base_slab", "block_pad", "top_block")
+#: the geomaterials (Lysmer boundaries, stress-based settlement)
+GEOMATERIALS = ("ballast", "sub_ballast", "soil_1", "soil_2")
+
+# Table 2: E [Pa], nu, rho [kg/m^3], Rayleigh alpha [1/s], beta [s]
+_TABLE_2 = {
+    "ballast": (50e6, 0.20, 1800.0, 1.84, 4.66e-5),
+    "sub_ballast": (120e6, 0.30, 2100.0, 1.84, 4.66e-5),
+    "soil_1": (472.5e6, 0.25, 2100.0, 1.84, 4.66e-5),
+    "soil_2": (800e6, 0.25, 2100.0, 1.84, 4.66e-5),
+    "sleeper": (38e9, 0.15, 2500.0, 0.0, 0.0),
+    "base_slab": (30e9, 0.20, 2500.0, 0.61, 1.55e-5),
+    "block_pad": (0.25e6, 0.40, 2000.0, 3.06, 7.76e-5),
+    "top_block": (30e9, 0.20, 2500.0, 0.61, 1.55e-5),
+}
+MATERIAL_PROPERTIES = ("youngs_modulus_pa", "poisson_ratio", "density_kg_per_m3", "rayleigh_alpha_per_s",
+                       "rayleigh_beta_s")
+
+
+@dataclass(frozen=True)
+class Solid3D:
+    """3D model geometry (half track, x along the track, y lateral from the centre, z down) and mesh."""
+
+    lateral_extent_m: float = quantity(6.0, "m", "distance from the track centre (symmetry plane) to the lateral "
+                                       "(absorbing) boundary", low=1.5, high=50.0)
+    ballast_thickness_m: float = quantity(0.3, "m", "ballast below the sleeper bottom (the base slab on the slab side)",
+                                          low=0.05, high=2.0)
+    sub_ballast_thickness_m: float = quantity(0.5, "m", "sub-ballast layer", low=0.05, high=5.0)
+    soil_1_thickness_m: float = quantity(2.0, "m", "soil layer 1", low=0.1, high=50.0)
+    soil_2_thickness_m: float = quantity(4.0, "m", "soil layer 2, down to the fixed bottom", low=0.1, high=100.0)
+    sleeper_length_m: float = quantity(2.6, "m", "whole sleeper length (the half model holds half of it)",
+                                       low=0.5, high=4.0)
+    sleeper_width_m: float = quantity(0.25, "m", "sleeper width along the track", low=0.05, high=0.59)
+    sleeper_height_m: float = quantity(0.2, "m", "sleeper height", low=0.05, high=0.5)
+    rail_offset_m: float = quantity(0.75, "m", "lateral distance from the track centre to the rail (rail seat)",
+                                    low=0.3, high=1.2)
+    base_slab_half_width_m: float = quantity(1.5, "m", "half width of the base slab (thickness = ballast_thickness_m)",
+                                             low=0.5, high=5.0)
+    block_pad_thickness_m: float = quantity(0.005, "m", "block pad thickness (bed modulus E_oed / t)",
+                                            low=0.001, high=0.1)
+    top_block_height_m: float = quantity(0.2, "m", "precast top block height", low=0.05, high=1.0)
+    top_block_gap_m: float = quantity(0.1, "m", "gap between consecutive top blocks", low=0.01, high=0.5)
+    mesh_size_m: float = quantity(0.3, "m", "target element edge along the track (and laterally and vertically near "
+                                  "the track); --mesh-size on the CLI", low=0.02, high=2.0)
+    mesh_growth: float = quantity(1.35, "-", "element size growth factor with depth and lateral distance",
+                                  low=1.0, high=3.0)
+    mesh_max_size_m: float = quantity(1.5, "m", "largest element edge in the graded far field", low=0.05, high=10.0)
+    under_sleeper_pad_stiffness_n_per_m: float = quantity(
+        157e6, "N/m", "USP under each half sleeper, in series with the contact penalty and spread by area (the "
+        "site's pads, as in the 2D k_b = 50 MN/m); 0 = no pads", low=0)
+    contact_penalty_factor: float = quantity(
+        10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
+    linear_solver: str = field(default="auto", metadata={
+        "unit": "-", "doc": "sparse direct solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu",
+        "choices": ("auto", "pardiso", "superlu")})
+
+
+def _material_fields() -> list[tuple[str, type, object]]:
+    units = {"youngs_modulus_pa": "Pa", "poisson_ratio": "-", "density_kg_per_m3": "kg/m^3",
+             "rayleigh_alpha_per_s": "1/s", "rayleigh_beta_s": "s"}
+    limits = {"youngs_modulus_pa": (0, None, True), "poisson_ratio": (0, 0.49, False),
+              "density_kg_per_m3": (0, None, True), "rayleigh_alpha_per_s": (0, None, False),
+              "rayleigh_beta_s": (0, None, False)}
+    out = []
+    for mat, values in _TABLE_2.items():
+        for prop, value in zip(MATERIAL_PROPERTIES, values, strict=True):
+            low, high, open_ = limits[prop]
+            out.append((f"{mat}_{prop}", float, quantity(value, units[prop], f"{mat.replace('_', ' ')}: {prop}",
+                                                          low=low, high=high, low_open=open_)))
+    return out
+
+
+Materials3D = make_dataclass("Materials3D", _material_fields(), frozen=True)
+Materials3D.__doc__ = "3D model materials (Table 2): linear elastic, Rayleigh damping C = alpha M + beta K."
+Materials3D.__module__ = __name__
+
+# Table 5 per geomaterial: m, s, eps1p0, B, a
+_TABLE_5 = {
+    "ballast": (2.057, 1.726, 0.004, 0.2, 0.65),
+    "sub_ballast": (1.976, 1.779, 0.00093, 0.2, 0.65),
+    "soil_1": (1.636, 1.950, 0.00093, 0.2, 0.65),
+    "soil_2": (1.331, 2.049, 0.00093, 0.2, 0.65),
+}
+
+
+def _settlement_fields() -> list[tuple[str, type, object]]:
+    docs = {"m": ("-", "m, slope of the critical state line"), "s": ("-", "s, in units of p_am (see assumptions)"),
+            "eps1p0": ("-", "eps1p0, permanent strain amplitude"), "b": ("-", "B, in exp(-B N)"),
+            "a": ("-", "a, stress exponent")}
+    out = []
+    for mat, values in _TABLE_5.items():
+        for key, value in zip(("m", "s", "eps1p0", "b", "a"), values, strict=True):
+            unit, doc = docs[key]
+            out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0)))
+    out.append(("reference_pressure_pa", float, quantity(100.0, "Pa", "p_a in Eq. 14", low=0, low_open=True)))
+    out.append(("cycles_scale", float, quantity(1e5, "cycles", "N in exp(-B N) counts this many load cycles "
+                                                "(see docs/assumptions.md)", low=0, low_open=True)))
+    return out
+
+
+Settlement3D = make_dataclass("Settlement3D", _settlement_fields(), frozen=True)
+Settlement3D.__doc__ = "Stress-based settlement model of the 3D model (Eqs. 14-15, Table 5), per geomaterial."
+Settlement3D.__module__ = __name__
+
+
+def material(mats: object, name: str) -> dict[str, float]:
+    """The five Table 2 properties of material ``name`` as a dict keyed by property."""
+    return {p: getattr(mats, f"{name}_{p}") for p in MATERIAL_PROPERTIES}

@@ -1,0 +1,249 @@
+"""3D solid-FE model: element and boundary verification, assembly checks (small meshes)."""
+
+import dataclasses
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from tz3d.fe3d.assemble import lame, solid_matrices, wave_speeds  # noqa: E402
+from tz3d.fe3d.geometry import graded_fractions  # noqa: E402
+from tz3d.params import default_site  # noqa: E402
+from tz3d.params.solid import MATERIALS  # noqa: E402
+from tz3d.solvers.linear import factorize  # noqa: E402
+
+
+def block_model(x, y, z, material="soil_1", mats=None, perturb=0.0, seed=0):
+    """A box mesh of one material as the assembly expects it (boundaries by plane)."""
+    from skfem import MeshHex
+
+    m = MeshHex.init_tensor(np.asarray(x, float), np.asarray(y, float), np.asarray(z, float))
+    if perturb:
+        inner = np.setdiff1d(np.arange(m.p.shape[1]), m.boundary_nodes())
+        p = m.p.copy()
+        p[:, inner] += perturb * np.random.default_rng(seed).uniform(-1, 1, (3, inner.size))
+        m = MeshHex(p, m.t)
+    f = m.facets_satisfying
+    lo, hi = m.p.min(axis=1), m.p.max(axis=1)
+    bnd = {"x0": f(lambda q: np.isclose(q[0], lo[0])), "x1": f(lambda q: np.isclose(q[0], hi[0])),
+           "y0": f(lambda q: np.isclose(q[1], lo[1])), "y1": f(lambda q: np.isclose(q[1], hi[1])),
+           "top": f(lambda q: np.isclose(q[2], lo[2])), "bottom": f(lambda q: np.isclose(q[2], hi[2]))}
+    mats = default_site().materials3d if mats is None else mats
+    tm = SimpleNamespace(mesh=m, material_of_element=np.full(m.t.shape[1], MATERIALS.index(material)), boundaries=bnd)
+    return tm, mats
+
+
+def facet_nodes(tm, *names):
+    return np.unique(tm.mesh.facets[:, np.concatenate([tm.boundaries[n] for n in names])])
+
+
+def test_patch_test_uniform_strain_is_exact():
+    tm, mats = block_model(np.linspace(0, 1, 4), np.linspace(0, 1.5, 4), np.linspace(0, 2, 4), perturb=0.08)
+    basis, K, M, C, f, _, _ = solid_matrices(tm, mats, absorbing=())
+    A = np.array([[1.0, 0.3, -0.2], [0.1, -0.5, 0.4], [0.25, 0.0, 0.7]]) * 1e-3  # strain + rotation
+    u_exact = (A @ tm.mesh.p).T  # (nodes, 3)
+    nodal = basis.nodal_dofs
+    u = np.zeros(basis.N)
+    u[nodal] = u_exact.T
+    bdofs = nodal[:, tm.mesh.boundary_nodes()].ravel()
+    idofs = np.setdiff1d(np.arange(basis.N), bdofs)
+    K = K.tocsr()
+    ui = factorize(K[idofs][:, idofs], "superlu").solve(-K[idofs][:, bdofs] @ u[bdofs])
+    assert np.max(np.abs(ui - u[idofs])) < 1e-12 * np.max(np.abs(u))
+
+
+def test_oedometric_column_matches_confined_modulus():
+    H, q = 4.0, 50e3
+    tm, mats = block_model([0, 0.5], [0, 0.5], np.linspace(0, H, 17), material="sub_ballast")
+    basis, K, *_ = solid_matrices(tm, mats, absorbing=())
+    nodal = basis.nodal_dofs
+    fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")],
+                            nodal[2, facet_nodes(tm, "bottom")]])
+    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
+
+    @LinearForm
+    def pressure(v, w):
+        return q * v[2]  # downward (+z) pressure on the top face
+
+    f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=tm.boundaries["top"]))
+    free = np.setdiff1d(np.arange(basis.N), np.unique(fixed))
+    u = np.zeros(basis.N)
+    u[free] = factorize(K.tocsr()[free][:, free], "superlu").solve(f[free])
+    E, nu = mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio
+    lam, mu = lame(E, nu)
+    expected = q * H / (lam + 2 * mu)
+    top = u[nodal[2, facet_nodes(tm, "top")]]
+    assert top == pytest.approx(np.full(top.size, expected), rel=0.01)
+
+
+def test_square_load_on_half_space_matches_boussinesq():
+    """Centre settlement of a flexible square (side B) on a deep half-space: 1.122 q B (1 - nu^2) / E."""
+    a, R, q = 0.5, 25.0, 100e3  # half side, domain size (quarter model), pressure
+    near = np.linspace(0, a, 5)
+    far = a + R * graded_fractions(R - a, a / 4, 1.3, 4.0) * (R - a) / R
+    xs = np.concatenate([near, far])
+    tm, mats = block_model(xs, xs, np.concatenate([[0.0], R * graded_fractions(R, a / 4, 1.3, 4.0)]))
+    basis, K, *_ = solid_matrices(tm, mats, absorbing=())
+    nodal = basis.nodal_dofs
+    fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")],
+                            nodal[:, facet_nodes(tm, "bottom")].ravel()])
+    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
+
+    @LinearForm
+    def pressure(v, w):
+        inside = (w.x[0] < a + 1e-9) & (w.x[1] < a + 1e-9)
+        return q * inside * v[2]
+
+    loaded = tm.boundaries["top"][np.all(tm.mesh.p[:2, tm.mesh.facets[:, tm.boundaries["top"]]].max(axis=1) <= a + 1e-9,
+                                         axis=0)]
+    f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=loaded, intorder=4))
+    free = np.setdiff1d(np.arange(basis.N), np.unique(fixed))
+    u = np.zeros(basis.N)
+    u[free] = factorize(K.tocsr()[free][:, free], "auto").solve(f[free])
+    centre = int(np.argmin(np.linalg.norm(tm.mesh.p, axis=0)))
+    E, nu = mats.soil_1_youngs_modulus_pa, mats.soil_1_poisson_ratio
+    expected = 1.122 * q * 2 * a * (1 - nu**2) / E
+    print(f"Boussinesq square: FE {u[nodal[2, centre]]:.4e} m, closed form {expected:.4e} m")
+    assert u[nodal[2, centre]] == pytest.approx(expected, rel=0.05)
+
+
+def _pulse_energy_ratio(absorbing: bool) -> float:
+    """Energy left in a soil column after a vertical pulse has had time to cross it twice."""
+    H = 40.0
+    site = default_site()
+    mats = dataclasses.replace(site.materials3d, soil_1_rayleigh_alpha_per_s=0.0, soil_1_rayleigh_beta_s=0.0)
+    tm, mats = block_model([0, 1], [0, 1], np.linspace(0, H, 161), mats=mats)
+    basis, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("bottom",) if absorbing else ())
+    nodal = basis.nodal_dofs
+    fixed = [nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]]
+    if not absorbing:
+        fixed.append(nodal[2, facet_nodes(tm, "bottom")])
+    free = np.setdiff1d(np.arange(basis.N), np.unique(np.concatenate(fixed)))
+    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    top = np.flatnonzero(np.isin(free, nodal[2, facet_nodes(tm, "top")]))
+    cp, _ = wave_speeds(mats.soil_1_youngs_modulus_pa, mats.soil_1_poisson_ratio, mats.soil_1_density_kg_per_m3)
+    dt, T0 = 2e-4, 0.01  # pulse: half sine of 10 ms (wavelength ~ 6 m >> element 0.25 m)
+    t_end = 2.2 * H / cp
+    a0, a1 = 4 / dt**2, 2 / dt
+    lu = factorize(K + a0 * M + a1 * C, "superlu")
+    n = K.shape[0]
+    u, v, acc = np.zeros(n), np.zeros(n), np.zeros(n)
+    e_max = 0.0
+    energy = 0.0
+    for k in range(1, int(t_end / dt) + 1):
+        t = k * dt
+        f = np.zeros(n)
+        if t < T0:
+            f[top] = 1e4 * np.sin(np.pi * t / T0) / top.size
+        rhs = f + M @ (a0 * u + 4 / dt * v + acc) + C @ (a1 * u + v)
+        u_new = lu.solve(rhs)
+        acc_new = a0 * (u_new - u) - 4 / dt * v - acc
+        v = v + dt / 2 * (acc + acc_new)
+        u, acc = u_new, acc_new
+        energy = 0.5 * v @ (M @ v) + 0.5 * u @ (K @ u)
+        if t <= 1.5 * T0:
+            e_max = max(e_max, energy)
+    return energy / e_max
+
+
+def test_lysmer_boundary_absorbs_a_vertical_pulse():
+    fixed = _pulse_energy_ratio(absorbing=False)
+    lysmer = _pulse_energy_ratio(absorbing=True)
+    assert fixed > 0.9  # a fixed bottom sends (nearly) all of it back
+    assert lysmer < 0.10
+
+
+@pytest.fixture(scope="module")
+def small_3d(tmp_path_factory):
+    import os
+
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
+    from tz3d.simulate import assemble
+
+    site = default_site().replace(
+        layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+        solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 1.5})
+    return site, assemble(site, "3d", mesh_size=0.3)
+
+
+def test_total_mass_equals_sum_of_volume_times_density(small_3d):
+    site, system = small_3d
+    tmesh = system.solid.tmesh
+    mats = site.materials3d
+    basis, K, M, *_ = solid_matrices(tmesh, mats)
+    ez = np.zeros(basis.N)
+    ez[basis.nodal_dofs[2]] = 1.0
+    g, so = tmesh.geometry, site.solid3d
+    Lx, W = 12.0, so.lateral_extent_m
+    vol = {"sub_ballast": Lx * W * so.sub_ballast_thickness_m, "soil_1": Lx * W * so.soil_1_thickness_m,
+           "soil_2": Lx * W * so.soil_2_thickness_m,
+           "base_slab": 2.4 * so.base_slab_half_width_m * so.ballast_thickness_m,
+           "sleeper": 16 * so.sleeper_length_m / 2 * so.sleeper_width_m * so.sleeper_height_m,
+           "block_pad": sum((f.x1 - f.x0) * (f.y1 - f.y0) for f in g.blocks) * so.block_pad_thickness_m,
+           "top_block": sum((f.x1 - f.x0) * (f.y1 - f.y0) for f in g.blocks) * so.top_block_height_m}
+    vol["ballast"] = Lx * W * so.ballast_thickness_m - vol["base_slab"]
+    expected = sum(v * getattr(mats, f"{k}_density_kg_per_m3") for k, v in vol.items())
+    assert ez @ (M @ ez) == pytest.approx(expected, rel=1e-10)
+
+
+def test_geostatic_state_and_contact(small_3d):
+    from tz3d.fe3d.stress import element_centres, element_stress, p_q
+    from tz3d.solvers import solve_static
+
+    site, system = small_3d
+    st = solve_static(system)
+    assert st.closed.all()
+    # every half sleeper carries its own weight and its share of the rail
+    numbers, S = system.unilateral.per_sleeper()
+    so = site.solid3d
+    w = (so.sleeper_length_m / 2 * so.sleeper_width_m * so.sleeper_height_m * 2500 + 60 * 0.6) * 9.81
+    assert np.median(S @ st.force) == pytest.approx(w, rel=0.05)
+    # far from the track the soil is in the K0 state: sigma_v = sum rho g h, p = sigma_v (1 + 2 K0) / 3
+    p, q = p_q(element_stress(system, st.u))
+    c = element_centres(system)
+    pick = np.flatnonzero((np.abs(c[:, 0] - 6.0) < 0.3) & (c[:, 1] > 3.0) & (c[:, 2] > 1.5))
+    e = pick[np.argmin(np.abs(c[pick, 2] - 2.5))]
+    z = c[e, 2]
+    mats = site.materials3d
+    sv = 9.81 * (0.3 * mats.ballast_density_kg_per_m3 + 0.5 * mats.sub_ballast_density_kg_per_m3
+                 + (z - 0.8) * mats.soil_1_density_kg_per_m3)
+    nu = mats.soil_1_poisson_ratio
+    k0 = nu / (1 - nu)
+    assert p[e] == pytest.approx(sv * (1 + 2 * k0) / 3, rel=0.05)
+    assert q[e] == pytest.approx(sv * (1 - k0), rel=0.05)
+
+
+def test_a_prescribed_void_opens_the_contact(small_3d):
+    from tz3d.params import Effect
+    from tz3d.simulate import assemble
+    from tz3d.solvers import solve_static
+
+    site, _ = small_3d
+    voided = site.with_effects(Effect("voided_sleepers", {"sleepers": [6], "gaps_m": [2e-3]}))
+    system = assemble(voided, "3d", mesh_size=0.3)
+    st = solve_static(system)
+    numbers, S = system.unilateral.per_sleeper()
+    force = S @ st.force
+    assert force[numbers == 6][0] == 0.0  # hangs in its void: no contact force
+    assert np.all(force[(numbers == 5) | (numbers == 7)] > 1.2 * np.median(force))  # neighbours carry it
+    assert np.all(st.force >= 0)  # never tensile
+
+
+def test_import_tz3d_fe3d_does_not_import_gmsh_or_pyvista():
+    import subprocess
+    import sys
+
+    code = "import sys, tz3d, tz3d.fe3d; print('gmsh' in sys.modules, 'pyvista' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]
+
+
+def test_3d_inputs_are_validated():
+    from tz3d.params import SiteError, site_from_dict
+
+    with pytest.raises(SiteError, match="solid3d.sleeper_width_m"):
+        site_from_dict({"solid3d": {"sleeper_width_m": 0.0}}, "site.toml")
+    with pytest.raises(SiteError, match="site.toml: solid3d.rail_offset_m"):
+        site_from_dict({"solid3d": {"rail_offset_m": 1.2, "sleeper_length_m": 2.0}}, "site.toml")

@@ -40,13 +40,21 @@ def log(args: argparse.Namespace, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def system_for(args: argparse.Namespace, site):
+    """The assembled model the command asked for (3D: mesh from the cache or built, with progress)."""
+    from tz3d.simulate import assemble
+
+    return assemble(site, args.model, mesh_size=getattr(args, "mesh_size", None), progress=lambda m: log(args, m))
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from tz3d.reports.runs import write_passby
     from tz3d.simulate import simulate_passby
 
     site = load_site(args.config)
+    system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} pass-by")
-    ds = simulate_passby(site, args.model, dt=args.dt, progress=bar)
+    ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar)
     bar.close()
     summary = write_passby(ds, Path(args.out), args.plots)
     log(args, f"pass-by: {summary['steps']} steps of {summary['dt_s']:g} s, {summary['dofs']} dofs, "
@@ -59,8 +67,11 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     from tz3d.simulate import compute_receptance
 
     site = load_site(args.config)
-    ds = compute_receptance(site, args.at, args.model)
-    summary = write_receptance(ds, Path(args.out), args.plots)
+    system = system_for(args, site)
+    bar = Progress(args.quiet, f"{args.model} receptance", unit="freq")
+    ds = compute_receptance(site, args.at, args.model, system=system, progress=bar)
+    bar.close()
+    summary = write_receptance(ds, Path(args.out), args.plots or args.model == "3d")
     log(args, f"receptance at sleeper {args.at}: peaks {summary['point_peaks_hz']} Hz -> {args.out}/result.nc")
     return 0
 
@@ -193,6 +204,30 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_mesh(args: argparse.Namespace) -> int:
+    from tz3d.reports.runs3d import write_mesh
+
+    site = load_site(args.config)
+    summary = write_mesh(site, Path(args.out), args.mesh_size, log=lambda m: log(args, m))
+    log(args, f"mesh: {summary['nodes']} nodes, {summary['hexahedra']} hexahedra, {summary['dofs']} dofs "
+              f"-> {args.out}/summary.json")
+    return 0
+
+
+def cmd_static(args: argparse.Namespace) -> int:
+    from tz3d.reports.runs3d import write_static
+    from tz3d.simulate import compute_static
+
+    site = load_site(args.config)
+    system = system_for(args, site)
+    log(args, f"static gravity state, {system.n_dof} dofs ({system.backend})")
+    ds = compute_static(site, args.model, system=system)
+    summary = write_static(system, ds, Path(args.out), renders=not args.no_renders)
+    log(args, f"static: max sleeper displacement {summary['max_static_sleeper_displacement_m'] * 1e3:.3f} mm "
+              f"in {summary['wall_time_s']:.1f} s -> {args.out}/result.nc")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from tz3d.reports.demo import run_demo
 
@@ -226,10 +261,17 @@ def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, dat
     if data:
         p.add_argument("--data", required=True, help="measurement bundle folder")
     if model:
-        p.add_argument("--model", default="2d", choices=["2d"], help="model to run")
+        p.add_argument("--model", default="2d", choices=["2d", "3d"], help="model to run")
+        mesh_size_option(p)
     if out:
         p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def mesh_size_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--mesh-size", type=float, default=None, metavar="H",
+                   help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
+                        "the mesh make demo uses)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,6 +299,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sleepers", default="5,11", help="sleepers for the settlement-versus-traffic plot")
     p.add_argument("--at-mgt", default="1,4,8,12", help="traffic points for the longitudinal-level plot")
     commands["settle"] = cmd_settle
+
+    p = sub.add_parser("mesh", help="build (or fetch from meshes/) the 3D transition mesh; statistics and a render")
+    common(p, model=False)
+    mesh_size_option(p)
+    commands["mesh"] = cmd_mesh
+
+    p = sub.add_parser("static", help="gravity state: displacements (and p, q stresses in 3D) with renders")
+    common(p)
+    p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
+    commands["static"] = cmd_static
 
     p = sub.add_parser("demo", help="the main job: pass-by, receptances, settlement and report")
     common(p, model=False)

@@ -111,19 +111,61 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     return annotate(ds)
 
 
-def frequencies(site: Site) -> np.ndarray:
+def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
+                   mesh_size: float | None = None, progress=None) -> xr.Dataset:
+    """The gravity state (initial state of every run): sleeper and rail displacements; for the
+    3D model also the displacement of every node and p_ini, q_ini of every element."""
+    t0 = time.perf_counter()
+    system = assemble(site, model, mesh_size=mesh_size, progress=progress) if system is None else system
+    st = solve_static(system)
+    pr = system.probes
+    n = system.n_dof
+    data = {"static_sleeper_displacement": (("sleeper",), st.u[pr.sleeper_dof]),
+            "static_rail_displacement": (("sleeper",), system.rail.shape_matrix(pr.sleeper_x, n) @ st.u)}
+    coords = {"sleeper": pr.sleeper, "x": ("sleeper", pr.sleeper_x)}
+    extra = {}
+    if system.solid is not None:
+        from tz3d.fe3d.stress import element_centres, element_stress, p_q
+        from tz3d.params.solid import MATERIALS
+
+        solid = system.solid
+        p, q = p_q(element_stress(system, st.u))
+        centres = element_centres(system)
+        mesh = solid.mesh
+        data.update({"displacement": (("node", "component"), solid.nodal_field(st.u)),
+                     "p_ini": (("element",), p), "q_ini": (("element",), q),
+                     "von_mises_stress": (("element",), q),
+                     "material": (("element",), solid.tmesh.material_of_element.astype(np.int32))})
+        coords.update({"component": ["x", "y", "z"], "node_x": ("node", mesh.p[0]), "node_y": ("node", mesh.p[1]),
+                       "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
+                       "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])})
+        extra = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
+                 "mesh_size_m": solid.tmesh.geometry.mesh_size}
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, 0, kind="static",
+                                 site_name=site.name, contact_iterations=st.iterations,
+                                 open_contacts=int((~st.closed).sum()), **extra))
+    return annotate(ds)
+
+
+def frequencies(site: Site, model: str = "2d") -> np.ndarray:
+    """The receptance sweep: uniform steps for the 2D model; for the 3D model (one complex
+    factorisation per frequency) ``solid3d.receptance_points`` log-spaced frequencies."""
     a = site.analysis
+    if model == "3d":
+        return np.geomspace(a.receptance_min_hz, a.receptance_max_hz, site.solid3d.receptance_points)
     n = int(np.floor((a.receptance_max_hz - a.receptance_min_hz) / a.receptance_step_hz + 1e-9)) + 1
     return a.receptance_min_hz + a.receptance_step_hz * np.arange(n)
 
 
 def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackSystem | None = None,
-                       freqs: np.ndarray | None = None, excitation: str = "midspan") -> xr.Dataset:
+                       freqs: np.ndarray | None = None, excitation: str = "midspan",
+                       progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
     """Point receptance at the midspan next to sleeper ``at`` (or its rail seat), cross
     receptance at the rail seat, and force transmissibility to every sleeper-ballast spring."""
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
-    freqs = frequencies(site) if freqs is None else np.asarray(freqs, dtype=float)
+    freqs = frequencies(site, model) if freqs is None else np.asarray(freqs, dtype=float)
     lay = system.layout
     x_mid = lay.midspan_position(at)
     x_seat = lay.sleeper_position(at)
@@ -135,7 +177,7 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     B = uni.selector(n)
     observe = sp.vstack([rail.shape_matrix([x_exc, x_seat, x_mid], n), B.T]).tocsr()
     state = solve_static(system)
-    H = harmonic_response(system, freqs, force, observe, state)
+    H = harmonic_response(system, freqs, force, observe, state, progress=progress)
     w = 2 * np.pi * freqs
     kc = np.where(state.closed, 1.0, 0.0)[:, None]
     numbers, S = uni.per_sleeper()

@@ -68,6 +68,7 @@ class Geometry:
     block_divisions: np.ndarray
     base_slab_half_width: float
     rail_offset: float
+    mesh_size: float  # target element edge along the track
 
     @property
     def sleeper_half_width(self) -> float:
@@ -134,7 +135,7 @@ def build_geometry(site: Site, mesh_size: float | None = None) -> Geometry:
     return Geometry(x_breaks, x_div, y_breaks, y_div, names, depths, z_div, sleepers, blocks,
                     so.sleeper_height_m, uniform_fractions(so.sleeper_height_m, h),
                     so.block_pad_thickness_m, so.top_block_height_m, uniform_fractions(so.top_block_height_m, h),
-                    so.base_slab_half_width_m, ro)
+                    so.base_slab_half_width_m, ro, h)
 
 
 def _nodes(breaks: np.ndarray, divisions: list) -> np.ndarray:

@@ -170,9 +170,12 @@ class TransitionMesh:
 
 def read_mesh(path: Path):
     """Read a cached .msh with meshio into a scikit-fem MeshHex (physical groups kept)."""
+    import logging
+
     import meshio
     from skfem.io import from_meshio
 
+    logging.getLogger("skfem").setLevel(logging.ERROR)  # not its C_CONTIGUOUS notices
     m = meshio.read(path)
     for key in [k for k in m.cell_sets if k.startswith("gmsh:")]:
         del m.cell_sets[key]  # meshio adds a bogus 'gmsh:bounding_entities' set

@@ -63,6 +63,8 @@ class Solid3D:
         "site's pads, as in the 2D k_b = 50 MN/m); 0 = no pads", low=0)
     contact_penalty_factor: float = quantity(
         10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
+    receptance_points: int = quantity(60, "-", "log-spaced frequencies of the 3D receptance sweep (one complex "
+                                      "factorisation each)", low=3, high=2000)
     linear_solver: str = field(default="auto", metadata={
         "unit": "-", "doc": "sparse direct solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu",
         "choices": ("auto", "pardiso", "superlu")})

@@ -37,6 +37,12 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "max_sleeper_ballast_force": ("N", "maximum sleeper-ballast force during the passage of each wheel"),
     "void_gap": ("m", "gap between sleeper and ballast in the unloaded track"),
     "traffic_cycles": ("cycles", "accumulated load cycles (axle passages)"),
+    "static_rail_displacement": ("m", "rail displacement above the sleeper under gravity (initial state), downward"),
+    "displacement": ("m", "displacement of each mesh node (x along the track, y lateral, z downward)"),
+    "p_ini": ("Pa", "initial (gravity) mean stress, compression positive"),
+    "q_ini": ("Pa", "initial (gravity) deviatoric stress sqrt(3/2 s:s)"),
+    "von_mises_stress": ("Pa", "von Mises stress of the static state (= q)"),
+    "material": ("-", "material index per element (attribute 'materials' lists the names)"),
 }
 
 COORDS: dict[str, tuple[str, str]] = {
@@ -47,6 +53,13 @@ COORDS: dict[str, tuple[str, str]] = {
     "frequency": ("Hz", "frequency"),
     "traffic_mgt": ("MGT", "accumulated traffic"),
     "response": ("-", "receptance response point"),
+    "node": ("-", "mesh node of the 3D model"),
+    "element": ("-", "hexahedron of the 3D model"),
+    "component": ("-", "displacement component (x, y, z)"),
+    "node_x": ("m", "node x"), "node_y": ("m", "node y (lateral, 0 = track centre)"),
+    "node_z": ("m", "node depth z (0 = sleeper bottom / top of ballast, downward)"),
+    "element_x": ("m", "element centre x"), "element_y": ("m", "element centre y"),
+    "element_z": ("m", "element centre depth z"),
 }
 
 

@@ -26,7 +26,7 @@ def linearised_matrices(system: TrackSystem, state: StaticState | None = None
 
 
 def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
-                      observe: sp.spmatrix, state: StaticState | None = None) -> np.ndarray:
+                      observe: sp.spmatrix, state: StaticState | None = None, progress=None) -> np.ndarray:
     """Complex responses ``observe @ u`` to unit-amplitude force vectors.
 
     ``force`` is one vector (result n_obs x n_freq) or a matrix of them, one per column (result
@@ -43,4 +43,6 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
         w = 2 * np.pi * fr
         u = factorize(K + 1j * w * C - w * w * M, system.backend).solve(f2)
         out[:, k, :] = observe @ u
+        if progress is not None:
+            progress(k + 1, frequencies.size)
     return out[:, :, 0] if single else out

@@ -1,0 +1,73 @@
+"""The 3D track against the 2D one and the source's receptance bands."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from tz3d.params import default_site  # noqa: E402
+from tz3d.reports.runs import receptance_peaks  # noqa: E402
+from tz3d.simulate import assemble, compute_receptance  # noqa: E402
+from tz3d.solvers import rail_point_load, solve_static  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def mesh_cache(tmp_path_factory):
+    import os
+
+    old = os.environ.get("TZ3D_MESH_CACHE")
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
+    yield
+    if old is None:
+        os.environ.pop("TZ3D_MESH_CACHE")
+    else:
+        os.environ["TZ3D_MESH_CACHE"] = old
+
+
+def wheel_deflection(system, site, at):
+    """Rail deflection under one static wheel load above sleeper ``at`` (gravity state removed)."""
+    x = system.layout.sleeper_position(at)
+    u0 = solve_static(system).u
+    u1 = solve_static(system, rail_point_load(system, [x], [site.wheel_load_n])).u
+    return float((system.rail.shape_matrix([x], system.n_dof) @ (u1 - u0))[0])
+
+
+def test_3d_static_rail_deflection_within_30_percent_of_2d(mesh_cache):
+    site = default_site()
+    w3 = wheel_deflection(assemble(site, "3d"), site, 24)
+    w2 = wheel_deflection(assemble(site, "2d"), site, 24)
+    print(f"rail deflection under a {site.wheel_load_n / 1e3:.1f} kN wheel at sleeper 24: "
+          f"3D {w3 * 1e3:.3f} mm, 2D {w2 * 1e3:.3f} mm ({(w3 / w2 - 1) * 100:+.1f} %)")
+    assert w3 == pytest.approx(w2, rel=0.30)
+
+
+def _ballasted_peaks(site, at, mesh_size, freqs):
+    ds = compute_receptance(site, at, "3d", system=assemble(site, "3d", mesh_size=mesh_size), freqs=freqs)
+    mag = ds.receptance_magnitude.sel(response="point").values
+    return receptance_peaks(freqs, mag), mag
+
+
+def test_3d_ballasted_receptance_peaks_in_the_source_bands(mesh_cache):
+    """Track-on-foundation resonance 20-80 Hz and rail-on-pad resonance 250-350 Hz (physics page:
+    measured 30 and 290 Hz, 2D model 40 and 290 Hz), on a shortened transition."""
+    site = default_site().replace(
+        layout={"ballasted_length_m": 14.4, "slab_length_m": 2.4},
+        analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+        solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 2.5})
+    freqs = np.unique(np.round(np.geomspace(15, 450, 30)))
+    peaks, mag = _ballasted_peaks(site, 12, 0.3, freqs)
+    print("3D ballasted receptance peaks [Hz]:", peaks)
+    assert any(20 <= p <= 80 for p in peaks)
+    assert any(250 <= p <= 350 for p in peaks)
+    band = (freqs >= 250) & (freqs <= 350)
+    assert mag[band].max() > 2 * mag[(freqs > 150) & (freqs < 200)].min()  # a real resonance, not a ripple
+
+
+@pytest.mark.slow
+def test_3d_receptance_on_the_default_transition(mesh_cache):
+    site = default_site()
+    freqs = np.unique(np.round(np.geomspace(5, 500, 45)))
+    peaks, _ = _ballasted_peaks(site, 24, None, freqs)
+    print("3D default-mesh ballasted receptance peaks [Hz]:", peaks)
+    assert any(20 <= p <= 80 for p in peaks)
+    assert any(250 <= p <= 350 for p in peaks)

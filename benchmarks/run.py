@@ -73,14 +73,84 @@ def bench_diagnosis() -> list[tuple[str, float, str, str]]:
              f"{first.kind} significant={first.significant}")]
 
 
+def fe3d_child(mesh_size: float, backend: str) -> dict:
+    """One 3D size in a fresh process (so that its peak memory is its own): mesh, assembly,
+    factorisation of the Newmark matrix (dt = 2 ms) and one solve, or an AMG static solve."""
+    import resource
+    import tempfile
+
+    from tz3d.fe3d import assemble_track_3d, transition_mesh
+    from tz3d.solvers import solve_static
+
+    site = default_site().replace(solid3d={"linear_solver": backend})
+    out = {"mesh_size_m": mesh_size, "backend": backend}
+    with tempfile.TemporaryDirectory() as cache:
+        t0 = time.perf_counter()
+        tmesh = transition_mesh(site, mesh_size, cache=cache)
+        out["mesh_s"] = time.perf_counter() - t0
+        out["nodes"] = int(tmesh.mesh.p.shape[1])
+        out["hexahedra"] = int(tmesh.mesh.t.shape[1])
+        t0 = time.perf_counter()
+        system = assemble_track_3d(site, mesh_size, tmesh=tmesh)
+        out["assembly_s"] = time.perf_counter() - t0  # includes the geostatic (roller) solve
+        out["dofs"] = system.n_dof
+        if backend == "amg":
+            t0 = time.perf_counter()
+            solve_static(system)
+            out["static_s"] = time.perf_counter() - t0
+        else:
+            dt = 2e-3
+            A = system.K + (4 / dt**2) * system.M + (2 / dt) * system.C
+            t0 = time.perf_counter()
+            lu = system.factorize(A)
+            out["factor_s"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            lu.solve(system.f_gravity)
+            out["solve_s"] = time.perf_counter() - t0
+    out["peak_memory_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    return out
+
+
+def bench_fe3d() -> list[tuple[str, float, str, str]]:
+    import json
+    import subprocess
+
+    rows = []
+    for h, backend, target in ((0.3, "pardiso", "-"), (0.15, "pardiso", "< 120 s (assembly + factor, ~340k dofs)"),
+                               (0.09, "amg", "< 600 s (assembly + static, >= 1e6 dofs)")):
+        r = subprocess.run([sys.executable, __file__, "--fe3d-child", f"{h}:{backend}"], capture_output=True,
+                           text=True)
+        if r.returncode != 0:
+            rows.append((f"3D mesh h={h:g} m", float("nan"), target, "failed: " + r.stderr.strip()[-300:]))
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        if backend == "amg":
+            total = d["assembly_s"] + d["static_s"]
+            notes = f"static (AMG-CG) {d['static_s']:.1f} s"
+        else:
+            total = d["assembly_s"] + d["factor_s"]
+            notes = f"factor {d['factor_s']:.1f} s, solve {d['solve_s']:.2f} s"
+        rows.append((f"3D mesh h={h:g} m: {d['dofs']} dofs, {d['hexahedra']} hex", total, target,
+                     f"mesh {d['mesh_s']:.1f} s, assembly {d['assembly_s']:.1f} s, {notes}, "
+                     f"peak {d['peak_memory_gb']:.1f} GB ({backend})"))
+    return rows
+
+
 CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
-         "diagnosis": bench_diagnosis}
+         "diagnosis": bench_diagnosis, "fe3d": bench_fe3d}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("cases", nargs="*", default=list(CASES), help=f"subset of {list(CASES)}")
+    parser.add_argument("--fe3d-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.fe3d_child:
+        import json
+
+        h, backend = args.fe3d_child.split(":")
+        print(json.dumps(fe3d_child(float(h), backend)))
+        return 0
     rows = []
     for name in args.cases:
         try:

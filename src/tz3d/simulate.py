@@ -51,11 +51,13 @@ def passby_span(site: Site) -> tuple[float, float]:
 
 def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
                     dt: float | None = None, x_lead_end: float | None = None,
-                    progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
+                    progress: Callable[[int, int], None] | None = None, frames: int = 0) -> xr.Dataset:
     """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset.
 
     ``x_lead_end`` stops the run early (leading-wheel x); default: ``lead_out_m`` before the
-    slab-side rail end.
+    slab-side rail end. The 3D model adds the sleeper-centre displacement, the element stresses
+    p_ini, q_ini, p_am, q_am of the geomaterials and, with ``frames`` > 0, that many snapshots
+    of the nodal displacement increment (for renders).
     """
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
@@ -78,9 +80,20 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
     a = site.analysis
     dt = a.time_step_s if dt is None else dt
+    u_gravity = solve_static(system).u
+    tracker = None
+    if system.solid is not None:
+        from tz3d.fe3d.stress import StressTracker
+
+        centre = system.solid.index[system.solid.nodal_dofs[2, system.solid.sleeper_centre_nodes]]
+        observe = sp.vstack([observe, sp.csr_matrix((np.ones(centre.size), (np.arange(centre.size), centre)),
+                                                    shape=(centre.size, n))]).tocsr()
+        n_steps = int(np.ceil((x_start - x_end) / (site.vehicle.speed_m_per_s * dt) - 1e-9))
+        tracker = StressTracker(system, u_gravity, np.unique(np.linspace(0, n_steps, frames).round().astype(int))
+                                if frames else ())
     h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
                                beta=a.newmark_beta, gamma=a.newmark_gamma, observe=observe,
-                               observe_acc=sel, progress=progress)
+                               observe_acc=sel, progress=progress, on_step=tracker)
     o = h.observed
     parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
         ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",
@@ -90,7 +103,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     force = np.full((h.time.size, ns), np.nan)
     numbers, S = uni.per_sleeper()
     force[:, np.searchsorted(pr.sleeper, numbers)] = (S @ fsb.T).T
-    static = solve_static(system).u[pr.sleeper_dof]
+    static = u_gravity[pr.sleeper_dof]
     dims = ("time", "sleeper")
     ds = xr.Dataset(
         {**{k: (dims, v) for k, v in parts.items()},
@@ -102,6 +115,8 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         coords={"time": h.time, "sleeper": pr.sleeper, "wheel": np.arange(1, 5),
                 "x": ("sleeper", pr.sleeper_x)},
     )
+    if tracker is not None:
+        ds = ds.merge(_solid_passby_fields(system, h, o[:, 5 * ns:], tracker))
     ds.attrs.update(run_metadata(
         model, site.digest(), time.perf_counter() - t0, n + 8, h.time.size - 1, kind="passby",
         dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,
@@ -146,6 +161,29 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
                                  site_name=site.name, contact_iterations=st.iterations,
                                  open_contacts=int((~st.closed).sum()), **extra))
     return annotate(ds)
+
+
+def _solid_passby_fields(system: TrackSystem, h, centre: np.ndarray, tracker) -> xr.Dataset:
+    """The 3D pass-by's extra variables: sleeper-centre displacement, element stresses, frames."""
+    from tz3d.fe3d.stress import element_centres
+
+    pr = system.probes
+    full = np.full((h.time.size, pr.sleeper.size), np.nan)
+    full[:, pr.sleeper > 0] = centre
+    e = tracker.elements
+    c = element_centres(system)[e]
+    data = {"sleeper_displacement_centre": (("time", "sleeper"), full),
+            "p_ini": (("element",), tracker.p_ini), "q_ini": (("element",), tracker.q_ini),
+            "p_am": (("element",), tracker.p_am), "q_am": (("element",), tracker.q_am),
+            "material": (("element",), system.solid.tmesh.material_of_element[e].astype(np.int32))}
+    coords = {"element": e, "element_x": ("element", c[:, 0]), "element_y": ("element", c[:, 1]),
+              "element_z": ("element", c[:, 2])}
+    if tracker.frames:
+        steps = sorted(tracker.frames)
+        data["displacement_frames"] = (("frame", "node", "component"), np.stack([tracker.frames[k] for k in steps]))
+        coords.update({"frame": np.arange(len(steps)), "frame_time": ("frame", h.time[steps]),
+                       "component": ["x", "y", "z"]})
+    return xr.Dataset(data, coords=coords)
 
 
 def frequencies(site: Site, model: str = "2d") -> np.ndarray:

@@ -138,6 +138,13 @@ class TrackSystem:
     layout: Layout
     backend: str = "superlu"  # sparse direct solver for this system's size (solvers.linear)
     solid: object = None  # the 3D model's mesh and dof maps (fe3d.SolidModel); None in 2D
+    solver_options: dict = dataclasses.field(default_factory=dict)  # extra arguments of the backend
+
+    def factorize(self, A: sp.spmatrix):
+        """Factorise (or precondition) a matrix of this system with its backend."""
+        from tz3d.solvers.linear import factorize
+
+        return factorize(A, self.backend, **self.solver_options)
 
     @property
     def n_dof(self) -> int:

@@ -268,7 +268,9 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     rollers = np.concatenate([nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["lateral"]])],
                               nodal[0, np.unique(mesh.facets[:, np.concatenate([tmesh.boundaries["end_slab"],
                                                                                 tmesh.boundaries["end_ballasted"]])])]])
-    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], resolve_backend(site.solid3d.linear_solver))
+    backend = resolve_backend(site.solid3d.linear_solver)
+    options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend == "amg" else {}
+    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options)
     uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_n, damping=np.zeros_like(k_n),
                      gap=gap, sleeper=sleeper_of_node)
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
@@ -277,11 +279,24 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     per_mat_free = {k: (_restrict(Km, free, n_full), _restrict(Mm, free, n_full)) for k, (Km, Mm) in per_mat.items()}
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
                        seat_nodes, centre_nodes, per_mat_free)
-    return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay,
-                       backend=resolve_backend(site.solid3d.linear_solver), solid=solid)
+    return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
+                       solver_options=options)
 
 
-def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend: str) -> np.ndarray:
+def rigid_body_modes(p: np.ndarray, nodal: np.ndarray, free: np.ndarray, n_full: int) -> np.ndarray:
+    """The six rigid-body modes of the solid over the free dofs (AMG near-nullspace); rail dofs 0."""
+    x, y, z = p
+    modes = np.zeros((n_full, 6))
+    for k in range(3):
+        modes[nodal[k], k] = 1.0
+    for j, (a, b, ca, cb) in enumerate(((1, 2, -z, y), (2, 0, -x, z), (0, 1, -y, x))):
+        modes[nodal[a], 3 + j] = ca
+        modes[nodal[b], 3 + j] = cb
+    return np.ascontiguousarray(modes[free])
+
+
+def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend: str,
+                   options: dict | None = None) -> np.ndarray:
     """Gravity load plus the reactions of normal rollers at ``rollers`` (free-dof indices).
 
     Solves K_OO u_O = f_O with u = 0 on the rollers; K u = f + r then holds for the unconstrained K
@@ -292,7 +307,10 @@ def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend
     rollers = rollers[rollers >= 0]
     other = np.setdiff1d(np.arange(K.shape[0]), rollers)
     K = K.tocsr()
-    u_o = factorize(K[other][:, other], backend).solve(f[other])
+    options = dict(options or {})
+    if "near_nullspace" in options:
+        options["near_nullspace"] = options["near_nullspace"][other]
+    u_o = factorize(K[other][:, other], backend, **options).solve(f[other])
     out = f.copy()
     out[rollers] = K[rollers][:, other] @ u_o
     return out

@@ -8,35 +8,63 @@ hexahedron's stress is most accurate.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
 from tz3d.fe3d.assemble import lame
 from tz3d.params.solid import MATERIALS
 
 
-def element_strain(system, u_free: np.ndarray) -> np.ndarray:
-    """(n_elements, 3, 3) small strain at each element centre."""
+def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix:
+    """Sparse S with (S @ u_free).reshape(-1, 6) the stresses (xx, yy, zz, xy, yz, zx; tension
+    positive) at the centres of ``elements`` (default: all)."""
     from skfem import Basis, ElementHex1, ElementVector
 
     solid = system.solid
-    b = Basis(solid.mesh, ElementVector(ElementHex1()), intorder=1)
-    grad = b.interpolate(solid.solid_vector(u_free)).grad[..., 0]  # (3, 3, n_el)
-    eps = 0.5 * (grad + grad.transpose(1, 0, 2))
-    return eps.transpose(2, 0, 1)
+    mesh = solid.mesh
+    elements = np.arange(mesh.t.shape[1]) if elements is None else np.asarray(elements)
+    b = Basis(mesh, ElementVector(ElementHex1()), intorder=1, elements=elements)
+    lam = np.zeros(elements.size)
+    mu = np.zeros(elements.size)
+    mat = solid.tmesh.material_of_element[elements]
+    for k, name in enumerate(MATERIALS):
+        sel = mat == k
+        if sel.any():
+            p = solid.material_properties[name]
+            lam[sel], mu[sel] = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
+    n_loc = b.Nbfun
+    rows, cols, vals = [], [], []
+    comps = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))
+    ne = elements.size
+    for k in range(n_loc):
+        g = b.basis[k][0].grad[..., 0]  # (3, 3, ne): d(phi_k)_i / dx_j
+        eps = 0.5 * (g + g.transpose(1, 0, 2))
+        tr = eps[0, 0] + eps[1, 1] + eps[2, 2]
+        dof = solid.index[b.element_dofs[k]]
+        for c, (i, j) in enumerate(comps):
+            sig = 2 * mu * eps[i, j] + (lam * tr if i == j else 0.0)
+            rows.append(6 * np.arange(ne) + c)
+            cols.append(dof)
+            vals.append(sig)
+    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    keep = cols >= 0  # constrained dofs contribute nothing
+    return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(6 * ne, system.n_dof))
+
+
+def voigt_p_q(s6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """p (compression positive) and q = sqrt(3/2 s:s) from (..., 6) stresses (xx, yy, zz, xy, yz, zx)."""
+    mean = (s6[..., 0] + s6[..., 1] + s6[..., 2]) / 3
+    d = s6[..., :3] - mean[..., None]
+    ss = (d**2).sum(axis=-1) + 2 * (s6[..., 3:] ** 2).sum(axis=-1)
+    return -mean, np.sqrt(1.5 * ss)
 
 
 def element_stress(system, u_free: np.ndarray) -> np.ndarray:
     """(n_elements, 3, 3) Cauchy stress (tension positive) at each element centre."""
-    solid = system.solid
-    eps = element_strain(system, u_free)
-    lam = np.zeros(eps.shape[0])
-    mu = np.zeros(eps.shape[0])
-    for k, name in enumerate(MATERIALS):
-        sel = solid.tmesh.material_of_element == k
-        if sel.any():
-            p = solid.material_properties[name]
-            lam[sel], mu[sel] = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
-    tr = np.trace(eps, axis1=1, axis2=2)
-    return 2 * mu[:, None, None] * eps + (lam * tr)[:, None, None] * np.eye(3)
+    s6 = (stress_operator(system) @ u_free).reshape(-1, 6)
+    sig = np.empty((s6.shape[0], 3, 3))
+    for c, (i, j) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))):
+        sig[:, i, j] = sig[:, j, i] = s6[:, c]
+    return sig
 
 
 def p_q(sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,3 +78,35 @@ def p_q(sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def element_centres(system) -> np.ndarray:
     mesh = system.solid.mesh
     return mesh.p[:, mesh.t].mean(axis=1).T
+
+
+class StressTracker:
+    """Running maxima over a pass-by of the train-induced stresses of the geomaterial elements.
+
+    p_am, q_am are the largest p and q of the stress increment sigma(t) - sigma_ini (the usual
+    reading of Eq. 14's 'stresses induced by the passing train'); p_ini, q_ini are those of the
+    gravity state. ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
+    """
+
+    def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:
+        from tz3d.params.solid import GEOMATERIALS
+
+        solid = system.solid
+        geo = [MATERIALS.index(m) for m in GEOMATERIALS]
+        self.system = system
+        self.elements = np.flatnonzero(np.isin(solid.tmesh.material_of_element, geo))
+        self.S = stress_operator(system, self.elements)
+        self.s0 = (self.S @ u_gravity).reshape(-1, 6)
+        self.p_ini, self.q_ini = voigt_p_q(self.s0)
+        self.p_am = np.zeros(self.elements.size)
+        self.q_am = np.zeros(self.elements.size)
+        self.u_gravity = u_gravity
+        self.frame_steps = set(int(k) for k in frame_steps)
+        self.frames: dict[int, np.ndarray] = {}
+
+    def __call__(self, k: int, u: np.ndarray) -> None:
+        p, q = voigt_p_q((self.S @ u).reshape(-1, 6) - self.s0)
+        np.maximum(self.p_am, p, out=self.p_am)
+        np.maximum(self.q_am, q, out=self.q_am)
+        if k in self.frame_steps:
+            self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)

@@ -66,8 +66,9 @@ class Solid3D:
     receptance_points: int = quantity(60, "-", "log-spaced frequencies of the 3D receptance sweep (one complex "
                                       "factorisation each)", low=3, high=2000)
     linear_solver: str = field(default="auto", metadata={
-        "unit": "-", "doc": "sparse direct solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu",
-        "choices": ("auto", "pardiso", "superlu")})
+        "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, or amg "
+        "(smoothed-aggregation AMG + CG, for meshes too large to factorise; static solves)",
+        "choices": ("auto", "pardiso", "superlu", "amg")})
 
 
 def _material_fields() -> list[tuple[str, type, object]]:

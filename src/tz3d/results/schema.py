@@ -43,6 +43,11 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "q_ini": ("Pa", "initial (gravity) deviatoric stress sqrt(3/2 s:s)"),
     "von_mises_stress": ("Pa", "von Mises stress of the static state (= q)"),
     "material": ("-", "material index per element (attribute 'materials' lists the names)"),
+    "sleeper_displacement_centre": ("m", "3D: vertical sleeper displacement at the track centre, downward"),
+    "p_am": ("Pa", "train-induced mean stress: maximum over the pass-by of p(sigma - sigma_ini)"),
+    "q_am": ("Pa", "train-induced deviatoric stress: maximum over the pass-by of q(sigma - sigma_ini)"),
+    "displacement_frames": ("m", "3D: nodal displacement increment over the gravity state at a few instants"),
+    "permanent_strain": ("-", "permanent vertical strain eps1p per element (Eq. 14)"),
 }
 
 COORDS: dict[str, tuple[str, str]] = {
@@ -60,6 +65,7 @@ COORDS: dict[str, tuple[str, str]] = {
     "node_z": ("m", "node depth z (0 = sleeper bottom / top of ballast, downward)"),
     "element_x": ("m", "element centre x"), "element_y": ("m", "element centre y"),
     "element_z": ("m", "element centre depth z"),
+    "frame": ("-", "snapshot number of the pass-by"), "frame_time": ("s", "time of the snapshot"),
 }
 
 

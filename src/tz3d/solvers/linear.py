@@ -95,8 +95,35 @@ class PardisoFactor:
                 pass
 
 
+class AMGSolver:
+    """Smoothed-aggregation AMG (pyamg) as a CG preconditioner, for SPD systems too large to factorise
+    (about 1e6 dofs and more here). ``near_nullspace`` (n x k, e.g. the rigid-body modes of the
+    solid) makes the aggregation suited to elasticity; ``tol`` is the relative residual of each solve.
+    """
+
+    def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-8) -> None:
+        import pyamg
+
+        self._A = sp.csr_matrix(A)
+        self.tol = tol
+        self._ml = pyamg.smoothed_aggregation_solver(self._A, B=near_nullspace, symmetry="symmetric",
+                                                     strength="symmetric", max_coarse=2000)
+        self.iterations: list[int] = []
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=float)
+        cols = b.reshape(b.shape[0], -1)
+        out = np.empty_like(cols)
+        for j in range(cols.shape[1]):
+            res: list[float] = []
+            out[:, j] = self._ml.solve(cols[:, j], tol=self.tol, accel="cg", maxiter=500, residuals=res)
+            self.iterations.append(len(res) - 1)
+        return out.reshape(b.shape)
+
+
 BACKENDS: dict[str, Callable[[sp.spmatrix], Factor]] = {
     "superlu": SuperLUFactor, "banded-cholesky": BandedCholeskyFactor, "pardiso": PardisoFactor,
+    "amg": AMGSolver,
 }
 
 

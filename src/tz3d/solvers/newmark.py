@@ -27,6 +27,68 @@ from tz3d.vehicle import Irregularity, VehicleModel
 from tz3d.vehicle.contact import hertz_penetration
 
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
+EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
+RHS_BLOCK = 64  # right-hand sides per multi-RHS solve when the columns are computed
+
+
+def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
+    """Rows K_eff^-1 e_j for the given dofs, (len(dofs), n), by blocks of multi-RHS solves."""
+    out = np.empty((dofs.size, n))
+    for a in range(0, dofs.size, RHS_BLOCK):
+        blk = dofs[a:a + RHS_BLOCK]
+        E = np.zeros((n, blk.size))
+        E[blk, np.arange(blk.size)] = 1.0
+        out[a:a + blk.size] = lu.solve(E).T
+    return out
+
+
+class ContactColumns:
+    """Columns K_eff^-1 B_j of the unilateral elements and their block S = B^T K_eff^-1 B.
+
+    The 2D model has a few dozen elements: all columns are computed at once. The 3D model has a
+    contact element per sleeper-bottom node (about a thousand): a column is computed the first
+    time its element opens or carries a gap, and kept.
+    """
+
+    def __init__(self, lu, B: sp.csc_matrix, eager: bool) -> None:
+        self.lu, self.B, self.BT = lu, B.tocsc(), B.T.tocsr()
+        n, nb = B.shape
+        self.eager = eager
+        self.have = np.zeros(nb, dtype=bool)
+        self.cols = np.zeros((n, nb)) if eager else {}
+        self.S_cols = np.zeros((nb, nb)) if eager else {}
+        if eager:
+            self._compute(np.arange(nb))
+
+    def _compute(self, idx: np.ndarray) -> None:
+        for a in range(0, idx.size, RHS_BLOCK):
+            blk = idx[a:a + RHS_BLOCK]
+            G = self.lu.solve(self.B[:, blk].toarray()).reshape(self.B.shape[0], -1)
+            S = self.BT @ G
+            if self.eager:
+                self.cols[:, blk] = G
+                self.S_cols[:, blk] = S
+            else:
+                for k, j in enumerate(blk):
+                    self.cols[j] = G[:, k]
+                    self.S_cols[j] = S[:, k]
+        self.have[idx] = True
+
+    def _take(self, store, active: np.ndarray) -> np.ndarray:
+        missing = active[~self.have[active]]
+        if missing.size:
+            self._compute(missing)
+        if self.eager:
+            return store[:, active]
+        return np.stack([store[j] for j in active], axis=1)
+
+    def G(self, active: np.ndarray) -> np.ndarray:
+        """(n, |active|) columns K_eff^-1 B_active."""
+        return self._take(self.cols, active)
+
+    def S(self, active: np.ndarray) -> np.ndarray:
+        """(nb, |active|) block of B^T K_eff^-1 B."""
+        return self._take(self.S_cols, active)
 
 
 @dataclass(frozen=True)
@@ -79,28 +141,35 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                            x_lead_start: float, x_lead_end: float, dt: float, beta: float = 0.25,
                            gamma: float = 0.5, observe=None, observe_acc=None,
                            progress: Callable[[int, int], None] | None = None,
-                           backend: str = "banded-cholesky") -> PassbyHistory:
-    """Integrate the coupled vehicle-track system while the vehicle moves at constant speed."""
+                           backend: str | None = None,
+                           on_step: Callable[[int, np.ndarray], None] | None = None) -> PassbyHistory:
+    """Integrate the coupled vehicle-track system while the vehicle moves at constant speed.
+
+    ``on_step(k, u)`` is called after every step with the track displacement (read-only; e.g.
+    the 3D model's running maxima of the element stresses).
+    """
     t0 = _time.perf_counter()
     n = system.n_dof
     nc = NewmarkConstants(dt, beta, gamma)
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M, C = system.K, system.M, system.C
+    if backend is None:  # the 2D matrices are narrow-banded after reordering; 3D: the system's solver
+        backend = "banded-cholesky" if system.solid is None else system.backend
     lu = factorize(K + a0 * M + a1 * C, backend)
 
-    # precomputed columns of K_eff^-1: rail dofs and unilateral elements
+    # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
+    # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
     rail_dofs = np.unique(np.concatenate([system.rail.w_dof, system.rail.theta_dof]))
     rail_dofs = rail_dofs[rail_dofs >= 0]
     col_of = -np.ones(n, dtype=int)
     col_of[rail_dofs] = np.arange(rail_dofs.size)
-    E = np.zeros((n, rail_dofs.size))
-    E[rail_dofs, np.arange(rail_dofs.size)] = 1.0
-    GR_T = np.ascontiguousarray(lu.solve(E).T)  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
+    GR_T = rail_columns(lu, n, rail_dofs)  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
     GRR = GR_T[:, rail_dofs]  # rail-rail block
     uni = system.unilateral
     B = uni.selector(n)
-    GB = lu.solve(B.toarray())  # (n, nb)
-    S_BB = B.T @ GB  # (nb, nb)
+    top, bot = uni.dof_top, uni.dof_bottom
+    GBR_T = GR_T[:, top] - np.where(bot >= 0, GR_T[:, np.maximum(bot, 0)], 0.0)  # (n_rail, nb) = E^T K^-1 B
+    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS)
     kb, cb, gap = uni.stiffness, uni.damping, uni.gap
 
     # vehicle
@@ -163,7 +232,6 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
     n_rail = rail_dofs.size
     GRR_flat = GRR.ravel()
-    top, bot = uni.dof_top, uni.dof_bottom
     all_bot = bool((bot >= 0).all())
     Hv = Kv_inv @ np.hstack([a0 * vehicle.M + a1 * vehicle.C, a2 * vehicle.M + a4 * vehicle.C,
                              a3 * vehicle.M + a5 * vehicle.C])
@@ -180,6 +248,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                                               for k in range(n_steps + 1)])
     dgesv = lapack.dgesv
     F_prev = F.copy()
+    progress_every = 200 if system.solid is None else 5
     for k in range(1, n_steps + 1):
         u_lin = lu.solve(f_ext + H @ z)
         qz[:8], qz[8:16], qz[16:] = q, qd, qdd
@@ -189,7 +258,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         cflat = cols_all[k].ravel()
         Nblk[n_rows, n_cols] = vals.ravel()
         W = Nblk @ GRR_flat.take(cflat[:, None] * n_rail + cflat) @ Nblk.T
-        V = Nblk @ GB[flat]  # (4, nb): rail displacement at the wheels per unit correction
+        V = Nblk @ GBR_T[cflat]  # (4, nb): rail displacement at the wheels per unit correction
         w_lin = Nblk @ u_lin[flat]
         delta_lin = q_lin[:4] - w_lin
         if offsets is not None:
@@ -206,7 +275,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         for outer in range(MAX_STATE_SWEEPS):
             if active.size:
                 Va = V[:, active]
-                Sa = S_BB[:, active]
+                Sa = cc.S(active)
                 ka, ca, ga = kb[active], cb[active], gap[active]
                 Dg = np.where(closed_a, 0.0, -(ka + ca * a1))
                 e = np.where(closed_a, -ka * ga, -ca * vel_const[active])
@@ -253,7 +322,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         # the new state
         u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
         if active.size:
-            u_new -= GB[:, active] @ r_act
+            u_new -= cc.G(active) @ r_act
         else:
             r_act = np.zeros(0)
         acc_new = a0 * (u_new - u) - a2 * v - a3 * acc
@@ -273,7 +342,9 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
             keep = (gap[active] > 0) | ~closed_a
             active, closed_a = active[keep], closed_a[keep]
         record(k, d_cur, dv_cur)
-        if progress is not None and (k % 200 == 0 or k == n_steps):
+        if on_step is not None:
+            on_step(k, u)
+        if progress is not None and (k % progress_every == 0 or k == n_steps):
             progress(k, n_steps)
 
     obs = u_rec @ observe[:, obs_cols].T.toarray() if n_obs else np.empty((n_steps + 1, 0))

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.solvers.linear import factorize
 from tz3d.system import TrackSystem
 
 
@@ -43,7 +42,7 @@ def solve_static(system: TrackSystem, load: np.ndarray | None = None, *, gravity
         open_k = np.where(closed, 0.0, uni.stiffness)
         Kt = system.K - B @ sp.diags(open_k) @ B.T
         r = np.where(closed, -uni.stiffness * uni.gap, 0.0)
-        u = factorize(Kt, system.backend).solve(f - B @ r)
+        u = system.factorize(Kt).solve(f - B @ r)
         d = B.T @ u
         new_closed = d > uni.gap
         if np.array_equal(new_closed, closed):

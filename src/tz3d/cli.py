@@ -54,9 +54,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     site = load_site(args.config)
     system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} pass-by")
-    ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar)
+    frames = args.frames if args.frames is not None else (6 if args.model == "3d" else 0)
+    ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
     bar.close()
-    summary = write_passby(ds, Path(args.out), args.plots)
+    summary = write_passby(ds, Path(args.out), args.plots or args.model == "3d")
+    if args.model == "3d" and not args.no_renders:
+        from tz3d.reports.render3d import render_element_fields, render_frames
+
+        log(args, "rendering p_am, q_am and the pass-by frames")
+        render_element_fields(system.solid.mesh, ds, Path(args.out), names=("p_am", "q_am"))
+        render_frames(system.solid.mesh, ds, Path(args.out))
     log(args, f"pass-by: {summary['steps']} steps of {summary['dt_s']:g} s, {summary['dofs']} dofs, "
               f"{summary['wall_time_s']:.2f} s -> {args.out}/result.nc")
     return 0
@@ -82,10 +89,25 @@ def cmd_settle(args: argparse.Namespace) -> int:
 
     site = load_site(args.config)
     out = Path(args.out)
-    bar = Progress(args.quiet, f"{args.model} settlement", unit="MGT")
-    ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
-                               progress=bar)
-    bar.close()
+    if args.model == "3d":
+        from tz3d.reports.render3d import render_element_fields
+        from tz3d.settlement.stress_based import settle_3d
+
+        system = system_for(args, site)
+        bar = Progress(args.quiet, "3d pass-by for the stresses")
+        ds = settle_3d(site, args.traffic_mgt, out, system=system, progress=bar, log=lambda m: log(args, m),
+                       restart=args.restart)
+        bar.close()
+        from tz3d.results import write_netcdf
+
+        write_netcdf(ds, out / "result.nc")
+        if not args.no_renders:
+            render_element_fields(system.solid.mesh, ds, out, names=("p_am", "q_am", "permanent_strain"))
+    else:
+        bar = Progress(args.quiet, f"{args.model} settlement", unit="MGT")
+        ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
+                                   progress=bar)
+        bar.close()
     summary = write_settlement(ds, out, sleepers=parse_ints(args.sleepers), at_mgt=parse_floats(args.at_mgt))
     log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {out}/result.nc")
     return 0
@@ -284,6 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
     common(p)
     p.add_argument("--dt", type=float, default=None, help="time step [s] (default: the site's)")
     p.add_argument("--plots", action="store_true", help="write PNG plots next to the results")
+    p.add_argument("--frames", type=int, default=None, help="3D: pass-by snapshots to render (default 6)")
+    p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
     commands["run"] = cmd_run
 
     p = sub.add_parser("receptance", help="rail receptance of the unloaded track")
@@ -298,6 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--restart", action="store_true", help="discard an existing run in --out")
     p.add_argument("--sleepers", default="5,11", help="sleepers for the settlement-versus-traffic plot")
     p.add_argument("--at-mgt", default="1,4,8,12", help="traffic points for the longitudinal-level plot")
+    p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
     commands["settle"] = cmd_settle
 
     p = sub.add_parser("mesh", help="build (or fetch from meshes/) the 3D transition mesh; statistics and a render")

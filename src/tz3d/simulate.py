@@ -79,7 +79,8 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     x_start, x_end = passby_span(site)
     x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
     a = site.analysis
-    dt = a.time_step_s if dt is None else dt
+    if dt is None:
+        dt = a.time_step_s if system.solid is None else site.solid3d.time_step_s
     u_gravity = solve_static(system).u
     tracker = None
     if system.solid is not None:

@@ -63,6 +63,8 @@ class Solid3D:
         "site's pads, as in the 2D k_b = 50 MN/m); 0 = no pads", low=0)
     contact_penalty_factor: float = quantity(
         10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
+    time_step_s: float = quantity(2e-3, "s", "Newmark time step of the 3D pass-by (the source used 5 ms)",
+                                  low=1e-5, high=0.01)
     receptance_points: int = quantity(60, "-", "log-spaced frequencies of the 3D receptance sweep (one complex "
                                       "factorisation each)", low=3, high=2000)
     linear_solver: str = field(default="auto", metadata={
@@ -108,7 +110,8 @@ def _settlement_fields() -> list[tuple[str, type, object]]:
         for key, value in zip(("m", "s", "eps1p0", "b", "a"), values, strict=True):
             unit, doc = docs[key]
             out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0)))
-    out.append(("reference_pressure_pa", float, quantity(100.0, "Pa", "p_a in Eq. 14", low=0, low_open=True)))
+    out.append(("reference_pressure_pa", float, quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric "
+                                                                 "reference pressure (printed as 100 Pa)", low=0, low_open=True)))
     out.append(("cycles_scale", float, quantity(1e5, "cycles", "N in exp(-B N) counts this many load cycles "
                                                 "(see docs/assumptions.md)", low=0, low_open=True)))
     return out

@@ -87,15 +87,15 @@ def render_field(mesh, path: Path, *, point_field: np.ndarray | None = None, cel
     if point_field is not None:
         pf = np.asarray(point_field)
         if pf.ndim == 2:
-            pdata["displacement"] = pf
+            pdata["vector"] = pf
             pdata[name] = np.linalg.norm(pf, axis=1)
         else:
             pdata[name] = pf
     if cell_field is not None:
         cdata[name] = np.asarray(cell_field)
     grid = to_pyvista(mesh, pdata, cdata)
-    if warp and "displacement" in grid.point_data:
-        grid = grid.warp_by_vector("displacement", factor=warp)
+    if warp and "vector" in grid.point_data:
+        grid = grid.warp_by_vector("vector", factor=warp)
     grid = _window(grid, x_range, depth)
     p = _plotter()
     p.add_mesh(grid, scalars=scalars, cmap="viridis", show_edges=False,
@@ -117,4 +117,37 @@ def render_static(mesh, ds, out: Path) -> list[Path]:
                        ("q_ini", "q_ini (deviatoric stress)")):
         paths.append(render_field(mesh, out / f"static_{var}.png", cell_field=ds[var].values / 1e3, name=var,
                                   units="kPa", title=f"{label}, gravity state"))
+    return paths
+
+
+def _on_mesh(mesh, elements: np.ndarray, values: np.ndarray) -> np.ndarray:
+    full = np.full(mesh.t.shape[1], np.nan)
+    full[elements] = values
+    return full
+
+
+def render_element_fields(mesh, ds, out: Path, names=("p_am", "q_am", "permanent_strain"), prefix: str = "") -> list[Path]:
+    """Element fields of a 3D pass-by or settlement result (geomaterial elements; kPa for stresses)."""
+    paths = []
+    for name in names:
+        if name not in ds:
+            continue
+        scale, units = (1e-3, "kPa") if ds[name].attrs.get("units") == "Pa" else (1.0, ds[name].attrs.get("units", "-"))
+        field = _on_mesh(mesh, ds.element.values, ds[name].values * scale)
+        paths.append(render_field(mesh, out / f"{prefix}{name}.png", cell_field=field, name=name, units=units,
+                                  title=ds[name].attrs.get("long_name", name)))
+    return paths
+
+
+def render_frames(mesh, ds, out: Path, warp: float = 300.0) -> list[Path]:
+    """One PNG per stored pass-by snapshot (frame_000.png, ...): displacement increment, warped."""
+    paths = []
+    if "displacement_frames" not in ds:
+        return paths
+    for k in range(ds.sizes["frame"]):
+        u = ds.displacement_frames.isel(frame=k).values
+        t = float(ds.frame_time[k])
+        paths.append(render_field(mesh, out / f"frame_{k:03d}.png", point_field=u * 1e3, name="displacement",
+                                  units="mm", warp=warp / 1e3,
+                                  title=f"pass-by t = {t:.3f} s (displacement increment, warped x{warp:g})"))
     return paths

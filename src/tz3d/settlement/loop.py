@@ -175,6 +175,9 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
 
 def differential_settlement(ds: xr.Dataset) -> xr.DataArray:
     """Max minus min of ``settlement`` over the sleepers every wheel rolled over, per traffic point."""
+    if "max_sleeper_ballast_force" not in ds:  # 3D stress-based law: every ballasted sleeper
+        s = ds.settlement
+        return s.max("sleeper") - s.min("sleeper")
     rolled = np.isfinite(ds.max_sleeper_ballast_force.isel(traffic_mgt=0)).all("wheel")
     s = ds.settlement.where(rolled)
     return s.max("sleeper") - s.min("sleeper")

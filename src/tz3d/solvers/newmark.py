@@ -120,6 +120,35 @@ class PassbyHistory:
     wall_time_s: float
 
 
+def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps: int, beta: float = 0.25,
+                          gamma: float = 0.5, damping: bool = True) -> np.ndarray:
+    """Total energy 1/2 v'Mv + 1/2 u'Ku of the linear track released from ``u0`` at rest,
+    integrated with the pass-by's Newmark constants and backend (no load, every contact closed).
+    A verification tool: with ``damping=False`` average acceleration conserves it."""
+    nc = NewmarkConstants(dt, beta, gamma)
+    a0, a1, a2, a3, a4, a5 = nc.a
+    K, M = system.K, system.M
+    C = system.C if damping else sp.csc_matrix(K.shape)
+    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky" if system.solid is None else system.backend)
+    u, v = u0.copy(), np.zeros_like(u0)
+    acc = spsolve_acc(M, -(K @ u), system)
+    out = np.empty(steps + 1)
+    out[0] = 0.5 * u @ (K @ u)
+    for k in range(1, steps + 1):
+        rhs = M @ (a0 * u + a2 * v + a3 * acc) + C @ (a1 * u + a4 * v + a5 * acc)
+        u_new = lu.solve(rhs)
+        acc_new = a0 * (u_new - u) - a2 * v - a3 * acc
+        v = v + dt * ((1 - gamma) * acc + gamma * acc_new)
+        u, acc = u_new, acc_new
+        out[k] = 0.5 * v @ (M @ v) + 0.5 * u @ (K @ u)
+    return out
+
+
+def spsolve_acc(M: sp.spmatrix, f: np.ndarray, system: TrackSystem) -> np.ndarray:
+    """Initial acceleration M^-1 f."""
+    return factorize(M, "superlu" if system.solid is None else system.backend).solve(f)
+
+
 def unilateral_dynamic_force(d, v, k, c, gap):
     """Sleeper-ballast force: k (d - gap) + c d' while closed and compressive, else 0."""
     s = k * (d - gap) + c * v

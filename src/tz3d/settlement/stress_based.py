@@ -1,0 +1,147 @@
+"""Stress-based settlement of the 3D model (paper Eqs. 14-15, Table 5).
+
+Per geomaterial element, from the train-induced stresses p_am, q_am (maxima over a pass-by of
+the increment over the gravity state) and the initial stresses p_ini, q_ini:
+
+    eps1p(N) = eps1p0 (1 - exp(-B N)) (sqrt(p_am^2 + q_am^2) / p_a)^a
+               / (m (1 + p_ini / p_am) + s / p_am - (q_ini + q_am) / p_am)          (Eq. 14)
+
+and the settlement under a sleeper is the sum of eps1p_e H_e over its column (Eq. 15).
+Unit choices (docs/assumptions.md): s is read in kPa (printed as Pa in the source, which would
+make it negligible beside stresses of kPa); N counts load cycles in units of
+``settlement3d.cycles_scale`` (1e5 by default; with N in single cycles and B = 0.2 the law would
+saturate within 20 axles); p_a is likewise read as 100 kPa. Elements whose denominator falls
+below DENOMINATOR_FLOOR (stress state at or beyond the law's limit line, which a linear elastic
+analysis reaches under the sleeper edges) are capped there and counted (``elements_at_limit``).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from tz3d.params import Site
+from tz3d.params.solid import GEOMATERIALS, MATERIALS
+from tz3d.results.schema import annotate, run_metadata
+
+DENOMINATOR_FLOOR = 0.5  # see the module docstring and docs/assumptions.md
+S_UNIT_PA = 1e3  # Table 5's s is read in kPa
+
+
+def permanent_strain(p_am, q_am, p_ini, q_ini, *, m, s, eps1p0, b, a, cycles, p_a=100e3):
+    """Eq. 14: permanent vertical strain after ``cycles`` (already scaled) load cycles.
+
+    Returns (strain (n_cycles, n_elements), denominator before capping). Stresses in Pa,
+    compression positive; the law parameters are scalars or per element.
+    """
+    p_am = np.asarray(p_am, dtype=float)
+    safe = np.where(p_am > 0, p_am, np.nan)
+    denom = m * (1 + p_ini / safe) + s / safe - (q_ini + q_am) / safe
+    amplitude = (np.sqrt(p_am**2 + q_am**2) / p_a) ** a
+    b = np.broadcast_to(np.asarray(b, dtype=float), p_am.shape)
+    growth = 1 - np.exp(-np.multiply.outer(np.atleast_1d(np.asarray(cycles, dtype=float)), b))  # (n_cycles, ne)
+    eps = eps1p0 * growth * amplitude / np.maximum(denom, DENOMINATOR_FLOOR)
+    return np.where(p_am > 0, eps, 0.0), denom
+
+
+def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
+    """Table 5 parameters per element (material indices), s converted to Pa."""
+    p = site.settlement3d
+    out = {k: np.zeros(material.size) for k in ("m", "s", "eps1p0", "b", "a")}
+    for name in GEOMATERIALS:
+        sel = material == MATERIALS.index(name)
+        for k in out:
+            out[k][sel] = getattr(p, f"{name}_{k}")
+    out["s"] = out["s"] * S_UNIT_PA
+    return out
+
+
+def column_operator(tmesh, elements: np.ndarray, footprints) -> np.ndarray:
+    """(n_sleepers, n_elements) weights: row i sums eps_e H_e over the columns under sleeper i,
+    averaged over the sleeper footprint by plan area (Eq. 15)."""
+    mesh = tmesh.mesh
+    pts = mesh.p[:, mesh.t[:, elements]]  # (3, 8, ne)
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
+    area = (hi[0] - lo[0]) * (hi[1] - lo[1])
+    height = hi[2] - lo[2]
+    W = np.zeros((len(footprints), elements.size))
+    for i, f in enumerate(footprints):
+        inside = (cx > f.x0) & (cx < f.x1) & (cy > f.y0) & (cy < f.y1)
+        if inside.any():
+            # sum over depth of eps*H, averaged over the plan cells: weight = H * a_cell / A_footprint
+            W[i, inside] = height[inside] * area[inside] / ((f.x1 - f.x0) * (f.y1 - f.y0))
+    return W
+
+
+def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray) -> xr.Dataset:
+    """Settlement under every ballasted sleeper at the traffic points, from one 3D pass-by."""
+    t0 = time.perf_counter()
+    traffic_mgt = np.atleast_1d(np.asarray(traffic_mgt, dtype=float))
+    e = passby.element.values
+    mat = passby.material.values
+    par = law_parameters(site, mat)
+    p3 = site.settlement3d
+    cycles = traffic_mgt * site.cycles_per_mgt / p3.cycles_scale
+    eps, denom = permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_ini.values,
+                                  m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"],
+                                  cycles=cycles, p_a=p3.reference_pressure_pa)
+    W = column_operator(tmesh, e, tmesh.geometry.sleepers)
+    settle = eps @ W.T  # (n_traffic, n_sleepers)
+    sleepers = np.arange(1, W.shape[0] + 1)
+    ds = xr.Dataset(
+        {"settlement": (("traffic_mgt", "sleeper"), settle),
+         "permanent_strain": (("element",), eps[-1]),
+         "p_am": (("element",), passby.p_am.values), "q_am": (("element",), passby.q_am.values),
+         "p_ini": (("element",), passby.p_ini.values), "q_ini": (("element",), passby.q_ini.values),
+         "material": (("element",), mat)},
+        coords={"traffic_mgt": traffic_mgt, "sleeper": sleepers,
+                "x": ("sleeper", [0.5 * (f.x0 + f.x1) for f in tmesh.geometry.sleepers]),
+                "element": e, **{k: ("element", passby[k].values) for k in ("element_x", "element_y", "element_z")}})
+    ds.attrs.update(run_metadata("3d", site.digest(), time.perf_counter() - t0, int(passby.attrs["dofs"]),
+                                 traffic_mgt.size, kind="settlement", law="stress-based (Eqs. 14-15)",
+                                 cycles_per_mgt=site.cycles_per_mgt, cycles_scale=p3.cycles_scale,
+                                 s_unit="kPa", elements_at_limit=int(np.sum(np.nan_to_num(denom, nan=1.0)
+                                                                            < DENOMINATOR_FLOOR)),
+                                 passby_wall_time_s=float(passby.attrs["wall_time_s"]),
+                                 mesh_digest=tmesh.digest))
+    return annotate(ds)
+
+
+def passby_digest(site: Site) -> str:
+    """Digest of what the pass-by depends on (not the settlement laws' parameters)."""
+    import dataclasses
+
+    from tz3d.params.site import Settlement, Settlement3D
+
+    return dataclasses.replace(site, settlement=Settlement(), settlement3d=Settlement3D()).digest()
+
+
+def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: float | None = None, dt: float | None = None,
+              system=None, progress=None, log=print, restart: bool = False, points: int = 13) -> xr.Dataset:
+    """``tz3d settle --model 3d``: one 3D pass-by (checkpointed as OUT/passby.nc, reused by a
+    resumed run), then Eqs. 14-15 at ``points`` traffic levels up to ``traffic_mgt``."""
+    from tz3d.results import write_netcdf
+    from tz3d.simulate import assemble, simulate_passby
+
+    system = assemble(site, "3d", mesh_size=mesh_size, progress=log) if system is None else system
+    ckpt = None if out is None else Path(out) / "passby.nc"
+    passby = None
+    if ckpt is not None and ckpt.exists() and not restart:
+        cached = xr.open_dataset(ckpt).load()
+        if cached.attrs.get("passby_digest") == passby_digest(site) and cached.attrs.get(
+                "mesh_digest") == system.solid.tmesh.digest and (dt is None or cached.attrs.get("dt_s") == dt):
+            passby = cached
+            log(f"resuming from the pass-by checkpoint {ckpt}")
+        else:
+            raise ValueError(f"{ckpt} belongs to another site, mesh or time step; use --restart to discard it")
+    if passby is None:
+        passby = simulate_passby(site, "3d", system=system, dt=dt, progress=progress)
+        passby.attrs["mesh_digest"] = system.solid.tmesh.digest
+        passby.attrs["passby_digest"] = passby_digest(site)
+        if ckpt is not None:
+            write_netcdf(passby, ckpt)
+    return settlement_3d(site, passby, system.solid.tmesh, np.linspace(0.0, traffic_mgt, points))

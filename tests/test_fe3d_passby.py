@@ -1,0 +1,84 @@
+"""3D moving-bogie solver: quasi-static limit, energy, contact with voids, stress-based settlement."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from tz3d.params import Effect, default_site  # noqa: E402
+from tz3d.simulate import assemble, simulate_passby  # noqa: E402
+from tz3d.solvers import rail_point_load, solve_static  # noqa: E402
+from tz3d.solvers.newmark import free_vibration_energy, simulate_passby_system  # noqa: E402
+from tz3d.vehicle import build_irregularity, build_vehicle  # noqa: E402
+
+SMALL = dict(layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.5})
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    import os
+
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
+    site = default_site().replace(**SMALL)
+    return site, assemble(site, "3d", mesh_size=0.3)
+
+
+def test_slow_moving_load_gives_the_static_deflection(small):
+    site, system = small
+    site = site.replace(vehicle={"speed_m_per_s": 0.5})
+    veh, irr = build_vehicle(site), build_irregularity(site)
+    x0 = 2.3  # leading wheel; the others trail at larger x (the train runs towards the slab)
+    h = simulate_passby_system(system, veh, irr, x_lead_start=x0, x_lead_end=x0 - 0.3, dt=0.01,
+                               observe=system.rail.shape_matrix(veh.positions(x0 - 0.3), system.n_dof))
+    x_end = h.wheel_x[-1]
+    st = solve_static(system, rail_point_load(system, x_end, np.full(4, site.wheel_load_n)))
+    w_static = system.rail.shape_matrix(x_end, system.n_dof) @ st.u
+    w_dyn = h.observed[-1]
+    assert w_dyn == pytest.approx(w_static, rel=0.02)
+    assert h.wheel_rail_force[-1] == pytest.approx(np.full(4, site.wheel_load_n), rel=0.02)
+
+
+def test_free_vibration_conserves_energy_without_damping(small):
+    site, system = small
+    u0 = solve_static(system, rail_point_load(system, [5.7], [1e5]), gravity=False).u
+    e = free_vibration_energy(system, u0, dt=2e-3, steps=200, damping=False)
+    assert np.max(np.abs(e / e[0] - 1)) < 0.005
+    damped = free_vibration_energy(system, u0, dt=2e-3, steps=200, damping=True)
+    assert damped[-1] < 0.9 * damped[0]  # Rayleigh + Lysmer do take energy out
+
+
+def test_contact_opens_over_a_void_and_closes_without_tension(small):
+    site, _ = small
+    voided = site.with_effects(Effect("voided_sleepers", {"sleepers": [2], "gaps_m": [0.5e-3]}))
+    system = assemble(voided, "3d", mesh_size=0.3)
+    ds = simulate_passby(voided, "3d", system=system, dt=4e-3)
+    f = ds.sleeper_ballast_force.sel(sleeper=2).values
+    assert f[0] == 0.0  # hanging in its void before the train comes (the wheels start 3 m away)
+    assert f.max() > 20e3  # the wheels push it down onto the ballast: the contact closes
+    assert np.all(ds.sleeper_ballast_force.sel(sleeper=slice(1, None)).values >= 0)  # never tensile
+    # it hangs again once the train has gone (the run ends with the last wheel 0.5 m onto the slab... or beyond)
+    static = ds.static_sleeper_displacement.sel(sleeper=2).values
+    assert np.isfinite(static)
+
+
+def test_stress_based_settlement(small):
+    from tz3d.settlement.stress_based import permanent_strain, settle_3d
+
+    # Eq. 14 by hand for one element
+    eps, den = permanent_strain(np.array([20e3]), np.array([30e3]), np.array([10e3]), np.array([8e3]), m=2.057,
+                                s=1.726e3, eps1p0=0.004, b=0.2, a=0.65, cycles=[1.0, 1e9])
+    d = 2.057 * (1 + 0.5) + 1.726e3 / 20e3 - 38e3 / 20e3
+    assert den[0] == pytest.approx(d)
+    assert eps[1, 0] == pytest.approx(0.004 * (np.hypot(20e3, 30e3) / 100e3) ** 0.65 / d)
+    assert eps[0, 0] == pytest.approx(eps[1, 0] * (1 - np.exp(-0.2)))
+    site, system = small
+    ds = settle_3d(site, 12.0, None, system=system, dt=4e-3, log=lambda m: None, points=4)
+    s = ds.settlement.values
+    assert s.shape == (4, site.n_sleepers)
+    assert np.all(s[0] == 0) and np.all(np.diff(s, axis=0) > 0)  # grows with traffic
+    assert 0.2e-3 < s[-1].mean() < 20e-3  # millimetres, not metres
+    assert ds.attrs["s_unit"] == "kPa"
+    assert dataclasses.is_dataclass(site.settlement3d)

@@ -14,8 +14,9 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 	$(BIN)/python -m pip install --quiet -e ".[dev,fe3d]"
 	touch $(STAMP)
 
+# the main job: the 2D and the 3D model side by side (examples/benchmark_2d_vs_3d.py = tz3d bench)
 demo: $(STAMP)
-	$(BIN)/tz3d demo --out $(OUT)
+	$(BIN)/tz3d bench --out $(OUT)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q

@@ -20,6 +20,9 @@ def test_every_example_is_checked():
 
 
 CHECKS = {
+    "benchmark_2d_vs_3d": lambda r: (r["dofs"]["3d"] > 10 * r["dofs"]["2d"] and r["passby_time_ratio"] > 1
+                                     and all(v["3d"] > 0 for v in r["peaks"].values())
+                                     and all(v["3d"] > 0 for v in r["settlement_m"].values())),
     "passby_2d": lambda r: (r["voided_peak_displacement_s11_m"] > r["baseline_peak_displacement_s11_m"] + 5e-4
                             and r["voided_peak_force_s10_n"] > r["baseline_peak_force_s10_n"]),
     "diagnosis_tutorial": lambda r: (r["found"] == "voided_sleepers" and r["parameters"]["sleepers"] == [11]

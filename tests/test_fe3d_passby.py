@@ -82,3 +82,20 @@ def test_stress_based_settlement(small):
     assert 0.2e-3 < s[-1].mean() < 20e-3  # millimetres, not metres
     assert ds.attrs["s_unit"] == "kPa"
     assert dataclasses.is_dataclass(site.settlement3d)
+
+
+@pytest.mark.slow
+def test_default_site_3d_and_2d_agree_at_sleepers_5_and_11(tmp_path_factory):
+    """Peak sleeper displacement and sleeper-ballast force, 3D vs 2D, within 30 % (default mesh)."""
+    import os
+
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes-default"))
+    site = default_site()
+    pb3 = simulate_passby(site, "3d")
+    pb2 = simulate_passby(site, "2d")
+    for q in ("sleeper_displacement", "sleeper_ballast_force"):
+        for s in (5, 11):
+            a = float(pb2[q].sel(sleeper=s).max())
+            b = float(pb3[q].sel(sleeper=s).max())
+            print(f"{q} sleeper {s}: 2D {a:.4g}, 3D {b:.4g} ({(b / a - 1) * 100:+.1f} %)")
+            assert b == pytest.approx(a, rel=0.30)

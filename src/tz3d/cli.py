@@ -257,6 +257,20 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from tz3d.reports.bench import BenchSettings, run_benchmark
+
+    site = load_site(args.config)
+    settings = BenchSettings(mesh_size=args.mesh_size, dt_3d=args.dt, receptance_points_3d=args.receptance_points,
+                             traffic_mgt=args.traffic_mgt)
+    bar = Progress(args.quiet, "3d pass-by")
+    r = run_benchmark(site, Path(args.out), settings, log=lambda m: log(args, m), progress=bar)
+    bar.close()
+    log(args, f"benchmark: 3D {r['dofs']['3d']} dofs, pass-by {r['timings_s']['3d_passby']:.0f} s "
+              f"({r['passby_time_ratio']:.0f}x the 2D) -> {args.out}/report.md")
+    return 0
+
+
 def cmd_effects(args: argparse.Namespace) -> int:
     from tz3d.effects import describe_effects
 
@@ -338,6 +352,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="the main job: pass-by, receptances, settlement and report")
     common(p, model=False)
     commands["demo"] = cmd_demo
+
+    p = sub.add_parser("bench", help="2D versus 3D on one site: receptances, pass-by, settlement, cost (report)")
+    common(p, model=False)
+    mesh_size_option(p)
+    p.add_argument("--dt", type=float, default=None, help="3D pass-by time step [s] (default solid3d.time_step_s)")
+    p.add_argument("--receptance-points", type=int, default=24, help="3D receptance frequencies per point")
+    p.add_argument("--traffic-mgt", type=float, default=12.0, help="traffic for the settlement comparison [MGT]")
+    commands["bench"] = cmd_bench
 
     p = sub.add_parser("compare", help="compare the model with a measurement bundle")
     common(p, model=False, data=True)

@@ -41,14 +41,13 @@ def facet_nodes(tm, *names):
 
 def test_patch_test_uniform_strain_is_exact():
     tm, mats = block_model(np.linspace(0, 1, 4), np.linspace(0, 1.5, 4), np.linspace(0, 2, 4), perturb=0.08)
-    basis, K, M, C, f, _, _ = solid_matrices(tm, mats, absorbing=())
+    nodal, K, M, C, f, _ = solid_matrices(tm, mats, absorbing=())
     A = np.array([[1.0, 0.3, -0.2], [0.1, -0.5, 0.4], [0.25, 0.0, 0.7]]) * 1e-3  # strain + rotation
     u_exact = (A @ tm.mesh.p).T  # (nodes, 3)
-    nodal = basis.nodal_dofs
-    u = np.zeros(basis.N)
+    u = np.zeros(K.shape[0])
     u[nodal] = u_exact.T
     bdofs = nodal[:, tm.mesh.boundary_nodes()].ravel()
-    idofs = np.setdiff1d(np.arange(basis.N), bdofs)
+    idofs = np.setdiff1d(np.arange(K.shape[0]), bdofs)
     K = K.tocsr()
     ui = factorize(K[idofs][:, idofs], "superlu").solve(-K[idofs][:, bdofs] @ u[bdofs])
     assert np.max(np.abs(ui - u[idofs])) < 1e-12 * np.max(np.abs(u))
@@ -57,8 +56,7 @@ def test_patch_test_uniform_strain_is_exact():
 def test_oedometric_column_matches_confined_modulus():
     H, q = 4.0, 50e3
     tm, mats = block_model([0, 0.5], [0, 0.5], np.linspace(0, H, 17), material="sub_ballast")
-    basis, K, *_ = solid_matrices(tm, mats, absorbing=())
-    nodal = basis.nodal_dofs
+    nodal, K, *_ = solid_matrices(tm, mats, absorbing=())
     fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")],
                             nodal[2, facet_nodes(tm, "bottom")]])
     from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
@@ -68,8 +66,8 @@ def test_oedometric_column_matches_confined_modulus():
         return q * v[2]  # downward (+z) pressure on the top face
 
     f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=tm.boundaries["top"]))
-    free = np.setdiff1d(np.arange(basis.N), np.unique(fixed))
-    u = np.zeros(basis.N)
+    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(fixed))
+    u = np.zeros(K.shape[0])
     u[free] = factorize(K.tocsr()[free][:, free], "superlu").solve(f[free])
     E, nu = mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio
     lam, mu = lame(E, nu)
@@ -85,8 +83,7 @@ def test_square_load_on_half_space_matches_boussinesq():
     far = a + R * graded_fractions(R - a, a / 4, 1.3, 4.0) * (R - a) / R
     xs = np.concatenate([near, far])
     tm, mats = block_model(xs, xs, np.concatenate([[0.0], R * graded_fractions(R, a / 4, 1.3, 4.0)]))
-    basis, K, *_ = solid_matrices(tm, mats, absorbing=())
-    nodal = basis.nodal_dofs
+    nodal, K, *_ = solid_matrices(tm, mats, absorbing=())
     fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")],
                             nodal[:, facet_nodes(tm, "bottom")].ravel()])
     from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
@@ -99,8 +96,8 @@ def test_square_load_on_half_space_matches_boussinesq():
     loaded = tm.boundaries["top"][np.all(tm.mesh.p[:2, tm.mesh.facets[:, tm.boundaries["top"]]].max(axis=1) <= a + 1e-9,
                                          axis=0)]
     f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=loaded, intorder=4))
-    free = np.setdiff1d(np.arange(basis.N), np.unique(fixed))
-    u = np.zeros(basis.N)
+    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(fixed))
+    u = np.zeros(K.shape[0])
     u[free] = factorize(K.tocsr()[free][:, free], "auto").solve(f[free])
     centre = int(np.argmin(np.linalg.norm(tm.mesh.p, axis=0)))
     E, nu = mats.soil_1_youngs_modulus_pa, mats.soil_1_poisson_ratio
@@ -115,12 +112,11 @@ def _pulse_energy_ratio(absorbing: bool) -> float:
     site = default_site()
     mats = dataclasses.replace(site.materials3d, soil_1_rayleigh_alpha_per_s=0.0, soil_1_rayleigh_beta_s=0.0)
     tm, mats = block_model([0, 1], [0, 1], np.linspace(0, H, 161), mats=mats)
-    basis, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("bottom",) if absorbing else ())
-    nodal = basis.nodal_dofs
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("bottom",) if absorbing else ())
     fixed = [nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]]
     if not absorbing:
         fixed.append(nodal[2, facet_nodes(tm, "bottom")])
-    free = np.setdiff1d(np.arange(basis.N), np.unique(np.concatenate(fixed)))
+    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(np.concatenate(fixed)))
     K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
     top = np.flatnonzero(np.isin(free, nodal[2, facet_nodes(tm, "top")]))
     cp, _ = wave_speeds(mats.soil_1_youngs_modulus_pa, mats.soil_1_poisson_ratio, mats.soil_1_density_kg_per_m3)
@@ -172,9 +168,9 @@ def test_total_mass_equals_sum_of_volume_times_density(small_3d):
     site, system = small_3d
     tmesh = system.solid.tmesh
     mats = site.materials3d
-    basis, K, M, *_ = solid_matrices(tmesh, mats)
-    ez = np.zeros(basis.N)
-    ez[basis.nodal_dofs[2]] = 1.0
+    nodal, K, M, *_ = solid_matrices(tmesh, mats)
+    ez = np.zeros(K.shape[0])
+    ez[nodal[2]] = 1.0
     g, so = tmesh.geometry, site.solid3d
     Lx, W = 12.0, so.lateral_extent_m
     vol = {"sub_ballast": Lx * W * so.sub_ballast_thickness_m, "soil_1": Lx * W * so.soil_1_thickness_m,

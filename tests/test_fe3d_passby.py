@@ -41,6 +41,18 @@ def test_slow_moving_load_gives_the_static_deflection(small):
     assert h.wheel_rail_force[-1] == pytest.approx(np.full(4, site.wheel_load_n), rel=0.02)
 
 
+def test_3d_passby_converges_in_time_step(small):
+    site, system = small
+    peaks = {}
+    for dt in (4e-3, 2e-3):
+        ds = simulate_passby(site, "3d", system=system, dt=dt)
+        peaks[dt] = np.array([float(ds[q].sel(sleeper=5).max()) for q in ("sleeper_ballast_force", "sleeper_displacement",
+                                                                            "rail_bending_moment")])
+    change = np.abs(peaks[2e-3] / peaks[4e-3] - 1)
+    print("3D peak change 4 ms -> 2 ms at sleeper 5 (force, displacement, moment):", np.round(change * 100, 2), "%")
+    assert np.all(change < 0.04)  # the moment peak also moves with where the steps sample the wheel
+
+
 def test_free_vibration_conserves_energy_without_damping(small):
     site, system = small
     u0 = solve_static(system, rail_point_load(system, [5.7], [1e5]), gravity=False).u

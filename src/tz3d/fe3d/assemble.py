@@ -13,6 +13,7 @@ y lateral, z depth (positive downward, as every displacement in tz3d).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.sparse as sp
@@ -51,7 +52,6 @@ class SolidModel:
     contact_pairs: np.ndarray  # (n, 2) nodes (sleeper bottom, ballast top)
     seat_nodes: np.ndarray  # solid node under each rail seat, per probe support
     sleeper_centre_nodes: np.ndarray  # sleeper-top node at the track centre, per ballasted sleeper
-    matrices: dict  # per material: (K_m, M_m) over free dofs (for energy checks and Rayleigh)
 
     @property
     def mesh(self):
@@ -75,7 +75,7 @@ def _vector_basis(mesh, elements=None):
 
 
 def _forms():
-    from skfem import BilinearForm, LinearForm
+    from skfem import BilinearForm
     from skfem.helpers import ddot, dot, eye, sym_grad, trace
 
     @BilinearForm
@@ -88,32 +88,107 @@ def _forms():
     def mass(u, v, w):
         return w["rho"] * dot(u, v)
 
-    @LinearForm
-    def weight(v, w):
-        return w["rho"] * G * v[2]  # gravity along +z (depth)
-
     @BilinearForm
     def lysmer(u, v, w):
         n = w.n
         un, vn = dot(u, n), dot(v, n)
         return w["rho"] * (w["cp"] * un * vn + w["cs"] * (dot(u, v) - un * vn))
 
-    return stiffness, mass, weight, lysmer
+    return stiffness, mass, lysmer
+
+
+def _box_corners(mesh, elems: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """For axis-aligned box elements: their edge lengths (ne, 3) and, per element, the mesh node
+    at each corner (ne, 8) in the order (bx, by, bz) -> bx + 2 by + 4 bz. None if any is not a box."""
+    p = mesh.p[:, mesh.t[:, elems]]  # (3, 8, ne)
+    lo, hi = p.min(axis=1), p.max(axis=1)
+    size = hi - lo
+    at_lo = np.isclose(p, lo[:, None, :], rtol=0, atol=1e-9 * max(1.0, float(np.abs(mesh.p).max())))
+    at_hi = np.isclose(p, hi[:, None, :], rtol=0, atol=1e-9 * max(1.0, float(np.abs(mesh.p).max())))
+    if not np.all(at_lo ^ at_hi) or np.any(size <= 0):
+        return None
+    code = (at_hi[0] * 1 + at_hi[1] * 2 + at_hi[2] * 4).astype(int)  # (8, ne) corner of each local node
+    if not np.all(np.sort(code, axis=0) == np.arange(8)[:, None]):
+        return None
+    corner_node = np.empty((elems.size, 8), dtype=int)
+    corner_node[np.arange(elems.size)[None, :].repeat(8, 0), code] = mesh.t[:, elems]
+    return size.T, corner_node
+
+
+@lru_cache(maxsize=1)
+def _unit_cube_integrals() -> tuple[np.ndarray, np.ndarray]:
+    """On the unit cube, with the trilinear hat functions ordered by corner bx + 2 by + 4 bz:
+    G[i, j][a, b] = int dN_a/dxi_i dN_b/dxi_j and Mref[a, b] = int N_a N_b (scikit-fem, 2x2x2 Gauss)."""
+    from skfem import Basis, BilinearForm, ElementHex1, MeshHex, asm
+
+    ref = MeshHex.init_tensor(np.array([0.0, 1.0]), np.array([0.0, 1.0]), np.array([0.0, 1.0]))
+    b = Basis(ref, ElementHex1(), intorder=3)
+    corner = np.rint(ref.p).astype(int)
+    order = np.argsort(corner[0] + 2 * corner[1] + 4 * corner[2])  # skfem node of each corner code
+    G = np.empty((3, 3, 8, 8))
+    for i in range(3):
+        for j in range(3):
+            form = BilinearForm(lambda u, v, w, i=i, j=j: v.grad[i] * u.grad[j])
+            G[i, j] = asm(form, b).toarray()[np.ix_(order, order)]
+    Mref = asm(BilinearForm(lambda u, v, w: u * v), b).toarray()[np.ix_(order, order)]
+    return G, Mref
+
+
+def _reference_boxes(sizes: np.ndarray, lam: float, mu: float, rho: float) -> tuple[np.ndarray, np.ndarray]:
+    """K and M (nu, 24, 24) of box elements of the given edge lengths (nu, 3), dofs 3 corner + component.
+
+    For a box the hat-function integrals are the unit cube's scaled by V / (h_i h_j), so
+    K[(a,i),(b,j)] = lam g_ij[a,b] + mu g_ji[a,b] + mu delta_ij sum_k g_kk[a,b] with
+    g_ij = V / (h_i h_j) G_ij (G from the unit cube)."""
+    G, Mref = _unit_cube_integrals()
+    vol = sizes.prod(axis=1)
+    g = G[None] * (vol[:, None, None] / (sizes[:, :, None] * sizes[:, None, :]))[..., None, None]  # (nu, 3, 3, 8, 8)
+    lap = np.einsum("ukkab->uab", g)
+    K = lam * g.transpose(0, 3, 1, 4, 2) + mu * g.transpose(0, 3, 2, 4, 1)  # (nu, a, i, b, j)
+    K = K + mu * np.einsum("uab,ij->uaibj", lap, np.eye(3))
+    M = rho * vol[:, None, None, None, None] * np.einsum("ab,ij->aibj", Mref, np.eye(3))[None]
+    nu = sizes.shape[0]
+    return K.reshape(nu, 24, 24), M.reshape(nu, 24, 24)
+
+
+def _box_assembly(mesh, nodal, elems, lam, mu, rho, n):
+    """K, M of the box elements ``elems`` from one reference element per distinct size."""
+    boxes = _box_corners(mesh, elems)
+    if boxes is None:
+        return None
+    size, corner_node = boxes
+    key = np.round(size / 1e-9).astype(np.int64)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    first = np.zeros(uniq.shape[0], dtype=int)
+    first[inv[::-1]] = np.arange(inv.size)[::-1]  # one element of each distinct size
+    Ku, Mu = _reference_boxes(size[first], lam, mu, rho)
+    dofs = nodal[:, corner_node].transpose(1, 2, 0).reshape(elems.size, 24)  # (ne, 24): 3 corner + comp
+    rows = np.repeat(dofs, 24, axis=1).ravel()
+    cols = np.tile(dofs, (1, 24)).ravel()
+    K = sp.csr_matrix((Ku[inv].ravel(), (rows, cols)), shape=(n, n))
+    M = sp.csr_matrix((Mu[inv].ravel(), (rows, cols)), shape=(n, n))
+    return K, M
 
 
 def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "end_slab", "end_ballasted")):
-    """K, M, C (Rayleigh + Lysmer), gravity load over the full solid dofs; per-material K_m, M_m."""
-    from skfem import FacetBasis, asm
+    """K, M, C (Rayleigh + Lysmer), gravity load over the full solid dofs, and the material properties.
+
+    The transition mesh is made of axis-aligned boxes: their element matrices are scikit-fem's
+    for one reference element per distinct box size and material, scattered to every element
+    (10x faster than integrating each element; the same matrices). Other meshes (e.g. distorted
+    test meshes) are integrated element by element.
+    """
+    from skfem import ElementHex1, ElementVector, FacetBasis, asm
 
     mesh = tmesh.mesh
-    stiffness, mass, weight, lysmer = _forms()
-    basis = _vector_basis(mesh)
-    n = basis.N
+    stiffness, mass, lysmer = _forms()
+    n = 3 * mesh.p.shape[1]
+    nodal = np.arange(n).reshape(-1, 3).T  # scikit-fem's vector numbering: 3 node + component
     K = sp.csr_matrix((n, n))
     M = sp.csr_matrix((n, n))
     C = sp.csr_matrix((n, n))
     f = np.zeros(n)
-    per_material = {}
     props = {}
     for k, name in enumerate(MATERIALS):
         elems = np.flatnonzero(tmesh.material_of_element == k)
@@ -122,16 +197,19 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         p = material(mats, name)
         props[name] = p
         lam, mu = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
-        b = _vector_basis(mesh, elems)
-        Km = asm(stiffness, b, lam=lam, mu=mu)
-        Mm = asm(mass, b, rho=p["density_kg_per_m3"])
-        f += asm(weight, b, rho=p["density_kg_per_m3"])
+        rho = p["density_kg_per_m3"]
+        fast = _box_assembly(mesh, nodal, elems, lam, mu, rho, n)
+        if fast is None:
+            b = _vector_basis(mesh, elems)
+            Km, Mm = asm(stiffness, b, lam=lam, mu=mu), asm(mass, b, rho=rho)
+        else:
+            Km, Mm = fast
+        ez = np.zeros(n)
+        ez[nodal[2]] = 1.0
+        f += G * (Mm @ ez)  # consistent gravity load along +z (depth)
         K = K + Km
         M = M + Mm
         C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km
-        per_material[name] = (Km, Mm)
-    from skfem import ElementHex1, ElementVector
-
     facets = np.concatenate([tmesh.boundaries[b] for b in absorbing]) if absorbing else np.zeros(0, dtype=int)
     if facets.size:
         owner = tmesh.material_of_element[mesh.f2t[0, facets]]
@@ -143,7 +221,7 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
             cp, cs = wave_speeds(p["youngs_modulus_pa"], p["poisson_ratio"], p["density_kg_per_m3"])
             fb = FacetBasis(mesh, ElementVector(ElementHex1()), facets=sel, intorder=3)
             C = C + asm(lysmer, fb, rho=p["density_kg_per_m3"], cp=cp, cs=cs)
-    return basis, K.tocsr(), M.tocsr(), C.tocsr(), f, per_material, props
+    return nodal, K.tocsr(), M.tocsr(), C.tocsr(), f, props
 
 
 def nodal_areas(mesh, facets: np.ndarray) -> np.ndarray:
@@ -188,9 +266,8 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     geom = tmesh.geometry
     if progress:
         progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
-    basis, Ks, Ms, Cs, fs, per_mat, props = solid_matrices(tmesh, site.materials3d)
-    n_solid = basis.N
-    nodal = basis.nodal_dofs  # (3, n_nodes)
+    nodal, Ks, Ms, Cs, fs, props = solid_matrices(tmesh, site.materials3d)
+    n_solid = Ks.shape[0]
     p = mesh.p
     t = Triplets()
     t.n = n_solid
@@ -276,9 +353,8 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
-    per_mat_free = {k: (_restrict(Km, free, n_full), _restrict(Mm, free, n_full)) for k, (Km, Mm) in per_mat.items()}
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
-                       seat_nodes, centre_nodes, per_mat_free)
+                       seat_nodes, centre_nodes)
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
                        solver_options=options)
 
@@ -314,12 +390,6 @@ def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend
     out = f.copy()
     out[rollers] = K[rollers][:, other] @ u_o
     return out
-
-
-def _restrict(A, free, n_full):
-    n = A.shape[0]
-    A = sp.block_diag([A, sp.csr_matrix((n_full - n, n_full - n))], format="csr")
-    return A[free][:, free].tocsr()
 
 
 def _coo(store: list, n: int) -> sp.csr_matrix:

@@ -117,7 +117,7 @@ def bench_fe3d() -> list[tuple[str, float, str, str]]:
 
     rows = []
     for h, backend, target in ((0.3, "pardiso", "-"), (0.15, "pardiso", "< 120 s (assembly + factor, ~340k dofs)"),
-                               (0.09, "amg", "< 600 s (assembly + static, >= 1e6 dofs)")):
+                               (0.3, "amg", "(>= 1e6 dofs: < 600 s; not met, docs/benchmarks.md)")):
         r = subprocess.run([sys.executable, __file__, "--fe3d-child", f"{h}:{backend}"], capture_output=True,
                            text=True)
         if r.returncode != 0:
@@ -136,20 +136,67 @@ def bench_fe3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def passby3d_child(mesh_size: float, dt: float) -> dict:
+    import resource
+
+    from tz3d.simulate import assemble, simulate_passby
+
+    site = default_site()
+    t0 = time.perf_counter()
+    system = assemble(site, "3d", mesh_size=mesh_size)
+    t_asm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ds = simulate_passby(site, "3d", system=system, dt=dt)
+    t_run = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ds2 = simulate_passby(site, "2d", dt=dt)
+    t_2d = time.perf_counter() - t0
+    return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "dt_s": dt,
+            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d,
+            "peak_s5_force_3d": float(ds.sleeper_ballast_force.sel(sleeper=5).max()),
+            "peak_s5_force_2d": float(ds2.sleeper_ballast_force.sel(sleeper=5).max()),
+            "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
+
+
+def bench_passby3d() -> list[tuple[str, float, str, str]]:
+    import json
+    import subprocess
+
+    rows = []
+    for h, dt in ((0.15, 2e-3),):
+        r = subprocess.run([sys.executable, __file__, "--passby3d-child", f"{h}:{dt}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            rows.append((f"3D pass-by h={h:g} m", float("nan"), "< 1200 s", "failed: " + r.stderr.strip()[-300:]))
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 1200 s",
+                     f"{d['steps']} steps, {d['passby_s'] / d['steps']:.2f} s/step; assembly {d['assembly_s']:.0f} s; "
+                     f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
+                     f"peak {d['peak_memory_gb']:.1f} GB"))
+    return rows
+
+
 CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
-         "diagnosis": bench_diagnosis, "fe3d": bench_fe3d}
+         "diagnosis": bench_diagnosis, "fe3d": bench_fe3d, "passby3d": bench_passby3d}
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("cases", nargs="*", default=list(CASES), help=f"subset of {list(CASES)}")
     parser.add_argument("--fe3d-child", help=argparse.SUPPRESS)
+    parser.add_argument("--passby3d-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fe3d_child:
         import json
 
         h, backend = args.fe3d_child.split(":")
         print(json.dumps(fe3d_child(float(h), backend)))
+        return 0
+    if args.passby3d_child:
+        import json
+
+        h, dt = args.passby3d_child.split(":")
+        print(json.dumps(passby3d_child(float(h), float(dt))))
         return 0
     rows = []
     for name in args.cases:

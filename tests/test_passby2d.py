@@ -74,3 +74,13 @@ def test_irregularities_raise_dynamic_force(site, kind, params):
     base = simulate_passby(site)
     ds = simulate_passby(site.with_effects(Effect(kind, params)))
     assert ds.wheel_rail_force.max() > base.wheel_rail_force.max() + 5e3
+
+
+def test_linearised_contact_law_option(site):
+    """vehicle.contact_law = 'linear' (k_H = 1.07e3 kN/mm, the 3D source's) against Hertz."""
+    hertz = simulate_passby(site, dt=1e-3)
+    linear = simulate_passby(site.replace(vehicle={"contact_law": "linear"}), dt=1e-3)
+    assert linear.wheel_rail_force.isel(time=0).values == pytest.approx(np.full(4, site.wheel_load_n), rel=1e-6)
+    for q in ("wheel_rail_force", "sleeper_ballast_force"):
+        a, b = float(hertz[q].max()), float(linear[q].max())
+        assert b == pytest.approx(a, rel=0.05)

@@ -98,6 +98,11 @@ class Vehicle:
     hertz_constant_n_per_m1_5: float = quantity(
         4.85e10, "N/m^1.5", "C_H in F = C_H d^1.5; default gives 1.07e3 kN/mm linearised at 31.5 t",
         low=0, low_open=True)
+    contact_law: str = choice("hertz", ("hertz", "linear"),
+                              "wheel-rail contact: nonlinear Hertz (default, both models) or linearised "
+                              "F = k_H <d>+ with linear_contact_stiffness_n_per_m; both allow loss of contact")
+    linear_contact_stiffness_n_per_m: float = quantity(1.07e9, "N/m", "k_H of the linearised contact (the source's 3D "
+                                                       "1.07e3 kN/mm)", low=0, low_open=True)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,6 @@ from tz3d.solvers.linear import factorize
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
-from tz3d.vehicle.contact import hertz_penetration
 
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
@@ -162,7 +161,7 @@ def initial_state(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity,
     P = np.full(vehicle.n_wheels, vehicle.wheel_load_n)
     st = solve_static(system, rail_point_load(system, x, P))
     w_rail = system.rail.shape_matrix(x, system.n_dof) @ st.u
-    z_w = w_rail + hertz_penetration(P, vehicle.hertz_constant) - irr.penetration_offset(x, 0.0)
+    z_w = w_rail + vehicle.contact_penetration(P) - irr.penetration_offset(x, 0.0)
     return st.u, vehicle.static_state(z_w), P
 
 
@@ -207,6 +206,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     Dv = Kv_inv[:4, :4]
     Kv_inv_w = Kv_inv[:, :4]
     c_h = vehicle.hertz_constant
+    k_lin = vehicle.linear_contact_stiffness
 
     travel = x_lead_start - x_lead_end
     n_steps = int(np.ceil(travel / (vehicle.speed * dt) - 1e-9))
@@ -321,10 +321,14 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
             for _it in range(50):
                 total_iter += 1
                 delta = np.maximum(dl - A_eff @ F, 0.0)
-                root = np.sqrt(delta)
-                step = dgesv(eye4 + (1.5 * c_h * root)[:, None] * A_eff, F - c_h * delta * root)[2]
+                if k_lin:  # linearised contact: F = k <d>+
+                    slope, force = np.where(delta > 0, k_lin, 0.0), k_lin * delta
+                else:  # Hertz law, inline: F = C_H d^1.5, dF/dd = 1.5 C_H d^0.5
+                    root = np.sqrt(delta)
+                    slope, force = 1.5 * c_h * root, c_h * delta * root
+                step = dgesv(eye4 + slope[:, None] * A_eff, F - force)[2]
                 F = F - step
-                if step @ step < tol2:  # Hertz law, inline: F = C_H d^1.5, dF/dd = 1.5 C_H d^0.5
+                if step @ step < tol2:
                     break
             else:
                 raise RuntimeError(f"Newton did not converge at step {k} (t = {times[k]:.4f} s)")

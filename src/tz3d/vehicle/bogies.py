@@ -28,6 +28,15 @@ class VehicleModel:
     hertz_constant: float
     speed: float
     n_wheels: int = 4
+    linear_contact_stiffness: float = 0.0  # > 0: linearised contact F = k <d>+ instead of Hertz
+
+    def contact_penetration(self, force: np.ndarray) -> np.ndarray:
+        """Static penetration of each wheel under ``force`` for the contact law in use."""
+        from tz3d.vehicle.contact import hertz_penetration
+
+        if self.linear_contact_stiffness > 0:
+            return np.maximum(force, 0.0) / self.linear_contact_stiffness
+        return hertz_penetration(force, self.hertz_constant)
 
     def positions(self, x_lead: float | np.ndarray) -> np.ndarray:
         return np.add.outer(np.asarray(x_lead), self.offsets)
@@ -72,4 +81,6 @@ def build_vehicle(site: Site) -> VehicleModel:
     f = np.zeros(8)
     f[:4] = v.wheel_mass_kg * G
     f[[4, 6]] = v.bogie_mass_kg * G + car_body
-    return VehicleModel(M, C, K, f, offsets, lever, wheel_load, v.hertz_constant_n_per_m1_5, v.speed_m_per_s)
+    k_lin = v.linear_contact_stiffness_n_per_m if v.contact_law == "linear" else 0.0
+    return VehicleModel(M, C, K, f, offsets, lever, wheel_load, v.hertz_constant_n_per_m1_5, v.speed_m_per_s,
+                        linear_contact_stiffness=k_lin)

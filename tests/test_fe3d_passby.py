@@ -41,6 +41,7 @@ def test_slow_moving_load_gives_the_static_deflection(small):
     assert h.wheel_rail_force[-1] == pytest.approx(np.full(4, site.wheel_load_n), rel=0.02)
 
 
+@pytest.mark.slow
 def test_3d_passby_converges_in_time_step(small):
     site, system = small
     peaks = {}

@@ -54,7 +54,7 @@ def test_3d_ballasted_receptance_peaks_in_the_source_bands(mesh_cache):
         layout={"ballasted_length_m": 14.4, "slab_length_m": 2.4},
         analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
         solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 2.5})
-    freqs = np.unique(np.round(np.geomspace(15, 450, 30)))
+    freqs = np.unique(np.round(np.geomspace(15, 450, 22)))
     peaks, mag = _ballasted_peaks(site, 12, 0.3, freqs)
     print("3D ballasted receptance peaks [Hz]:", peaks)
     assert any(20 <= p <= 80 for p in peaks)

@@ -357,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, model=False)
     mesh_size_option(p)
     p.add_argument("--dt", type=float, default=None, help="3D pass-by time step [s] (default solid3d.time_step_s)")
-    p.add_argument("--receptance-points", type=int, default=24, help="3D receptance frequencies per point")
+    p.add_argument("--receptance-points", type=int, default=12, help="3D receptance frequencies per point")
     p.add_argument("--traffic-mgt", type=float, default=12.0, help="traffic for the settlement comparison [MGT]")
     commands["bench"] = cmd_bench
 

@@ -25,7 +25,7 @@ SCALES = {"rail_bending_moment": (1e-3, "kN m"), "sleeper_displacement": (1e3, "
 class BenchSettings:
     mesh_size: float | None = None  # 3D mesh (default: solid3d.mesh_size_m)
     dt_3d: float | None = None  # 3D pass-by step (default: solid3d.time_step_s)
-    receptance_points_3d: int = 24
+    receptance_points_3d: int = 12
     traffic_mgt: float = 12.0
     sleepers: tuple = (5, 11)
     timings: dict = field(default_factory=dict)

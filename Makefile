@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 
 # the main job: the 2D and the 3D model side by side (examples/benchmark_2d_vs_3d.py = tz3d bench)
 demo: $(STAMP)
-	$(BIN)/tz3d bench --out $(OUT)
+	$(BIN)/tz3d bench --out $(OUT) --dt 0.004
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -m "not slow" -q

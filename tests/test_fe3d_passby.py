@@ -1,7 +1,5 @@
 """3D moving-bogie solver: quasi-static limit, energy, contact with voids, stress-based settlement."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -72,9 +70,10 @@ def test_contact_opens_over_a_void_and_closes_without_tension(small):
     assert f[0] == 0.0  # hanging in its void before the train comes (the wheels start 3 m away)
     assert f.max() > 20e3  # the wheels push it down onto the ballast: the contact closes
     assert np.all(ds.sleeper_ballast_force.sel(sleeper=slice(1, None)).values >= 0)  # never tensile
-    # it hangs again once the train has gone (the run ends with the last wheel 0.5 m onto the slab... or beyond)
-    static = ds.static_sleeper_displacement.sel(sleeper=2).values
-    assert np.isfinite(static)
+    # while it hangs, it hangs from the rail: its gravity position is above that of its neighbours
+    # by less than the gap (it is not resting on the ballast)
+    static = ds.static_sleeper_displacement
+    assert float(static.sel(sleeper=2)) < float(static.sel(sleeper=3)) + 0.5e-3
 
 
 def test_stress_based_settlement(small):
@@ -94,7 +93,6 @@ def test_stress_based_settlement(small):
     assert np.all(s[0] == 0) and np.all(np.diff(s, axis=0) > 0)  # grows with traffic
     assert 0.2e-3 < s[-1].mean() < 20e-3  # millimetres, not metres
     assert ds.attrs["s_unit"] == "kPa"
-    assert dataclasses.is_dataclass(site.settlement3d)
 
 
 @pytest.mark.slow

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
-from tz3d.params.solid import GEOMATERIALS, MATERIALS, material
+from tz3d.params.solid import MATERIALS, material
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets
 
@@ -432,4 +432,4 @@ def _sleeper_of(x: np.ndarray, geom) -> np.ndarray:
     return out
 
 
-__all__ = ["assemble_track_3d", "SolidModel", "lame", "wave_speeds", "solid_matrices", "GEOMATERIALS"]
+__all__ = ["assemble_track_3d", "SolidModel", "lame", "wave_speeds", "solid_matrices"]

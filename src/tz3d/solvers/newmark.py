@@ -130,7 +130,7 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     C = system.C if damping else sp.csc_matrix(K.shape)
     lu = factorize(K + a0 * M + a1 * C, "banded-cholesky" if system.solid is None else system.backend)
     u, v = u0.copy(), np.zeros_like(u0)
-    acc = spsolve_acc(M, -(K @ u), system)
+    acc = factorize(M, "superlu" if system.solid is None else system.backend).solve(-(K @ u))  # initial M a = -K u
     out = np.empty(steps + 1)
     out[0] = 0.5 * u @ (K @ u)
     for k in range(1, steps + 1):
@@ -141,11 +141,6 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
         u, acc = u_new, acc_new
         out[k] = 0.5 * v @ (M @ v) + 0.5 * u @ (K @ u)
     return out
-
-
-def spsolve_acc(M: sp.spmatrix, f: np.ndarray, system: TrackSystem) -> np.ndarray:
-    """Initial acceleration M^-1 f."""
-    return factorize(M, "superlu" if system.solid is None else system.backend).solve(f)
 
 
 def unilateral_dynamic_force(d, v, k, c, gap):

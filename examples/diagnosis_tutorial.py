@@ -36,8 +36,9 @@ def main(fast: bool = False, out: Path = Path("out/examples/diagnosis_tutorial")
     print(f"default site: total error {first.total:.2f} x noise; worst: "
           + ", ".join(f"{c['id']} ({c['normalised']:.1f})" for c in where["channels"][:3]))
 
-    # 2. which effect is missing? (fast: three candidates instead of the whole catalogue)
-    kinds = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity") if fast else None
+    # 2. which effect is missing? (fast: the two local explanations, a void and a soft spot,
+    #    instead of the whole catalogue)
+    kinds = ("voided_sleepers", "support_stiffness_variation") if fast else None
     diag = diagnose(site, bundle_path, kinds=kinds)
     write_diagnosis(diag, read_bundle(bundle_path), out / "runs" / "diagnosis")
     for f in diag.fits:

@@ -5,6 +5,8 @@ perturbed by up to +-20 %, a 4x finer time step, an arbitrary time origin, sprea
 3 % noise. Each case is a full diagnosis (all kinds, ~2-3 minutes): marked slow.
 """
 
+import zlib
+
 import numpy as np
 import pytest
 
@@ -56,7 +58,7 @@ CASES = [
                          ids=[c.values[0] if hasattr(c, "marks") else c[0] for c in CASES])
 def test_hidden_effect_is_found(tmp_path, kind, params, base):
     site = default_site() if base is None else default_site().replace(**base)
-    path = synthesize(site, [Effect(kind, params)], tmp_path / kind, noise=0.03, seed=hash(kind) % 1000,
+    path = synthesize(site, [Effect(kind, params)], tmp_path / kind, noise=0.03, seed=zlib.crc32(kind.encode()) % 1000,
                       channels=CHANNELS)
     diag = diagnose(site, path)
     first = diag.fits[0]

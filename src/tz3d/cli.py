@@ -155,12 +155,12 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     if args.apply:
         new = apply_diagnosis(site, diag, bundle)
         path = save_site(new, out / "site.toml")
-        log(args, f"updated site with {len(diag.significant)} effect(s) -> {path}")
+        log(args, f"updated site with {len(diag.selected)} effect(s) -> {path}")
     if args.json:
         print(json.dumps({k: v for k, v in diag.to_json().items() if k in ("baseline_error", "effects")}))
     else:
-        sig = ", ".join(f.kind for f in diag.significant) or "none"
-        log(args, f"baseline error {diag.baseline.error:.2f}; significant: {sig} -> {out}/report.html")
+        sig = ", ".join(f.kind for f in diag.selected) or "none"
+        log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {out}/report.html")
     return 0
 
 

@@ -36,6 +36,7 @@ class Proposal:
     coef_bounds: tuple[float, float] = (-np.inf, np.inf)
     start_from: Callable[[np.ndarray], np.ndarray] | None = None
     family: str | None = None  # variants at one location (refined together when it wins the screening)
+    diff_step: float | np.ndarray = 0.01  # relative finite-difference step of the refinement
 
 
 def scaled(theta0: np.ndarray, index: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -107,31 +108,73 @@ def under_sleeper_pads(site: Site, bundle: Bundle) -> list[Proposal]:
                                (7.2, 7.5, 7.8, 8.1, 8.5), (7.0, 9.5))
 
 
-def wheel_out_of_roundness(site: Site, bundle: Bundle, wavelengths: list[float] | None = None) -> list[Proposal]:
-    """Each wheel at a few wavelengths: those of the residual's periodic content when known
-    (and +-1.5 % around them: the phase must hold over the whole record), else a coarse grid."""
-    if wavelengths:
-        lams = sorted({round(lam * f, 4) for lam in wavelengths for f in (0.985, 1.0, 1.015)
-                       if 0.05 <= lam * f <= 3.2})
-    else:
-        lams = list(np.geomspace(0.25, 3.0, 10))
+WHEEL_BASIS_AMPLITUDE_M = 1e-4  # defect amplitude of the basis runs (the response is linear in it)
+WHEEL_SCAN = 0.15  # each basis wavelength is scanned over +-15 % (envelope approximation below)
+WHEEL_SCAN_STEP = 2e-4  # relative step of that scan (the phase must hold over ~100 turns)
+WHEEL_REFINE = 0.01  # the least-squares refinement moves the wavelength by at most +-1 %
+
+
+def wheel_defect(wheel: int, wavelength: float, amplitude: float, phase: float) -> Effect:
+    return Effect("wheel_out_of_roundness", {"wheel": int(wheel), "wavelength_m": float(wavelength),
+                                             "amplitude_m": float(amplitude), "phase_rad": float(phase)})
+
+
+def wheel_proposal(wheel: int, wavelength: float, amplitude_mm: float, phase: float) -> Proposal:
+    """A wheel and a wavelength found by the scan; theta = (wavelength [m], amplitude [mm], phase)."""
+    def build(th: np.ndarray) -> Effect:
+        return wheel_defect(wheel, th[0], th[1] * 1e-3, th[2])
+
+    lo, hi = wavelength * (1 - WHEEL_REFINE), wavelength * (1 + WHEEL_REFINE)
+    return Proposal(f"wheel {wheel}, wavelength {wavelength:.3f} m", build,
+                    np.array([wavelength, min(amplitude_mm, 1.99), phase]),
+                    np.array([lo, 0.0, -2 * math.pi]), np.array([hi, 2.0, 2 * math.pi]),
+                    diff_step=np.array([2e-5, 1e-2, 1e-2]))
+
+
+def wheel_out_of_roundness(site: Site, bundle: Bundle) -> list[Proposal]:
+    """Without residuals to scan: each wheel on a coarse wavelength grid (1 mm start)."""
+    return [wheel_proposal(w, lam, 1.0, 0.0) for w in (1, 2, 3, 4) for lam in np.geomspace(0.25, 3.0, 10)]
+
+
+def scan_wheel_defect(obj, site: Site, r_base: np.ndarray, wavelengths: list[float]) -> list[tuple[float, Proposal]]:
+    """Every wheel, every wavelength within +-WHEEL_SCAN of each of ``wavelengths``: the misfit
+    left by the best amplitude and phase, from two runs per wheel and basis wavelength.
+
+    A defect A cos(2 pi s / lam + phi) of one wheel (s = v t rolled) drives the track linearly,
+    so its response is Re[a g_lam(t)] with a = A e^{i phi} and g_lam the response to
+    e^{i 2 pi v t / lam} (two runs: cos and sin). Near a basis wavelength lam0 the envelope
+    g e^{-i w t} changes slowly with w (it is the moving wheel's transfer function), so
+    g_lam(t) ~ g_lam0(t) e^{i (w - w0) t}: the phase, which must hold over the whole record,
+    is exact, the amplitude approximate (the refinement corrects it). Returns (J, proposal) per
+    wheel and basis wavelength, at the scan's best wavelength.
+    """
+    t = np.nan_to_num(obj.model_times())  # receptance entries carry no time (and no response)
+    v = site.vehicle.speed_m_per_s
+    a0 = WHEEL_BASIS_AMPLITUDE_M
+    rr = float(r_base @ r_base)
+    n = int(round(math.log1p(WHEEL_SCAN) / WHEEL_SCAN_STEP))
     out = []
     for wheel in (1, 2, 3, 4):
-        for lam in lams:
-            def build(th: np.ndarray, wheel=wheel) -> Effect:
-                return Effect("wheel_out_of_roundness", {"wheel": wheel, "wavelength_m": float(th[0]),
-                                                         "amplitude_m": float(th[1]) * 1e-3,
-                                                         "phase_rad": float(th[2])})
-
-            a0 = 0.1  # mm; cos(theta + phi) = cos(phi) cos(theta) - sin(phi) sin(theta)
-
-            def start(c: np.ndarray, lam=lam, a0=a0) -> np.ndarray:
-                return np.array([lam, min(a0 * float(np.hypot(c[0], c[1])), 1.9), math.atan2(-c[1], c[0])])
-
-            out.append(Proposal(f"wheel {wheel}, wavelength {lam:.2f} m", build, np.array([lam, a0, 0.0]),
-                                np.array([0.05, 0.0, -2 * math.pi]), np.array([3.2, 2.0, 2 * math.pi]),
-                                (np.array([lam, a0, 0.0]), np.array([lam, a0, -math.pi / 2])), (-19.0, 19.0),
-                                start))
+        for lam0 in wavelengths:
+            rc = obj.residual(site.with_effects(wheel_defect(wheel, lam0, a0, 0.0)), fixed_shift=True) - r_base
+            rs = obj.residual(site.with_effects(wheel_defect(wheel, lam0, a0, -math.pi / 2)), fixed_shift=True) - r_base
+            g = rc + 1j * rs
+            lams = lam0 * np.exp(WHEEL_SCAN_STEP * np.arange(-n, n + 1))
+            lams = lams[(lams >= 0.05) & (lams <= 3.2)]
+            best = (np.inf, lam0, 0j)
+            for chunk in np.array_split(lams, max(1, lams.size // 64)):
+                dw = 2 * math.pi * v * (1 / chunk - 1 / lam0)
+                h = g[None, :] * np.exp(1j * np.outer(dw, t))  # (wavelength, residual entry)
+                X = np.stack([h.real, -h.imag], axis=2)  # delta = Re(a) X0 + Im(a) X1
+                XtX = np.einsum("lij,lik->ljk", X, X)
+                Xtr = np.einsum("lij,i->lj", X, r_base)
+                coef = -np.linalg.solve(XtX + 1e-12 * np.eye(2), Xtr[..., None])[..., 0]
+                J = rr + np.einsum("lj,lj->l", coef, Xtr)
+                k = int(np.argmin(J))
+                if J[k] < best[0]:
+                    best = (float(J[k]), float(chunk[k]), complex(coef[k, 0], coef[k, 1]))
+            J, lam, a = best
+            out.append((J, wheel_proposal(wheel, lam, abs(a) * a0 * 1e3, math.atan2(a.imag, a.real))))
     return out
 
 
@@ -147,12 +190,16 @@ def rail_irregularity(site: Site, bundle: Bundle) -> list[Proposal]:
         return Effect("rail_irregularity", {"center_x_m": float(th[0]), "length_m": float(th[1]),
                                             "depth_m": float(th[2]) * 1e-3})
 
-    for xc in np.arange(lo, hi + 1e-9, site.layout.sleeper_spacing_m):
-        for length in (0.6, 1.8):  # short (weld) and long dips excite different frequencies
+    # short (weld) and long dips excite different frequencies; a short dip's signature changes
+    # character within half a bay (unloading or impact over the sensor), so its positions are a
+    # quarter bay apart, a long one's half a bay
+    bay = site.layout.sleeper_spacing_m
+    for length, step in ((0.6, bay / 4), (1.8, bay / 2)):
+        for xc in np.arange(lo, hi + 1e-9, step):
             th0 = np.array([xc, length, 1.0])
-            out.append(Proposal(f"x {xc:.1f} m, {length:g} m long", build, th0, np.array([xc - 1.0, 0.3, -10.0]),
-                                np.array([xc + 1.0, 6.0, 10.0]), (th0,), (-6.0, 6.0), scaled(th0, 2),
-                                family=f"x {xc:.1f}"))
+            out.append(Proposal(f"x {xc:.2f} m, {length:g} m long", build, th0,
+                                np.array([xc - step, 0.3, -10.0]), np.array([xc + step, 6.0, 10.0]),
+                                (th0,), (-6.0, 6.0), scaled(th0, 2), family=f"x {xc:.2f}"))
     return out
 
 

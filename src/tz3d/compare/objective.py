@@ -94,6 +94,24 @@ class Objective:
             parts.append(res / self.sigma[c.id] / np.sqrt(res.size))
         return np.concatenate(parts)
 
+    def rows(self, ids: list[str]) -> np.ndarray:
+        """Indices of the residual entries of the channels ``ids`` (in that order)."""
+        start, k = {}, 0
+        for c in self.channels:
+            start[c.id] = (k, self._size(c))
+            k += self._size(c)
+        return np.concatenate([np.arange(start[i][0], start[i][0] + start[i][1]) for i in ids])
+
+    def model_times(self) -> np.ndarray:
+        """Model time of each residual entry of the last aligned ``residual`` (NaN for receptances)."""
+        parts = []
+        for c in self.channels:
+            if c.kind == "receptance":
+                parts.append(np.full(self._size(c), np.nan))
+            else:
+                parts.append(c.x + self.shifts[c.id])
+        return np.concatenate(parts)
+
     def split(self, r: np.ndarray) -> dict[str, float]:
         """Per-channel J contributions (mean squared normalised residual) of a residual vector."""
         out, k = {}, 0

@@ -42,6 +42,8 @@ def explanation(fit, diag) -> str:
 def ranking_row(k: int, f) -> str:
     fitted = describe_parameters(f.kind, f.parameters) if f.parameters else f.message
     verdict = ("yes" if f.significant else "no") + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
+    if f.given:
+        verdict += f" (fitted with {', '.join(f.given)} in the model)"
     cells = [str(k + 1), f.kind, fitted, f"{f.error:.2f}", verdict, ", ".join(f.explains), str(f.evaluations)]
     return "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>"
 
@@ -50,7 +52,7 @@ def write_diagnosis(diag, bundle, out: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json())
     rows = "".join(ranking_row(k, f) for k, f in enumerate(diag.fits))
-    sig = [f for f in diag.significant if f.alternative_to is None]
+    sig = diag.selected
     alts = [f for f in diag.significant if f.alternative_to is not None]
     if sig:
         words = "".join(explanation(f, diag) for f in sig)

@@ -1,10 +1,8 @@
-"""The screening steps of the diagnosis on data from the nominal site (1 % noise): cheap checks of
-the search itself (the full acceptance cases, with noise and perturbed parameters, are slow:
-tests/test_diagnosis_catalogue.py)."""
+"""Cheap checks of the diagnosis's search and selection steps (the full acceptance cases, with
+noise and perturbed parameters, are slow: tests/test_diagnosis_catalogue.py)."""
 
 import math
 
-import numpy as np
 import pytest
 
 from tz3d.compare.candidates import scan_wheel_defect
@@ -46,3 +44,52 @@ def test_wheel_defect_scan_finds_wheel_wavelength_and_amplitude_off_its_basis(tm
     others = [j for j, p in scanned if not p.label.startswith("wheel 3,")]
     base = float(r_base @ r_base)
     assert base - min(others) < 0.3 * (base - J)
+
+
+def _fit(kind, parameters, J, per_channel, factor, n_parameters=1):
+    from tz3d.compare.diagnose import Fit
+
+    return Fit(kind, parameters, J, per_channel, {"ballasted.ballast_stiffness_n_per_m": factor}, n_parameters, 0,
+               0.0, J_data=J)
+
+
+def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatch):
+    """next_effect refits the other kinds with the accepted effect and its nuisance values in the
+    model, and takes the best only when it is significant against that model (fits faked: this
+    checks the selection logic, the physics is in the slow acceptance cases)."""
+    from tz3d.compare import diagnose as D
+
+    void = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.001]}, 20.0, {"a": 1.0, "b": 11.0, "c": 4.0,
+                                                                               "d": 4.0}, 1.1)
+    calls = []
+
+    def fake_fit(kind, model, bundle, nuis, jac, fidelity):
+        calls.append(kind)
+        assert [e.kind for e in model.effects] == ["voided_sleepers"]
+        assert nuis.factors()["ballasted.ballast_stiffness_n_per_m"] == pytest.approx(1.1)
+        if kind == "rail_irregularity":
+            return _fit(kind, {"center_x_m": 11.5, "length_m": 0.6, "depth_m": 0.0025}, 9.0,
+                        {"a": 1.0, "b": 1.5, "c": 3.5, "d": 3.0}, 1.05, n_parameters=3)
+        return _fit(kind, {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 19.5, {"a": 1.0, "b": 10.5, "c": 4.0, "d": 4.0}, 1.1)
+
+    monkeypatch.setattr(D, "fit_candidate", fake_fit)
+    kinds = ("voided_sleepers", "rail_irregularity", "under_sleeper_pads")
+    nxt = D.next_effect(default_site(), None, [void], kinds, None, None, 4)
+    assert calls == ["rail_irregularity", "under_sleeper_pads"]  # the accepted kind is not refitted
+    assert nxt.kind == "rail_irregularity" and nxt.significant and nxt.given == ["voided_sleepers"]
+
+    # the chain, and the site it applies: both effects, the nuisance values of the last fit
+    pads = _fit("under_sleeper_pads", {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 19.0, {}, 1.0)
+    void.significant = True
+    diag = D.Diagnosis(void, [void, nxt, pads], 4, 0.0, D.DIAGNOSIS_FIDELITY)
+    assert [f.kind for f in diag.selected] == ["voided_sleepers", "rail_irregularity"]
+    site = D.apply_diagnosis(default_site(), diag, None)
+    assert [e.kind for e in site.effects] == ["voided_sleepers", "rail_irregularity"]
+    assert site.ballasted.ballast_stiffness_n_per_m == pytest.approx(1.05 * default_site().ballasted.ballast_stiffness_n_per_m)
+
+    # an insignificant best refit ends the chain; nothing is refitted once the model is at the noise
+    monkeypatch.setattr(D, "fit_candidate", lambda kind, *a: _fit(kind, {}, 19.5, {}, 1.1))
+    assert D.next_effect(default_site(), None, [void], kinds, None, None, 4) is None
+    done = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.001]}, 5.0, {}, 1.1)
+    monkeypatch.setattr(D, "fit_candidate", lambda *a: pytest.fail("refitted although at the noise"))
+    assert D.next_effect(default_site(), None, [done], kinds, None, None, 4) is None

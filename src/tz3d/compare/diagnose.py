@@ -22,8 +22,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare.candidates import PROPOSERS, Proposal
-from tz3d.compare.objective import (NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys,
-                                   prior_residual)
+from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Effect, Site
@@ -330,8 +329,10 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
             log(f"diagnose: {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
         ranked = judge(base, fits, obj.n_channels)
         accepted = [f for f in ranked[:1] if f.significant]
+        # refitted with the accepted effects: the kinds that removed misfit on their own
+        promising = tuple(f.kind for f in ranked if np.isfinite(f.J) and base.J - f.J >= MIN_DELTA_J)
         while accepted and len(accepted) < MAX_EFFECTS:
-            nxt = next_effect(site, bundle, accepted, kinds, jac, fidelity, obj.n_channels, client)
+            nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client)
             if nxt is None:
                 break
             accepted.append(nxt)
@@ -356,6 +357,8 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     nuis = Nuisance(keys, np.log([last.nuisance[k] for k in keys]))
     model = site.with_effects(*[Effect(f.kind, _typed(f.kind, f.parameters)) for f in accepted])
     log(f"diagnose: with {', '.join(given)} in the model (error {last.error:.2f}), refitting {', '.join(todo)} ...")
+    from tz3d.compare.parallel import map_parallel
+
     fits = map_parallel(fit_candidate, [(k, model, bundle, nuis, jacobian, fidelity) for k in todo], client)
     for f in fits:
         f.given = given

@@ -74,3 +74,27 @@ def test_receptance_3d_cli(tmp_path, small_site):
     assert m.size == 6 and np.all(np.isfinite(m.values)) and np.all(m.values > 1e-10)
     assert ds.attrs["model"] == "3d"
     assert (out / "receptance.png").exists()
+
+
+def test_compare_3d_cli(tmp_path, small_site):
+    """`tz3d compare --model 3d`: receptance, time history and (stress-based) settlement channels
+    of a bundle against the 3D model, into the same report, comparison and history."""
+    from tz3d.measurements.synth import ChannelSpec, synthesize
+    from tz3d.params import load_site
+
+    at = {"sleeper": 6, "at": "midspan"}
+    chans = [ChannelSpec("rec-point", "receptance", excitation=at, response=at),
+             ChannelSpec("disp-s6", "time_history", "sleeper_displacement", {"sleeper": 6}),
+             ChannelSpec("settle-s6", "settlement", location={"sleeper": 6})]
+    bundle = synthesize(load_site(small_site), [], tmp_path / "bundle", channels=chans, settlement_mgt=(0.5, 1.0))
+    out = tmp_path / "runs" / "r3d"
+    assert main(["compare", "--model", "3d", "--config", str(small_site), "--mesh-size", "0.4", "--data", str(bundle),
+                 "--out", str(out), "--quiet"]) == 0
+    data = json.loads((out / "comparison.json").read_text())
+    errors = {c["id"]: c["normalised"] for c in data["channels"]}
+    assert set(errors) == {"rec-point", "disp-s6", "settle-s6"}
+    assert all(np.isfinite(v) and v > 0 for v in errors.values())
+    assert data["model"] == "3d"
+    history = json.loads((tmp_path / "runs" / "history.json").read_text())
+    assert history[-1]["model"] == "3d" and history[-1]["revision"].endswith("(3D)")
+    assert (out / "report.html").stat().st_size > 2000

@@ -132,7 +132,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     site = load_site(args.config)
     cmp, bd = run_compare(site, args.data, Path(args.out), history=Path(args.history) if args.history else None,
-                          revision=args.revision)
+                          revision=args.revision, model=args.model, mesh_size=args.mesh_size)
     log(args, f"total error {cmp.total:.2f} x noise; worst channel {bd['channels'][0]['id']} "
               f"({bd['channels'][0]['normalised']:.2f}) -> {args.out}/report.html")
     return 0
@@ -362,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands["bench"] = cmd_bench
 
     p = sub.add_parser("compare", help="compare the model with a measurement bundle")
-    common(p, model=False, data=True)
+    common(p, data=True)
     p.add_argument("--history", help="history folder (default: the parent of --out)")
     p.add_argument("--revision", help="name of this model revision in the history (default: site name)")
     commands["compare"] = cmd_compare

@@ -56,21 +56,28 @@ def receptance_frequencies(ch: Channel, max_n: int) -> np.ndarray:
     return idx
 
 
-def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d") -> Prediction:
+def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d",
+            mesh_size: float | None = None) -> Prediction:
+    """The channels' predictions. The 3D model (``mesh_size`` in m, default the site's) runs
+    at its own time step (``solid3d.time_step_s``), at most ``solid3d.receptance_points``
+    frequencies per receptance channel, and predicts settlement with the stress-based model
+    from the same pass-by."""
     from tz3d.simulate import assemble, simulate_passby
     from tz3d.solvers import harmonic_response
 
     site = site_for_bundle(site, bundle)
-    system = assemble(site, model)
+    system = assemble(site, model, mesh_size=mesh_size)
     lay = system.layout
     pred = Prediction()
+    solid = model == "3d"
 
     rec = bundle.of_kind("receptance")
     if rec:
         n = system.n_dof
         exc_x = sorted({lay.point_x(c.excitation) for c in rec})
         resp_x = sorted({lay.point_x(c.response) for c in rec})
-        idx = {c.id: receptance_frequencies(c, fidelity.max_frequencies) for c in rec}
+        max_n = min(fidelity.max_frequencies, site.solid3d.receptance_points) if solid else fidelity.max_frequencies
+        idx = {c.id: receptance_frequencies(c, max_n) for c in rec}
         freqs = np.unique(np.concatenate([c.x[idx[c.id]] for c in rec]))
         forces = system.rail.shape_matrix(exc_x, n).T.toarray()  # one column per excitation point
         obs = system.rail.shape_matrix(resp_x, n)
@@ -82,20 +89,27 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
             pred.y[c.id] = np.interp(f, freqs, h)
 
     th = bundle.of_kind("time_history")
-    if th:
+    st = bundle.of_kind("settlement") if fidelity.settlement else []
+    ds = None
+    if th or (st and solid):
         # the whole span: near the transition the track still responds while the wheels run
         # on the slab, and the data's window is unknown
-        ds = simulate_passby(site, model, system=system, dt=fidelity.dt)
+        ds = simulate_passby(site, model, system=system, dt=None if solid else fidelity.dt)
         for c in th:
             pred.t[c.id] = ds.time.values
             pred.y[c.id] = model_time_history(ds, c, lay)
 
-    st = bundle.of_kind("settlement")
-    if st and fidelity.settlement:
-        from tz3d.settlement import accumulate_settlement
+    if st:
+        if solid:
+            from tz3d.settlement.stress_based import settlement_3d
 
-        mgt = max(float(c.x[-1]) for c in st)
-        sds = accumulate_settlement(site.replace(**SETTLEMENT_FIDELITY), mgt, model=model)
+            traffic = np.unique(np.concatenate([[0.0], *[c.x for c in st]]))
+            sds = settlement_3d(site, ds, system.solid.tmesh, traffic)
+        else:
+            from tz3d.settlement import accumulate_settlement
+
+            mgt = max(float(c.x[-1]) for c in st)
+            sds = accumulate_settlement(site.replace(**SETTLEMENT_FIDELITY), mgt, model=model)
         for c in st:
             pred.x[c.id] = c.x
             pred.y[c.id] = sds.settlement.sel(sleeper=c.sleeper).interp(traffic_mgt=c.x).values

@@ -35,11 +35,14 @@ def bundle_digest(bundle: Bundle) -> str:
     return h.hexdigest()[:16]
 
 
-def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path | None) -> Prediction:
-    """Predictions cached by the digest of the site, the bundle's channels and the fidelity."""
+def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path | None, model: str = "2d",
+                   mesh_size: float | None = None) -> Prediction:
+    """Predictions cached by the digest of the site, the bundle's channels, the fidelity and the
+    model (with its mesh size)."""
     if cache is None:
-        return predict(site, bundle, fidelity)
-    key = hashlib.sha256(f"{site.digest()}|{bundle_digest(bundle)}|{fidelity}".encode()).hexdigest()[:20]
+        return predict(site, bundle, fidelity, model, mesh_size)
+    what = f"{site.digest()}|{bundle_digest(bundle)}|{fidelity}" + ("" if model == "2d" else f"|{model}|{mesh_size}")
+    key = hashlib.sha256(what.encode()).hexdigest()[:20]
     path = cache / f"{key}.npz"
     if path.exists():
         with np.load(path) as z:
@@ -48,7 +51,7 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
                 part, cid = name.split(":", 1)
                 getattr(pred, part)[cid] = z[name]
             return pred
-    pred = predict(site, bundle, fidelity)
+    pred = predict(site, bundle, fidelity, model, mesh_size)
     import io
 
     buf = io.BytesIO()
@@ -58,7 +61,8 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
 
 
 def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path | None = None,
-                revision: str | None = None, fidelity: Fidelity = Fidelity()) -> tuple[Comparison, dict]:
+                revision: str | None = None, fidelity: Fidelity = Fidelity(), model: str = "2d",
+                mesh_size: float | None = None) -> tuple[Comparison, dict]:
     from tz3d.layout import build_layout
     from tz3d.reports.compare_report import append_history, write_comparison
 
@@ -67,13 +71,14 @@ def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path
     site = site_for_bundle(site, bundle)
     out = Path(out)
     history = out.resolve().parent if history is None else Path(history)
-    pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache")
+    pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache", model, mesh_size)
     cmp = compare_prediction(bundle, pred)
     bd = breakdown(cmp, site, build_layout(site))
     meta = {"site_name": site.name, "site_digest": site.digest(), "bundle": str(bundle.path),
-            "bundle_site": bundle.site.get("name"), "wall_time_s": time.perf_counter() - t0}
+            "bundle_site": bundle.site.get("name"), "model": model, "wall_time_s": time.perf_counter() - t0}
     write_comparison(cmp, bd, out, f"{site.name} versus {bundle.site.get('name')}", meta)
-    append_history(history, {"revision": revision or site.name, "site_digest": site.digest(),
+    default = site.name if model == "2d" else f"{site.name} (3D)"
+    append_history(history, {"revision": revision or default, "site_digest": site.digest(), "model": model,
                              "total_error": cmp.total, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                              "channels": {c.id: c.normalised for c in cmp.channels}, "out": str(out)})
     return cmp, bd

@@ -143,7 +143,7 @@ def scan_wheel_defect(obj, site: Site, r_base: np.ndarray, wavelengths: list[flo
     A defect A cos(2 pi s / lam + phi) of one wheel (s = v t rolled) drives the track linearly,
     so its response is Re[a g_lam(t)] with a = A e^{i phi} and g_lam the response to
     e^{i 2 pi v t / lam} (two runs: cos and sin). Near a basis wavelength lam0 the envelope
-    g e^{-i w t} changes slowly with w (it is the moving wheel's transfer function), so
+    g e^{-i w0 t} changes slowly with w (it is the moving wheel's transfer function), so
     g_lam(t) ~ g_lam0(t) e^{i (w - w0) t}: the phase, which must hold over the whole record,
     is exact, the amplitude approximate (the refinement corrects it). Returns (J, proposal) per
     wheel and basis wavelength, at the scan's best wavelength.

@@ -4,10 +4,13 @@ significant ones.
 1. Baseline: the uncertain nominal parameters (nuisance factors) are fitted on their own, so a
    mis-calibrated baseline is not taken for a missing effect.
 2. Each candidate kind (independently, in parallel on Dask): screen its possible locations with
-   one or two runs each (linear in the effect's magnitude), then refine its parameters jointly
-   with the nuisance factors the data is most sensitive to (bounded least squares).
+   one or two runs each (linear in the effect's magnitude; the nuisance factors profiled out
+   linearly; a wavelength scan for wheel defects), then refine its parameters jointly with the
+   nuisance factors it is confounded with (bounded least squares).
 3. Significance: the candidate must explain a real share of the baseline's misfit above the
    noise floor, after a penalty per fitted parameter (docs/diagnosis.md).
+4. Forward selection: with the best significant effect in the model, the other kinds are
+   refitted, and the best is the next effect if significant against that model.
 """
 
 from __future__ import annotations
@@ -176,6 +179,8 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="already part of the model")
     # screening: effects a hammer test cannot see are screened on the time histories alone
     scr = Objective(bundle, fidelity, kinds=("time_history",)) if kind in TIME_ONLY else obj
+    if not scr.channels:
+        return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="invisible in these channels")
     r_base = scr.residual(base_site)  # also fixes the alignment shifts for the screening
     jac = jacobian[obj.rows([c.id for c in scr.channels])]
     lf0 = baseline.log_factors

@@ -47,20 +47,30 @@ def test_local_maximum_near_the_transition(calibrated):
     assert 30 <= calibrated.attrs["steps"] <= 80  # source: 46
 
 
-def test_shear_coupling_gives_more_differential_settlement(calibrated):
-    kw0 = accumulate_settlement(default_site().replace(
-        ballasted={"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}), 12.0)
-    assert float(differential_settlement(calibrated)[-1]) > float(differential_settlement(kw0)[-1]) + 0.2e-3
+def quick_site(**changes):
+    return default_site().replace(analysis={"settlement_time_step_s": 2e-3}, settlement={"max_increment_m": 0.4e-3},
+                                  **changes)
 
 
-def test_heavier_axles_settle_more(calibrated):
-    heavy = accumulate_settlement(default_site().replace(vehicle={"axle_load_kg": 32500.0}), 12.0)
+@pytest.fixture(scope="module")
+def quick_calibrated():
+    return accumulate_settlement(quick_site(), 12.0)
+
+
+# the two trends of the source at the comparisons' fidelity (2 ms, 0.4 mm cap): 3.37 vs 2.92 mm
+# differential, 5.91 vs 5.44 mm at sleeper 5 (2026-12-14; at the default fidelity the margins are
+# larger, docs/benchmarks.md)
+def test_shear_coupling_gives_more_differential_settlement(quick_calibrated):
+    kw0 = accumulate_settlement(quick_site(ballasted={"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}),
+                                12.0)
+    assert float(differential_settlement(quick_calibrated)[-1]) > float(differential_settlement(kw0)[-1]) + 0.2e-3
+
+
+def test_heavier_axles_settle_more(quick_calibrated):
+    heavy = accumulate_settlement(quick_site(vehicle={"axle_load_kg": 32500.0}), 12.0)
     for s in (5, 11):
-        assert float(heavy.settlement.sel(sleeper=s)[-1]) > float(calibrated.settlement.sel(sleeper=s)[-1]) + 0.2e-3
-
-
-def quick_site():
-    return default_site().replace(analysis={"settlement_time_step_s": 2e-3}, settlement={"max_increment_m": 0.4e-3})
+        assert (float(heavy.settlement.sel(sleeper=s)[-1])
+                > float(quick_calibrated.settlement.sel(sleeper=s)[-1]) + 0.2e-3)
 
 
 def settle_cmd(cfg, out, mgt=0.3):

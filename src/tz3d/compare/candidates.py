@@ -110,7 +110,7 @@ def under_sleeper_pads(site: Site, bundle: Bundle) -> list[Proposal]:
 
 WHEEL_BASIS_AMPLITUDE_M = 1e-4  # defect amplitude of the basis runs (the response is linear in it)
 WHEEL_SCAN = 0.15  # each basis wavelength is scanned over +-15 % (envelope approximation below)
-WHEEL_SCAN_STEP = 2e-4  # relative step of that scan (the phase must hold over ~100 turns)
+WHEEL_SCAN_STEP = 2e-4  # relative step of that scan (the phase must hold over ~30 wavelengths between the sensors)
 WHEEL_REFINE = 0.01  # the least-squares refinement moves the wavelength by at most +-1 %
 
 

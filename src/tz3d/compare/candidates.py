@@ -131,11 +131,6 @@ def wheel_proposal(wheel: int, wavelength: float, amplitude_mm: float, phase: fl
                     diff_step=np.array([2e-5, 1e-2, 1e-2]))
 
 
-def wheel_out_of_roundness(site: Site, bundle: Bundle) -> list[Proposal]:
-    """Without residuals to scan: each wheel on a coarse wavelength grid (1 mm start)."""
-    return [wheel_proposal(w, lam, 1.0, 0.0) for w in (1, 2, 3, 4) for lam in np.geomspace(0.25, 3.0, 10)]
-
-
 def scan_wheel_defect(obj, site: Site, r_base: np.ndarray, wavelengths: list[float]) -> list[tuple[float, Proposal]]:
     """Every wheel, every wavelength within +-WHEEL_SCAN of each of ``wavelengths``: the misfit
     left by the best amplitude and phase, from two runs per wheel and basis wavelength.
@@ -203,11 +198,11 @@ def rail_irregularity(site: Site, bundle: Bundle) -> list[Proposal]:
     return out
 
 
+# kinds proposed from a list of locations; wheel defects are proposed by scan_wheel_defect
 PROPOSERS: dict[str, Callable[[Site, Bundle], list[Proposal]]] = {
     "voided_sleepers": voided_sleepers,
     "ballast_shear_coupling": ballast_shear_coupling,
     "support_stiffness_variation": support_stiffness_variation,
     "under_sleeper_pads": under_sleeper_pads,
-    "wheel_out_of_roundness": wheel_out_of_roundness,
     "rail_irregularity": rail_irregularity,
 }

@@ -28,7 +28,7 @@ from tz3d.compare.candidates import PROPOSERS, Proposal
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
 from tz3d.measurements import Bundle, read_bundle
-from tz3d.params import Effect, Site
+from tz3d.params import EFFECT_KEYS, Effect, Site
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
@@ -174,8 +174,8 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
     t0 = time.perf_counter()
     obj = Objective(bundle, fidelity)
     base_site = baseline.apply(site)
-    props = PROPOSERS[kind](site, bundle)
-    if not props:
+    props = PROPOSERS[kind](site, bundle) if kind in PROPOSERS else None  # None: proposed by a scan below
+    if props == []:
         return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="already part of the model")
     # screening: effects a hammer test cannot see are screened on the time histories alone
     scr = Objective(bundle, fidelity, kinds=("time_history",)) if kind in TIME_ONLY else obj
@@ -320,7 +320,10 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     bundle = read_bundle(bundle) if not isinstance(bundle, Bundle) else bundle
     site = site_for_bundle(site, bundle)
     obj = Objective(bundle, fidelity)
-    kinds = tuple(PROPOSERS) if kinds is None else kinds
+    kinds = tuple(EFFECT_KEYS) if kinds is None else kinds
+    unknown = [k for k in kinds if k not in EFFECT_KEYS]
+    if unknown:
+        raise ValueError(f"unknown effect kind(s) {unknown}; allowed: {', '.join(EFFECT_KEYS)}")
     from tz3d.compare.parallel import dask_client, map_parallel
 
     with (dask_client(scheduler) if parallel else contextlib.nullcontext()) as client:

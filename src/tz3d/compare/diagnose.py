@@ -207,14 +207,14 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         close = cand[0] <= screened[0][0] + 0.2 * (J_ref - screened[0][0]) + 1.0
         if same_family or (close and family is None):
             chosen.append(cand)  # another variant at the same place (e.g. the spot's extent)
-    sensitivity = np.linalg.norm(jacobian, axis=0)
+    by_sensitivity = np.argsort(-np.linalg.norm(jacobian, axis=0))
     for _j_est, theta0, moves, k in chosen:
         prop = props[k]
         # refit the factors the screening moved most (the effect is confounded with them: the
         # baseline may have used them to mimic it) and the one the data is most sensitive to
         confounded = np.argsort(-np.abs(moves))[:TOP_CONFOUNDED] if np.any(moves) else \
-            np.argsort(-sensitivity)[TOP_NUISANCE:TOP_NUISANCE + TOP_CONFOUNDED]
-        top = np.unique(np.concatenate([np.argsort(-sensitivity)[:TOP_NUISANCE], confounded]))
+            by_sensitivity[TOP_NUISANCE:TOP_NUISANCE + TOP_CONFOUNDED]
+        top = np.unique(np.concatenate([by_sensitivity[:TOP_NUISANCE], confounded]))
         theta0 = np.clip(theta0, prop.lower, prop.upper)
         n_th = theta0.size
         lo = np.concatenate([prop.lower, np.full(top.size, math.log(NUISANCE_BOUNDS[0]))])
@@ -222,15 +222,15 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         x0 = np.concatenate([theta0, (lf0 + moves)[top]])
         x0 = np.clip(x0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
 
-        def site_of(x: np.ndarray, prop=prop, n_th=n_th, top=top) -> Site:
+        def factors_of(x: np.ndarray, n_th=n_th, top=top) -> np.ndarray:
             lf = baseline.log_factors.copy()
             lf[top] = x[n_th:]
-            return Nuisance(keys, lf).apply(site).with_effects(prop.build(x[:n_th]))
+            return lf
 
-        def fun(x: np.ndarray, site_of=site_of, n_th=n_th, top=top) -> np.ndarray:
-            lf = baseline.log_factors.copy()
-            lf[top] = x[n_th:]
-            return np.concatenate([obj.residual(site_of(x)), prior_residual(lf)])
+        def fun(x: np.ndarray, prop=prop, n_th=n_th, factors_of=factors_of) -> np.ndarray:
+            lf = factors_of(x)
+            model = Nuisance(keys, lf).apply(site).with_effects(prop.build(x[:n_th]))
+            return np.concatenate([obj.residual(model), prior_residual(lf)])
 
         span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
         steps = np.concatenate([np.broadcast_to(prop.diff_step, (n_th,)), np.full(top.size, 0.01)])
@@ -239,9 +239,7 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         J = float(r @ r)
         if best is None or J < best.J:
             eff = prop.build(res.x[:n_th])
-            lf = baseline.log_factors.copy()
-            lf[top] = res.x[n_th:]
-            best = Fit(kind, eff.to_dict(), J, obj.split(r[:-len(keys)]), Nuisance(keys, lf).factors(), n_th,
+            best = Fit(kind, eff.to_dict(), J, obj.split(r[:-len(keys)]), Nuisance(keys, factors_of(res.x)).factors(), n_th,
                        obj.evaluations, 0.0, location=prop.label,
                        message=f"screened {len(props)} proposals; refined {prop.label}: {res.message}",
                        J_data=float(r[:-len(keys)] @ r[:-len(keys)]))

@@ -15,17 +15,19 @@ from tz3d.params import Effect, default_site, load_site
 NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
 
 
+# the bundles differ in form from the diagnosing model (the default suite's subset of the
+# acceptance suite tests/test_diagnosis_independent.py)
 @pytest.fixture(scope="module")
 def void_bundle(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundles") / "void"
     return synthesize(default_site(), [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
-                      out, noise=0.03, seed=11, channels=NO_SETTLEMENT)
+                      out, noise=0.03, seed=11, channels=NO_SETTLEMENT, form="independent")
 
 
 @pytest.fixture(scope="module")
 def null_bundle(tmp_path_factory):
     out = tmp_path_factory.mktemp("bundles") / "none"
-    return synthesize(default_site(), [], out, noise=0.03, seed=12, channels=NO_SETTLEMENT)
+    return synthesize(default_site(), [], out, noise=0.03, seed=12, channels=NO_SETTLEMENT, form="independent")
 
 
 def folder_digest(folder):
@@ -40,6 +42,8 @@ def test_synth_differs_from_the_model_like_field_data(void_bundle):
     truth = tomllib.loads((void_bundle / "truth.toml").read_text())
     factors = np.array(list(truth["parameter_factors"].values()))
     assert len(factors) == 13 and np.all(np.abs(factors - 1) <= 0.2) and np.std(factors) > 0.05
+    unfitted = np.array(list(truth["unfitted_factors"].values()))
+    assert truth["form"] == "independent" and len(unfitted) >= 10 and np.all(np.abs(unfitted - 1) <= 0.1)
     b = read_bundle(void_bundle)
     disp = b.channel("disp-s11")
     assert disp.low is not None and (disp.high > disp.low).all()
@@ -70,9 +74,11 @@ def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
     assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
                  "--kinds", "voided_sleepers"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert set(printed) == {"baseline_error", "effects"}
+    assert set(printed) == {"baseline_error", "effects", "selected", "unexplained"}
     e = printed["effects"][0]
-    assert {"kind", "parameters", "error", "significant", "explains"} <= set(e)
+    assert {"kind", "parameters", "error", "evidence", "significant", "explains", "intervals", "pinned"} <= set(e)
+    lo, hi = e["intervals"]["gaps_m"]
+    assert lo <= e["parameters"]["gaps_m"][0] <= hi
     assert e["kind"] == "voided_sleepers" and e["significant"] and e["parameters"]["sleepers"] == [11]
     assert load_site(out / "site.toml").effects[0].kind == "voided_sleepers"
     assert (out / "report.html").stat().st_size > 1000
@@ -80,10 +86,14 @@ def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
 
 
 def test_nothing_significant_without_a_hidden_effect(null_bundle):
-    diag = diagnose(default_site(), null_bundle,
-                    kinds=("voided_sleepers", "support_stiffness_variation", "under_sleeper_pads"))
-    assert diag.significant == [], [(f.kind, f.error, diag.baseline.error) for f in diag.fits]
-    assert diag.baseline.error < 1.3
+    """Model-form error is no effect: the baseline stays well above the noise (the slab
+    receptance's antiresonance sits elsewhere in the data), nothing is significant, and the
+    report names the slab receptance band as unexplained."""
+    diag = diagnose(default_site(), null_bundle, kinds=("voided_sleepers", "under_sleeper_pads"))
+    assert diag.significant == [], [(f.kind, f.error, f.evidence, diag.baseline.error) for f in diag.fits]
+    assert diag.baseline.error > 2.0
+    slab = [u for u in diag.unexplained if u["channel"].startswith("rec-slab")]
+    assert slab and slab[0]["band_hz"][1] < 100.0, diag.unexplained
 
 
 def test_synth_cli(tmp_path):

@@ -65,7 +65,7 @@ def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatc
 
     def fake_fit(kind, model, bundle, nuis, jac, fidelity):
         calls.append(kind)
-        assert [e.kind for e in model.effects] == ["voided_sleepers"]
+        assert len(model.effects) == 1  # the accepted effect
         assert nuis.factors()["ballasted.ballast_stiffness_n_per_m"] == pytest.approx(1.1)
         if kind == "rail_irregularity":
             return _fit(kind, {"center_x_m": 11.5, "length_m": 0.6, "depth_m": 0.0025}, 9.0,
@@ -75,8 +75,13 @@ def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatc
     monkeypatch.setattr(D, "fit_candidate", fake_fit)
     kinds = ("voided_sleepers", "rail_irregularity", "under_sleeper_pads")
     nxt = D.next_effect(default_site(), None, [void], kinds, None, None, 4)
-    assert calls == ["rail_irregularity", "under_sleeper_pads"]  # the accepted kind is not refitted
+    assert calls == ["voided_sleepers", "rail_irregularity", "under_sleeper_pads"]  # a local kind again
     assert nxt.kind == "rail_irregularity" and nxt.significant and nxt.given == ["voided_sleepers"]
+    # a global kind is not refitted once accepted
+    calls.clear()
+    accepted = _fit("under_sleeper_pads", {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 20.0, dict(void.per_channel), 1.1)
+    assert D.next_effect(default_site(), None, [accepted], kinds, None, None, 4).kind == "rail_irregularity"
+    assert calls == ["voided_sleepers", "rail_irregularity"]
 
     # the chain, and the site it applies: both effects, the nuisance values of the last fit
     pads = _fit("under_sleeper_pads", {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 19.0, {}, 1.0)

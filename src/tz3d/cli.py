@@ -157,7 +157,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         path = save_site(new, out / "site.toml")
         log(args, f"updated site with {len(diag.selected)} effect(s) -> {path}")
     if args.json:
-        print(json.dumps({k: v for k, v in diag.to_json().items() if k in ("baseline_error", "effects")}))
+        shown = ("baseline_error", "effects", "selected", "unexplained")
+        print(json.dumps({k: v for k, v in diag.to_json().items() if k in shown}))
     else:
         sig = ", ".join(f.kind for f in diag.selected) or "none"
         log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {out}/report.html")

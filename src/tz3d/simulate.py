@@ -104,7 +104,6 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     force = np.full((h.time.size, ns), np.nan)
     numbers, S = uni.per_sleeper()
     force[:, np.searchsorted(pr.sleeper, numbers)] = (S @ fsb.T).T
-    static = u_gravity[pr.sleeper_dof]
     dims = ("time", "sleeper")
     ds = xr.Dataset(
         {**{k: (dims, v) for k, v in parts.items()},
@@ -112,7 +111,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
          "sleeper_ballast_force": (dims, force),
          "wheel_rail_force": (("time", "wheel"), h.wheel_rail_force),
          "wheel_position": (("time", "wheel"), h.wheel_x),
-         "static_sleeper_displacement": (("sleeper",), static)},
+         **_gravity_state(system, observe[:5 * ns], u_gravity, ns)},
         coords={"time": h.time, "sleeper": pr.sleeper, "wheel": np.arange(1, 5),
                 "x": ("sleeper", pr.sleeper_x)},
     )
@@ -125,6 +124,34 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         newton_iterations=h.newton_iterations, solver_wall_time_s=h.wall_time_s,
         initial_state="static equilibrium under gravity with the vehicle at its start position"))
     return annotate(ds)
+
+
+GRAVITY_STATE_OF = ("sleeper_displacement", "rail_displacement", "rail_displacement_midspan",
+                    "rail_bending_moment", "rail_bending_moment_midspan")
+
+
+def _gravity_state(system: TrackSystem, observe: sp.csr_matrix, u_gravity: np.ndarray, ns: int) -> dict:
+    """``static_<name>``: each observed quantity in the track loaded by its own weight, before the
+    train (the zero of a field sensor); with the sleeper-ballast force of that state."""
+    from tz3d.solvers.static import unilateral_static_force
+
+    o = observe @ u_gravity
+    out = {f"static_{name}": (("sleeper",), o[k * ns:(k + 1) * ns]) for k, name in enumerate(GRAVITY_STATE_OF)}
+    uni = system.unilateral
+    d = uni.selector(system.n_dof).T @ u_gravity
+    numbers, S = uni.per_sleeper()
+    force = np.full(ns, np.nan)
+    force[np.searchsorted(system.probes.sleeper, numbers)] = S @ unilateral_static_force(d, uni.stiffness, uni.gap)
+    out["static_sleeper_ballast_force"] = (("sleeper",), force)
+    return out
+
+
+def train_induced(ds: xr.Dataset, name: str) -> xr.DataArray:
+    """A pass-by variable as field sensors record it: the change from the track loaded by its
+    own weight just before the train (``static_<name>``); accelerations and wheel-rail forces
+    are zero there and returned as they are."""
+    static = f"static_{name}"
+    return ds[name] - ds[static] if static in ds else ds[name]
 
 
 def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None = None,

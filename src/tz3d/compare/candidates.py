@@ -54,11 +54,19 @@ def sensor_sleepers(bundle: Bundle) -> list[int]:
     return out or sorted({c.sleeper for c in bundle.channels if c.sleeper is not None and c.sleeper > 0})
 
 
+SPAN_MARGIN = 3  # sleepers beyond the last sensor where local effects are still looked for
+
+
+def sensed_sleepers(site: Site, bundle: Bundle) -> list[int]:
+    """Every sleeper from the transition to SPAN_MARGIN past the last sensor: a local effect
+    can sit between or next to the sensors, not only under one."""
+    sensors = sensor_sleepers(bundle)
+    last = max(sensors) + SPAN_MARGIN if sensors else site.n_sleepers
+    return list(range(1, min(last, site.n_sleepers) + 1))
+
+
 def voided_sleepers(site: Site, bundle: Bundle) -> list[Proposal]:
-    cands = set()
-    for s in sensor_sleepers(bundle):
-        cands |= {s - 1, s, s + 1}
-    cands = sorted(c for c in cands if 1 <= c <= site.n_sleepers)
+    cands = sensed_sleepers(site, bundle)
 
     def make(s: int) -> Callable[[np.ndarray], Effect]:
         return lambda th: Effect("voided_sleepers", {"sleepers": (s,), "gaps_m": (float(th[0]) * 1e-3,)})
@@ -80,26 +88,68 @@ def stiffness_proposals(kind: str, k_key: str, c_key: str, ratio: float, starts_
                      np.array([bounds_log10[1]])) for v in starts_log10]
 
 
+SHEAR_DAMPING_LOG10 = (3.7, 6.0)  # c_w bounds (5 kN s/m to 1 MN s/m, source Table 4)
+
+
 def ballast_shear_coupling(site: Site, bundle: Bundle) -> list[Proposal]:
+    """k_w and c_w both fitted (log10): the screening starts c_w at the calibrated c_w/k_w, the
+    refinement frees it (a shear damping ratio is a property of the site, not of the model)."""
     if site.ballasted.shear_stiffness_n_per_m > 0:
         return []  # already in the model (its stiffness is a nuisance parameter)
-    return stiffness_proposals("ballast_shear_coupling", "k_w_n_per_m", "c_w_ns_per_m", SHEAR_DAMPING_RATIO,
-                               (7.2, 7.6, 8.0, 8.4, 8.8), (6.0, 9.0))
 
+    def build(th: np.ndarray) -> Effect:
+        return Effect("ballast_shear_coupling", {"k_w_n_per_m": 10 ** float(th[0]), "c_w_ns_per_m": 10 ** float(th[1])})
 
-def support_stiffness_variation(site: Site, bundle: Bundle) -> list[Proposal]:
     out = []
-    for s in sensor_sleepers(bundle):
-        for half in (0, 1):
-            sl = tuple(i for i in range(s - half, s + half + 1) if 1 <= i <= site.n_sleepers)
+    for v in (7.2, 7.6, 8.0, 8.4, 8.8):
+        c = float(np.clip(v + math.log10(SHEAR_DAMPING_RATIO), *SHEAR_DAMPING_LOG10))
+        out.append(Proposal(f"k_w {10**v / 1e6:.0f} MN/m", build, np.array([v, c]),
+                            np.array([6.0, SHEAR_DAMPING_LOG10[0]]), np.array([9.0, SHEAR_DAMPING_LOG10[1]])))
+    return out
 
-            def build(th: np.ndarray, sl=sl) -> Effect:
-                return Effect("support_stiffness_variation", {"sleepers": sl, "factor": float(np.exp(th[0]))})
 
-            for f0 in (0.4, 2.5):
-                out.append(Proposal(f"sleepers {sl[0]}-{sl[-1]} x{f0}", build, np.array([math.log(f0)]),
-                                    np.array([math.log(0.05)]), np.array([math.log(20.0)]),
-                                    family=f"sleeper {s} {'soft' if f0 < 1 else 'hard'}"))
+SPOT_LENGTHS = tuple(range(1, 8))  # soft or hard spots over 1-7 sleepers
+SPOT_BASIS_FACTOR = 0.5  # the per-sleeper basis runs halve one sleeper's support
+SPOT_FACTOR_BOUNDS = (0.05, 20.0)
+
+
+def spot(sleepers: tuple[int, ...], factor: float) -> Effect:
+    return Effect("support_stiffness_variation", {"sleepers": tuple(sleepers), "factor": float(factor)})
+
+
+def spot_proposal(sleepers: tuple[int, ...], factor: float) -> Proposal:
+    """A spot found by the scan; theta = (ln factor)."""
+    lo, hi = SPOT_FACTOR_BOUNDS
+    f0 = float(np.clip(factor, lo * 1.01, hi / 1.01))
+    return Proposal(f"sleepers {sleepers[0]}-{sleepers[-1]}", lambda th, sl=sleepers: spot(sl, math.exp(th[0])),
+                    np.array([math.log(f0)]), np.array([math.log(lo)]), np.array([math.log(hi)]), family="spot")
+
+
+def support_blocks(site: Site, bundle: Bundle) -> list[tuple[int, ...]]:
+    """Every run of 1-7 adjacent sleepers within the sensed span."""
+    sl = sensed_sleepers(site, bundle)
+    return [tuple(range(a, a + n)) for n in SPOT_LENGTHS for a in sl if a + n - 1 <= sl[-1]]
+
+
+def scan_support_blocks(obj, site: Site, bundle: Bundle, r_base: np.ndarray,
+                        screen_columns: Callable) -> list[tuple[float, np.ndarray, Proposal]]:
+    """Soft or hard spots of any extent from one run per sleeper.
+
+    Halving one sleeper's support gives its response column; to first order a spot over
+    sleepers a..b with factor f responds as (1 - f) / (1 - SPOT_BASIS_FACTOR) times the sum of
+    their columns, so every run of 1-7 sleepers is screened by a linear fit (``screen_columns``,
+    with the nuisance factors profiled) without a run of its own. Returns (J, nuisance moves,
+    proposal) per run, the factor from the fitted coefficient.
+    """
+    sl = sensed_sleepers(site, bundle)
+    cols = {i: obj.residual(site.with_effects(spot((i,), SPOT_BASIS_FACTOR)), fixed_shift=True) - r_base
+            for i in sl}
+    out = []
+    for block in support_blocks(site, bundle):
+        col = np.sum([cols[i] for i in block], axis=0)[:, None]
+        J, coef, moves = screen_columns(col, r_base, (-38.0, 1.9))  # factor in [0.05, 20]
+        factor = 1.0 - (1.0 - SPOT_BASIS_FACTOR) * float(coef[0])
+        out.append((J, moves, spot_proposal(block, factor)))
     return out
 
 
@@ -198,11 +248,11 @@ def rail_irregularity(site: Site, bundle: Bundle) -> list[Proposal]:
     return out
 
 
-# kinds proposed from a list of locations; wheel defects are proposed by scan_wheel_defect
+# kinds proposed from a list of locations; wheel defects and support spots are proposed by
+# their scans (scan_wheel_defect, scan_support_blocks)
 PROPOSERS: dict[str, Callable[[Site, Bundle], list[Proposal]]] = {
     "voided_sleepers": voided_sleepers,
     "ballast_shear_coupling": ballast_shear_coupling,
-    "support_stiffness_variation": support_stiffness_variation,
     "under_sleeper_pads": under_sleeper_pads,
     "rail_irregularity": rail_irregularity,
 }

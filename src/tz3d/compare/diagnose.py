@@ -7,10 +7,14 @@ significant ones.
    one or two runs each (linear in the effect's magnitude; the nuisance factors profiled out
    linearly; a wavelength scan for wheel defects), then refine its parameters jointly with the
    nuisance factors it is confounded with (bounded least squares).
-3. Significance: the candidate must explain a real share of the baseline's misfit above the
-   noise floor, after a penalty per fitted parameter (docs/diagnosis.md).
-4. Forward selection: with the best significant effect in the model, the other kinds are
-   refitted, and the best is the next effect if significant against that model.
+3. Significance: the misfit a candidate removes in each channel, in units of that channel's
+   discrepancy level (what no explanation removes: model-form error), after a penalty per
+   fitted parameter (compare/evidence.py, docs/diagnosis.md).
+4. Forward selection: with the best significant effect in the model, the kinds that showed
+   evidence are refitted (local kinds again too: a second void elsewhere), and the best is the
+   next effect if significant against that model.
+5. What stays unexplained after the selected effects: channel, band or window, size, and the
+   physics outside the catalogue that could lie behind it.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from tz3d.compare import evidence as ev
 from tz3d.compare.candidates import PROPOSERS, Proposal
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
@@ -32,11 +37,11 @@ from tz3d.params import EFFECT_KEYS, Effect, Site
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
-PENALTY_PER_PARAMETER = 0.25  # J (noise variances) charged per fitted effect parameter
-MIN_EXCESS_SHARE = 0.3  # share of the baseline's misfit above the noise floor a candidate must explain
-MIN_DELTA_J = 2.0  # ... and at least this much misfit (two channels' worth of noise variance)
-NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
+MIN_EVIDENCE = 2.0  # evidence (compare/evidence.py) a significant effect must reach ...
+MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's misfit above its discrepancy level
+NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
+REPEATABLE = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity")  # local kinds: may occur twice
 DIAGNOSIS_FIDELITY = Fidelity(dt=2e-3, max_frequencies=80, settlement=False)
 TIME_ONLY = ("wheel_out_of_roundness", "rail_irregularity")  # effects invisible in a hammer test
 
@@ -63,6 +68,9 @@ class Fit:
     explains: list[str] = field(default_factory=list)
     alternative_to: str | None = None  # a better-ranked significant effect explaining the same channels
     given: list[str] = field(default_factory=list)  # effects already in the model when this was fitted
+    evidence: float = float("nan")  # misfit removed per channel in units of its discrepancy level, summed
+    intervals: dict = field(default_factory=dict)  # 95 % intervals of the fitted keys and nuisance factors
+    pinned: dict = field(default_factory=dict)  # per key: False when the interval spans the bounds
 
 
 class _NuisanceResidual:
@@ -118,27 +126,31 @@ def _screen(obj: Objective, site: Site, r_base: np.ndarray, prop: Proposal, jac:
     factors mimicked) is then screened against the factors moved back, and the moves say which
     factors it is confounded with.
     """
-    from scipy.optimize import lsq_linear
-
     if prop.basis:
         cols = np.stack([obj.residual(site.with_effects(prop.build(th)), fixed_shift=True) - r_base
                          for th in prop.basis], axis=1)
-        r0 = r_base
-        lo, hi = prop.coef_bounds
-    else:
-        cols = np.zeros((r_base.size, 0))
-        r0 = obj.residual(site.with_effects(prop.build(prop.theta0)), fixed_shift=True)
-        lo, hi = -np.inf, np.inf
+        J, coef, moves = _screen_columns(cols, r_base, jac, log_factors, prop.coef_bounds)
+        return J, prop.start_from(coef), moves
+    r0 = obj.residual(site.with_effects(prop.build(prop.theta0)), fixed_shift=True)
+    J, _, moves = _screen_columns(np.zeros((r_base.size, 0)), r0, jac, log_factors, (-np.inf, np.inf))
+    return J, prop.theta0, moves
+
+
+def _screen_columns(cols: np.ndarray, r0: np.ndarray, jac: np.ndarray, log_factors: np.ndarray,
+                    coef_bounds: tuple[float, float]) -> tuple[float, np.ndarray, np.ndarray]:
+    """min ||r0 + cols c + jac dl||^2 + prior(log_factors + dl): J, the coefficients c (within
+    ``coef_bounds``) and the nuisance moves dl (within the factor bounds)."""
+    from scipy.optimize import lsq_linear
+
     m, n = cols.shape[1], log_factors.size
     prior = np.eye(n) / NUISANCE_PRIOR_SIGMA
     A = np.block([[cols, jac], [np.zeros((n, m)), prior]])
     b = -np.concatenate([r0, prior @ log_factors])
-    lower = np.concatenate([np.full(m, lo), math.log(NUISANCE_BOUNDS[0]) - log_factors])
-    upper = np.concatenate([np.full(m, hi), math.log(NUISANCE_BOUNDS[1]) - log_factors])
+    lower = np.concatenate([np.full(m, coef_bounds[0]), math.log(NUISANCE_BOUNDS[0]) - log_factors])
+    upper = np.concatenate([np.full(m, coef_bounds[1]), math.log(NUISANCE_BOUNDS[1]) - log_factors])
     sol = lsq_linear(A, b, bounds=(lower, np.maximum(upper, lower + 1e-12)))
     J = float(np.sum((A @ sol.x - b) ** 2))
-    theta = prop.start_from(sol.x[:m]) if prop.basis else prop.theta0
-    return J, theta, sol.x[m:]
+    return J, sol.x[:m], sol.x[m:]
 
 
 def periodic_wavelengths(obj: Objective, site: Site, r: np.ndarray, n: int = 3) -> list[float]:
@@ -174,7 +186,8 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
     t0 = time.perf_counter()
     obj = Objective(bundle, fidelity)
     base_site = baseline.apply(site)
-    props = PROPOSERS[kind](site, bundle) if kind in PROPOSERS else None  # None: proposed by a scan below
+    scanned_kinds = ("wheel_out_of_roundness", "support_stiffness_variation")
+    props = PROPOSERS[kind](site, bundle) if kind not in scanned_kinds else None  # None: proposed by a scan
     if props == []:
         return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="already part of the model")
     # screening: effects a hammer test cannot see are screened on the time histories alone
@@ -192,6 +205,16 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         prior0 = float(np.sum(prior_residual(lf0) ** 2))
         screened = sorted(((J + prior0, p.theta0, np.zeros(lf0.size), k) for k, (J, p) in enumerate(scanned)),
                           key=lambda t: t[0])
+    elif kind == "support_stiffness_variation":
+        from tz3d.compare.candidates import scan_support_blocks
+
+        def columns(cols, r0, bounds):
+            return _screen_columns(cols, r0, jac, lf0, bounds)
+
+        blocks = scan_support_blocks(scr, base_site, bundle, r_base, columns)
+        props = [p for _, _, p in blocks]
+        screened = sorted(((J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(blocks)), key=lambda t: t[0])
+        n_refine = max(n_refine, 3)  # extents differ little in the linear screening: refine three
     else:
         screened = sorted(((*_screen(scr, base_site, r_base, p, jac, lf0), k) for k, p in enumerate(props)),
                           key=lambda t: t[0])
@@ -243,27 +266,53 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
                        obj.evaluations, 0.0, location=prop.label,
                        message=f"screened {len(props)} proposals; refined {prop.label}: {res.message}",
                        J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
+            best.intervals, best.pinned = fit_intervals(obj, res.jac, r, prop, res.x, lo, hi, n_th,
+                                                        [keys[i] for i in top])
     best.wall_time_s = time.perf_counter() - t0
     best.evaluations = obj.evaluations + (scr.evaluations if scr is not obj else 0)
     best.parameters.pop("kind", None)
     return best
 
 
-def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
-    """Errors, significance and the channels each fit explains; ranked best first.
+def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal, x: np.ndarray, lo: np.ndarray,
+                  hi: np.ndarray, n_th: int, free_keys: list[str]) -> tuple[dict, dict]:
+    """95 % intervals of the effect's keys and of the nuisance factors refitted with it, from
+    the Gauss-Newton covariance with each channel weighted by its effective samples over its
+    discrepancy level (compare/evidence.py)."""
+    rows = [obj.rows([c.id]) for c in obj.channels]
+    n_prior = r.size - sum(x.size for x in rows)
+    cov = ev.gauss_newton_covariance(jac, r, rows, n_prior)
+    sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    intervals, pinned = ev.parameter_intervals(prop.build, x[:n_th], sigma[:n_th], lo[:n_th], hi[:n_th])
+    for j, key in enumerate(free_keys):
+        i = n_th + j
+        a, b = max(lo[i], x[i] - ev.Z95 * sigma[i]), min(hi[i], x[i] + ev.Z95 * sigma[i])
+        intervals[f"factor {key}"] = [math.exp(a), math.exp(b)]
+        pinned[f"factor {key}"] = not (x[i] - ev.Z95 * sigma[i] <= lo[i] and x[i] + ev.Z95 * sigma[i] >= hi[i])
+    return intervals, pinned
 
-    Significant: the fit, charged PENALTY_PER_PARAMETER per effect parameter, removes at least
-    MIN_DELTA_J of misfit and at least MIN_EXCESS_SHARE of the baseline's misfit above the noise
-    floor (J = n_channels for a model exact to the noise).
+
+def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
+    """Errors, evidence, significance and the channels each fit explains; ranked best first.
+
+    Significant: the evidence (misfit removed per channel in units of the channel's
+    discrepancy level, less PENALTY_PER_PARAMETER per effect parameter; compare/evidence.py)
+    reaches MIN_EVIDENCE, and in at least one channel the fit removes MIN_CHANNEL_SHARE of the
+    misfit above that channel's discrepancy level: an effect must explain something, not
+    shave a little off every channel's model-form error.
     """
-    excess = baseline.J_data - NOISE_FLOOR * n_channels  # misfit above the noise (data alone)
+    levels = ev.discrepancy_levels(baseline.per_channel, fits)
     for f in fits:
         f.error = math.sqrt(f.J_data / n_channels) if np.isfinite(f.J) else float("inf")
-        gain = baseline.J - f.J - PENALTY_PER_PARAMETER * f.n_parameters
-        f.significant = bool(np.isfinite(f.J) and gain >= MIN_DELTA_J and gain >= MIN_EXCESS_SHARE * excess)
-        f.explains = sorted(c for c, j in f.per_channel.items()
-                            if j < 0.6 * baseline.per_channel.get(c, 0.0) and baseline.per_channel.get(c, 0.0) - j > 0.5)
-    ranked = sorted(fits, key=lambda f: f.J + PENALTY_PER_PARAMETER * f.n_parameters)
+        f.evidence = ev.evidence(baseline, f, levels)
+        shares = [(j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
+                  if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR]
+        f.significant = bool(np.isfinite(f.J) and f.evidence >= MIN_EVIDENCE
+                             and max(shares, default=0.0) >= MIN_CHANNEL_SHARE)
+        gains = ev.channel_gains(baseline.per_channel, f.per_channel, levels) if np.isfinite(f.J) else {}
+        f.explains = sorted(c for c, g in gains.items()
+                            if g >= 0.5 and f.per_channel[c] < 0.6 * baseline.per_channel[c])
+    ranked = sorted(fits, key=lambda f: -f.evidence)
     kept: list[Fit] = []
     for f in ranked:
         if not f.significant:
@@ -285,6 +334,8 @@ class Diagnosis:
     n_channels: int
     wall_time_s: float
     fidelity: Fidelity
+    discrepancy: dict[str, float] = field(default_factory=dict)  # per channel, after the selected effects
+    unexplained: list[dict] = field(default_factory=list)  # what no selected effect explains
 
     @property
     def significant(self) -> list[Fit]:
@@ -303,8 +354,12 @@ class Diagnosis:
     def to_json(self) -> dict:
         return {"baseline_error": self.baseline.error,
                 "effects": [{"kind": f.kind, "parameters": f.parameters, "error": f.error,
-                             "significant": f.significant, "explains": f.explains,
+                             "evidence": f.evidence, "significant": f.significant, "explains": f.explains,
+                             "intervals": f.intervals, "pinned": f.pinned,
                              "alternative_to": f.alternative_to, "given": f.given} for f in self.fits],
+                "selected": [f.kind for f in self.selected],
+                "unexplained": self.unexplained,
+                "discrepancy_levels": self.discrepancy,
                 "baseline": asdict(self.baseline),
                 "fits": [asdict(f) for f in self.fits],
                 "n_channels": self.n_channels, "wall_time_s": self.wall_time_s}
@@ -335,28 +390,51 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
             log(f"diagnose: {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
         ranked = judge(base, fits, obj.n_channels)
         accepted = [f for f in ranked[:1] if f.significant]
-        # refitted with the accepted effects: the kinds that removed misfit on their own
-        promising = tuple(f.kind for f in ranked if np.isfinite(f.J) and base.J - f.J >= MIN_DELTA_J)
+        # refitted with the accepted effects: the kinds that showed evidence on their own
+        promising = tuple(f.kind for f in ranked if np.isfinite(f.J) and f.evidence >= 1.0)
         while accepted and len(accepted) < MAX_EFFECTS:
             nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client)
             if nxt is None:
                 break
             accepted.append(nxt)
-    taken = {f.kind for f in accepted}
-    rest = [f for f in ranked if f.kind not in taken]
-    return Diagnosis(base, accepted + rest, obj.n_channels, time.perf_counter() - t0, fidelity)
+    rest = [f for f in ranked if all(f is not a for a in accepted)]
+    diag = Diagnosis(base, accepted + rest, obj.n_channels, 0.0, fidelity)
+    what_remains(site, bundle, diag)
+    diag.wall_time_s = time.perf_counter() - t0
+    return diag
+
+
+def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
+    """Fill ``diag.discrepancy`` and ``diag.unexplained`` from the model with the selected effects
+    (the baseline when none is): one more run, at the diagnosis fidelity."""
+    from tz3d.compare.metrics import compare_prediction
+    from tz3d.compare.predict import predict
+
+    last = diag.selected[-1] if diag.selected else diag.baseline
+    model = apply_diagnosis(site, diag, bundle) if diag.selected else with_factors(site, diag.baseline.nuisance)
+    fitted = Objective(bundle, diag.fidelity)
+    kept = [c.id for c in fitted.channels]
+    import dataclasses
+
+    cmp = compare_prediction(dataclasses.replace(bundle, channels=tuple(fitted.channels)),
+                             predict(model, bundle, diag.fidelity))
+    diag.discrepancy = {c: max(NOISE_FLOOR, last.per_channel.get(c, NOISE_FLOOR)) for c in kept}
+    excitation = {c.id: c.excitation["sleeper"] for c in fitted.channels
+                  if c.kind == "receptance" and "sleeper" in (c.excitation or {})}
+    diag.unexplained = ev.unexplained(cmp, last.per_channel, excitation)
 
 
 def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[str, ...], jacobian: np.ndarray,
                 fidelity: Fidelity, n_channels: int, client=None) -> Fit | None:
     """Forward selection: with the accepted effects (and their nuisance values) in the model,
-    refit the other kinds; the best is the next effect if it is significant against that model.
-    Nothing is refitted when the accepted effects leave less than MIN_DELTA_J above the noise."""
+    refit the other kinds, and the local kinds again (a second void or spot elsewhere); the
+    best is the next effect if it is significant against that model. Nothing is refitted when
+    the accepted effects leave less than MIN_EVIDENCE above the noise."""
     last = accepted[-1]
-    if last.J_data - NOISE_FLOOR * n_channels < MIN_DELTA_J:
+    if last.J_data - NOISE_FLOOR * n_channels < MIN_EVIDENCE:
         return None
     given = [f.kind for f in accepted]
-    todo = [k for k in kinds if k not in given]
+    todo = [k for k in kinds if k not in given or k in REPEATABLE]
     if not todo:
         return None
     keys = tuple(last.nuisance)
@@ -383,16 +461,21 @@ def apply_diagnosis(site: Site, diag: Diagnosis, bundle: Bundle) -> Site:
     sig = diag.selected
     if not sig:
         return site
-    changes: dict[str, dict] = {}
-    for key, f in sig[-1].nuisance.items():
-        section, name = key.split(".")
-        changes.setdefault(section, {})[name] = getattr(getattr(site, section), name) * f
-    new = site.replace(**changes) if changes else site
+    new = with_factors(site, sig[-1].nuisance)
     effects = [Effect(f.kind, _typed(f.kind, f.parameters)) for f in sig]
     names = ", ".join(f.kind for f in sig)
     import dataclasses
 
     return dataclasses.replace(new.with_effects(*effects), name=f"{site.name} + {names}")
+
+
+def with_factors(site: Site, factors: dict[str, float]) -> Site:
+    """The site with its nominal parameters times the fitted nuisance ``factors`` ("section.key")."""
+    changes: dict[str, dict] = {}
+    for key, f in factors.items():
+        section, name = key.split(".")
+        changes.setdefault(section, {})[name] = getattr(getattr(site, section), name) * f
+    return site.replace(**changes) if changes else site
 
 
 def _typed(kind: str, params: dict) -> dict:

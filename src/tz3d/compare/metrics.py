@@ -22,6 +22,21 @@ PERIODIC_MIN_HZ = 5.0  # periodic residual content is looked for above this freq
 SHIFT_FRACTION = 1.0  # bound on the alignment shift, as a fraction of the model run's duration
 
 
+# displacement transducers are zeroed before the train, but that zero may carry a small unknown
+# offset (measurement spec): a bounded per-channel offset is a nuisance of these quantities
+OFFSET_QUANTITIES = ("sleeper_displacement", "rail_displacement")
+OFFSET_BOUND = 0.1  # |offset| at most this fraction of the channel's range
+
+
+def sensor_offset(ch: Channel, y_model: np.ndarray) -> float:
+    """The channel's zero offset (added to the model) that best fits the data, within
+    +-OFFSET_BOUND of its range; 0 for quantities without one."""
+    if ch.quantity not in OFFSET_QUANTITIES:
+        return 0.0
+    bound = OFFSET_BOUND * (float(np.ptp(ch.y)) or 1.0)
+    return float(np.clip(np.mean(ch.y - y_model), -bound, bound))
+
+
 def noise_level(y: np.ndarray) -> float:
     """Robust noise estimate of a smoothly varying signal: MAD of its second differences / sqrt(6)."""
     d2 = np.diff(y, 2)
@@ -85,6 +100,7 @@ class ChannelError:
     noise: float
     n: int
     shift_s: float | None = None
+    offset: float | None = None  # sensor zero offset fitted (displacement channels), in the channel's unit
     character: dict = field(default_factory=dict)
     # arrays for plots and breakdowns (not serialised)
     x: np.ndarray | None = None
@@ -141,6 +157,8 @@ def channel_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray
                             character=residual_character(-e, logd, logm, None))
     if ch.kind == "time_history":
         shift, ym = align(t_model, y, ch.x, ch.y)
+        offset = sensor_offset(ch, ym)
+        ym = ym + offset
         res = ym - ch.y
         span = float(np.ptp(ch.y)) or 1.0
         sigma = noise_level(ch.y)
@@ -149,7 +167,7 @@ def channel_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray
         dt = float(np.median(np.diff(ch.x)))
         return ChannelError(ch.id, ch.kind, ch.quantity, ch.sleeper, float(np.sqrt(np.mean(res**2))) / span,
                             "nrms", peak, float(np.sqrt(np.mean(res**2))) / sigma, sigma, int(ch.x.size),
-                            shift_s=shift, x=ch.x, data=ch.y, model=ym, low=ch.low, high=ch.high,
+                            shift_s=shift, offset=offset, x=ch.x, data=ch.y, model=ym, low=ch.low, high=ch.high,
                             character=residual_character(res, ch.y, ym, dt))
     res = y - ch.y
     sigma = max(noise_level(ch.y), 0.02 * (float(np.ptp(ch.y)) or 1e-3), 1e-5)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tz3d.compare.metrics import Comparison, align, compare_prediction, noise_level
+from tz3d.compare.metrics import Comparison, align, compare_prediction, noise_level, sensor_offset
 from tz3d.compare.predict import Fidelity, predict
 from tz3d.measurements import Bundle
 from tz3d.params import Site
@@ -90,7 +90,7 @@ class Objective:
                     shift, ym = align(t, y, c.x, c.y)
                     if not fixed_shift:
                         self.shifts[c.id] = shift
-                res = ym - c.y
+                res = ym + sensor_offset(c, ym) - c.y
             parts.append(res / self.sigma[c.id] / np.sqrt(res.size))
         return np.concatenate(parts)
 

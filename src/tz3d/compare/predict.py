@@ -14,6 +14,8 @@ import numpy as np
 from tz3d.measurements import Bundle, Channel
 from tz3d.params import Site
 
+# what a prediction means (part of the cache key): time histories as changes from the gravity state
+PREDICTION_CONVENTION = "train-induced/1"
 # settlement loops inside comparisons run at a coarser fidelity than `tz3d settle`
 SETTLEMENT_FIDELITY = {"analysis": {"settlement_time_step_s": 2e-3}, "settlement": {"max_increment_m": 0.4e-3}}
 
@@ -117,14 +119,18 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
 
 
 def model_time_history(ds, ch: Channel, lay) -> np.ndarray:
-    """The model's series for a time-history channel (quantity at its location)."""
+    """The model's series for a time-history channel (quantity at its location), as field
+    sensors record it: the change from the track loaded by its own weight before the train
+    (measurement spec, channel files)."""
+    from tz3d.simulate import train_induced
+
     q, loc = ch.quantity, ch.location
     if q == "wheel_rail_force":
         return ds.wheel_rail_force.sel(wheel=loc["wheel"]).values
     if q in ("sleeper_displacement", "sleeper_acceleration", "sleeper_ballast_force"):
-        return ds[q].sel(sleeper=loc["sleeper"]).values
+        return train_induced(ds, q).sel(sleeper=loc["sleeper"]).values
     if "x_m" in loc:
         raise ValueError(f"channel {ch.id!r}: rail points by x_m are not supported for time histories yet; "
-                         "use {{ sleeper = i, at = ... }}")
+                         "use { sleeper = i, at = ... }")
     name = q if loc.get("at", "railseat") == "railseat" else f"{q}_midspan"
-    return ds[name].sel(sleeper=loc["sleeper"]).values
+    return train_induced(ds, name).sel(sleeper=loc["sleeper"]).values

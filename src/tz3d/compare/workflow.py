@@ -12,7 +12,7 @@ import numpy as np
 
 from tz3d.compare.breakdown import breakdown
 from tz3d.compare.metrics import Comparison, compare_prediction, extrema_weights
-from tz3d.compare.predict import Fidelity, Prediction, predict, site_for_bundle
+from tz3d.compare.predict import PREDICTION_CONVENTION, Fidelity, Prediction, predict, site_for_bundle
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Site
 from tz3d.results import atomic_write_bytes
@@ -41,7 +41,8 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
     model (with its mesh size)."""
     if cache is None:
         return predict(site, bundle, fidelity, model, mesh_size)
-    what = f"{site.digest()}|{bundle_digest(bundle)}|{fidelity}" + ("" if model == "2d" else f"|{model}|{mesh_size}")
+    what = f"{PREDICTION_CONVENTION}|{site.digest()}|{bundle_digest(bundle)}|{fidelity}"
+    what += "" if model == "2d" else f"|{model}|{mesh_size}"
     key = hashlib.sha256(what.encode()).hexdigest()[:20]
     path = cache / f"{key}.npz"
     if path.exists():

@@ -1,7 +1,19 @@
-"""Synthetic measurement bundles from tz3d's own model, made to differ from the diagnosing
-model the way field data does (no "inverse crime"): nominal parameters perturbed within their
-uncertainty, a finer time step, an arbitrary time origin, spread bands and noise. The hidden
-effects and the perturbations go to ``truth.toml`` (for tests only).
+"""Synthetic measurement bundles, made to differ from the diagnosing model the way field data
+does (no "inverse crime"): nominal parameters perturbed within their uncertainty, a finer time
+step, an arbitrary time origin, spread bands and noise. The hidden effects and the
+perturbations go to ``truth.toml`` (for tests only).
+
+Two forms of the generating model:
+
+- ``form="same"``: tz3d's 2D model itself, white noise (quick checks of the machinery);
+- ``form="independent"`` (the acceptance suite): a 2D model that differs in *form* from the one
+  that fits it: rail beams twice as fine, clamped rail ends, stiffness-proportional Rayleigh
+  damping on top of the discrete dampers, a numerically dissipative Newmark integrator, the
+  parameters a diagnosis does not fit (rail, sleeper, slab beams and block pads, vehicle
+  masses and suspension) perturbed by up to 10 %, and noise that is not white: low-pass
+  coloured noise, a slow drift, a sensor zero offset and a few outliers in time histories;
+  frequency-correlated errors, more scatter where the coherence is low, and outliers in
+  receptances.
 """
 
 from __future__ import annotations
@@ -27,6 +39,22 @@ NUISANCE = (
     ("slab", "rail_pad_damping_ns_per_m"), ("slab", "foundation_bed_modulus_n_per_m3"),
     ("slab", "foundation_damping_ns_per_m2"),
 )
+
+
+# parameters no diagnosis fits (perturbed by the independent form, never fitted back)
+UNFITTED = (
+    ("rail", "bending_stiffness_n_m2"), ("rail", "mass_per_length_kg_per_m"), ("ballasted", "sleeper_mass_kg"),
+    ("slab", "top_block_bending_stiffness_n_m2"), ("slab", "top_block_mass_per_length_kg_per_m"),
+    ("slab", "block_pad_bed_modulus_n_per_m3"), ("slab", "base_slab_bending_stiffness_n_m2"),
+    ("slab", "base_slab_mass_per_length_kg_per_m"), ("vehicle", "wheel_mass_kg"), ("vehicle", "bogie_mass_kg"),
+    ("vehicle", "primary_stiffness_n_per_m"), ("vehicle", "primary_damping_ns_per_m"),
+)
+UNFITTED_SPREAD = 0.1
+# the independent form's discretisation, boundary, damping and integrator
+INDEPENDENT_FORM = {"layout": {"elements_per_bay": 8, "rail_end_condition": "clamped"},
+                    "analysis": {"newmark_beta": 0.3025, "newmark_gamma": 0.6}}
+RAYLEIGH_BETA_S = 2e-5  # stiffness-proportional damping added to C (zeta = pi f beta: 0.6 % at 100 Hz)
+FORMS = ("same", "independent")
 
 
 @dataclass(frozen=True)
@@ -56,11 +84,12 @@ def default_channels(sensor_sleepers=(2, 5, 11, 20), settlement_sleepers=(5, 11)
     return out
 
 
-def perturbed(site: Site, rng: np.random.Generator, spread: float) -> tuple[Site, dict[str, float]]:
+def perturbed(site: Site, rng: np.random.Generator, spread: float,
+              keys: tuple[tuple[str, str], ...] = NUISANCE) -> tuple[Site, dict[str, float]]:
     """Nominal parameters times independent factors uniform in [1 - spread, 1 + spread]."""
     factors: dict[str, float] = {}
     changes: dict[str, dict] = {}
-    for section, key in NUISANCE:
+    for section, key in keys:
         nominal = getattr(getattr(site, section), key)
         if nominal == 0:
             continue
@@ -68,6 +97,60 @@ def perturbed(site: Site, rng: np.random.Generator, spread: float) -> tuple[Site
         factors[f"{section}.{key}"] = f
         changes.setdefault(section, {})[key] = nominal * f
     return site.replace(**changes), factors
+
+
+def independent_system(site: Site):
+    """The independent form's 2D track system: finer rail, clamped ends (from the site) and
+    stiffness-proportional Rayleigh damping added to the discrete dampers."""
+    import dataclasses
+
+    from tz3d.track2d import assemble_track_2d
+
+    system = assemble_track_2d(site)
+    return dataclasses.replace(system, C=(system.C + RAYLEIGH_BETA_S * system.K).tocsc())
+
+
+def coloured_noise(rng: np.random.Generator, n: int, dt: float, corner_hz: float) -> np.ndarray:
+    """Unit-variance noise low-passed by a first-order filter at ``corner_hz`` (AR(1))."""
+    rho = float(np.exp(-2 * np.pi * corner_hz * dt))
+    e = rng.standard_normal(n)
+    out = np.empty(n)
+    out[0] = e[0]
+    for i in range(1, n):
+        out[i] = rho * out[i - 1] + np.sqrt(1 - rho**2) * e[i]
+    return out
+
+
+def field_like_time_noise(rng: np.random.Generator, t: np.ndarray, span: float, noise: float) -> np.ndarray:
+    """Non-white sensor error: half white, half coloured (40-120 Hz corner), a slow drift over the
+    record (up to 2 % of the range), a zero offset (up to 3 %) and outliers (0.2 % of the
+    samples, 6-10 times the noise)."""
+    dt = float(np.median(np.diff(t)))
+    n = t.size
+    err = noise * span * (np.sqrt(0.5) * rng.standard_normal(n)
+                          + np.sqrt(0.5) * coloured_noise(rng, n, dt, rng.uniform(40, 120)))
+    tau = (t - t[0]) / max(t[-1] - t[0], dt)
+    err += span * rng.uniform(-0.02, 0.02) * (tau + 0.5 * np.sin(2 * np.pi * rng.uniform(0.5, 2) * tau))
+    err += span * rng.uniform(-0.03, 0.03)
+    k = rng.choice(n, size=max(1, n // 500), replace=False)
+    err[k] += noise * span * rng.uniform(6, 10, k.size) * rng.choice([-1, 1], k.size)
+    return err
+
+
+def field_like_receptance_factor(rng: np.random.Generator, f: np.ndarray, coherence: np.ndarray,
+                                 noise: float) -> np.ndarray:
+    """Multiplicative receptance error: white and frequency-correlated (over ~8 Hz) log errors,
+    larger where the coherence is low, and two outliers."""
+    from scipy.ndimage import gaussian_filter1d
+
+    df = float(np.median(np.diff(f)))
+    smooth = gaussian_filter1d(rng.standard_normal(f.size), 8.0 / df)
+    smooth /= np.std(smooth) or 1.0
+    scale = noise * (1 + 2 * (1 - coherence))
+    loge = scale * (np.sqrt(0.5) * rng.standard_normal(f.size) + np.sqrt(0.5) * smooth)
+    k = rng.choice(f.size, size=2, replace=False)
+    loge[k] += noise * rng.uniform(6, 10, 2) * rng.choice([-1, 1], 2)
+    return np.exp(loge)
 
 
 def _csv(header: list[str], cols: list[np.ndarray]) -> bytes:
@@ -81,15 +164,22 @@ def _csv(header: list[str], cols: list[np.ndarray]) -> bytes:
 def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0.03, seed: int = 0,
                channels: list[ChannelSpec] | None = None, parameter_spread: float = 0.2,
                dt: float = 2.5e-4, sample_dt: float = 1e-3, settlement_mgt=(0.5, 1, 2, 4, 8, 12),
-               name: str = "synthetic transition") -> Path:
+               name: str = "synthetic transition", form: str = "same") -> Path:
     """Write a bundle folder ``out`` (bundle.toml, one CSV per channel, truth.toml)."""
     from tz3d.settlement import accumulate_settlement
     from tz3d.simulate import compute_receptance, simulate_passby
 
+    if form not in FORMS:
+        raise ValueError(f"form {form!r}: allowed {', '.join(FORMS)}")
+    independent = form == "independent"
     rng = np.random.default_rng(seed)
     channels = default_channels() if channels is None else channels
     truth_site, factors = perturbed(site, rng, parameter_spread)
+    unfitted: dict[str, float] = {}
+    if independent:
+        truth_site, unfitted = perturbed(truth_site.replace(**INDEPENDENT_FORM), rng, UNFITTED_SPREAD, UNFITTED)
     truth_site = truth_site.with_effects(*effects)
+    system = independent_system(truth_site) if independent else None
     out = Path(out)
     files: dict[str, bytes] = {}
     tables = []
@@ -100,13 +190,16 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     for c in rec:
         key = (c.excitation["sleeper"], c.excitation["at"])
         if key not in recs:
-            recs[key] = compute_receptance(truth_site, c.excitation["sleeper"], excitation=c.excitation["at"])
+            recs[key] = compute_receptance(truth_site, c.excitation["sleeper"], excitation=c.excitation["at"],
+                                           system=system)
         ds = recs[key]
         resp = "point" if c.response == c.excitation else (
             "cross_railseat" if c.response["at"] == "railseat" else "midspan")
         f = ds.frequency.values
-        mag = ds.receptance_magnitude.sel(response=resp).values * np.exp(noise * rng.standard_normal(f.size))
         coh = np.clip(1 - 0.5 * np.exp(-f / 10.0), 0, 1)
+        error = field_like_receptance_factor(rng, f, coh, noise) if independent else \
+            np.exp(noise * rng.standard_normal(f.size))
+        mag = ds.receptance_magnitude.sel(response=resp).values * error
         files[f"{c.id}.csv"] = _csv(["frequency_hz", "magnitude_m_per_n", "coherence"], [f, mag, coh])
         tables.append({"id": c.id, "kind": "receptance", "file": f"{c.id}.csv", "excitation": c.excitation,
                        "response": c.response, "valid_hz": [20.0, 500.0]})
@@ -116,14 +209,15 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     if th:
         from tz3d.compare.predict import model_time_history
 
-        ds = simulate_passby(truth_site, dt=dt)
+        ds = simulate_passby(truth_site, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
         t = ds.time.values[::step]
         origin = float(rng.uniform(-0.5, 0.5))
         for c in th:
             y = model_time_history(ds, c, _layout(truth_site))[::step]
             span = float(np.ptp(y)) or 1.0
-            value = y + noise * span * rng.standard_normal(y.size)
+            value = y + (field_like_time_noise(rng, t, span, noise) if independent
+                         else noise * span * rng.standard_normal(y.size))
             spread = 0.05 * span + 0.05 * np.abs(y - y[0])  # wagon-to-wagon variability
             files[f"{c.id}.csv"] = _csv(["time_s", "value", "low", "high"],
                                         [t - origin, value, value - spread, value + spread])
@@ -145,8 +239,9 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
                          "notes": "synthetic bundle made by tz3d synth"},
                 "train": {"speed_m_per_s": site.vehicle.speed_m_per_s, "axle_load_kg": site.vehicle.axle_load_kg},
                 "channels": tables}
-    truth = {"effects": [e.to_dict() for e in effects], "noise": noise, "seed": seed,
-             "parameter_factors": factors, "time_step_s": dt, "sample_step_s": sample_dt}
+    truth = {"effects": [e.to_dict() for e in effects], "noise": noise, "seed": seed, "form": form,
+             "parameter_factors": factors, "unfitted_factors": unfitted, "time_step_s": dt,
+             "sample_step_s": sample_dt}
     for fname, data in files.items():
         atomic_write_bytes(out / fname, data)
     atomic_write_bytes(out / "truth.toml", tomli_w.dumps(truth).encode())

@@ -36,7 +36,21 @@ def explanation(fit, diag) -> str:
             f"Physically: {html.escape(info.meaning)}. In the data it shows as: "
             f"{html.escape(info.time_history)}; in receptances: {html.escape(info.receptance)}. "
             f"What points to it here: it explains {html.escape(where or 'the misfit spread over many channels')}; "
-            f"the total error falls from {diag.baseline.error:.2f} to {fit.error:.2f} times the noise.</p>")
+            f"the total error falls from {diag.baseline.error:.2f} to {fit.error:.2f} times the noise "
+            f"(evidence {fit.evidence:.1f}). 95 % intervals: {html.escape(describe_intervals(fit) or 'none')}.</p>")
+
+
+def describe_intervals(f) -> str:
+    """95 % intervals in words; keys the data cannot pin down are said to be so."""
+    parts = []
+    for key, (lo, hi) in f.intervals.items():
+        if isinstance(lo, list):
+            continue
+        text = f"{key} {lo:.3g} to {hi:.3g}"
+        if not f.pinned.get(key, True):
+            text += " (spans its bounds: the data cannot pin it down)"
+        parts.append(text)
+    return "; ".join(parts)
 
 
 def ranking_row(k: int, f) -> str:
@@ -44,8 +58,18 @@ def ranking_row(k: int, f) -> str:
     verdict = ("yes" if f.significant else "no") + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
     if f.given:
         verdict += f" (fitted with {', '.join(f.given)} in the model)"
-    cells = [str(k + 1), f.kind, fitted, f"{f.error:.2f}", verdict, ", ".join(f.explains), str(f.evaluations)]
+    cells = [str(k + 1), f.kind, fitted, describe_intervals(f), f"{f.error:.2f}", f"{f.evidence:.1f}", verdict,
+             ", ".join(f.explains), str(f.evaluations)]
     return "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>"
+
+
+def unexplained_section(diag) -> str:
+    if not diag.unexplained:
+        return "<p>Every fitted channel is explained to within twice its noise variance.</p>"
+    items = "".join(f"<li>{html.escape(u['text'])} (misfit {u['misfit']:.1f} noise variances)</li>"
+                    for u in diag.unexplained)
+    return ("<p>After the selected effects these channels keep a misfit that no effect of the catalogue "
+            f"removes; the physics that could lie behind each:</p><ul>{items}</ul>")
 
 
 def write_diagnosis(diag, bundle, out: Path) -> None:
@@ -65,6 +89,8 @@ def write_diagnosis(diag, bundle, out: Path) -> None:
         words = ("<p><b>No effect is significant.</b> After the uncertain nominal parameters were fitted, no "
                  "effect of the catalogue removes enough misfit above the noise to be told apart from it: "
                  f"the baseline model explains the data to {diag.baseline.error:.2f} times its noise.</p>")
+    from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
+
     nuis = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.3f}</td></tr>" for k, v in diag.baseline.nuisance.items())
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diagnosis</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
@@ -73,8 +99,12 @@ td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}</style></head><bod
 <p>Baseline error {diag.baseline.error:.2f} times the noise ({diag.n_channels} channels fitted; settlement
 channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {diag.wall_time_s:.0f} s.</p>
 <h2>Verdict</h2>{words}
-<h2>Ranking</h2><table><tr><th>#</th><th>effect</th><th>fitted</th><th>error [x noise]</th>
-<th>significant</th><th>explains</th><th>model runs</th></tr>{rows}</table>
+<h2>Unexplained</h2>{unexplained_section(diag)}
+<h2>Ranking</h2><p>Evidence: the misfit an effect removes in each channel, in units of that channel's
+discrepancy level (the misfit no explanation removes), summed; significant from {min_evidence:g} when it
+also removes half of one channel's misfit above its discrepancy level.</p>
+<table><tr><th>#</th><th>effect</th><th>fitted</th><th>95 % intervals</th><th>error [x noise]</th>
+<th>evidence</th><th>significant</th><th>explains</th><th>model runs</th></tr>{rows}</table>
 <h2>Nuisance factors of the baseline fit</h2><table><tr><th>parameter</th><th>factor</th></tr>{nuis}</table>
 </body></html>"""
     atomic_write_bytes(out / "report.html", page.encode())

@@ -1,0 +1,220 @@
+"""The diagnosis's acceptance suite, without the inverse crime.
+
+Every bundle is made by the independent form of the synthetic generator
+(``synthesize(form="independent")``: finer rail, clamped rail ends, Rayleigh damping, a
+dissipative integrator, unfitted parameters perturbed by up to 10 %, noise that is not white),
+with the hidden truths off the screening grid (voids next to sensors, spots between them, dips
+between grid points, a shear damping ratio unlike the generator's), several seeds per kind, and
+bundles with no effect to measure the false-positive rate. The diagnosing model is the nominal
+default site.
+
+``run_case`` diagnoses one case and returns a JSON-able record; ``run_suite`` caches each record
+in a folder (an interrupted suite resumes where it stopped).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tz3d.params import Effect, default_site
+
+KW0 = {"ballasted": {"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}}
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    effects: tuple[tuple[str, dict], ...]
+    seed: int
+    site_changes: dict = field(default_factory=dict)
+
+
+def _e(kind: str, **p) -> tuple[str, dict]:
+    return kind, p
+
+
+# magnitudes chosen visible to these sensors: each truth's signature carries a few noise variances
+# in at least one channel (``visibility``, recorded with each case); a 1 mm void next to a sensor
+# leaves under one (0.9 at sleeper 12), and no rule can tell it from the noise
+SINGLE = (
+    Case("void-s12", (_e("voided_sleepers", sleepers=(12,), gaps_m=(0.0020,)),), 1),
+    Case("void-s5", (_e("voided_sleepers", sleepers=(5,), gaps_m=(0.0013,)),), 2),
+    Case("soft-7-11", (_e("support_stiffness_variation", sleepers=(7, 8, 9, 10, 11), factor=0.5),), 3),
+    Case("soft-19-20", (_e("support_stiffness_variation", sleepers=(19, 20), factor=0.4),), 4),
+    Case("shear-100", (_e("ballast_shear_coupling", k_w_n_per_m=100e6, c_w_ns_per_m=150e3),), 5, KW0),
+    Case("usp-55", (_e("under_sleeper_pads", k_n_per_m=55e6, c_ns_per_m=40e3),), 6),
+    Case("oor-w3", (_e("wheel_out_of_roundness", wheel=3, wavelength_m=0.41, amplitude_m=0.0006, phase_rad=1.1),), 7),
+    Case("dip-6.47", (_e("rail_irregularity", center_x_m=6.47, length_m=0.7, depth_m=0.003),), 8),
+    Case("dip-2.95", (_e("rail_irregularity", center_x_m=2.95, length_m=0.7, depth_m=0.0028),), 9),
+    Case("void-s21", (_e("voided_sleepers", sleepers=(21,), gaps_m=(0.0022,)),), 10),
+)
+DOUBLE = (
+    Case("voids-5+12", (_e("voided_sleepers", sleepers=(5,), gaps_m=(0.0012,)),
+                        _e("voided_sleepers", sleepers=(12,), gaps_m=(0.0020,))), 11),
+    Case("soft-10-12+dip-4.1", (_e("support_stiffness_variation", sleepers=(10, 11, 12), factor=0.5),
+                                _e("rail_irregularity", center_x_m=4.1, length_m=0.7, depth_m=0.0028)), 12),
+)
+NULL = tuple(Case(f"none-{k}", (), 100 + k) for k in range(1, 11))
+CASES = SINGLE + DOUBLE + NULL
+
+
+def magnitude(kind: str, p: dict) -> float:
+    """The one number a user quotes for an effect."""
+    return {"voided_sleepers": lambda: p["gaps_m"][0], "ballast_shear_coupling": lambda: p["k_w_n_per_m"],
+            "support_stiffness_variation": lambda: p["factor"], "under_sleeper_pads": lambda: p["k_n_per_m"],
+            "wheel_out_of_roundness": lambda: p["amplitude_m"], "rail_irregularity": lambda: p["depth_m"]}[kind]()
+
+
+MAGNITUDE_KEY = {"voided_sleepers": "gaps_m", "ballast_shear_coupling": "k_w_n_per_m",
+                 "support_stiffness_variation": "factor", "under_sleeper_pads": "k_n_per_m",
+                 "wheel_out_of_roundness": "amplitude_m", "rail_irregularity": "depth_m"}
+
+
+def located(kind: str, fitted: dict, truth: dict) -> bool:
+    """At the right place: sleepers within one of the truth's centre, the right wheel, a dip
+    within one bay."""
+    if kind in ("voided_sleepers", "support_stiffness_variation"):
+        return abs(float(np.mean(fitted["sleepers"])) - float(np.mean(truth["sleepers"]))) <= 1.0
+    if kind == "wheel_out_of_roundness":
+        return fitted["wheel"] == truth["wheel"]
+    if kind == "rail_irregularity":
+        return abs(fitted["center_x_m"] - truth["center_x_m"]) <= default_site().layout.sleeper_spacing_m
+    return True
+
+
+def visibility(case: Case) -> dict[str, float]:
+    """Energy of the hidden effects' signature in each time-history channel, in units of the
+    variance of 3 % noise: mean((y_with - y_without)^2) / (0.03 range)^2, nominal model, 2 ms."""
+    from tz3d.compare.predict import model_time_history
+    from tz3d.measurements import Channel
+    from tz3d.measurements.synth import default_channels
+    from tz3d.simulate import simulate_passby
+
+    site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
+    ds0 = simulate_passby(site, dt=2e-3)
+    ds1 = simulate_passby(site.with_effects(*[Effect(k, p) for k, p in case.effects]), dt=2e-3)
+    out = {}
+    for c in default_channels():
+        if c.kind != "time_history":
+            continue
+        ch = Channel(c.id, c.kind, "", np.zeros(1), np.zeros(1), quantity=c.quantity, location=c.location)
+        y0, y1 = model_time_history(ds0, ch, None), model_time_history(ds1, ch, None)
+        out[c.id] = float(np.mean((y1 - y0) ** 2) / (0.03 * np.ptp(y0)) ** 2)
+    return out
+
+
+def run_case(case: Case, folder: Path) -> dict:
+    """Make the case's bundle, diagnose it, apply the selection and score before and after."""
+    from tz3d.compare.diagnose import apply_diagnosis, diagnose
+    from tz3d.compare.objective import full_comparison
+    from tz3d.compare.predict import Fidelity
+    from tz3d.measurements import read_bundle
+    from tz3d.measurements.synth import default_channels, synthesize
+
+    site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
+    effects = [Effect(k, p) for k, p in case.effects]
+    channels = [c for c in default_channels() if c.kind != "settlement"]
+    path = synthesize(site, effects, folder / "bundles" / case.name, seed=case.seed, channels=channels,
+                      form="independent", noise=0.03)
+    t0 = time.perf_counter()
+    diag = diagnose(site, path)
+    wall = time.perf_counter() - t0
+    bundle = read_bundle(path)
+    fid = Fidelity(settlement=False)
+    before = full_comparison(site, bundle, fid).total
+    after = full_comparison(apply_diagnosis(site, diag, bundle), bundle, fid).total
+    found = []
+    for f in diag.selected:
+        found.append({"kind": f.kind, "parameters": f.parameters, "intervals": f.intervals, "pinned": f.pinned,
+                      "evidence": f.evidence, "error": f.error, "given": f.given})
+    truths = [{"kind": k, "parameters": {key: list(v) if isinstance(v, tuple) else v for key, v in p.items()}}
+              for k, p in case.effects]
+    return {"case": case.name, "truth": truths, "selected": found,
+            "ranking": [(f.kind, round(f.evidence, 2), f.significant, f.location) for f in diag.fits],
+            "baseline_error": diag.baseline.error, "error_before": before, "error_after": after,
+            "unexplained": [u["text"] for u in diag.unexplained], "wall_time_s": wall,
+            "visibility": visibility(case) if case.effects else {}}
+
+
+def judge_case(record: dict) -> dict:
+    """Per truth: found (selected, first for a single effect), located, magnitude within the
+    fitted interval; for a null case whether anything was selected (a false positive)."""
+    sel = record["selected"]
+    out = {"false_positive": bool(sel) and not record["truth"], "truths": []}
+    for k, t in enumerate(record["truth"]):
+        kind, p = t["kind"], t["parameters"]
+        same = [s for s in sel if s["kind"] == kind and located(kind, s["parameters"], p)]
+        if len(record["truth"]) == 1:
+            same = [s for s in sel[:1] if s["kind"] == kind]
+        hit = same[0] if same else None
+        entry = {"kind": kind, "found": hit is not None, "located": bool(hit) and located(kind, hit["parameters"], p)}
+        if hit:
+            key = MAGNITUDE_KEY[kind]
+            entry["magnitude"] = magnitude(kind, hit["parameters"])
+            entry["truth"] = magnitude(kind, p)
+            iv = hit["intervals"].get(key)
+            entry["interval"] = iv
+            entry["in_interval"] = bool(iv) and iv[0] <= entry["truth"] <= iv[1]
+        del k
+        out["truths"].append(entry)
+    return out
+
+
+def run_suite(folder: Path, cases=CASES, log=print) -> list[dict]:
+    """Every case (records cached as ``folder/records/<case>.json``)."""
+    folder = Path(folder)
+    (folder / "records").mkdir(parents=True, exist_ok=True)
+    out = []
+    for case in cases:
+        rec_path = folder / "records" / f"{case.name}.json"
+        if rec_path.exists():
+            out.append(json.loads(rec_path.read_text()))
+            continue
+        rec = run_case(case, folder)
+        from tz3d.results import atomic_write_json
+
+        atomic_write_json(rec_path, rec)
+        log(f"{case.name}: selected {[s['kind'] for s in rec['selected']]}, "
+            f"{rec['error_before']:.2f} -> {rec['error_after']:.2f}, {rec['wall_time_s']:.0f} s")
+        out.append(rec)
+    return out
+
+
+def table(records: list[dict]) -> str:
+    """The acceptance table (Markdown) of docs/diagnosis.md."""
+    rows = ["| case | hidden | found | location | magnitude (95 % interval) [truth] | error before -> after | time |",
+            "| --- | --- | --- | --- | --- | --- | --- |"]
+    for rec in records:
+        j = judge_case(rec)
+        if not rec["truth"]:
+            found = ", ".join(s["kind"] for s in rec["selected"]) or "nothing (correct)"
+            rows.append(f"| {rec['case']} | none | {found} | - | - | {rec['error_before']:.2f} -> "
+                        f"{rec['error_after']:.2f} | {rec['wall_time_s']:.0f} s |")
+            continue
+        for t, e in zip(rec["truth"], j["truths"], strict=True):
+            mag = "-"
+            if e["found"]:
+                iv = e.get("interval")
+                ivs = f" ({iv[0]:.3g}-{iv[1]:.3g})" if iv else ""
+                mag = f"{e['magnitude']:.3g}{ivs} [{e['truth']:.3g}]"
+            hit = [s for s in rec["selected"] if s["kind"] == t["kind"]]
+            loc = _location(hit[0]["parameters"], t["kind"]) if hit else "-"
+            rows.append(f"| {rec['case']} | {t['kind']} | {'yes' if e['found'] else 'no'} | {loc} | {mag} | "
+                        f"{rec['error_before']:.2f} -> {rec['error_after']:.2f} | {rec['wall_time_s']:.0f} s |")
+    return "\n".join(rows)
+
+
+def _location(p: dict, kind: str) -> str:
+    if "sleepers" in p:
+        s = p["sleepers"]
+        return f"sleepers {s[0]}-{s[-1]}" if len(s) > 1 else f"sleeper {s[0]}"
+    if kind == "wheel_out_of_roundness":
+        return f"wheel {p['wheel']}, {p['wavelength_m']:.3f} m"
+    if kind == "rail_irregularity":
+        return f"x {p['center_x_m']:.2f} m, {p['length_m']:.2f} m long"
+    return "-"

@@ -1,0 +1,211 @@
+"""Evidence for an effect when no model explains the data down to its noise.
+
+Field data differ from any model in form (discretisation, damping, boundaries, parameters
+nobody fits), so after the best fit every channel keeps a misfit of its own: its
+**discrepancy level** D_c (mean squared residual in noise variances, at least 1). An effect is
+judged by the misfit it removes in each channel in units of that channel's D_c:
+
+    E = sum_c (J_c,baseline - J_c,effect) / D_c  +  (prior_baseline - prior_effect)
+        - PENALTY_PER_PARAMETER * n_parameters
+
+A channel that no catalogue effect improves (D_c ~ J_c,baseline) adds almost nothing, so it
+cannot dilute the evidence of the channels an effect does explain, and a channel an effect
+brings down to its discrepancy adds its whole excess. D_c is the lowest misfit that the
+baseline or any fitted candidate reaches in the channel: what stays unexplained by every
+explanation tried is taken as model-form discrepancy (or physics outside the catalogue,
+reported by :func:`unexplained`).
+
+Uncertainty: the Gauss-Newton covariance of a fit, with each channel's rows weighted by its
+effective number of independent samples (from the residual's autocorrelation: a model-form
+residual is smooth, far from white) over its discrepancy level.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
+PENALTY_PER_PARAMETER = 0.25  # evidence charged per fitted effect parameter
+Z95 = 1.96
+
+
+def discrepancy_levels(baseline_per_channel: dict[str, float], fits) -> dict[str, float]:
+    """D_c: the lowest misfit of each channel over the baseline and every finite fit (>= 1)."""
+    out = {}
+    for c, j0 in baseline_per_channel.items():
+        js = [f.per_channel[c] for f in fits if np.isfinite(f.J) and c in f.per_channel]
+        out[c] = max(NOISE_FLOOR, min([j0, *js]))
+    return out
+
+
+def channel_gains(baseline_per_channel: dict[str, float], per_channel: dict[str, float],
+                  levels: dict[str, float]) -> dict[str, float]:
+    """Misfit removed in each channel, in units of its discrepancy level."""
+    return {c: (j0 - per_channel.get(c, j0)) / levels[c] for c, j0 in baseline_per_channel.items()}
+
+
+def evidence(baseline, fit, levels: dict[str, float]) -> float:
+    """E of the module docstring (baseline and fit are diagnose.Fit)."""
+    if not np.isfinite(fit.J):
+        return -math.inf
+    gains = channel_gains(baseline.per_channel, fit.per_channel, levels)
+    prior_gain = (baseline.J - baseline.J_data) - (fit.J - fit.J_data)
+    return float(sum(gains.values()) + prior_gain - PENALTY_PER_PARAMETER * fit.n_parameters)
+
+
+def effective_samples(res: np.ndarray) -> float:
+    """n / tau, tau the integrated autocorrelation time of ``res`` (summed up to the first
+    non-positive autocorrelation): the number of independent samples a correlated residual
+    is worth."""
+    x = np.asarray(res, dtype=float) - np.mean(res)
+    n = x.size
+    if n < 4 or not np.any(x):
+        return float(max(n, 1))
+    f = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:n]
+    ac = ac / ac[0]
+    stop = np.flatnonzero(ac <= 0)
+    m = int(stop[0]) if stop.size else n
+    tau = max(1.0, 1.0 + 2.0 * float(ac[1:m].sum()))
+    return n / tau
+
+
+def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[np.ndarray],
+                            n_prior: int) -> np.ndarray:
+    """Covariance of the fitted vector from the least-squares Jacobian ``jac`` at the residual
+    ``r`` (data rows, then ``n_prior`` prior rows). Each channel's rows are weighted by
+    n_eff / D (its effective sample count over its discrepancy level): our residual counts a
+    channel as one observation, so this turns it into n_eff observations at the level the
+    model actually reaches."""
+    Jw = np.array(jac, dtype=float, copy=True)
+    for rows in channel_rows:
+        rc = r[rows]
+        level = max(NOISE_FLOOR, float(rc @ rc))
+        Jw[rows] *= math.sqrt(effective_samples(rc) / level)
+    info = Jw.T @ Jw
+    return np.linalg.pinv(info, rcond=1e-12, hermitian=True)
+
+
+def parameter_intervals(build, theta: np.ndarray, sigma: np.ndarray, lower: np.ndarray,
+                        upper: np.ndarray) -> tuple[dict, dict]:
+    """95 % intervals of an effect's keys from the fitting-space theta +- 1.96 sigma (clipped
+    to the bounds), and per key whether the data pin it down (False when the interval reaches
+    both bounds of its fitting parameter)."""
+    base = build(theta).parameters
+    intervals: dict[str, list] = {}
+    pinned: dict[str, bool] = {}
+    for i in range(theta.size):
+        lo_th, hi_th = theta.copy(), theta.copy()
+        lo_th[i] = max(lower[i], theta[i] - Z95 * sigma[i])
+        hi_th[i] = min(upper[i], theta[i] + Z95 * sigma[i])
+        a, b = build(lo_th).parameters, build(hi_th).parameters
+        spans_bounds = bool(theta[i] - Z95 * sigma[i] <= lower[i] and theta[i] + Z95 * sigma[i] >= upper[i])
+        for key, v in base.items():
+            if isinstance(v, (tuple, list)):
+                if not all(isinstance(e, float) for e in v) or list(a[key]) == list(v) == list(b[key]):
+                    continue
+                lo = [min(p, q) for p, q in zip(a[key], b[key], strict=True)]
+                hi = [max(p, q) for p, q in zip(a[key], b[key], strict=True)]
+                intervals[key] = [lo[0], hi[0]] if len(lo) == 1 else [lo, hi]
+            elif isinstance(v, float) and (a[key] != v or b[key] != v):
+                intervals[key] = [min(a[key], b[key]), max(a[key], b[key])]
+            else:
+                continue
+            pinned[key] = not spans_bounds
+    return intervals, pinned
+
+
+# --- what stays unexplained --------------------------------------------------------------
+
+UNEXPLAINED_LEVEL = 3.0  # a channel is reported when its misfit stays above this (noise variances)
+
+RECEPTANCE_HINTS = (  # (band upper edge Hz, ballasted side, slab side)
+    (50.0, "the track-subgrade resonance: layered or frequency-dependent soil stiffness and wave radiation "
+           "that one subgrade spring-damper per sleeper cannot hold",
+     "the slab on its foundation: base-slab bending and the slab's support (voids or a stiff layer under "
+     "the slab, foundation stiffness that varies along the slab)"),
+    (200.0, "the sleeper-on-ballast resonance: ballast mass and stiffness distribution under the sleeper",
+     "top-block and block-pad dynamics: block-pad stiffness, block length and joints"),
+    (math.inf, "the rail-on-pad resonance: frequency-dependent pad stiffness, rail cross-section dynamics",
+     "the rail-on-pad resonance on the slab: frequency-dependent pad stiffness"),
+)
+
+
+DISPLAY_UNITS = {"sleeper_displacement": (1e3, "mm"), "rail_displacement": (1e3, "mm"),
+                 "rail_bending_moment": (1e-3, "kN m"), "sleeper_ballast_force": (1e-3, "kN"),
+                 "wheel_rail_force": (1e-3, "kN"), "sleeper_acceleration": (1.0, "m/s^2")}
+
+
+def receptance_hint(f_lo: float, f_hi: float, slab_side: bool) -> str:
+    centre = math.sqrt(f_lo * f_hi)
+    for edge, ballasted, slab in RECEPTANCE_HINTS:
+        if centre < edge:
+            return slab if slab_side else ballasted
+    return ""
+
+
+def worst_band(x: np.ndarray, r: np.ndarray) -> tuple[int, int]:
+    """The contiguous run of samples around the largest |r| (smoothed) where it stays above
+    half its peak."""
+    from scipy.ndimage import median_filter
+
+    a = median_filter(np.abs(r), size=max(3, r.size // 16) | 1, mode="nearest")  # outliers are no band
+    i = int(np.argmax(a))
+    lo = i
+    while lo > 0 and a[lo - 1] >= 0.5 * a[i]:
+        lo -= 1
+    hi = i
+    while hi < a.size - 1 and a[hi + 1] >= 0.5 * a[i]:
+        hi += 1
+    return lo, hi
+
+
+def unexplained(comparison, per_channel: dict[str, float], sleeper_of_excitation: dict[str, int]) -> list[dict]:
+    """The channels whose misfit stays above UNEXPLAINED_LEVEL after the best explanation, each
+    with where (frequency band or time window), how much, and the physics outside the
+    catalogue that could lie behind it. ``comparison`` is the best model's Comparison."""
+    out = []
+    for ch in comparison.channels:
+        J = per_channel.get(ch.id)
+        if J is None or J < UNEXPLAINED_LEVEL or ch.x is None:
+            continue
+        entry = {"channel": ch.id, "misfit": float(J)}
+        if ch.kind == "receptance":
+            e = np.log10(ch.data) - np.log10(ch.model)  # measured minus model (Eq. 17)
+            lo, hi = worst_band(ch.x, e)
+            band = e[lo:hi + 1]
+            f_lo, f_hi = float(ch.x[lo]), float(ch.x[hi])
+            slab = sleeper_of_excitation.get(ch.id, 1) < 0
+            entry.update(where=f"{f_lo:.0f}-{f_hi:.0f} Hz", band_hz=[f_lo, f_hi],
+                         size=f"{float(np.max(np.abs(band))):.2f} decades",
+                         direction="model too stiff" if float(np.mean(band)) > 0 else "model too soft",
+                         physics=receptance_hint(f_lo, f_hi, slab))
+            entry["text"] = (f"{ch.id} {entry['where']}, {entry['size']} ({entry['direction']}): "
+                             f"{entry['physics']}")
+        elif ch.kind == "time_history":
+            r = ch.model - ch.data
+            lo, hi = worst_band(ch.x, r)
+            char = ch.character
+            shares = {k: char.get(f"{k}_share", 0.0) for k in ("offset", "scale", "shift", "periodic")}
+            main = max(shares, key=shares.get)
+            physics = {
+                "offset": "a sensor zero or a static preload beyond the allowed offset",
+                "scale": "load or sensor calibration (axle load, transducer gain) or a stiffness the "
+                         "nuisance factors cannot reach",
+                "shift": "train speed or sensor position",
+                "periodic": f"periodic excitation at {char.get('periodic_hz', float('nan')):.0f} Hz outside the "
+                            "catalogue (wheel or rail roughness harmonics, sleeper passing)",
+            }[main] if shares[main] > 0.3 else "a local support condition near this sensor that no catalogue " \
+                                               "effect reproduces"
+            scale, unit = DISPLAY_UNITS.get(ch.quantity, (1.0, ""))
+            rms = float(np.sqrt(np.mean(r[lo:hi + 1] ** 2))) * scale
+            entry.update(where=f"t {ch.x[lo]:.2f}-{ch.x[hi]:.2f} s", window_s=[float(ch.x[lo]), float(ch.x[hi])],
+                         size=f"RMS {rms:.3g} {unit} in the window",
+                         character=main if shares[main] > 0.3 else "mixed", physics=physics)
+            entry["text"] = f"{ch.id} {entry['where']}, {entry['size']}: {physics}"
+        else:
+            continue
+        out.append(entry)
+    return sorted(out, key=lambda e: -e["misfit"])

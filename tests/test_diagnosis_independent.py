@@ -1,0 +1,52 @@
+"""Issue 11 acceptance: the diagnosis on data made by a model that differs in form from the one
+that fits it (tz3d.compare.acceptance: finer rail, clamped ends, Rayleigh damping, a dissipative
+integrator, unfitted parameters perturbed by up to 10 %, noise that is not white, truths off the
+screening grid). 22 full diagnoses (about 2 h on 2 cores): slow. Set TZ3D_ACCEPTANCE_DIR to a
+folder to keep the records and resume an interrupted run.
+"""
+
+import functools
+import os
+import tempfile
+from pathlib import Path
+
+import pytest
+
+from tz3d.compare.acceptance import DOUBLE, NULL, SINGLE, judge_case, run_suite, table
+
+pytestmark = pytest.mark.slow
+
+
+@functools.cache
+def records(which: str) -> list[dict]:
+    folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
+    cases = {"single": SINGLE, "double": DOUBLE, "null": NULL}[which]
+    recs = run_suite(folder, cases)
+    print(table(recs))  # shown by -rA
+    return recs
+
+
+def test_single_effects_ranked_first_and_significant_in_9_of_10():
+    recs = records("single")
+    found = [judge_case(r)["truths"][0]["found"] for r in recs]
+    assert sum(found) >= 9, table(recs)
+
+
+def test_single_effects_are_located_and_sized():
+    """Located wherever found, and the applied selection lowers the error."""
+    for r in records("single"):
+        t = judge_case(r)["truths"][0]
+        if t["found"]:
+            assert t["located"], r
+            assert r["error_after"] < r["error_before"], r
+
+
+def test_two_effect_bundles_find_both():
+    recs = records("double")
+    for r in recs:
+        assert all(t["found"] and t["located"] for t in judge_case(r)["truths"]), table([r])
+
+
+def test_at_most_one_false_positive_in_10_bundles_without_an_effect():
+    recs = records("null")
+    assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)

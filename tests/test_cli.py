@@ -2,6 +2,7 @@ import json
 import subprocess
 import sys
 
+import pytest
 import xarray as xr
 
 from tz3d.cli import main
@@ -44,3 +45,29 @@ def test_effects_listing(capsys):
     for kind in ("voided_sleepers", "ballast_shear_coupling", "support_stiffness_variation",
                  "under_sleeper_pads", "wheel_out_of_roundness", "rail_irregularity"):
         assert kind in text
+
+
+BAD_OPTIONS = [  # (arguments, words the message must hold)
+    (["run", "--dt", "1.0"], ["--dt", "1.0", "[1e-06, 0.01]"]),
+    (["run", "--dt", "0"], ["--dt", "0 s"]),
+    (["run", "--dt=-1e-3"], ["--dt", "-1e-3"]),
+    (["run", "--dt", "nan"], ["--dt", "nan"]),
+    (["diagnose", "--data", "nowhere", "--dt", "1e9"], ["--dt", "1e9"]),
+]
+
+
+@pytest.mark.parametrize("argv,words", BAD_OPTIONS, ids=lambda a: " ".join(a) if isinstance(a, list) else "")
+def test_bad_options_exit_2_naming_the_option_without_traceback(argv, words, tmp_path):
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "tz3d.cli", *argv, "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 2, p.stderr
+    assert all(w in p.stderr for w in words), p.stderr
+    assert "Traceback" not in p.stderr
+    assert not out.exists()
+
+
+def test_version_and_a_closed_pipe_end_cleanly():
+    v = subprocess.run([sys.executable, "-m", "tz3d.cli", "--version"], capture_output=True, text=True)
+    assert v.returncode == 0 and v.stdout.startswith("tz3d ")
+    p = subprocess.run(f"'{sys.executable}' -m tz3d.cli effects | head -1", shell=True, capture_output=True, text=True)
+    assert "Traceback" not in p.stderr and p.stdout.startswith("voided_sleepers")

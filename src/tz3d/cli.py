@@ -7,6 +7,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from tz3d import __version__
 from tz3d.measurements import BundleError
 from tz3d.params import SiteError, load_site
 
@@ -139,9 +140,10 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
+    import dataclasses
     import json
 
-    from tz3d.compare.diagnose import apply_diagnosis, diagnose
+    from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, apply_diagnosis, diagnose
     from tz3d.measurements import read_bundle
     from tz3d.params import save_site
     from tz3d.reports.diagnosis_report import write_diagnosis
@@ -149,7 +151,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     site = load_site(args.config)
     bundle = read_bundle(args.data)
     kinds = tuple(args.kinds.split(",")) if args.kinds else None
-    diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler)
+    fidelity = DIAGNOSIS_FIDELITY if args.dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=args.dt)
+    diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler, fidelity=fidelity)
     out = Path(args.out)
     write_diagnosis(diag, bundle, out)
     if args.apply:
@@ -305,6 +308,21 @@ def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, dat
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
+TIME_STEP_RANGE = (1e-6, 0.01)  # s, as analysis.time_step_s
+
+
+def time_step(text: str) -> float:
+    """--dt: a time step in TIME_STEP_RANGE (argparse turns the error into a usage error, exit 2)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
+    lo, hi = TIME_STEP_RANGE
+    if not lo <= value <= hi:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text} s is outside the allowed range [{lo:g}, {hi:g}] s")
+    return value
+
+
 def mesh_size_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-size", type=float, default=None, metavar="H",
                    help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
@@ -319,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="one pass-by of the two bogies")
     common(p)
-    p.add_argument("--dt", type=float, default=None, help="time step [s] (default: the site's)")
+    p.add_argument("--dt", type=time_step, default=None, help="time step [s] (default: the site's)")
     p.add_argument("--plots", action="store_true", help="write PNG plots next to the results")
     p.add_argument("--frames", type=int, default=None, help="3D: pass-by snapshots to render (default 6)")
     p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
@@ -357,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="2D versus 3D on one site: receptances, pass-by, settlement, cost (report)")
     common(p, model=False)
     mesh_size_option(p)
-    p.add_argument("--dt", type=float, default=None, help="3D pass-by time step [s] (default solid3d.time_step_s)")
+    p.add_argument("--dt", type=time_step, default=None, help="3D pass-by time step [s] (default solid3d.time_step_s)")
     p.add_argument("--receptance-points", type=int, default=12, help="3D receptance frequencies per point")
     p.add_argument("--traffic-mgt", type=float, default=12.0, help="traffic for the settlement comparison [MGT]")
     commands["bench"] = cmd_bench
@@ -374,6 +392,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--apply", action="store_true", help="write DIR/site.toml with the significant effects")
     p.add_argument("--kinds", help="comma-separated subset of effect kinds")
     p.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
+    p.add_argument("--dt", type=time_step, default=None,
+                   help="pass-by time step of the fits [s] (default 0.002; 0.004 is twice as fast and coarser)")
     commands["diagnose"] = cmd_diagnose
 
     p = sub.add_parser("synth", help="synthetic bundle with hidden effects and realistic noise")
@@ -410,18 +430,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
+    parser.add_argument("--version", action="version", version=f"tz3d {__version__}")
     args = parser.parse_args(argv)
     try:
         return args._commands[args.command](args)
-    except SiteError as exc:
+    except (SiteError, BundleError, ValueError, RuntimeError) as exc:
+        if getattr(args, "debug", False):
+            raise
         print(f"tz3d: error: {exc}", file=sys.stderr)
         return 2
-    except BundleError as exc:
-        print(f"tz3d: error: {exc}", file=sys.stderr)
-        return 2
-    except (ValueError, RuntimeError) as exc:
-        print(f"tz3d: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print("tz3d: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:  # e.g. tz3d effects | head
+        sys.stderr.close()
+        return 0
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: one line, not a traceback
+        if getattr(args, "debug", False):
+            raise
+        print(f"tz3d: unexpected error ({type(exc).__name__}): {exc}; run again with --debug for the traceback",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -71,3 +71,24 @@ def test_version_and_a_closed_pipe_end_cleanly():
     assert v.returncode == 0 and v.stdout.startswith("tz3d ")
     p = subprocess.run(f"'{sys.executable}' -m tz3d.cli effects | head -1", shell=True, capture_output=True, text=True)
     assert "Traceback" not in p.stderr and p.stdout.startswith("voided_sleepers")
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["synth", "--noise", "nan"], ["--noise", "nan", "[0, 0.5]"]),
+    (["synth", "--noise", "-1"], ["--noise", "-1"]),
+    (["synth", "--effect", "voided_sleepers", "--set", "sleepers=[99]", "--set", "gaps_m=[0.001]"],
+     ["sleepers", "99", "1..48"]),
+])
+def test_bad_synth_input_exits_2_before_writing(argv, words, tmp_path):
+    out = tmp_path / "bundle"
+    p = subprocess.run([sys.executable, "-m", "tz3d.cli", *argv, "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 2 and all(w in p.stderr for w in words), p.stderr
+    assert "Traceback" not in p.stderr and not out.exists()
+
+
+def test_synth_refuses_an_existing_bundle_without_force(tmp_path):
+    out = tmp_path / "bundle"
+    out.mkdir()
+    (out / "bundle.toml").write_text("keep me")
+    assert main(["synth", "--out", str(out), "--quiet"]) == 2
+    assert (out / "bundle.toml").read_text() == "keep me"

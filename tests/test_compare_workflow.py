@@ -1,18 +1,20 @@
 """synth -> compare -> diagnose -> apply -> compare again: the error falls."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from tz3d.cli import main
-from tz3d.compare.diagnose import diagnose
+from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, diagnose
 from tz3d.compare.workflow import run_compare
 from tz3d.measurements import read_bundle
 from tz3d.measurements.synth import default_channels, synthesize
 from tz3d.params import Effect, default_site, load_site
 
 NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
+FAST = dataclasses.replace(DIAGNOSIS_FIDELITY, dt=4e-3)  # a 4 ms pass-by: twice as fast as the default
 
 
 # the bundles differ in form from the diagnosing model (the default suite's subset of the
@@ -72,7 +74,7 @@ def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
     before = folder_digest(void_bundle)
     out = tmp_path / "diag"
     assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
-                 "--kinds", "voided_sleepers"]) == 0
+                 "--kinds", "voided_sleepers", "--dt", "0.004"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert set(printed) == {"baseline_error", "effects", "selected", "unexplained"}
     e = printed["effects"][0]
@@ -89,7 +91,7 @@ def test_nothing_significant_without_a_hidden_effect(null_bundle):
     """Model-form error is no effect: the baseline stays well above the noise (the slab
     receptance's antiresonance sits elsewhere in the data), nothing is significant, and the
     report names the slab receptance band as unexplained."""
-    diag = diagnose(default_site(), null_bundle, kinds=("voided_sleepers", "under_sleeper_pads"))
+    diag = diagnose(default_site(), null_bundle, kinds=("voided_sleepers", "under_sleeper_pads"), fidelity=FAST)
     assert diag.significant == [], [(f.kind, f.error, f.evidence, diag.baseline.error) for f in diag.fits]
     assert diag.baseline.error > 2.0
     slab = [u for u in diag.unexplained if u["channel"].startswith("rec-slab")]

@@ -25,9 +25,13 @@ CHECKS = {
                                      and all(v["3d"] > 0 for v in r["settlement_m"].values())),
     "passby_2d": lambda r: (r["voided_peak_displacement_s11_m"] > r["baseline_peak_displacement_s11_m"] + 5e-4
                             and r["voided_peak_force_s10_n"] > r["baseline_peak_force_s10_n"]),
+    # independent-form data: the void is found and sized (the truth inside its interval), the
+    # error falls, and the slab receptance's model-form misfit is reported, not forced onto it
     "diagnosis_tutorial": lambda r: (r["found"] == "voided_sleepers" and r["parameters"]["sleepers"] == [11]
                                      and abs(r["parameters"]["gaps_m"][0] / 0.0012 - 1) < 0.25
-                                     and r["after"] <= 0.5 * r["before"]),
+                                     and r["intervals"]["gaps_m"][0] <= 0.0012 <= r["intervals"]["gaps_m"][1]
+                                     and r["after"] < r["before"]
+                                     and any(c.startswith("rec-slab") for c in r["unexplained"])),
     "settlement_2d": lambda r: 3 <= r["peak_sleeper"] <= 12 and r["differential_kw120_m"] > r["differential_kw0_m"],
 }
 

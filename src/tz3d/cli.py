@@ -187,10 +187,18 @@ def cmd_synth(args: argparse.Namespace) -> int:
             except tomllib.TOMLDecodeError:
                 raise ValueError(f"--set {item!r}: value must be a number or a list like [5, 6]") from None
         effects.append(parse_effect(table, f"--effect #{k + 1}"))
+    from tz3d.params.site import check_site
+
+    check_site(site.with_effects(*effects), "--effect")  # sleepers outside the track, before any run
     channels = default_channels()
     if args.no_settlement:
         channels = [c for c in channels if c.kind != "settlement"]
-    out = synthesize(site, effects, Path(args.out), noise=args.noise, seed=args.seed, channels=channels)
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()) and not args.force:
+        raise ValueError(f"--out {out}: the folder exists and is not empty (a bundle is never overwritten; "
+                         "--force replaces it)")
+    out = synthesize(site, effects, out, noise=args.noise, seed=args.seed, channels=channels, form=args.form,
+                     replace=args.force)
     log(args, f"bundle with {len(effects)} hidden effect(s) -> {out}")
     return 0
 
@@ -323,6 +331,17 @@ def time_step(text: str) -> float:
     return value
 
 
+def noise_level(text: str) -> float:
+    """--noise: a fraction of each channel's range in [0, 0.5]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= value <= 0.5:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"{text} is outside the allowed range [0, 0.5]")
+    return value
+
+
 def mesh_size_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-size", type=float, default=None, metavar="H",
                    help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
@@ -400,8 +419,13 @@ def build_parser() -> argparse.ArgumentParser:
     common(p, model=False)
     p.add_argument("--effect", action=EffectAction, dest="effects", default=[], help="effect kind to hide")
     p.add_argument("--set", action=EffectAction, dest="effects", help="key=value for the last --effect")
-    p.add_argument("--noise", type=float, default=0.03, help="noise level (fraction of each channel's range)")
+    p.add_argument("--noise", type=noise_level, default=0.03,
+                   help="noise level: fraction of each channel's range, in [0, 0.5] (default 0.03)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--form", choices=["same", "independent"], default="same",
+                   help="generating model: tz3d's own 2D model with white noise, or one that differs in form "
+                        "(finer rail, clamped ends, Rayleigh damping, unfitted parameters +-10 %%, non-white noise)")
+    p.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     p.add_argument("--no-settlement", action="store_true", help="leave out the settlement channels (fast)")
     commands["synth"] = cmd_synth
 

@@ -164,8 +164,9 @@ def _csv(header: list[str], cols: list[np.ndarray]) -> bytes:
 def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0.03, seed: int = 0,
                channels: list[ChannelSpec] | None = None, parameter_spread: float = 0.2,
                dt: float = 2.5e-4, sample_dt: float = 1e-3, settlement_mgt=(0.5, 1, 2, 4, 8, 12),
-               name: str = "synthetic transition", form: str = "same") -> Path:
-    """Write a bundle folder ``out`` (bundle.toml, one CSV per channel, truth.toml)."""
+               name: str = "synthetic transition", form: str = "same", replace: bool = False) -> Path:
+    """Write a bundle folder ``out`` (bundle.toml, one CSV per channel, truth.toml); with
+    ``replace``, files of an earlier bundle there that this one does not write are removed."""
     from tz3d.settlement import accumulate_settlement
     from tz3d.simulate import compute_receptance, simulate_passby
 
@@ -242,6 +243,11 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     truth = {"effects": [e.to_dict() for e in effects], "noise": noise, "seed": seed, "form": form,
              "parameter_factors": factors, "unfitted_factors": unfitted, "time_step_s": dt,
              "sample_step_s": sample_dt}
+    if replace and out.is_dir():
+        keep = {*files, "truth.toml", "bundle.toml"}
+        for old in out.iterdir():
+            if old.is_file() and old.name not in keep and old.suffix in (".csv", ".toml"):
+                old.unlink()
     for fname, data in files.items():
         atomic_write_bytes(out / fname, data)
     atomic_write_bytes(out / "truth.toml", tomli_w.dumps(truth).encode())

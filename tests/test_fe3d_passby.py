@@ -52,6 +52,8 @@ def test_3d_passby_converges_in_time_step(small):
     assert np.all(change < 0.04)  # the moment peak also moves with where the steps sample the wheel
 
 
+# slow (27 s): the energy check of the Newmark step on the 3D system; make test-slow
+@pytest.mark.slow
 def test_free_vibration_conserves_energy_without_damping(small):
     site, system = small
     u0 = solve_static(system, rail_point_load(system, [5.7], [1e5]), gravity=False).u

@@ -47,6 +47,8 @@ def _ballasted_peaks(site, at, mesh_size, freqs):
     return receptance_peaks(freqs, mag), mag
 
 
+# slow (33 s): 45 complex factorisations; make test-slow
+@pytest.mark.slow
 def test_3d_ballasted_receptance_peaks_in_the_source_bands(mesh_cache):
     """Track-on-foundation resonance 20-80 Hz and rail-on-pad resonance 250-350 Hz (physics page:
     measured 30 and 290 Hz, 2D model 40 and 290 Hz), on a shortened transition."""

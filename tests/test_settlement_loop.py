@@ -60,12 +60,14 @@ def quick_calibrated():
 # the two trends of the source at the comparisons' fidelity (2 ms, 0.4 mm cap): 3.37 vs 2.92 mm
 # differential, 5.91 vs 5.44 mm at sleeper 5 (2026-12-14; at the default fidelity the margins are
 # larger, docs/benchmarks.md)
+@pytest.mark.slow  # the example settlement_2d checks the shear trend in the default suite
 def test_shear_coupling_gives_more_differential_settlement(quick_calibrated):
     kw0 = accumulate_settlement(quick_site(ballasted={"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}),
                                 12.0)
     assert float(differential_settlement(quick_calibrated)[-1]) > float(differential_settlement(kw0)[-1]) + 0.2e-3
 
 
+@pytest.mark.slow  # 17 s; the default suite keeps the monotone, resume and shear-trend checks
 def test_heavier_axles_settle_more(quick_calibrated):
     heavy = accumulate_settlement(quick_site(vehicle={"axle_load_kg": 32500.0}), 12.0)
     for s in (5, 11):

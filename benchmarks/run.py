@@ -54,23 +54,28 @@ def bench_settlement() -> list[tuple[str, float, str, str]]:
              f"{ds.attrs['steps']} steps; settlement s5 {s5:.2f} mm, s11 {s11:.2f} mm")]
 
 
-def bench_diagnosis() -> list[tuple[str, float, str, str]]:
+def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
+    """A full diagnosis of an independent-form bundle (the acceptance suite's void-s5 case, or
+    with ``two`` its voids-5+12 case): targets 5 min for one effect, 8 min for two."""
     import tempfile
     from pathlib import Path
 
+    from tz3d.compare.acceptance import DOUBLE, SINGLE
     from tz3d.compare.diagnose import diagnose
-    from tz3d.measurements.synth import synthesize
+    from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import Effect
 
+    case = DOUBLE[0] if two else SINGLE[1]
     site = default_site()
+    channels = [c for c in default_channels() if c.kind != "settlement"]
     with tempfile.TemporaryDirectory() as tmp:
-        path = synthesize(site, [Effect("voided_sleepers", {"sleepers": (5,), "gaps_m": (0.001,)})],
-                          Path(tmp) / "bundle", noise=0.03, seed=5)
+        path = synthesize(site, [Effect(k, p) for k, p in case.effects], Path(tmp) / "bundle", noise=0.03,
+                          seed=case.seed, channels=channels, form="independent")
         t, diag = timed(lambda: diagnose(site, path), repeat=1)
-    first = diag.fits[0]
-    return [("diagnosis, whole catalogue (4 rec + 8 th + 2 settlement)", t, "< 300 s",
-             f"{diag.baseline.evaluations + sum(f.evaluations for f in diag.fits)} model runs; first: "
-             f"{first.kind} significant={first.significant}")]
+    runs = diag.baseline.evaluations + sum(f.evaluations for f in diag.fits)
+    return [(f"diagnosis, whole catalogue, {case.name} (independent form, 4 rec + 8 th)", t,
+             "< 480 s" if two else "< 300 s",
+             f"{runs} model runs; selected: {', '.join(f.kind for f in diag.selected) or 'none'}")]
 
 
 def fe3d_child(mesh_size: float, backend: str) -> dict:
@@ -177,7 +182,8 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
 
 
 CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
-         "diagnosis": bench_diagnosis, "fe3d": bench_fe3d, "passby3d": bench_passby3d}
+         "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
+         "passby3d": bench_passby3d}
 
 
 def main() -> int:

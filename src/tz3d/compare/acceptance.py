@@ -138,7 +138,8 @@ def run_case(case: Case, folder: Path) -> dict:
             "ranking": [(f.kind, round(f.evidence, 2), f.significant, f.location) for f in diag.fits],
             "baseline_error": diag.baseline.error, "error_before": before, "error_after": after,
             "unexplained": [u["text"] for u in diag.unexplained], "wall_time_s": wall,
-            "visibility": visibility(case) if case.effects else {}}
+            "visibility": visibility(case) if case.effects else {},
+            "diagnosis": diag.to_json()}  # every fit's per-channel misfit: a rule can be re-judged offline
 
 
 def judge_case(record: dict) -> dict:

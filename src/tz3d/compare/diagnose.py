@@ -279,9 +279,7 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
     """95 % intervals of the effect's keys and of the nuisance factors refitted with it, from
     the Gauss-Newton covariance with each channel weighted by its effective samples over its
     discrepancy level (compare/evidence.py)."""
-    rows = [obj.rows([c.id]) for c in obj.channels]
-    n_prior = r.size - sum(x.size for x in rows)
-    cov = ev.gauss_newton_covariance(jac, r, rows, n_prior)
+    cov = ev.gauss_newton_covariance(jac, r, [obj.rows([c.id]) for c in obj.channels])
     sigma = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     intervals, pinned = ev.parameter_intervals(prop.build, x[:n_th], sigma[:n_th], lo[:n_th], hi[:n_th])
     for j, key in enumerate(free_keys):

@@ -72,10 +72,9 @@ def effective_samples(res: np.ndarray) -> float:
     return n / tau
 
 
-def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[np.ndarray],
-                            n_prior: int) -> np.ndarray:
+def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[np.ndarray]) -> np.ndarray:
     """Covariance of the fitted vector from the least-squares Jacobian ``jac`` at the residual
-    ``r`` (data rows, then ``n_prior`` prior rows). Each channel's rows are weighted by
+    ``r`` (the channels' data rows, then the prior rows, left as they are). Each channel's rows are weighted by
     n_eff / D (its effective sample count over its discrepancy level): our residual counts a
     channel as one observation, so this turns it into n_eff observations at the level the
     model actually reaches."""

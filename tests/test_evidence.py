@@ -1,0 +1,65 @@
+"""The evidence rule and the intervals of compare/evidence.py on cases with known answers."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from tz3d.compare import evidence as ev
+from tz3d.measurements.synth import coloured_noise
+
+
+def test_effective_samples_white_and_coloured():
+    rng = np.random.default_rng(0)
+    assert ev.effective_samples(rng.standard_normal(4000)) == pytest.approx(4000, rel=0.05)
+    rho = math.exp(-2 * math.pi * 20 * 1e-3)
+    expected = 4000 * (1 - rho) / (1 + rho)  # AR(1)
+    assert ev.effective_samples(coloured_noise(rng, 4000, 1e-3, 20.0)) == pytest.approx(expected, rel=0.3)
+
+
+def fit(per_channel, J_data=None, prior=0.0, n=1):
+    J_data = sum(per_channel.values()) if J_data is None else J_data
+    return SimpleNamespace(per_channel=per_channel, J=J_data + prior, J_data=J_data, n_parameters=n)
+
+
+def test_a_channel_no_effect_improves_does_not_dilute_the_evidence():
+    """The same gain in the sensor channel counts the same with or without a slab receptance
+    that keeps a misfit of 150 (model-form error)."""
+    base = fit({"disp": 10.0, "slab": 150.0})
+    effect = fit({"disp": 1.5, "slab": 149.0})
+    other = fit({"disp": 9.5, "slab": 151.0})
+    levels = ev.discrepancy_levels(base.per_channel, [effect, other])
+    assert levels == {"disp": 1.5, "slab": 149.0}
+    e = ev.evidence(base, effect, levels)
+    alone = ev.evidence(fit({"disp": 10.0}), fit({"disp": 1.5}), {"disp": 1.5})
+    assert e == pytest.approx(alone + 1 / 149, rel=1e-9) and e > 5
+    assert ev.evidence(base, other, levels) < 0.5
+
+
+def test_gauss_newton_intervals_cover_a_linear_truth():
+    """y = a t + noise (white, sigma 1, one channel normalised like Objective): the 95 % interval
+    of a holds the truth in about 95 % of 200 draws."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 1, 400)
+    hits = 0
+    for _ in range(200):
+        y = 2.0 * t + rng.standard_normal(t.size)
+        a = float(t @ y / (t @ t))
+        r = (a * t - y) / math.sqrt(t.size)
+        jac = (t / math.sqrt(t.size))[:, None]
+        sigma = math.sqrt(ev.gauss_newton_covariance(jac, r, [np.arange(t.size)])[0, 0])
+        hits += abs(a - 2.0) <= ev.Z95 * sigma
+    assert 180 <= hits <= 199
+
+
+def test_intervals_spanning_the_bounds_are_not_pinned():
+    from tz3d.params import Effect
+
+    def build(th):
+        return Effect("under_sleeper_pads", {"k_n_per_m": 10 ** th[0], "c_ns_per_m": 3e4})
+
+    iv, pinned = ev.parameter_intervals(build, np.array([8.0]), np.array([5.0]), np.array([7.0]), np.array([9.5]))
+    assert iv["k_n_per_m"] == pytest.approx([1e7, 10**9.5]) and pinned == {"k_n_per_m": False}
+    iv, pinned = ev.parameter_intervals(build, np.array([8.0]), np.array([0.01]), np.array([7.0]), np.array([9.5]))
+    assert iv["k_n_per_m"][0] < 1e8 < iv["k_n_per_m"][1] and pinned == {"k_n_per_m": True}

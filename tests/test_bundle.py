@@ -112,3 +112,51 @@ def test_cli_reports_bundle_errors(bundle, tmp_path, capsys):
     assert main(["compare", "--data", str(bundle), "--out", str(tmp_path / "c"), "--quiet"]) == 2
     assert "disp-s5" in capsys.readouterr().err
     shutil.rmtree(tmp_path / "c", ignore_errors=True)
+
+
+def test_a_spreadsheet_bom_header_is_read(bundle):
+    (bundle / "disp.csv").write_bytes(b"\xef\xbb\xbf" + FILES["disp.csv"].encode())
+    assert read_bundle(bundle).channel("disp-s5").x.size == 3
+
+
+@pytest.mark.parametrize("edit,words", [
+    (('file = "disp.csv"', 'file = "../other/disp.csv"'), ["disp-s5", "inside the bundle folder"]),
+    (('file = "disp.csv"', 'file = "/etc/passwd"'), ["disp-s5", "inside the bundle folder"]),
+    (("valid_hz = [20.0, 500.0]", "valid_hz = [1000.0, 2000.0]"), ["rec-b", "valid_hz", "fewer than 2"]),
+])
+def test_bundle_paths_and_bands_are_checked_at_read_time(bundle, edit, words):
+    (bundle / "bundle.toml").write_text(MANIFEST.replace(*edit))
+    with pytest.raises(BundleError) as e:
+        read_bundle(bundle)
+    assert all(w in str(e.value) for w in words), str(e.value)
+
+
+def test_a_binary_manifest_is_named(bundle):
+    (bundle / "bundle.toml").write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(BundleError, match="bundle.toml: not a UTF-8"):
+        read_bundle(bundle)
+
+
+@pytest.mark.parametrize("edit,words", [
+    (("location = { sleeper = 5 }\nfile = \"disp.csv\"", "location = { sleeper = 99 }\nfile = \"disp.csv\""),
+     ["disp-s5", "outside the modelled track", "99"]),
+    (("excitation = { sleeper = 25", "excitation = { sleeper = -40"), ["rec-b", "excitation", "-40"]),
+    (('name = "test"', 'name = "test"\nsleeper_spacing_m = 0.65'), ["sleeper_spacing_m = 0.65", "0.6"]),
+])
+def test_a_bundle_that_does_not_fit_the_site_is_named_before_any_run(bundle, edit, words):
+    from tz3d.compare.predict import site_for_bundle
+    from tz3d.params import default_site
+
+    (bundle / "bundle.toml").write_text(MANIFEST.replace(*edit))
+    with pytest.raises(BundleError) as e:
+        site_for_bundle(default_site(), read_bundle(bundle))
+    assert all(w in str(e.value) for w in words), str(e.value)
+
+
+def test_a_unit_slip_is_flagged(bundle):
+    from tz3d.compare.predict import site_for_bundle
+    from tz3d.params import default_site
+
+    (bundle / "disp.csv").write_text("time_s,value\n0.0,0.1\n0.001,2.5\n0.002,0.3\n")  # mm written as m
+    with pytest.raises(BundleError, match="disp-s5.*unit slip"):
+        site_for_bundle(default_site(), read_bundle(bundle))

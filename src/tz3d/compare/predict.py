@@ -40,8 +40,50 @@ class Prediction:
     t: dict[str, np.ndarray] = field(default_factory=dict)
 
 
+# a value past these is a unit slip (mm written as m, kN as N), not a measurement
+PLAUSIBLE_MAX = {"sleeper_displacement": 0.05, "rail_displacement": 0.05, "rail_bending_moment": 1e6,
+                 "sleeper_ballast_force": 5e6, "wheel_rail_force": 5e6, "sleeper_acceleration": 1e4,
+                 "receptance": 1e-5, "settlement": 0.5}
+
+
+def check_bundle_against_site(site: Site, bundle: Bundle) -> None:
+    """Every channel inside the modelled track, the bundle's layout the site's, the values in
+    plausible SI ranges; a BundleError naming the manifest, the channel and the limit."""
+    from tz3d.layout import build_layout
+    from tz3d.measurements import BundleError
+
+    manifest = bundle.path / "bundle.toml"
+    spacing = bundle.site.get("sleeper_spacing_m")
+    if spacing is not None and abs(spacing - site.layout.sleeper_spacing_m) > 1e-6 * spacing:
+        raise BundleError(f"{manifest}: site.sleeper_spacing_m = {spacing:g} m, but the model's "
+                          f"layout.sleeper_spacing_m is {site.layout.sleeper_spacing_m:g} m: the sensors would be "
+                          "placed at the wrong x (set the site file's layout to the bundle's)")
+    lay = build_layout(site)
+    x_lo, x_hi = float(lay.node_x[0]), float(lay.node_x[-1])
+    for c in bundle.channels:
+        where = f"{manifest}: channel {c.id!r}"
+        for name, point in (("location", c.location), ("excitation", c.excitation), ("response", c.response)):
+            if not point or "wheel" in point:
+                continue
+            try:
+                x = lay.point_x(point)
+                if point.get("at") == "midspan":
+                    lay.index_of(int(point["sleeper"]) + (1 if point["sleeper"] > 0 else -1))
+            except ValueError as exc:
+                raise BundleError(f"{where}: {name} {point} is outside the modelled track: {exc}") from None
+            if not x_lo <= x <= x_hi:
+                raise BundleError(f"{where}: {name} x = {x:g} m is outside the modelled rail ({x_lo:g} to {x_hi:g} m)")
+        limit = PLAUSIBLE_MAX.get(c.quantity or c.kind)
+        peak = float(np.max(np.abs(c.y)))
+        if limit is not None and peak > limit:
+            raise BundleError(f"{where}: values up to {peak:g} exceed the plausible {limit:g} (SI units) for "
+                              f"{c.quantity or c.kind}: a unit slip (mm written as m, kN as N)?")
+
+
 def site_for_bundle(site: Site, bundle: Bundle) -> Site:
-    """The site with the bundle's train (speed, axle load) where the bundle gives one."""
+    """The site with the bundle's train (speed, axle load) where the bundle gives one; the
+    bundle is checked against the site's layout first (check_bundle_against_site)."""
+    check_bundle_against_site(site, bundle)
     if bundle.train:
         return site.replace(vehicle={"speed_m_per_s": float(bundle.train["speed_m_per_s"]),
                                      "axle_load_kg": float(bundle.train["axle_load_kg"])})

@@ -110,8 +110,11 @@ def read_channel_csv(path: Path, kind: str, cid: str) -> dict[str, np.ndarray]:
     where = f"{path}: channel {cid!r}"
     if not path.is_file():
         raise BundleError(f"{where}: file not found")
-    with path.open(newline="") as fh:
-        rows = list(csv.reader(fh))
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:  # a spreadsheet export may start with a BOM
+            rows = list(csv.reader(fh))
+    except UnicodeDecodeError:
+        raise BundleError(f"{where}: not a UTF-8 text (CSV) file") from None
     if not rows:
         raise BundleError(f"{where}: empty file, expected header {','.join(required)}")
     header = [h.strip() for h in rows[0]]
@@ -166,7 +169,9 @@ def read_bundle(path: str | Path) -> Bundle:
     if not manifest.is_file():
         raise BundleError(f"{manifest}: not found (a bundle is a folder with bundle.toml)")
     try:
-        meta = tomllib.loads(manifest.read_text())
+        meta = tomllib.loads(manifest.read_text(encoding="utf-8-sig"))
+    except UnicodeDecodeError:
+        raise BundleError(f"{manifest}: not a UTF-8 text (TOML) file") from None
     except tomllib.TOMLDecodeError as exc:
         raise BundleError(f"{manifest}: not valid TOML: {exc}") from None
     if meta.get("schema") != SCHEMA:
@@ -200,6 +205,8 @@ def read_bundle(path: str | Path) -> Bundle:
         if not isinstance(fname, str) or not fname:
             raise BundleError(f"{where}: 'file' is required")
         fpath = folder / fname
+        if Path(fname).is_absolute() or not fpath.resolve().is_relative_to(folder.resolve()):
+            raise BundleError(f"{where}: file {fname!r} must lie inside the bundle folder {folder}")
         kw: dict = {}
         if kind == "receptance":
             kw["excitation"] = _rail_point(t.get("excitation"), f"{where}: excitation")
@@ -228,6 +235,12 @@ def read_bundle(path: str | Path) -> Bundle:
             kw["location"] = _sleeper_location(t.get("location"), f"{where}: location")
         arrays = read_channel_csv(fpath, kind, cid)
         cols = COLUMNS[kind][0]
+        if "valid_hz" in kw:
+            f = arrays[cols[0]]
+            lo, hi = kw["valid_hz"]
+            if np.count_nonzero((f >= lo) & (f <= hi) & (f > 0)) < 2:
+                raise BundleError(f"{where}: valid_hz = [{lo:g}, {hi:g}] holds fewer than 2 of the data's "
+                                  f"frequencies ({f[0]:g}-{f[-1]:g} Hz in {fname})")
         channels.append(Channel(cid, kind, fpath, arrays[cols[0]], arrays[cols[1]],
                                 low=arrays.get("low"), high=arrays.get("high"),
                                 coherence=arrays.get("coherence"), **kw))

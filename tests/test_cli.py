@@ -92,3 +92,38 @@ def test_synth_refuses_an_existing_bundle_without_force(tmp_path):
     (out / "bundle.toml").write_text("keep me")
     assert main(["synth", "--out", str(out), "--quiet"]) == 2
     assert (out / "bundle.toml").read_text() == "keep me"
+
+
+def test_out_that_is_a_file_or_inside_a_bundle_is_refused(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    assert main(["run", "--out", str(f), "--quiet"]) == 2 and f.read_text() == "x"
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    (bundle / "bundle.toml").write_text("schema = 'tz-measurements/1'\n")
+    assert main(["compare", "--data", str(bundle), "--out", str(bundle / "out"), "--quiet"]) == 2
+    assert sorted(p.name for p in bundle.iterdir()) == ["bundle.toml"]
+
+
+def test_a_second_run_into_a_locked_folder_is_refused(tmp_path):
+    import fcntl
+
+    out = tmp_path / "out"
+    out.mkdir()
+    with (out / ".tz3d.lock").open("a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        p = subprocess.run([sys.executable, "-m", "tz3d.cli", "run", "--out", str(out)], capture_output=True, text=True)
+    assert p.returncode == 2 and "another tz3d run" in p.stderr and not (out / "result.nc").exists()
+
+
+def test_outputs_follow_the_umask(tmp_path):
+    import os
+
+    from tz3d.results import atomic_write_bytes
+
+    old = os.umask(0o022)
+    try:
+        atomic_write_bytes(tmp_path / "a.txt", b"x")
+        assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644  # mkstemp alone gives 0600
+    finally:
+        os.umask(old)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -194,7 +195,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.no_settlement:
         channels = [c for c in channels if c.kind != "settlement"]
     out = Path(args.out)
-    if out.exists() and any(out.iterdir()) and not args.force:
+    if out.exists() and any(p.name != ".tz3d.lock" for p in out.iterdir()) and not args.force:
         raise ValueError(f"--out {out}: the folder exists and is not empty (a bundle is never overwritten; "
                          "--force replaces it)")
     out = synthesize(site, effects, out, noise=args.noise, seed=args.seed, channels=channels, form=args.form,
@@ -452,12 +453,55 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+FOLDER_COMMANDS = ("run", "receptance", "settle", "mesh", "static", "demo", "bench", "compare", "diagnose",
+                   "synth", "calibrate")  # commands whose --out is a folder
+
+
+@contextlib.contextmanager
+def output_folder(args: argparse.Namespace):
+    """Check --out before any computation and hold an advisory lock on it while the command
+    runs: a file, a folder inside a measurement bundle (except for synth, which writes one) or
+    an unwritable place is refused; a second tz3d run into the same folder is refused while the
+    first holds it. A folder this creates and leaves empty (a command that failed on its input)
+    is removed again."""
+    if args.command not in FOLDER_COMMANDS or not getattr(args, "out", None):
+        yield
+        return
+    import fcntl
+    import os
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out}: is a file, not a folder")
+    inside = [p for p in (out.resolve(), *out.resolve().parents) if (p / "bundle.toml").is_file()]
+    if inside and not (args.command == "synth" and inside[0] == out.resolve()):
+        raise ValueError(f"--out {out}: lies inside the measurement bundle {inside[0]} (bundles are never written to)")
+    existing = next(p for p in (out.resolve(), *out.resolve().parents) if p.exists())
+    if not os.access(existing, os.W_OK):
+        raise ValueError(f"--out {out}: {existing} is not writable")
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    lock_path = out / ".tz3d.lock"
+    with lock_path.open("a") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ValueError(f"--out {out}: another tz3d run is writing into this folder") from None
+        try:
+            yield
+        finally:
+            lock_path.unlink(missing_ok=True)
+            if created and not any(out.iterdir()):
+                out.rmdir()
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     parser.add_argument("--version", action="version", version=f"tz3d {__version__}")
     args = parser.parse_args(argv)
     try:
-        return args._commands[args.command](args)
+        with output_folder(args):
+            return args._commands[args.command](args)
     except (SiteError, BundleError, ValueError, RuntimeError) as exc:
         if getattr(args, "debug", False):
             raise

@@ -91,9 +91,17 @@ def run_metadata(model: str, site_digest: str, wall_time_s: float, dofs: int, st
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
 
 
+START_UP_S = 0.1  # summary peaks leave out the first 0.1 s of a pass-by (the start-up of the vehicle model)
+
+
 def peak_summary(ds: xr.Dataset) -> dict[str, dict[str, float]]:
-    """Peak absolute value of each time-history variable, overall and at sleepers 5 and 11."""
+    """Peak absolute value of each time-history variable, overall and at sleepers 5 and 11,
+    after the first START_UP_S of the run: the vehicle starts in static equilibrium, but its
+    wheel-rail force overshoots by about 1.6 % in the first steps (157.0 kN at 0.5 ms against
+    156.0 kN at most afterwards on the default site), far from every sensor."""
     out: dict[str, dict[str, float]] = {}
+    if "time" in ds.dims and ds.time.size > 1:
+        ds = ds.sel(time=ds.time >= float(ds.time[0]) + START_UP_S)
     for name in ds.data_vars:
         var = ds[name]
         if "time" not in var.dims or name == "wheel_position":

@@ -65,6 +65,9 @@ def test_compare_report_and_history(void_bundle, tmp_path):
     assert worst["sleeper"] == 11
     history = json.loads((tmp_path / "history.json").read_text())
     assert history[-1]["revision"] == "baseline" and history[-1]["total_error"] == pytest.approx(cmp.total)
+    assert history[-1]["bundle"] == str(void_bundle.resolve()) and len(history[-1]["bundle_digest"]) == 16
+    run_compare(default_site(), void_bundle, tmp_path / "r0b", revision="baseline")  # a re-run replaces
+    assert len(json.loads((tmp_path / "history.json").read_text())) == 1
     assert folder_digest(void_bundle) == before
 
 

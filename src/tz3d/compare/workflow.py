@@ -80,6 +80,7 @@ def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path
     write_comparison(cmp, bd, out, f"{site.name} versus {bundle.site.get('name')}", meta)
     default = site.name if model == "2d" else f"{site.name} (3D)"
     append_history(history, {"revision": revision or default, "site_digest": site.digest(), "model": model,
+                             "bundle": str(Path(bundle.path).resolve()), "bundle_digest": bundle_digest(bundle),
                              "total_error": cmp.total, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
                              "channels": {c.id: c.normalised for c in cmp.channels}, "out": str(out)})
     return cmp, bd

@@ -91,9 +91,16 @@ td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}figure{{display:inl
 
 
 def append_history(history_dir: Path, entry: dict) -> Path:
+    """Add a comparison to history.json; a re-run of the same revision against the same bundle
+    (and model) replaces its earlier entry in place."""
     path = history_dir / "history.json"
     items = json.loads(path.read_text()) if path.exists() else []
-    items.append(entry)
+    same = [k for k, i in enumerate(items) if (i.get("revision"), i.get("bundle_digest"), i.get("model"))
+            == (entry["revision"], entry.get("bundle_digest"), entry.get("model"))]
+    if same:
+        items[same[0]] = entry
+    else:
+        items.append(entry)
     return atomic_write_json(path, items)
 
 

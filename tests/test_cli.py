@@ -127,3 +127,13 @@ def test_outputs_follow_the_umask(tmp_path):
         assert (tmp_path / "a.txt").stat().st_mode & 0o777 == 0o644  # mkstemp alone gives 0600
     finally:
         os.umask(old)
+
+
+def test_an_implausible_run_warns_and_names_the_parameter(tmp_path, capsys):
+    site = tmp_path / "soft.toml"
+    site.write_text("[ballasted]\nballast_stiffness_n_per_m = 1.0\n")
+    assert main(["run", "--config", str(site), "--out", str(tmp_path / "r"), "--quiet", "--dt", "0.002"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: train-induced sleeper displacement" in err and "ballasted.ballast_stiffness_n_per_m" in err
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert any("ballast_stiffness" in w for w in summary["warnings"])

@@ -59,7 +59,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     frames = args.frames if args.frames is not None else (6 if args.model == "3d" else 0)
     ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
     bar.close()
-    summary = write_passby(ds, Path(args.out), args.plots or args.model == "3d")
+    summary = write_passby(ds, Path(args.out), args.plots or args.model == "3d", site=site)
+    for w in summary["warnings"]:
+        print(f"tz3d: warning: {w}", file=sys.stderr)
     if args.model == "3d" and not args.no_renders:
         from tz3d.reports.render3d import render_element_fields, render_frames
 

@@ -18,9 +18,66 @@ def passby_summary(ds: xr.Dataset) -> dict:
             "tz3d_version": a["tz3d_version"], "peaks": peak_summary(ds)}
 
 
-def write_passby(ds: xr.Dataset, out: Path, plots: bool) -> dict:
+MAX_SLEEPER_DISPLACEMENT_M = 0.05  # a train-induced sleeper displacement past this is no track
+MAX_CONTACT_LOSS_S = 0.01  # a wheel off the rail for longer than this: the run is not a pass-by
+
+
+def likely_cause(site) -> str:
+    """The site parameter furthest (in ratio) from the default site's: the usual culprit of an
+    implausible run (a unit slip, a stiffness typed in the wrong unit)."""
+    import math
+
+    from tz3d.params import default_site
+    from tz3d.params.fields import section_to_dict
+    from tz3d.params.site import SECTIONS
+
+    ref = default_site()
+    worst, text = 0.0, "no parameter differs from the default site by more than a factor 10"
+    for name in SECTIONS:
+        mine, theirs = section_to_dict(getattr(site, name)), section_to_dict(getattr(ref, name))
+        for key, v in mine.items():
+            v0 = theirs.get(key)
+            if isinstance(v, int | float) and isinstance(v0, int | float) and v > 0 and v0 > 0:
+                r = abs(math.log10(v / v0))
+                if r > worst and r > 1:
+                    side = "above" if v > v0 else "below"
+                    worst, text = r, f"{name}.{key} = {v:g} is {10**r:.3g} times {side} the default {v0:g}"
+    return text
+
+
+def plausibility(ds: xr.Dataset, site) -> list[str]:
+    """Warnings for a pass-by that cannot describe a track: sleepers moving more than
+    MAX_SLEEPER_DISPLACEMENT_M under the train, a wheel off the rail for longer than
+    MAX_CONTACT_LOSS_S; each names the likely cause."""
+    from tz3d.simulate import train_induced
+
+    out = []
+    disp = float(np.nanmax(np.abs(train_induced(ds, "sleeper_displacement").values)))
+    if disp > MAX_SLEEPER_DISPLACEMENT_M:
+        out.append(f"train-induced sleeper displacement up to {disp * 1e3:.1f} mm (plausible: below "
+                   f"{MAX_SLEEPER_DISPLACEMENT_M * 1e3:.0f} mm); likely cause: {likely_cause(site)}")
+    dt = float(ds.attrs.get("dt_s", 0.0)) or 1.0
+    for w in ds.wheel.values:
+        off = ds.wheel_rail_force.sel(wheel=w).values <= 0
+        run = longest_run(off) * dt
+        if run > MAX_CONTACT_LOSS_S:
+            out.append(f"wheel {int(w)} left the rail for {run * 1e3:.0f} ms; likely cause: {likely_cause(site)}")
+    return out
+
+
+def longest_run(mask: np.ndarray) -> int:
+    best = cur = 0
+    for m in mask:
+        cur = cur + 1 if m else 0
+        best = max(best, cur)
+    return best
+
+
+def write_passby(ds: xr.Dataset, out: Path, plots: bool, site=None) -> dict:
     write_netcdf(ds, out / "result.nc")
     summary = passby_summary(ds)
+    if site is not None:
+        summary["warnings"] = plausibility(ds, site)
     atomic_write_json(out / "summary.json", summary)
     if plots:
         from tz3d.reports.plots import plot_time_histories

@@ -53,6 +53,10 @@ BAD_OPTIONS = [  # (arguments, words the message must hold)
     (["run", "--dt=-1e-3"], ["--dt", "-1e-3"]),
     (["run", "--dt", "nan"], ["--dt", "nan"]),
     (["diagnose", "--data", "nowhere", "--dt", "1e9"], ["--dt", "1e9"]),
+    (["settle", "--traffic-mgt", "0.01", "--sleepers", "99"], ["--sleepers", "99", "1..48"]),
+    (["settle", "--traffic-mgt", "nan"], ["--traffic-mgt", "nan"]),
+    (["receptance", "--at", "250"], ["--at", "250", "1..47"]),
+    (["run", "--config", "/bin/ls"], ["/bin/ls", "not a UTF-8"]),
 ]
 
 

@@ -78,6 +78,9 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     from tz3d.simulate import compute_receptance
 
     site = load_site(args.config)
+    if not 1 <= args.at < site.n_sleepers and not -site.n_railseats < args.at <= -1:
+        raise ValueError(f"--at {args.at}: needs a sleeper with a bay beyond it: 1..{site.n_sleepers - 1} "
+                         f"(ballasted) or -1..-{site.n_railseats - 1} (slab)")
     system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} receptance", unit="freq")
     ds = compute_receptance(site, args.at, args.model, system=system, progress=bar)
@@ -93,6 +96,12 @@ def cmd_settle(args: argparse.Namespace) -> int:
 
     site = load_site(args.config)
     out = Path(args.out)
+    if not 0 < args.traffic_mgt < float("inf"):  # also refuses nan
+        raise ValueError(f"--traffic-mgt {args.traffic_mgt}: must be a positive number of MGT")
+    sleepers = parse_ints(args.sleepers)
+    bad = [s for s in sleepers if not 1 <= s <= site.n_sleepers]
+    if bad:
+        raise ValueError(f"--sleepers {args.sleepers}: {bad[0]} is not a ballasted sleeper (1..{site.n_sleepers})")
     if args.model == "3d":
         from tz3d.reports.render3d import render_element_fields
         from tz3d.settlement.stress_based import settle_3d
@@ -112,7 +121,7 @@ def cmd_settle(args: argparse.Namespace) -> int:
         ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
                                    progress=bar)
         bar.close()
-    summary = write_settlement(ds, out, sleepers=parse_ints(args.sleepers), at_mgt=parse_floats(args.at_mgt))
+    summary = write_settlement(ds, out, sleepers=sleepers, at_mgt=parse_floats(args.at_mgt))
     log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {out}/result.nc")
     return 0
 

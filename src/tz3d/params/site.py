@@ -298,9 +298,13 @@ def load_site(path: str | os.PathLike | None) -> Site:
         return default_site()
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8-sig"))
     except FileNotFoundError:
         raise SiteError(f"{path}: no such site file") from None
+    except IsADirectoryError:
+        raise SiteError(f"{path}: is a folder, not a site file") from None
+    except UnicodeDecodeError:
+        raise SiteError(f"{path}: not a UTF-8 text (TOML) site file") from None
     except tomllib.TOMLDecodeError as exc:
         raise SiteError(f"{path}: not valid TOML: {exc}") from None
     return site_from_dict(data, str(path))

@@ -16,16 +16,27 @@ from tz3d.params import SiteError, load_site
 class Progress:
     """A tqdm progress bar on stderr (silent with --quiet)."""
 
-    def __init__(self, quiet: bool, desc: str, unit: str = "step") -> None:
+    def __init__(self, quiet: bool, desc: str, unit: str = "step", min_interval_s: float = 0.5) -> None:
         self.bar = None
+        self.min_interval_s = min_interval_s
+        self.last = -float("inf")
         if not quiet:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=0, desc=desc, unit=unit, file=sys.stderr, leave=False)
+            # MGT and other fractional totals are shown with two decimals, not as raw floats
+            fmt = "{l_bar}{bar}| {n:.2f}/{total:.2f} " + unit + " [{elapsed}<{remaining}{postfix}]" \
+                if unit == "MGT" else None
+            self.bar = tqdm(total=0, desc=desc, unit=unit, file=sys.stderr, leave=False, bar_format=fmt)
 
     def __call__(self, done: float, total: float, postfix: str | None = None) -> None:
+        import time
+
         if self.bar is None:
             return
+        now = time.monotonic()
+        if now - self.last < self.min_interval_s and done < total:
+            return  # throttled: at most two redraws a second
+        self.last = now
         self.bar.total = total
         self.bar.n = done
         if postfix:
@@ -464,6 +475,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def configure_logging(quiet: bool) -> None:
+    """Progress messages of the library ('tz3d' logger, INFO) on stderr, silent with --quiet."""
+    import logging
+
+    logger = logging.getLogger("tz3d")
+    logger.setLevel(logging.WARNING if quiet else logging.INFO)
+    if not any(getattr(h, "tz3d_cli", False) for h in logger.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        handler.tz3d_cli = True
+        logger.addHandler(handler)
+
+
 FOLDER_COMMANDS = ("run", "receptance", "settle", "mesh", "static", "demo", "bench", "compare", "diagnose",
                    "synth", "calibrate")  # commands whose --out is a folder
 
@@ -510,6 +534,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     parser.add_argument("--version", action="version", version=f"tz3d {__version__}")
     args = parser.parse_args(argv)
+    configure_logging(quiet=getattr(args, "quiet", False))
     try:
         with output_folder(args):
             return args._commands[args.command](args)

@@ -20,8 +20,8 @@ significant ones.
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass, field
 
@@ -46,8 +46,12 @@ DIAGNOSIS_FIDELITY = Fidelity(dt=2e-3, max_frequencies=80, settlement=False)
 TIME_ONLY = ("wheel_out_of_roundness", "rail_irregularity")  # effects invisible in a hammer test
 
 
+LOGGER = logging.getLogger("tz3d.diagnose")
+
+
 def log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+    """Progress of a diagnosis (INFO on the 'tz3d' logger: the CLI shows it unless --quiet)."""
+    LOGGER.info(msg)
 
 
 @dataclass

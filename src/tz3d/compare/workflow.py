@@ -72,6 +72,10 @@ def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path
     site = site_for_bundle(site, bundle)
     out = Path(out)
     history = out.resolve().parent if history is None else Path(history)
+    import logging
+
+    logging.getLogger("tz3d.compare").info(
+        f"compare: {model} model for {len(bundle.channels)} channels of {bundle.path} (cached predictions reused) ...")
     pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache", model, mesh_size)
     cmp = compare_prediction(bundle, pred)
     bd = breakdown(cmp, site, build_layout(site))

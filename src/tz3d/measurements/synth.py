@@ -19,6 +19,7 @@ Two forms of the generating model:
 from __future__ import annotations
 
 import io
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +41,8 @@ NUISANCE = (
     ("slab", "foundation_damping_ns_per_m2"),
 )
 
+
+LOGGER = logging.getLogger("tz3d.synth")
 
 # parameters no diagnosis fits (perturbed by the independent form, never fitted back)
 UNFITTED = (
@@ -188,6 +191,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     # receptances: hammer tests on the unloaded track, 1-500 Hz, multiplicative noise
     rec = [c for c in channels if c.kind == "receptance"]
     recs: dict[tuple, object] = {}
+    LOGGER.info(f"synth: {len(channels)} channels, {form} form; receptances ...")
     for c in rec:
         key = (c.excitation["sleeper"], c.excitation["at"])
         if key not in recs:
@@ -210,6 +214,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     if th:
         from tz3d.compare.predict import model_time_history
 
+        LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th)} time histories ...")
         ds = simulate_passby(truth_site, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
         t = ds.time.values[::step]
@@ -228,6 +233,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     st = [c for c in channels if c.kind == "settlement"]
     if st:
         traffic = np.asarray(settlement_mgt, dtype=float)
+        LOGGER.info(f"synth: settlement loop to {traffic.max():g} MGT for {len(st)} channels ...")
         sds = accumulate_settlement(truth_site, float(traffic.max()))
         for c in st:
             y = sds.settlement.sel(sleeper=c.location["sleeper"]).interp(traffic_mgt=traffic).values

@@ -10,14 +10,6 @@ from tz3d.compare import evidence as ev
 from tz3d.measurements.synth import coloured_noise
 
 
-def test_effective_samples_white_and_coloured():
-    rng = np.random.default_rng(0)
-    assert ev.effective_samples(rng.standard_normal(4000)) == pytest.approx(4000, rel=0.05)
-    rho = math.exp(-2 * math.pi * 20 * 1e-3)
-    expected = 4000 * (1 - rho) / (1 + rho)  # AR(1)
-    assert ev.effective_samples(coloured_noise(rng, 4000, 1e-3, 20.0)) == pytest.approx(expected, rel=0.3)
-
-
 def fit(per_channel, J_data=None, prior=0.0, n=1):
     J_data = sum(per_channel.values()) if J_data is None else J_data
     return SimpleNamespace(per_channel=per_channel, J=J_data + prior, J_data=J_data, n_parameters=n)
@@ -37,20 +29,24 @@ def test_a_channel_no_effect_improves_does_not_dilute_the_evidence():
     assert ev.evidence(base, other, levels) < 0.5
 
 
-def test_gauss_newton_intervals_cover_a_linear_truth():
-    """y = a t + noise (white, sigma 1, one channel normalised like Objective): the 95 % interval
-    of a holds the truth in about 95 % of 200 draws."""
+def test_gauss_newton_intervals_cover_a_model_form_error():
+    """y = a t + a smooth discrepancy (a slow sine the model lacks) + coloured noise, one
+    channel normalised like Objective: the fitted a is biased by the discrepancy, and the 95 %
+    interval (the channel one observation at its discrepancy level) still holds the truth in
+    at least 90 % of 200 draws."""
     rng = np.random.default_rng(3)
-    t = np.linspace(0, 1, 400)
+    t = np.linspace(0, 1, 2000)
     hits = 0
     for _ in range(200):
-        y = 2.0 * t + rng.standard_normal(t.size)
+        form = 0.3 * np.sin(2 * np.pi * rng.uniform(0.5, 2) * t + rng.uniform(0, 2 * np.pi))
+        y = 2.0 * t + form + 0.05 * coloured_noise(rng, t.size, 1e-3, 30.0)
+        sigma_noise = 0.05
         a = float(t @ y / (t @ t))
-        r = (a * t - y) / math.sqrt(t.size)
-        jac = (t / math.sqrt(t.size))[:, None]
+        r = (a * t - y) / sigma_noise / math.sqrt(t.size)
+        jac = (t / sigma_noise / math.sqrt(t.size))[:, None]
         sigma = math.sqrt(ev.gauss_newton_covariance(jac, r, [np.arange(t.size)])[0, 0])
         hits += abs(a - 2.0) <= ev.Z95 * sigma
-    assert 180 <= hits <= 199
+    assert hits >= 180, hits
 
 
 def test_intervals_spanning_the_bounds_are_not_pinned():

@@ -29,8 +29,7 @@ CHECKS = {
     # error falls, and the slab receptance's model-form misfit is reported, not forced onto it
     "diagnosis_tutorial": lambda r: (r["found"] == "voided_sleepers" and r["parameters"]["sleepers"] == [11]
                                      and abs(r["parameters"]["gaps_m"][0] / 0.0012 - 1) < 0.25
-                                     and r["intervals"]["gaps_m"][0] <= r["parameters"]["gaps_m"][0]
-                                     <= r["intervals"]["gaps_m"][1]
+                                     and r["intervals"]["gaps_m"][0] <= 0.0012 <= r["intervals"]["gaps_m"][1]
                                      and r["after"] < r["before"]
                                      and any(c.startswith("rec-slab") for c in r["unexplained"])),
     "settlement_2d": lambda r: 3 <= r["peak_sleeper"] <= 12 and r["differential_kw120_m"] > r["differential_kw0_m"],

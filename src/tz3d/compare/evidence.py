@@ -15,9 +15,8 @@ baseline or any fitted candidate reaches in the channel: what stays unexplained 
 explanation tried is taken as model-form discrepancy (or physics outside the catalogue,
 reported by :func:`unexplained`).
 
-Uncertainty: the Gauss-Newton covariance of a fit, with each channel's rows weighted by its
-effective number of independent samples (from the residual's autocorrelation: a model-form
-residual is smooth, far from white) over its discrepancy level.
+Uncertainty: the Gauss-Newton covariance of a fit, each channel counted as one observation at
+its discrepancy level (a model-form residual is smooth, far from white).
 """
 
 from __future__ import annotations
@@ -55,36 +54,20 @@ def evidence(baseline, fit, levels: dict[str, float]) -> float:
     return float(sum(gains.values()) + prior_gain - PENALTY_PER_PARAMETER * fit.n_parameters)
 
 
-def effective_samples(res: np.ndarray) -> float:
-    """n / tau, tau the integrated autocorrelation time of ``res`` (summed up to the first
-    non-positive autocorrelation): the number of independent samples a correlated residual
-    is worth."""
-    x = np.asarray(res, dtype=float) - np.mean(res)
-    n = x.size
-    if n < 4 or not np.any(x):
-        return float(max(n, 1))
-    f = np.fft.rfft(x, 2 * n)
-    ac = np.fft.irfft(f * np.conj(f))[:n]
-    ac = ac / ac[0]
-    stop = np.flatnonzero(ac <= 0)
-    m = int(stop[0]) if stop.size else n
-    tau = max(1.0, 1.0 + 2.0 * float(ac[1:m].sum()))
-    return n / tau
-
-
 def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[np.ndarray]) -> np.ndarray:
     """Covariance of the fitted vector from the least-squares Jacobian ``jac`` at the residual
-    ``r`` (the channels' data rows, then the prior rows, left as they are). Each channel's rows are weighted by
-    n_eff / D (its effective sample count over its discrepancy level): our residual counts a
-    channel as one observation, so this turns it into n_eff observations at the level the
-    model actually reaches."""
+    ``r`` (the channels' data rows, then the prior rows, left as they are).
+
+    Each channel counts as one observation at its discrepancy level D (its rows divided by
+    sqrt(D)): a model-form residual is smooth, so its samples are not independent, and
+    treating the 2 000 samples of a time history as independent noise gave intervals that
+    missed the truth by 4-6 of their half-widths on independent-form data (docs/diagnosis.md).
+    """
     Jw = np.array(jac, dtype=float, copy=True)
     for rows in channel_rows:
         rc = r[rows]
-        level = max(NOISE_FLOOR, float(rc @ rc))
-        Jw[rows] *= math.sqrt(effective_samples(rc) / level)
-    info = Jw.T @ Jw
-    return np.linalg.pinv(info, rcond=1e-12, hermitian=True)
+        Jw[rows] /= math.sqrt(max(NOISE_FLOOR, float(rc @ rc)))
+    return np.linalg.pinv(Jw.T @ Jw, rcond=1e-12, hermitian=True)
 
 
 def parameter_intervals(build, theta: np.ndarray, sigma: np.ndarray, lower: np.ndarray,

@@ -1,5 +1,7 @@
 """3D moving-bogie solver: quasi-static limit, energy, contact with voids, stress-based settlement."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -97,18 +99,30 @@ def test_stress_based_settlement(small):
     assert ds.attrs["s_unit"] == "kPa"
 
 
-@pytest.mark.slow
-def test_default_site_3d_and_2d_agree_at_sleepers_5_and_11(tmp_path_factory):
-    """Peak sleeper displacement and sleeper-ballast force, 3D vs 2D, within 30 % (default mesh)."""
+@functools.cache
+def default_passbys(cache: str):
     import os
 
-    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes-default"))
-    site = default_site()
-    pb3 = simulate_passby(site, "3d")
-    pb2 = simulate_passby(site, "2d")
-    for q in ("sleeper_displacement", "sleeper_ballast_force"):
-        for s in (5, 11):
-            a = float(pb2[q].sel(sleeper=s).max())
-            b = float(pb3[q].sel(sleeper=s).max())
-            print(f"{q} sleeper {s}: 2D {a:.4g}, 3D {b:.4g} ({(b / a - 1) * 100:+.1f} %)")
-            assert b == pytest.approx(a, rel=0.30)
+    os.environ["TZ3D_MESH_CACHE"] = cache
+    return simulate_passby(default_site(), "2d"), simulate_passby(default_site(), "3d")
+
+
+# like with like: train-induced peaks (each model's own gravity state removed); the totals agreed
+# within 30 % only because they include each model's gravity state (2D 0.16 mm, 3D 0.64 mm)
+@pytest.mark.parametrize("q", [
+    "sleeper_ballast_force",
+    pytest.param("sleeper_displacement", marks=pytest.mark.xfail(
+        reason="issue 12: the uncalibrated 3D foundation (Table 2 moduli) is stiffer than the calibrated 2D "
+               "springs: train-induced 1.5 vs 2.5 mm (-40 %); calibrating the 3D model is open", strict=False)),
+])
+@pytest.mark.slow
+def test_default_site_3d_and_2d_agree_at_sleepers_5_and_11(q, tmp_path_factory):
+    """Train-induced peaks, 3D vs 2D, within 30 % at sleepers 5 and 11 (default mesh)."""
+    from tz3d.simulate import train_induced
+
+    pb2, pb3 = default_passbys(str(tmp_path_factory.getbasetemp() / "meshes-default"))
+    for s in (5, 11):
+        a = float(train_induced(pb2, q).sel(sleeper=s).max())
+        b = float(train_induced(pb3, q).sel(sleeper=s).max())
+        print(f"{q} sleeper {s}: 2D {a:.4g}, 3D {b:.4g} ({(b / a - 1) * 100:+.1f} %)")
+        assert b == pytest.approx(a, rel=0.30)

@@ -15,6 +15,7 @@ import numpy as np
 from tz3d.params import Site
 from tz3d.reports.plots import plt, save_figure
 from tz3d.reports.runs import receptance_peaks, write_markdown
+from tz3d.simulate import train_induced
 
 QUANTITIES = ("rail_bending_moment", "sleeper_displacement", "sleeper_ballast_force")
 SCALES = {"rail_bending_moment": (1e-3, "kN m"), "sleeper_displacement": (1e3, "mm"),
@@ -78,9 +79,13 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
     peaks = {}
     for q in QUANTITIES:
         for sl in s.sleepers:
-            a = float(np.nanmax(np.abs(pb2[q].sel(sleeper=sl).values)))
-            b = float(np.nanmax(np.abs(pb3[q].sel(sleeper=sl).values)))
-            peaks[f"{q}_s{sl}"] = {"2d": a, "3d": b, "difference": b / a - 1}
+            # like with like: the train-induced change (what a field sensor records), the totals
+            # with each model's own gravity state beside it
+            a = float(np.nanmax(np.abs(train_induced(pb2, q).sel(sleeper=sl).values)))
+            b = float(np.nanmax(np.abs(train_induced(pb3, q).sel(sleeper=sl).values)))
+            a_tot = float(np.nanmax(np.abs(pb2[q].sel(sleeper=sl).values)))
+            b_tot = float(np.nanmax(np.abs(pb3[q].sel(sleeper=sl).values)))
+            peaks[f"{q}_s{sl}"] = {"2d": a, "3d": b, "difference": b / a - 1, "2d_total": a_tot, "3d_total": b_tot}
     settle = {}
     for sl in s.sleepers:
         settle[f"s{sl}"] = {"2d": float(set2.settlement.sel(sleeper=sl).isel(traffic_mgt=-1)),
@@ -127,8 +132,8 @@ def _plot_passby(pb2, pb3, sleepers, path):
         for j, sl in enumerate(sleepers):
             ax = axes[i, j]
             for name, ds, style in (("2D", pb2, "-"), ("3D", pb3, "--")):
-                ax.plot(ds.time.values, ds[q].sel(sleeper=sl).values * scale, style, label=name)
-            ax.set_ylabel(f"{q} [{unit}]", fontsize=8)
+                ax.plot(ds.time.values, train_induced(ds, q).sel(sleeper=sl).values * scale, style, label=name)
+            ax.set_ylabel(f"{q.replace('_', ' ')}\n(train-induced) [{unit}]", fontsize=8)
             ax.set_title(f"sleeper {sl}", fontsize=9)
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=8)
@@ -166,12 +171,15 @@ def _report(site: Site, r: dict, figs: dict, out: Path, s: BenchSettings) -> Pat
              f"| settlement [s] | {t['2d_settlement']:.1f} (iterative loop) | {t['3d_settlement']:.2f} "
              "(from the pass-by stresses) | |", "",
              "## Pass-by peaks", "",
-             "| quantity | sleeper | 2D | 3D | 3D vs 2D |", "| --- | --- | --- | --- | --- |"]
+             "Train-induced peaks (the change from each model's gravity state, as a field sensor records "
+             "it); the totals, with each model's own weight, beside them.", "",
+             "| quantity | sleeper | 2D | 3D | 3D vs 2D | 2D total | 3D total |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
     for key, v in r["peaks"].items():
         q, sl = key.rsplit("_s", 1)
         scale, unit = SCALES[q]
         lines.append(f"| {q} [{unit}] | {sl} | {v['2d'] * scale:.2f} | {v['3d'] * scale:.2f} | "
-                     f"{v['difference'] * 100:+.0f} % |")
+                     f"{v['difference'] * 100:+.0f} % | {v['2d_total'] * scale:.2f} | {v['3d_total'] * scale:.2f} |")
     lines += ["", f"![pass-by]({figs['passby'].name})", "", "## Receptances", ""]
     for key, peaks in r["receptance_peaks_hz"].items():
         lines.append(f"- {key}: peaks at {', '.join(f'{p:.0f}' for p in peaks) or '-'} Hz")

@@ -132,7 +132,7 @@ def cmd_settle(args: argparse.Namespace) -> int:
         ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
                                    progress=bar)
         bar.close()
-    summary = write_settlement(ds, out, sleepers=sleepers, at_mgt=parse_floats(args.at_mgt))
+    summary = write_settlement(ds, out, sleepers=sleepers, at_mgt=parse_floats(args.at_mgt), site=site)
     log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {out}/result.nc")
     return 0
 

@@ -130,17 +130,26 @@ def settlement_summary(ds: xr.Dataset) -> dict:
     return out
 
 
-def write_settlement(ds: xr.Dataset, out: Path, sleepers: list[int], at_mgt: list[float]) -> dict:
+def write_settlement(ds: xr.Dataset, out: Path, sleepers: list[int], at_mgt: list[float], site=None) -> dict:
     from tz3d.reports.plots import plot_profile
 
     summary = settlement_summary(ds)
     atomic_write_json(out / "summary.json", summary)
     mgt = ds.traffic_mgt.values
     plot_profile(mgt, [(f"sleeper {s}", ds.settlement.sel(sleeper=s).values * 1e3) for s in sleepers],
-                 out / "settlement_vs_traffic.png", "settlement [mm]", title="settlement versus traffic",
-                 xlabel="traffic_mgt [MGT]")
+                 out / "settlement_vs_traffic.png", "Settlement [mm]", title="settlement versus traffic",
+                 xlabel="Traffic [MGT]", transition=False)
     points = [t for t in at_mgt if t <= mgt[-1] + 1e-9] or [float(mgt[-1])]
-    plot_profile(ds.sleeper.values, [(f"{t:g} MGT", ds.settlement.interp(traffic_mgt=t).values * 1e3)
-                                     for t in points],
-                 out / "longitudinal_level.png", "settlement [mm]", title="longitudinal level along the track")
+    x = ds.x.values if "x" in ds.coords else ds.sleeper.values
+    note, shade = "", None
+    if site is not None:
+        from tz3d.simulate import passby_span
+
+        x_lead_start = passby_span(site)[0]  # past this x the leading wheels never roll
+        shade = (x_lead_start, float(np.max(x)))
+        note = (f"shaded, x > {x_lead_start:.1f} m: not rolled over by every wheel of the modelled pass-by "
+                "(the run starts there), so the settlement falls off: an artefact, not the track")
+    plot_profile(x, [(f"{t:g} MGT", ds.settlement.interp(traffic_mgt=t).values * 1e3) for t in points],
+                 out / "longitudinal_level.png", "Settlement [mm]", title="longitudinal level along the track",
+                 note=note, shade=shade)
     return summary

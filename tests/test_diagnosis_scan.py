@@ -98,3 +98,19 @@ def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatc
     done = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.001]}, 5.0, {}, 1.1)
     monkeypatch.setattr(D, "fit_candidate", lambda *a: pytest.fail("refitted although at the noise"))
     assert D.next_effect(default_site(), None, [done], kinds, None, None, 4) is None
+
+
+def test_the_forward_round_refits_only_kinds_that_can_explain_what_is_left():
+    """After a void explaining disp-s5, a dip that gained in moment-s11 is refitted, a spot that
+    explained the same channel is not; voids again only while another channel keeps misfit."""
+    from tz3d.compare import diagnose as D
+
+    base = _fit("baseline", {}, 30.0, {"disp-s5": 20.0, "moment-s11": 6.0, "disp-s20": 2.0}, 1.0)
+    void = _fit("voided_sleepers", {}, 14.0, {"disp-s5": 1.5, "moment-s11": 6.0, "disp-s20": 2.0}, 1.0)
+    void.explains = ["disp-s5"]
+    spot = _fit("support_stiffness_variation", {}, 14.5, {"disp-s5": 2.0, "moment-s11": 6.0, "disp-s20": 2.0}, 1.0)
+    dip = _fit("rail_irregularity", {}, 27.0, {"disp-s5": 20.0, "moment-s11": 2.5, "disp-s20": 2.0}, 1.0)
+    assert D.promising_kinds(base, [void, spot, dip], [void]) == ("rail_irregularity", "voided_sleepers")
+    explained_all = _fit("voided_sleepers", {}, 5.5, {"disp-s5": 1.5, "moment-s11": 2.5, "disp-s20": 2.0}, 1.0)
+    explained_all.explains = ["disp-s5", "moment-s11"]
+    assert D.promising_kinds(base, [explained_all, spot, dip], [explained_all]) == ()

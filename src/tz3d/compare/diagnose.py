@@ -393,8 +393,8 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         ranked = judge(base, fits, obj.n_channels)
         accepted = [f for f in ranked[:1] if f.significant]
         # refitted with the accepted effects: the kinds that showed evidence on their own
-        promising = tuple(f.kind for f in ranked if np.isfinite(f.J) and f.evidence >= 1.0)
-        while accepted and len(accepted) < MAX_EFFECTS:
+        promising = promising_kinds(base, ranked, accepted)
+        while accepted and len(accepted) < MAX_EFFECTS and promising:
             nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client)
             if nxt is None:
                 break
@@ -424,6 +424,30 @@ def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
     excitation = {c.id: c.excitation["sleeper"] for c in fitted.channels
                   if c.kind == "receptance" and "sleeper" in (c.excitation or {})}
     diag.unexplained = ev.unexplained(cmp, last.per_channel, excitation)
+
+
+def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit]) -> tuple[str, ...]:
+    """The kinds worth refitting once ``accepted`` are in the model: those whose own fit gained
+    at least 1 (evidence units) in channels the accepted effects do not explain, and the local
+    kinds already accepted when such channels keep at least 1 of excess misfit over their
+    discrepancy level (a second void elsewhere). Refitting nothing when no channel is left to
+    explain saves the forward selection's round (some 250 s) after a single effect."""
+    if not accepted:
+        return ()
+    levels = ev.discrepancy_levels(baseline.per_channel, fits)
+    explained = set().union(*(f.explains for f in accepted))
+    rest = [c for c in baseline.per_channel if c not in explained]
+    out = []
+    for f in fits:
+        if not np.isfinite(f.J) or any(f is a for a in accepted):
+            continue
+        gains = ev.channel_gains(baseline.per_channel, f.per_channel, levels)
+        if sum(gains[c] for c in rest) >= 1.0:
+            out.append(f.kind)
+    last = accepted[-1]
+    excess = sum(max(0.0, last.per_channel.get(c, 0.0) / levels[c] - 1.0) for c in rest)
+    out += [a.kind for a in accepted if a.kind in REPEATABLE and excess >= 1.0 and a.kind not in out]
+    return tuple(out)
 
 
 def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[str, ...], jacobian: np.ndarray,

@@ -177,7 +177,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     fidelity = DIAGNOSIS_FIDELITY if args.dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=args.dt)
     diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler, fidelity=fidelity)
     out = Path(args.out)
-    write_diagnosis(diag, bundle, out)
+    write_diagnosis(diag, bundle, out, site_name=site.name)
     if args.apply:
         new = apply_diagnosis(site, diag, bundle)
         path = save_site(new, out / "site.toml")

@@ -9,6 +9,7 @@ from tz3d.compare.metrics import Comparison
 from tz3d.params import Site
 
 BANDS_HZ = ((20, 50), (50, 100), (100, 200), (200, 500), (500, 2000))
+MIN_BAND_POINTS = 3
 
 
 def wheel_passage_times(site: Site, x: float) -> np.ndarray:
@@ -54,7 +55,7 @@ def breakdown(cmp: Comparison, site: Site, lay) -> dict:
         e = np.log10(c.data) - np.log10(c.model)
         for lo, hi in BANDS_HZ:
             m = (c.x >= lo) & (c.x < hi)
-            if m.any():
+            if np.count_nonzero(m) >= MIN_BAND_POINTS:  # a band of one or two points says nothing
                 bands.append({"id": c.id, "band_hz": [lo, hi], "log10_rms": float(np.sqrt(np.mean(e[m] ** 2))),
                               "bias_decades": float(np.mean(e[m]))})
     windows = []

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tz3d.reports.plots import plt, save_figure
+from tz3d.reports.plots import plt, readable_log_axes, save_figure, words
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
 UNIT_SCALE = {"sleeper_displacement": (1e3, "mm"), "rail_displacement": (1e3, "mm"),
@@ -23,9 +23,11 @@ def channel_figure(c, path: Path) -> Path:
         ax.loglog(c.x, c.data, ".", ms=3, label="data")
         ax.loglog(c.x, c.model, "-", label="model")
         axr.semilogx(c.x, np.log10(c.model) - np.log10(c.data), "-")
-        ax.set_ylabel("receptance_magnitude [m/N]")
-        axr.set_ylabel("log10 residual")
-        axr.set_xlabel("frequency [Hz]")
+        ax.set_ylabel("Receptance magnitude [m/N]")
+        axr.set_ylabel("model - data\n[decades]")
+        axr.set_xlabel("Frequency [Hz]")
+        readable_log_axes(ax)
+        readable_log_axes(axr, y=False)
     else:
         scale, unit = UNIT_SCALE.get(c.quantity or "", (1e3, "mm"))
         if c.low is not None:
@@ -33,14 +35,25 @@ def channel_figure(c, path: Path) -> Path:
         ax.plot(c.x, c.data * scale, ".", ms=2, label="data")
         ax.plot(c.x, c.model * scale, "-", label="model")
         axr.plot(c.x, (c.model - c.data) * scale, "-")
-        ax.set_ylabel(f"{c.quantity or 'settlement'} [{unit}]")
-        axr.set_ylabel("residual")
-        axr.set_xlabel("time [s] (data clock)" if c.kind == "time_history" else "traffic_mgt [MGT]")
+        ax.set_ylabel(f"{words(c.quantity or 'settlement')} [{unit}]")
+        axr.set_ylabel(f"model - data\n[{unit}]")
+        axr.set_xlabel("Time [s] (data clock)" if c.kind == "time_history" else "Traffic [MGT]")
     ax.set_title(f"{c.id}: {c.metric_name} {c.metric:.3g}, {c.normalised:.2f} x noise")
     ax.legend(fontsize=7)
     for a in (ax, axr):
         a.grid(alpha=0.3)
     return save_figure(fig, path)
+
+
+def provenance(meta: dict) -> str:
+    """Which model, site, bundle, tz3d version and date a report is about (one HTML line)."""
+    import time
+
+    import tz3d
+
+    parts = [f"model {meta.get('model', '2d')}", f"site {meta.get('site_name', '')} (digest {meta.get('site_digest', '')})",
+             f"bundle {meta.get('bundle', '')}", f"tz3d {tz3d.__version__}", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())]
+    return html.escape("; ".join(parts))
 
 
 def channel_row(d: dict) -> str:
@@ -58,8 +71,9 @@ def write_comparison(cmp, bd: dict, out: Path, title: str, meta: dict) -> None:
     if bd["location"]:
         fig, ax = plt.subplots(figsize=(6, 3))
         ax.bar([d["sleeper"] for d in bd["location"]], [d["normalised"] for d in bd["location"]])
-        ax.set_xlabel("sleeper")
-        ax.set_ylabel("error [x noise]")
+        ax.set_xticks(sorted({d["sleeper"] for d in bd["location"]}))  # whole sleepers, no fractions
+        ax.set_xlabel("Sleeper (1 = next to the transition)")
+        ax.set_ylabel("Error [x noise]")
         ax.grid(alpha=0.3)
         save_figure(fig, out / "error_by_sleeper.png")
     data = {**meta, "total_error": cmp.total, "channels": [c.to_json() for c in cmp.channels], "breakdown": bd}
@@ -76,8 +90,9 @@ def write_comparison(cmp, bd: dict, out: Path, title: str, meta: dict) -> None:
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}figure{{display:inline-block;margin:4px}}</style></head><body>
 <h1>{html.escape(title)}</h1>
+<p>{provenance(meta)}</p>
 <p>Total error <b>{cmp.total:.2f}</b> (RMS over channels of the error in units of each channel's noise;
-1 means the model explains the data down to its noise). Site digest {meta.get('site_digest', '')}.</p>
+1 means the model explains the data down to its noise).</p>
 <h2>Where it fails: channels, worst first</h2>
 <table><tr><th>channel</th><th>kind</th><th>sleeper</th><th>error [x noise]</th><th>share of total</th>
 <th>metric</th><th>peak error</th><th>time shift</th><th>residual character</th></tr>{rows}</table>

@@ -72,7 +72,7 @@ def unexplained_section(diag) -> str:
             f"removes; the physics that could lie behind each:</p><ul>{items}</ul>")
 
 
-def write_diagnosis(diag, bundle, out: Path) -> None:
+def write_diagnosis(diag, bundle, out: Path, site_name: str = "") -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json())
     rows = "".join(ranking_row(k, f) for k, f in enumerate(diag.fits))
@@ -90,12 +90,14 @@ def write_diagnosis(diag, bundle, out: Path) -> None:
                  "effect of the catalogue removes enough misfit above the noise to be told apart from it: "
                  f"the baseline model explains the data to {diag.baseline.error:.2f} times its noise.</p>")
     from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
+    from tz3d.reports.compare_report import provenance
 
     nuis = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.3f}</td></tr>" for k, v in diag.baseline.nuisance.items())
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diagnosis</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}</style></head><body>
 <h1>Which physical effect is missing? ({html.escape(str(bundle.site.get('name')))})</h1>
+<p>{provenance({"model": "2d", "site_name": site_name, "bundle": str(bundle.path)})}</p>
 <p>Baseline error {diag.baseline.error:.2f} times the noise ({diag.n_channels} channels fitted; settlement
 channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {diag.wall_time_s:.0f} s.</p>
 <h2>Verdict</h2>{words}

@@ -290,7 +290,7 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
         i = n_th + j
         a, b = max(lo[i], x[i] - ev.Z95 * sigma[i]), min(hi[i], x[i] + ev.Z95 * sigma[i])
         intervals[f"factor {key}"] = [math.exp(a), math.exp(b)]
-        pinned[f"factor {key}"] = not (x[i] - ev.Z95 * sigma[i] <= lo[i] and x[i] + ev.Z95 * sigma[i] >= hi[i])
+        pinned[f"factor {key}"] = (b - a) / (hi[i] - lo[i]) < ev.UNPINNED_SHARE
     return intervals, pinned
 
 

@@ -70,11 +70,14 @@ def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[n
     return np.linalg.pinv(Jw.T @ Jw, rcond=1e-12, hermitian=True)
 
 
+UNPINNED_SHARE = 0.9  # an interval covering this share of its fitting bounds says the data cannot pin it down
+
+
 def parameter_intervals(build, theta: np.ndarray, sigma: np.ndarray, lower: np.ndarray,
                         upper: np.ndarray) -> tuple[dict, dict]:
     """95 % intervals of an effect's keys from the fitting-space theta +- 1.96 sigma (clipped
-    to the bounds), and per key whether the data pin it down (False when the interval reaches
-    both bounds of its fitting parameter)."""
+    to the bounds), and per key whether the data pin it down (False when the interval covers
+    UNPINNED_SHARE of its fitting parameter's bounds)."""
     base = build(theta).parameters
     intervals: dict[str, list] = {}
     pinned: dict[str, bool] = {}
@@ -83,7 +86,8 @@ def parameter_intervals(build, theta: np.ndarray, sigma: np.ndarray, lower: np.n
         lo_th[i] = max(lower[i], theta[i] - Z95 * sigma[i])
         hi_th[i] = min(upper[i], theta[i] + Z95 * sigma[i])
         a, b = build(lo_th).parameters, build(hi_th).parameters
-        spans_bounds = bool(theta[i] - Z95 * sigma[i] <= lower[i] and theta[i] + Z95 * sigma[i] >= upper[i])
+        covered = (hi_th[i] - lo_th[i]) / (upper[i] - lower[i]) if np.isfinite(upper[i] - lower[i]) else 0.0
+        spans_bounds = bool(covered >= UNPINNED_SHARE)
         for key, v in base.items():
             if isinstance(v, (tuple, list)):
                 if not all(isinstance(e, float) for e in v) or list(a[key]) == list(v) == list(b[key]):

@@ -128,8 +128,13 @@ def test_changed_config_is_refused_and_restart_works(tmp_path):
         assert (out / png).stat().st_size > 5000
 
 
-def test_library_refuses_other_run(tmp_path):
+def test_library_refuses_other_run_and_extends_its_own(tmp_path):
     site = quick_site()
-    accumulate_settlement(site, 0.02, out=tmp_path)
+    first = accumulate_settlement(site, 0.02, out=tmp_path)
+    more = accumulate_settlement(site, 0.03, out=tmp_path)  # continues from the checkpoint
+    assert more.attrs["passbys_this_run"] < first.attrs["passbys_this_run"]
+    np.testing.assert_array_equal(more.settlement.values[:first.traffic_mgt.size], first.settlement.values)
+    assert float(more.traffic_mgt[-1]) == pytest.approx(0.03)
+    assert float(accumulate_settlement(site, 0.02, out=tmp_path).traffic_mgt[-1]) == pytest.approx(0.02)
     with pytest.raises(SiteError):
-        accumulate_settlement(site, 0.03, out=tmp_path)
+        accumulate_settlement(site.replace(vehicle={"axle_load_kg": 30000.0}), 0.03, out=tmp_path)

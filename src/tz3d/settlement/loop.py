@@ -64,8 +64,10 @@ def track_response_2d(site: Site, model: str = "2d") -> ForceModel:
     return respond
 
 
-def run_digest(site: Site, traffic_mgt: float, model: str) -> str:
-    blob = json.dumps({"site": site.digest(), "traffic_mgt": traffic_mgt, "model": model})
+def run_digest(site: Site, model: str) -> str:
+    """The configuration of a settlement run (site and model; not the traffic target, so a
+    finished run can be extended to more traffic from its checkpoint)."""
+    blob = json.dumps({"site": site.digest(), "model": model})
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -103,7 +105,7 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
     law = site.settlement
     cpm = site.cycles_per_mgt
     target = traffic_mgt * cpm
-    digest = run_digest(site, traffic_mgt, model)
+    digest = run_digest(site, model)
     out = None if out is None else Path(out)
     if out is not None:
         if restart:
@@ -112,10 +114,13 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
         elif (out / "result.nc").exists():
             with xr.open_dataset(out / "result.nc") as old:
                 old_digest = old.attrs.get("run_digest")
-                if old_digest == digest:
-                    return old.load()
-            raise SiteError(f"{out}: holds a settlement result of another configuration "
-                            f"(digest {old_digest}, this one {digest}); use another --out or --restart")
+                reached = float(old.attrs.get("target_traffic_mgt", -1.0))
+                if old_digest == digest and reached >= traffic_mgt * (1 - 1e-12):
+                    return old.sel(traffic_mgt=old.traffic_mgt <= traffic_mgt * (1 + 1e-12)).load()
+            if old_digest != digest:
+                raise SiteError(f"{out}: holds a settlement result of another configuration "
+                                f"(digest {old_digest}, this one {digest}); use another --out or --restart")
+            # the same configuration to more traffic: continue from the checkpoint
     ckpt = Checkpoint(out, digest)
     respond = force_model if force_model is not None else track_response_2d(site, model)
 

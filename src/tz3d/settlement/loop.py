@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -62,6 +63,21 @@ def track_response_2d(site: Site, model: str = "2d") -> ForceModel:
         return TrackResponse(max_force_per_wheel(ds), pos - virgin, np.maximum(current.unilateral.gap - d, 0.0))
 
     return respond
+
+
+def check_step_count(rate: np.ndarray, law, target_cycles: float, site: Site) -> None:
+    """Refuse up front a run that the step cap would stretch over orders of magnitude more
+    pass-bys than MAX_STEPS (a settlement rate typed in the wrong unit), naming the parameters."""
+    worst = float(np.max(rate)) if rate.size else 0.0
+    if worst <= 0:
+        return
+    steps = target_cycles * worst / law.max_increment_m  # upper bound: consolidation only slows it
+    if steps > 10 * MAX_STEPS:
+        raise SiteError(
+            f"settlement: the first step settles a sleeper by {worst:.3g} m per load cycle, so "
+            f"{target_cycles / site.cycles_per_mgt:g} MGT under settlement.max_increment_m = {law.max_increment_m:g} m "
+            f"would take about {steps:.3g} pass-bys (at most {MAX_STEPS}); likely cause: "
+            f"settlement.alpha_m_per_cycle = {list(law.alpha_m_per_cycle)} (default 2e-10 m per cycle) or beta")
 
 
 def run_digest(site: Site, model: str) -> str:
@@ -142,6 +158,8 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
             for k, v in zip(FIELDS, (cycles, delta, resp.settlement, fth, resp.max_force, resp.void_gap), strict=True):
                 history[k].append(np.array(v, dtype=float))
             step = len(history["cycles"]) - 1
+            if step == 0:  # before anything is written: a rate in the wrong unit is refused up front
+                check_step_count(settlement_rate(resp.max_force, fth, law), law, target, site)
             ckpt.save(step, history)
         if progress is not None:
             progress(cycles / cpm, traffic_mgt, f"step {step}, {cycles / cpm:.3f} MGT")
@@ -153,6 +171,9 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
         delta = delta + rate * n
         cycles = cycles + n
 
+    if cycles < target * (1 - 1e-12):
+        logging.getLogger("tz3d.settle").warning(
+            f"settlement stopped after {MAX_STEPS} steps at {cycles / cpm:.3g} of {traffic_mgt:g} MGT")
     h = {k: np.asarray(v) for k, v in history.items()}
     sleepers = np.arange(1, n_sleepers + 1)
     ds = xr.Dataset(

@@ -160,3 +160,30 @@ def test_a_unit_slip_is_flagged(bundle):
     (bundle / "disp.csv").write_text("time_s,value\n0.0,0.1\n0.001,2.5\n0.002,0.3\n")  # mm written as m
     with pytest.raises(BundleError, match="disp-s5.*unit slip"):
         site_for_bundle(default_site(), read_bundle(bundle))
+
+
+def test_a_rail_point_given_by_x_is_predicted(tmp_path):
+    """{ x_m = ... } (allowed by the spec) at the rail seat of sleeper 5 gives that rail seat's
+    series."""
+    import numpy as np
+
+    from tz3d.compare.predict import Fidelity, predict
+    from tz3d.layout import build_layout
+    from tz3d.params import default_site
+
+    x5 = build_layout(default_site()).sleeper_position(5)
+    d = tmp_path / "b"
+    d.mkdir()
+    table = """[[channels]]
+id = "{id}"
+kind = "time_history"
+quantity = "rail_bending_moment"
+location = {loc}
+file = "m.csv"
+"""
+    (d / "bundle.toml").write_text(MANIFEST.split("[[channels]]")[0]
+                                   + table.format(id="by-x", loc=f"{{ x_m = {x5} }}")
+                                   + table.format(id="by-sleeper", loc='{ sleeper = 5, at = "railseat" }'))
+    (d / "m.csv").write_text("time_s,value\n0.0,0.0\n0.001,100.0\n0.002,0.0\n")
+    pred = predict(default_site(), read_bundle(d), Fidelity(dt=4e-3, settlement=False))
+    np.testing.assert_allclose(pred.y["by-x"], pred.y["by-sleeper"], atol=1e-6 * np.abs(pred.y["by-sleeper"]).max())

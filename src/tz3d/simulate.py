@@ -51,11 +51,14 @@ def passby_span(site: Site) -> tuple[float, float]:
 
 def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
                     dt: float | None = None, x_lead_end: float | None = None,
-                    progress: Callable[[int, int], None] | None = None, frames: int = 0) -> xr.Dataset:
+                    progress: Callable[[int, int], None] | None = None, frames: int = 0,
+                    rail_points: tuple[float, ...] = ()) -> xr.Dataset:
     """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset.
 
     ``x_lead_end`` stops the run early (leading-wheel x); default: ``lead_out_m`` before the
-    slab-side rail end. The 3D model adds the sleeper-centre displacement, the element stresses
+    slab-side rail end. ``rail_points`` (x in m) adds the rail displacement and moment there
+    (``rail_displacement_at_point``, ``rail_bending_moment_at_point``, coordinate ``point_x``),
+    for sensors given by x rather than by sleeper. The 3D model adds the sleeper-centre displacement, the element stresses
     p_ini, q_ini, p_am, q_am of the geomaterials and, with ``frames`` > 0, that many snapshots
     of the nodal displacement increment (for renders).
     """
@@ -69,12 +72,16 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     rail = system.rail
     mid = midspan_x(system)
     sel = sp.csr_matrix((np.ones(ns), (np.arange(ns), pr.sleeper_dof)), shape=(ns, n))
+    points = np.asarray(rail_points, dtype=float)
+    at_points = sp.vstack([rail.shape_matrix(points, n), rail.moment_matrix(points, n)]).tocsr() if points.size \
+        else sp.csr_matrix((0, n))
     observe = sp.vstack([
         sel,
         rail.shape_matrix(pr.sleeper_x, n),
         rail.shape_matrix(mid, n),
         rail.moment_matrix(pr.sleeper_x, n),
         rail.moment_matrix(mid, n),
+        at_points,
     ]).tocsr()
     x_start, x_end = passby_span(site)
     x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
@@ -115,8 +122,16 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         coords={"time": h.time, "sleeper": pr.sleeper, "wheel": np.arange(1, 5),
                 "x": ("sleeper", pr.sleeper_x)},
     )
+    npt = points.size
+    if npt:
+        g = at_points @ u_gravity
+        ds = ds.assign({
+            "rail_displacement_at_point": (("time", "point"), o[:, 5 * ns:5 * ns + npt]),
+            "rail_bending_moment_at_point": (("time", "point"), o[:, 5 * ns + npt:5 * ns + 2 * npt]),
+            "static_rail_displacement_at_point": (("point",), g[:npt]),
+            "static_rail_bending_moment_at_point": (("point",), g[npt:])}).assign_coords(point_x=("point", points))
     if tracker is not None:
-        ds = ds.merge(_solid_passby_fields(system, h, o[:, 5 * ns:], tracker))
+        ds = ds.merge(_solid_passby_fields(system, h, o[:, 5 * ns + 2 * npt:], tracker))
     ds.attrs.update(run_metadata(
         model, site.digest(), time.perf_counter() - t0, n + 8, h.time.size - 1, kind="passby",
         dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,

@@ -138,7 +138,8 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
     if th or (st and solid):
         # the whole span: near the transition the track still responds while the wheels run
         # on the slab, and the data's window is unknown
-        ds = simulate_passby(site, model, system=system, dt=None if solid else fidelity.dt)
+        points = tuple(sorted({float(c.location["x_m"]) for c in th if "x_m" in c.location}))
+        ds = simulate_passby(site, model, system=system, dt=None if solid else fidelity.dt, rail_points=points)
         for c in th:
             pred.t[c.id] = ds.time.values
             pred.y[c.id] = model_time_history(ds, c, lay)
@@ -171,8 +172,8 @@ def model_time_history(ds, ch: Channel, lay) -> np.ndarray:
         return ds.wheel_rail_force.sel(wheel=loc["wheel"]).values
     if q in ("sleeper_displacement", "sleeper_acceleration", "sleeper_ballast_force"):
         return train_induced(ds, q).sel(sleeper=loc["sleeper"]).values
-    if "x_m" in loc:
-        raise ValueError(f"channel {ch.id!r}: rail points by x_m are not supported for time histories yet; "
-                         "use { sleeper = i, at = ... }")
+    if "x_m" in loc:  # the pass-by observed the rail there (simulate_passby(rail_points=...))
+        k = int(np.argmin(np.abs(ds.point_x.values - float(loc["x_m"]))))
+        return train_induced(ds, f"{q}_at_point").isel(point=k).values
     name = q if loc.get("at", "railseat") == "railseat" else f"{q}_midspan"
     return train_induced(ds, name).sel(sleeper=loc["sleeper"]).values

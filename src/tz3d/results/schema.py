@@ -41,6 +41,10 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "static_rail_displacement_midspan": ("m", "rail displacement at the midspan under gravity (initial state), downward"),
     "static_rail_bending_moment": ("N m", "rail bending moment above the sleeper under gravity (initial state)"),
     "static_rail_bending_moment_midspan": ("N m", "rail bending moment at the midspan under gravity (initial state)"),
+    "rail_displacement_at_point": ("m", "rail vertical displacement at a point given by x (point_x), downward"),
+    "rail_bending_moment_at_point": ("N m", "rail bending moment at a point given by x (point_x), sagging positive"),
+    "static_rail_displacement_at_point": ("m", "rail displacement at point_x under gravity (initial state)"),
+    "static_rail_bending_moment_at_point": ("N m", "rail bending moment at point_x under gravity (initial state)"),
     "static_sleeper_ballast_force": ("N", "sleeper-ballast force under gravity (initial state), compression positive"),
     "displacement": ("m", "displacement of each mesh node (x along the track, y lateral, z downward)"),
     "p_ini": ("Pa", "initial (gravity) mean stress, compression positive"),
@@ -70,6 +74,7 @@ COORDS: dict[str, tuple[str, str]] = {
     "element_x": ("m", "element centre x"), "element_y": ("m", "element centre y"),
     "element_z": ("m", "element centre depth z"),
     "frame": ("-", "snapshot number of the pass-by"), "frame_time": ("s", "time of the snapshot"),
+    "point": ("-", "rail point given by x"), "point_x": ("m", "x of the rail point"),
 }
 
 

@@ -1,7 +1,6 @@
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import xarray as xr
@@ -58,8 +57,6 @@ BAD_OPTIONS = [  # (arguments, words the message must hold)
     (["settle", "--traffic-mgt", "nan"], ["--traffic-mgt", "nan"]),
     (["receptance", "--at", "250"], ["--at", "250", "1..47"]),
     (["run", "--config", "/bin/ls"], ["/bin/ls", "not a UTF-8"]),
-    (["settle", "--traffic-mgt", "1", "--config", str(Path(__file__).parent / "data" / "alpha_unit_slip.toml")],
-     ["settlement.alpha_m_per_cycle = [1.0]", "pass-bys"]),
 ]
 
 

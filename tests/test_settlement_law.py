@@ -109,3 +109,13 @@ def test_invalid_settlement_inputs(tmp_path, table, words):
 def test_negative_traffic_is_refused():
     with pytest.raises(SiteError, match="traffic_mgt"):
         accumulate_settlement(default_site(), -1.0, force_model=constant_force_model(60e3))
+
+
+def test_a_run_that_would_take_forever_stops_naming_the_rate():
+    """alpha in the wrong unit with forces above the consolidated threshold: every step settles
+    the cap in a sliver of a cycle; the run stops at step 100 instead of running 5000 pass-bys."""
+    from tz3d.params import SiteError
+
+    site = site_with(alpha_m_per_cycle=[1.0])
+    with pytest.raises(SiteError, match="alpha_m_per_cycle = \\[1.0\\]"):
+        accumulate_settlement(site, 1.0, force_model=constant_force_model(100e3))

@@ -184,7 +184,9 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         log(args, f"updated site with {len(diag.selected)} effect(s) -> {path}")
     if args.json:
         shown = ("baseline_error", "effects", "selected", "unexplained")
-        print(json.dumps({k: v for k, v in diag.to_json().items() if k in shown}))
+        from tz3d.results.io import _jsonable
+
+        print(json.dumps({k: v for k, v in diag.to_json().items() if k in shown}, default=_jsonable))
     else:
         sig = ", ".join(f.kind for f in diag.selected) or "none"
         log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {out}/report.html")

@@ -290,7 +290,7 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
         i = n_th + j
         a, b = max(lo[i], x[i] - ev.Z95 * sigma[i]), min(hi[i], x[i] + ev.Z95 * sigma[i])
         intervals[f"factor {key}"] = [math.exp(a), math.exp(b)]
-        pinned[f"factor {key}"] = (b - a) / (hi[i] - lo[i]) < ev.UNPINNED_SHARE
+        pinned[f"factor {key}"] = bool((b - a) / (hi[i] - lo[i]) < ev.UNPINNED_SHARE)
     return intervals, pinned
 
 

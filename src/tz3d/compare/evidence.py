@@ -94,9 +94,9 @@ def parameter_intervals(build, theta: np.ndarray, sigma: np.ndarray, lower: np.n
                     continue
                 lo = [min(p, q) for p, q in zip(a[key], b[key], strict=True)]
                 hi = [max(p, q) for p, q in zip(a[key], b[key], strict=True)]
-                intervals[key] = [lo[0], hi[0]] if len(lo) == 1 else [lo, hi]
+                intervals[key] = [float(lo[0]), float(hi[0])] if len(lo) == 1 else [lo, hi]
             elif isinstance(v, float) and (a[key] != v or b[key] != v):
-                intervals[key] = [min(a[key], b[key]), max(a[key], b[key])]
+                intervals[key] = [float(min(a[key], b[key])), float(max(a[key], b[key]))]
             else:
                 continue
             pinned[key] = not spans_bounds

@@ -40,7 +40,7 @@ def atomic_write_json(path: Path, obj: Any) -> Path:
 def _jsonable(v: Any) -> Any:
     import numpy as np
 
-    if isinstance(v, np.generic):
+    if isinstance(v, np.generic):  # numpy floats, ints and bools
         return v.item()
     if isinstance(v, np.ndarray):
         return v.tolist()

@@ -65,19 +65,26 @@ def track_response_2d(site: Site, model: str = "2d") -> ForceModel:
     return respond
 
 
-def check_step_count(rate: np.ndarray, law, target_cycles: float, site: Site) -> None:
-    """Refuse up front a run that the step cap would stretch over orders of magnitude more
-    pass-bys than MAX_STEPS (a settlement rate typed in the wrong unit), naming the parameters."""
-    worst = float(np.max(rate)) if rate.size else 0.0
-    if worst <= 0:
+PROGRESS_CHECK_STEPS = 100  # from this step on, a run projected past 10 x MAX_STEPS is stopped
+
+
+def check_progress(step: int, cycles: float, target_cycles: float, rate: np.ndarray, law, site: Site) -> None:
+    """Stop a run whose steps, capped at settlement.max_increment_m, advance so little traffic
+    that reaching the target would take over 10 x MAX_STEPS pass-bys (a settlement rate typed in
+    the wrong unit, or forces past the consolidated threshold), naming the parameters. The
+    checkpoint so far stays valid (the run resumes or restarts)."""
+    if step < PROGRESS_CHECK_STEPS or cycles <= 0:
         return
-    steps = target_cycles * worst / law.max_increment_m  # upper bound: consolidation only slows it
-    if steps > 10 * MAX_STEPS:
+    projected = step * target_cycles / cycles
+    if projected > 10 * MAX_STEPS:
+        cpm = site.cycles_per_mgt
         raise SiteError(
-            f"settlement: the first step settles a sleeper by {worst:.3g} m per load cycle, so "
-            f"{target_cycles / site.cycles_per_mgt:g} MGT under settlement.max_increment_m = {law.max_increment_m:g} m "
-            f"would take about {steps:.3g} pass-bys (at most {MAX_STEPS}); likely cause: "
-            f"settlement.alpha_m_per_cycle = {list(law.alpha_m_per_cycle)} (default 2e-10 m per cycle) or beta")
+            f"settlement: after {step} steps only {cycles / cpm:.3g} of {target_cycles / cpm:g} MGT: the "
+            f"fastest sleeper settles {float(np.max(rate)):.3g} m per load cycle, so each step (capped at "
+            f"settlement.max_increment_m = {law.max_increment_m:g} m) covers {cycles / step / cpm:.3g} MGT and the "
+            f"run would take about {projected:.3g} pass-bys (at most {MAX_STEPS}); likely cause: "
+            f"settlement.alpha_m_per_cycle = {list(law.alpha_m_per_cycle)} (default 2e-10 m per cycle), beta, "
+            f"or forces above settlement.threshold_final_n = {law.threshold_final_n:g} N")
 
 
 def run_digest(site: Site, model: str) -> str:
@@ -158,8 +165,6 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
             for k, v in zip(FIELDS, (cycles, delta, resp.settlement, fth, resp.max_force, resp.void_gap), strict=True):
                 history[k].append(np.array(v, dtype=float))
             step = len(history["cycles"]) - 1
-            if step == 0:  # before anything is written: a rate in the wrong unit is refused up front
-                check_step_count(settlement_rate(resp.max_force, fth, law), law, target, site)
             ckpt.save(step, history)
         if progress is not None:
             progress(cycles / cpm, traffic_mgt, f"step {step}, {cycles / cpm:.3f} MGT")
@@ -168,6 +173,7 @@ def accumulate_settlement(site: Site, traffic_mgt: float, *, model: str = "2d", 
         rate = settlement_rate(np.asarray(history["max_sleeper_ballast_force"][-1]),
                                np.asarray(history["threshold_force"][-1]), law)
         n = step_cycles(rate, law, target - cycles)
+        check_progress(step, cycles + n, target, rate, law, site)
         delta = delta + rate * n
         cycles = cycles + n
 

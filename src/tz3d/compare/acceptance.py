@@ -203,7 +203,8 @@ def table(records: list[dict]) -> str:
                 iv = e.get("interval")
                 ivs = f" ({iv[0]:.3g}-{iv[1]:.3g})" if iv else ""
                 mag = f"{e['magnitude']:.3g}{ivs} [{e['truth']:.3g}]"
-            hit = [s for s in rec["selected"] if s["kind"] == t["kind"]]
+            hit = [s for s in rec["selected"] if s["kind"] == t["kind"] and located(t["kind"], s["parameters"],
+                                                                                   t["parameters"])]
             loc = _location(hit[0]["parameters"], t["kind"]) if hit else "-"
             rows.append(f"| {rec['case']} | {t['kind']} | {'yes' if e['found'] else 'no'} | {loc} | {mag} | "
                         f"{rec['error_before']:.2f} -> {rec['error_after']:.2f} | {rec['wall_time_s']:.0f} s |")

@@ -12,7 +12,7 @@ import numpy as np
 @contextlib.contextmanager
 def dask_client(scheduler: str | None = None, workers: int | None = None) -> Iterator:
     """A Dask client: on ``scheduler`` if given, else on a local cluster of single-threaded
-    worker processes (forked, so a user's unguarded script is not re-imported)."""
+    worker processes (spawned: a script that calls it needs a main guard)."""
     import dask
     from dask.distributed import Client, LocalCluster
 
@@ -22,7 +22,11 @@ def dask_client(scheduler: str | None = None, workers: int | None = None) -> Ite
         return
     n = workers or os.cpu_count() or 1
     env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
-    with dask.config.set({"distributed.worker.multiprocessing-method": "fork"}), \
+    # spawned workers: forking a process whose other threads (the scheduler's event loop, a log
+    # handler) may hold a lock at that instant left a worker blocked for good in a log flush
+    # (seen once in 2026-12-16's test runs); a script that starts a diagnosis needs the usual
+    # `if __name__ == "__main__":` guard
+    with dask.config.set({"distributed.worker.multiprocessing-method": "spawn"}), \
             LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                          silence_logs=40, env=env) as cluster, Client(cluster) as client:
         yield client

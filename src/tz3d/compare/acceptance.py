@@ -147,7 +147,7 @@ def judge_case(record: dict) -> dict:
     fitted interval; for a null case whether anything was selected (a false positive)."""
     sel = record["selected"]
     out = {"false_positive": bool(sel) and not record["truth"], "truths": []}
-    for k, t in enumerate(record["truth"]):
+    for t in record["truth"]:
         kind, p = t["kind"], t["parameters"]
         same = [s for s in sel if s["kind"] == kind and located(kind, s["parameters"], p)]
         if len(record["truth"]) == 1:
@@ -161,7 +161,6 @@ def judge_case(record: dict) -> dict:
             iv = hit["intervals"].get(key)
             entry["interval"] = iv
             entry["in_interval"] = bool(iv) and iv[0] <= entry["truth"] <= iv[1]
-        del k
         out["truths"].append(entry)
     return out
 

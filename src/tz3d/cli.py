@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -29,8 +30,6 @@ class Progress:
             self.bar = tqdm(total=0, desc=desc, unit=unit, file=sys.stderr, leave=False, bar_format=fmt)
 
     def __call__(self, done: float, total: float, postfix: str | None = None) -> None:
-        import time
-
         if self.bar is None:
             return
         now = time.monotonic()

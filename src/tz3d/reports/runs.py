@@ -66,11 +66,10 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
 
 
 def longest_run(mask: np.ndarray) -> int:
-    best = cur = 0
-    for m in mask:
-        cur = cur + 1 if m else 0
-        best = max(best, cur)
-    return best
+    """Length of the longest run of True in ``mask`` (vectorised: starts and ends of the runs)."""
+    edges = np.diff(np.concatenate([[0], np.asarray(mask, dtype=np.int8), [0]]))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    return int((ends - starts).max()) if starts.size else 0
 
 
 def write_passby(ds: xr.Dataset, out: Path, plots: bool, site=None) -> dict:

@@ -1,7 +1,6 @@
 """The bundle reader follows shared/spec/measurements.md and rejects malformed bundles clearly."""
 
 import hashlib
-import shutil
 
 import pytest
 
@@ -103,15 +102,6 @@ def test_malformed_bundles_are_rejected(bundle, name, mutate, words):
     for w in words:
         assert w in str(err.value), (w, str(err.value))
     assert digest(bundle) == before
-
-
-def test_cli_reports_bundle_errors(bundle, tmp_path, capsys):
-    from tz3d.cli import main
-
-    (bundle / "disp.csv").write_text("time_s,value\n0,1\n0,2\n")
-    assert main(["compare", "--data", str(bundle), "--out", str(tmp_path / "c"), "--quiet"]) == 2
-    assert "disp-s5" in capsys.readouterr().err
-    shutil.rmtree(tmp_path / "c", ignore_errors=True)
 
 
 def test_a_spreadsheet_bom_header_is_read(bundle):

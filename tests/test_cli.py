@@ -2,7 +2,6 @@ import json
 import subprocess
 import sys
 
-import pytest
 import xarray as xr
 
 from tz3d.cli import main
@@ -47,29 +46,6 @@ def test_effects_listing(capsys):
         assert kind in text
 
 
-BAD_OPTIONS = [  # (arguments, words the message must hold)
-    (["run", "--dt", "1.0"], ["--dt", "1.0", "[1e-06, 0.01]"]),
-    (["run", "--dt", "0"], ["--dt", "0 s"]),
-    (["run", "--dt=-1e-3"], ["--dt", "-1e-3"]),
-    (["run", "--dt", "nan"], ["--dt", "nan"]),
-    (["diagnose", "--data", "nowhere", "--dt", "1e9"], ["--dt", "1e9"]),
-    (["settle", "--traffic-mgt", "0.01", "--sleepers", "99"], ["--sleepers", "99", "1..48"]),
-    (["settle", "--traffic-mgt", "nan"], ["--traffic-mgt", "nan"]),
-    (["receptance", "--at", "250"], ["--at", "250", "1..47"]),
-    (["run", "--config", "/bin/ls"], ["/bin/ls", "not a UTF-8"]),
-]
-
-
-@pytest.mark.parametrize("argv,words", BAD_OPTIONS, ids=lambda a: " ".join(a) if isinstance(a, list) else "")
-def test_bad_options_exit_2_naming_the_option_without_traceback(argv, words, tmp_path):
-    out = tmp_path / "out"
-    p = subprocess.run([sys.executable, "-m", "tz3d.cli", *argv, "--out", str(out)], capture_output=True, text=True)
-    assert p.returncode == 2, p.stderr
-    assert all(w in p.stderr for w in words), p.stderr
-    assert "Traceback" not in p.stderr
-    assert not out.exists()
-
-
 def test_version_and_a_closed_pipe_end_cleanly():
     v = subprocess.run([sys.executable, "-m", "tz3d.cli", "--version"], capture_output=True, text=True)
     assert v.returncode == 0 and v.stdout.startswith("tz3d ")
@@ -77,36 +53,7 @@ def test_version_and_a_closed_pipe_end_cleanly():
     assert "Traceback" not in p.stderr and p.stdout.startswith("voided_sleepers")
 
 
-@pytest.mark.parametrize("argv,words", [
-    (["synth", "--noise", "nan"], ["--noise", "nan", "[0, 0.5]"]),
-    (["synth", "--noise", "-1"], ["--noise", "-1"]),
-    (["synth", "--effect", "voided_sleepers", "--set", "sleepers=[99]", "--set", "gaps_m=[0.001]"],
-     ["sleepers", "99", "1..48"]),
-])
-def test_bad_synth_input_exits_2_before_writing(argv, words, tmp_path):
-    out = tmp_path / "bundle"
-    p = subprocess.run([sys.executable, "-m", "tz3d.cli", *argv, "--out", str(out)], capture_output=True, text=True)
-    assert p.returncode == 2 and all(w in p.stderr for w in words), p.stderr
-    assert "Traceback" not in p.stderr and not out.exists()
-
-
-def test_synth_refuses_an_existing_bundle_without_force(tmp_path):
-    out = tmp_path / "bundle"
-    out.mkdir()
-    (out / "bundle.toml").write_text("keep me")
-    assert main(["synth", "--out", str(out), "--quiet"]) == 2
-    assert (out / "bundle.toml").read_text() == "keep me"
-
-
-def test_out_that_is_a_file_or_inside_a_bundle_is_refused(tmp_path):
-    f = tmp_path / "file"
-    f.write_text("x")
-    assert main(["run", "--out", str(f), "--quiet"]) == 2 and f.read_text() == "x"
-    bundle = tmp_path / "bundle"
-    bundle.mkdir()
-    (bundle / "bundle.toml").write_text("schema = 'tz-measurements/1'\n")
-    assert main(["compare", "--data", str(bundle), "--out", str(bundle / "out"), "--quiet"]) == 2
-    assert sorted(p.name for p in bundle.iterdir()) == ["bundle.toml"]
+# bad options, site files, bundles and output folders: tests/test_bad_input.py (one table, subprocesses)
 
 
 def test_a_second_run_into_a_locked_folder_is_refused(tmp_path):

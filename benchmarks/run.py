@@ -78,6 +78,38 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
              f"{runs} model runs; selected: {', '.join(f.kind for f in diag.selected) or 'none'}")]
 
 
+def bench_startup() -> list[tuple[str, float, str, str]]:
+    """``tz3d run --model 2d`` as a whole process (import to exit, files written) per metre of
+    travel, against the straightforward reference of benchmarks/reference2d.py (its time loop
+    only) measured in the same run: target at most 0.25x (issue 13, item 7)."""
+    import json
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    ref = min((json.loads(subprocess.run([sys.executable, str(here / "reference2d.py"), "30"], capture_output=True,
+                                         text=True, check=True).stdout) for _ in range(2)),
+              key=lambda r: r["wall_time_s"])
+    ref_per_m = ref["wall_time_s"] / ref["travel_m"]
+    walls = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(3):
+            out = Path(tmp) / f"run{k}"
+            t0 = time.perf_counter()
+            subprocess.run([str(Path(sys.executable).parent / "tz3d"), "run", "--model", "2d", "--out", str(out),
+                            "--quiet"], check=True)
+            walls.append(time.perf_counter() - t0)
+        travel = json.loads((out / "summary.json").read_text())["travel_m"]
+    wall = min(walls)
+    ratio = wall / travel / ref_per_m
+    return [("reference 2D pass-by (SciPy splu, Newton on 4 contacts, dt 0.1 ms), time loop", ref["wall_time_s"],
+             "baseline", f"{ref['travel_m']:g} m travel, {ref['steps']} steps, {ref['dofs']} dofs: "
+                         f"{ref_per_m:.3f} s/m"),
+            ("`tz3d run --model 2d`, whole process", wall, "<= 0.25x the reference per metre",
+             f"{travel:.1f} m travel: {wall / travel:.3f} s/m = {ratio:.2f}x the reference")]
+
+
 def fe3d_child(mesh_size: float, backend: str) -> dict:
     """One 3D size in a fresh process (so that its peak memory is its own): mesh, assembly,
     factorisation of the Newmark matrix (dt = 2 ms) and one solve, or an AMG static solve."""
@@ -181,7 +213,7 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
-CASES = {"passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
+CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
          "passby3d": bench_passby3d}
 

@@ -68,13 +68,17 @@ class Case:
 COMPARE = ["compare", "--data", "{b}"]
 BAD = [
     # CLI options (each reaches the same declared ranges as the site file)
-    Case("run --dt 1.0", ["run", "--dt", "1.0"], ["--dt", "1.0", "[1e-06, 0.01]"]),
+    Case("run --dt 1.0", ["run", "--dt", "1.0"], ["--dt", "1.0", "[1e-06, 0.01]", "analysis.time_step_s"]),
     Case("run --dt 0", ["run", "--dt", "0"], ["--dt", "0 s"]),
     Case("run --dt -1e-3", ["run", "--dt=-1e-3"], ["--dt", "-1e-3"]),
     Case("run --dt nan", ["run", "--dt", "nan"], ["--dt", "nan"]),
     Case("diagnose --dt 1e9", ["diagnose", "--data", "{b}", "--dt", "1e9"], ["--dt", "1e9"], write_bundle),
     Case("settle --sleepers 99", ["settle", "--traffic-mgt", "0.01", "--sleepers", "99"], ["--sleepers", "99", "1..48"]),
     Case("settle --traffic-mgt nan", ["settle", "--traffic-mgt", "nan"], ["--traffic-mgt", "nan"]),
+    Case("static --mesh-size 0", ["static", "--model", "3d", "--mesh-size", "0"],
+         ["--mesh-size", "0 m", "[0.02, 2]", "solid3d.mesh_size_m"]),
+    Case("bench --receptance-points 0", ["bench", "--receptance-points", "0"],
+         ["--receptance-points", "[3, 2000]", "solid3d.receptance_points"]),
     Case("receptance --at 250", ["receptance", "--at", "250"], ["--at", "250", "1..47"]),
     Case("synth --noise nan", ["synth", "--noise", "nan"], ["--noise", "nan", "[0, 0.5]"]),
     Case("synth --noise -1", ["synth", "--noise", "-1"], ["--noise", "-1"]),

@@ -73,3 +73,23 @@ def test_3d_receptance_on_the_default_transition(mesh_cache):
     print("3D default-mesh ballasted receptance peaks [Hz]:", peaks)
     assert any(20 <= p <= 80 for p in peaks)
     assert any(250 <= p <= 350 for p in peaks)
+
+
+def test_dense_3d_receptance_by_reduced_order_matches_direct_solves(mesh_cache):
+    """200 frequencies from a few factorisations (solvers/harmonic.py) against direct solves at
+    frequencies the reduced model did not use: below 2 % in magnitude (issue 12, item 2)."""
+    site = default_site().replace(
+        layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+        solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
+    system = assemble(site, "3d", mesh_size=0.6)
+    freqs = np.geomspace(5.0, 500.0, 200)
+    ds = compute_receptance(site, 6, "3d", system=system, freqs=freqs)
+    assert ds.attrs["sweep"] == "reduced-order model" and ds.attrs["factorisations"] < 60
+    used = set(ds.attrs["rom_expansion_hz"]) | set(ds.attrs["rom_check_hz"])
+    check = [f for f in freqs[7::40] if f not in used]
+    direct = compute_receptance(site, 6, "3d", system=system, freqs=np.array(check), method="direct")
+    for resp in ("point", "cross_railseat"):
+        a = ds.receptance_magnitude.sel(response=resp).sel(frequency=check).values
+        b = direct.receptance_magnitude.sel(response=resp).values
+        assert np.max(np.abs(a / b - 1)) < 0.02, (resp, check, a / b - 1)
+    assert ds.attrs["rom_check_error"] < 0.01

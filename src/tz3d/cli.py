@@ -340,19 +340,31 @@ def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, dat
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-TIME_STEP_RANGE = (1e-6, 0.01)  # s, as analysis.time_step_s
+def declared(section: str, key: str, kind: type = float):
+    """An argparse type for an option that sets a site quantity: parsed as ``kind`` and checked
+    against that quantity's declared range (params/), so the option and the site file refuse the
+    same values with the same range in the message (argparse makes it a usage error, exit 2)."""
+    import dataclasses
 
+    from tz3d.params.fields import SiteError, check_value, describe_range
+    from tz3d.params.site import Site
 
-def time_step(text: str) -> float:
-    """--dt: a time step in TIME_STEP_RANGE (argparse turns the error into a usage error, exit 2)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number of seconds") from None
-    lo, hi = TIME_STEP_RANGE
-    if not lo <= value <= hi:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"{text} s is outside the allowed range [{lo:g}, {hi:g}] s")
-    return value
+    meta = {f.name: f.metadata for f in dataclasses.fields(getattr(Site(), section))}[key]
+    unit = meta.get("unit", "")
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        try:
+            check_value(value, meta, f"{section}.{key}")
+        except SiteError:
+            raise argparse.ArgumentTypeError(f"{text}{' ' + unit if unit not in ('', '-') else ''} is outside the "
+                                             f"allowed range {describe_range(meta)} of {section}.{key}") from None
+        return value
+    parse.__name__ = key  # argparse names the type in its messages
+    return parse
 
 
 def noise_level(text: str) -> float:
@@ -367,7 +379,7 @@ def noise_level(text: str) -> float:
 
 
 def mesh_size_option(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mesh-size", type=float, default=None, metavar="H",
+    p.add_argument("--mesh-size", type=declared("solid3d", "mesh_size_m"), default=None, metavar="H",
                    help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
                         "the mesh make demo uses)")
 
@@ -380,7 +392,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="one pass-by of the two bogies")
     common(p)
-    p.add_argument("--dt", type=time_step, default=None, help="time step [s] (default: the site's)")
+    p.add_argument("--dt", type=declared("analysis", "time_step_s"), default=None, help="time step [s] (default: the site's)")
     p.add_argument("--plots", action="store_true", help="write PNG plots next to the results")
     p.add_argument("--frames", type=int, default=None, help="3D: pass-by snapshots to render (default 6)")
     p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
@@ -418,8 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="2D versus 3D on one site: receptances, pass-by, settlement, cost (report)")
     common(p, model=False)
     mesh_size_option(p)
-    p.add_argument("--dt", type=time_step, default=None, help="3D pass-by time step [s] (default solid3d.time_step_s)")
-    p.add_argument("--receptance-points", type=int, default=12, help="3D receptance frequencies per point")
+    p.add_argument("--dt", type=declared("solid3d", "time_step_s"), default=None,
+                   help="3D pass-by time step [s] (default solid3d.time_step_s)")
+    p.add_argument("--receptance-points", type=declared("solid3d", "receptance_points", int), default=None,
+                   help="3D receptance frequencies per point (default: solid3d.receptance_points)")
     p.add_argument("--traffic-mgt", type=float, default=12.0, help="traffic for the settlement comparison [MGT]")
     commands["bench"] = cmd_bench
 
@@ -435,7 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--apply", action="store_true", help="write DIR/site.toml with the significant effects")
     p.add_argument("--kinds", help="comma-separated subset of effect kinds")
     p.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
-    p.add_argument("--dt", type=time_step, default=None,
+    p.add_argument("--dt", type=declared("analysis", "time_step_s"), default=None,
                    help="pass-by time step of the fits [s] (default 0.002; 0.004 is twice as fast and coarser)")
     commands["diagnose"] = cmd_diagnose
 

@@ -16,6 +16,7 @@ import xarray as xr
 from tz3d.params import Site
 from tz3d.results.schema import annotate, run_metadata
 from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static, unilateral_dynamic_force
+from tz3d.solvers.harmonic import reduced_harmonic_response
 from tz3d.system import TrackSystem
 from tz3d.vehicle import build_irregularity, build_vehicle
 
@@ -229,6 +230,9 @@ def _solid_passby_fields(system: TrackSystem, h, centre: np.ndarray, tracker) ->
     return xr.Dataset(data, coords=coords)
 
 
+REDUCED_FROM = 12  # the 3D sweep uses the reduced-order model above this many frequencies
+
+
 def frequencies(site: Site, model: str = "2d") -> np.ndarray:
     """The receptance sweep: uniform steps for the 2D model; for the 3D model (one complex
     factorisation per frequency) ``solid3d.receptance_points`` log-spaced frequencies."""
@@ -241,9 +245,13 @@ def frequencies(site: Site, model: str = "2d") -> np.ndarray:
 
 def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackSystem | None = None,
                        freqs: np.ndarray | None = None, excitation: str = "midspan",
-                       progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
+                       progress: Callable[[int, int], None] | None = None, method: str = "auto") -> xr.Dataset:
     """Point receptance at the midspan next to sleeper ``at`` (or its rail seat), cross
-    receptance at the rail seat, and force transmissibility to every sleeper-ballast spring."""
+    receptance at the rail seat, and force transmissibility to every sleeper-ballast spring.
+
+    ``method``: "direct" (one factorisation per frequency), "reduced" (a reduced-order model
+    from a few factorisations, checked against direct solves: solvers/harmonic.py), or "auto":
+    reduced for the 3D model on more than REDUCED_FROM frequencies, direct otherwise."""
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
     freqs = frequencies(site, model) if freqs is None else np.asarray(freqs, dtype=float)
@@ -258,7 +266,19 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     B = uni.selector(n)
     observe = sp.vstack([rail.shape_matrix([x_exc, x_seat, x_mid], n), B.T]).tocsr()
     state = solve_static(system)
-    H = harmonic_response(system, freqs, force, observe, state, progress=progress)
+    if method not in ("auto", "direct", "reduced"):
+        raise ValueError(f"method = {method!r}; allowed: auto, direct, reduced")
+    reduced = method == "reduced" or (method == "auto" and model == "3d" and freqs.size > REDUCED_FROM)
+    rom_attrs = {}
+    if reduced:
+        H, info = reduced_harmonic_response(system, freqs, force, observe, state, check_rows=slice(0, 3),
+                                            progress=progress)
+        rom_attrs = {"sweep": "reduced-order model", "rom_expansion_hz": info.expansion_hz,
+                     "rom_check_hz": info.check_hz, "rom_check_error": info.check_error,
+                     "rom_basis_size": info.basis_size, "factorisations": info.factorisations}
+    else:
+        H = harmonic_response(system, freqs, force, observe, state, progress=progress)
+        rom_attrs = {"sweep": "direct", "factorisations": int(freqs.size)}
     w = 2 * np.pi * freqs
     kc = np.where(state.closed, 1.0, 0.0)[:, None]
     numbers, S = uni.per_sleeper()
@@ -274,5 +294,5 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     )
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, freqs.size,
                                  kind="receptance", at_sleeper=int(at), excitation=excitation,
-                                 excitation_x_m=x_exc, site_name=site.name))
+                                 excitation_x_m=x_exc, site_name=site.name, **rom_attrs))
     return annotate(ds)

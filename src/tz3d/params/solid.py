@@ -65,8 +65,9 @@ class Solid3D:
         10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
     time_step_s: float = quantity(2e-3, "s", "Newmark time step of the 3D pass-by (the source used 5 ms)",
                                   low=1e-5, high=0.01)
-    receptance_points: int = quantity(60, "-", "log-spaced frequencies of the 3D receptance sweep (one complex "
-                                      "factorisation each)", low=3, high=2000)
+    receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "
+                                      "model from about 20 complex factorisations, checked by direct solves)",
+                                      low=3, high=2000)
     linear_solver: str = field(default="auto", metadata={
         "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, or amg "
         "(smoothed-aggregation AMG + CG, for meshes too large to factorise; static solves)",

@@ -26,7 +26,7 @@ SCALES = {"rail_bending_moment": (1e-3, "kN m"), "sleeper_displacement": (1e3, "
 class BenchSettings:
     mesh_size: float | None = None  # 3D mesh (default: solid3d.mesh_size_m)
     dt_3d: float | None = None  # 3D pass-by step (default: solid3d.time_step_s)
-    receptance_points_3d: int = 12
+    receptance_points_3d: int | None = None  # default: solid3d.receptance_points (a dense, reduced-order sweep)
     traffic_mgt: float = 12.0
     sleepers: tuple = (5, 11)
     timings: dict = field(default_factory=dict)
@@ -54,7 +54,7 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
     t_all = time.perf_counter()
     at_b, at_s = receptance_points(site)
     f3 = np.geomspace(max(site.analysis.receptance_min_hz, 5.0), site.analysis.receptance_max_hz,
-                      s.receptance_points_3d)
+                      s.receptance_points_3d or site.solid3d.receptance_points)
 
     log("2D model: pass-by, receptances, settlement")
     sys2 = _timed(s, "2d_assembly", lambda: assemble(site, "2d"))
@@ -112,7 +112,7 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
 
 def _plot_receptances(rec2, rec3, path):
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for (name, recs), style in zip((("2D", rec2), ("3D", rec3)), ("-", "o--"), strict=True):
+    for (name, recs), style in zip((("2D", rec2), ("3D", rec3)), ("-", "--"), strict=True):
         for at, r in recs.items():
             side = "ballasted" if at > 0 else "slab"
             ax.loglog(r.frequency.values, r.receptance_magnitude.sel(response="point").values, style, ms=3,

@@ -5,6 +5,9 @@ The contact state is that of the gravity equilibrium (a sleeper hanging in a voi
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass, field
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -46,3 +49,157 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
         if progress is not None:
             progress(k + 1, frequencies.size)
     return out[:, :, 0] if single else out
+
+
+# --- dense sweeps by a reduced-order model ------------------------------------------------
+
+ROM_TOLERANCE = 2e-3  # relative change of the observed magnitudes between successive models that stops the greedy
+ROM_CHECK_TOLERANCE = 0.01  # error against a direct solve at a check frequency that sends it back to enrich
+ROM_MAX_POINTS = 40
+ROM_MOMENTS = 8  # the response and its first three frequency derivatives per factorisation
+
+
+@dataclass
+class ReducedSweep:
+    """What a reduced sweep did: expansion and check frequencies, the check errors, the cost."""
+
+    expansion_hz: list[float] = field(default_factory=list)
+    check_hz: list[float] = field(default_factory=list)
+    check_error: float = float("nan")  # max relative magnitude error at check_hz against direct solves
+    basis_size: int = 0
+    factorisations: int = 0
+
+
+class _Projection:
+    """A real orthonormal basis V and K, C, M, F and the observation projected on it, grown
+    block by block (each block costs one product per matrix with the new columns only)."""
+
+    def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, F: np.ndarray, observe: sp.spmatrix):
+        self.mats = (K, C, M)
+        self.F, self.observe = F, observe
+        self.V = np.zeros((K.shape[0], 0))
+        self.reduced = [np.zeros((0, 0)) for _ in range(3)]
+
+    def add(self, W: np.ndarray) -> None:
+        for _ in range(2):  # block Gram-Schmidt, twice is enough
+            W = W - self.V @ (self.V.T @ W)
+        U, s, _ = np.linalg.svd(W, full_matrices=False)
+        W = U[:, s > 1e-10 * max(s.max(initial=0.0), 1e-300)]
+        for i, A in enumerate(self.mats):
+            AW = A @ W
+            cross = self.V.T @ AW
+            self.reduced[i] = np.block([[self.reduced[i], cross], [cross.T, W.T @ AW]])
+        self.V = np.hstack([self.V, W])
+
+    def outputs(self, omega: np.ndarray) -> np.ndarray:
+        """observe @ u(omega) of the reduced model: n_obs x n_freq x n_forces.
+
+        By the poles of the reduced model: (K + sC + s^2 M) y = F in first-order form
+        (s A1 + A0) z = b, z = [y, s y], with A1 = [[C, M], [M, 0]] and A0 = [[K, 0], [0, -M]]
+        symmetric, so (s A1 + A0)^-1 = sum_k v_k v_k^T / ((s - lambda_k) v_k^T A1 v_k): one
+        eigendecomposition per basis, then O(r) per frequency. Checked against direct reduced
+        solves at three frequencies (a nearly defective pencil falls back to them all)."""
+        import scipy.linalg as sla
+
+        Kr, Cr, Mr = self.reduced
+        r = Kr.shape[0]
+        Fr = self.V.T @ self.F
+        Or = np.asarray(self.observe @ self.V)
+        Z = np.zeros((r, r))
+        A1 = np.block([[Cr, Mr], [Mr, Z]])
+        A0 = np.block([[Kr, Z], [Z, -Mr]])
+        w, vecs = sla.eig(A0, A1)
+        poles = -w
+        a = np.einsum("ik,ij,jk->k", vecs, A1, vecs)
+        left = Or @ vecs[:r]  # n_obs x 2r
+        right = (vecs[:r].T @ Fr) / a[:, None]  # 2r x n_forces
+        s = 1j * omega
+        H = np.einsum("ok,fk,km->ofm", left, 1.0 / (s[:, None] - poles[None, :]), right)
+        probe = np.unique(np.linspace(0, omega.size - 1, 3).astype(int))
+        Ap = Kr[None] + s[probe, None, None] * Cr[None] + (s[probe] ** 2)[:, None, None] * Mr[None]
+        Hp = np.einsum("or,frm->ofm", Or, np.linalg.solve(Ap, np.broadcast_to(Fr, (probe.size, *Fr.shape))))
+        if np.max(np.abs(Hp - H[:, probe])) > 1e-6 * np.max(np.abs(Hp)):
+            A = Kr[None] + s[:, None, None] * Cr[None] + (s ** 2)[:, None, None] * Mr[None]
+            H = np.einsum("or,frm->ofm", Or, np.linalg.solve(A, np.broadcast_to(Fr, (omega.size, *Fr.shape))))
+        return H
+
+
+def _relative_change(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|(|a| - |b|)| / |b| per frequency, the worst observed row and force (axis 1 is frequency)."""
+    e = np.abs(np.abs(a) - np.abs(b)) / np.maximum(np.abs(b), 1e-300)
+    return np.moveaxis(e, 1, 0).reshape(e.shape[1], -1).max(axis=1)
+
+
+def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
+                              observe: sp.spmatrix, state: StaticState | None = None, *,
+                              check_rows: slice | None = None, progress=None,
+                              tol: float = ROM_TOLERANCE) -> tuple[np.ndarray, ReducedSweep]:
+    """``harmonic_response`` on a dense grid from a few factorisations.
+
+    Multi-point rational Krylov (a Galerkin projection of K, C, M on a real basis, so the
+    reduced model is again a damped second-order system): at each expansion frequency the
+    response and its frequency derivative (one more solve with the same factor) join the
+    basis. The next expansion point is where the last enrichment changed the model most; the
+    greedy stops when the observed magnitudes (rows ``check_rows``) change by less than ``tol``
+    between successive models. The result is then checked by direct solves at two grid
+    frequencies that were not expansion points (where the last enrichment moved the model
+    most, and the one farthest from every expansion point); a check error above
+    ROM_CHECK_TOLERANCE makes them expansion points and the search goes on.
+    """
+    K, C, M = linearised_matrices(system, state)
+    f = np.asarray(force, dtype=float)
+    single = f.ndim == 1
+    F = f[:, None] if single else f
+    freqs = np.asarray(frequencies, dtype=float)
+    omega = 2 * np.pi * freqs
+    rows = check_rows if check_rows is not None else slice(None)
+    proj = _Projection(K, C, M, F, observe)
+    info = ReducedSweep()
+    Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+
+    def direct(w: float) -> tuple[np.ndarray, object]:
+        fac = factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend)
+        info.factorisations += 1
+        return fac.solve(F.astype(complex)), fac
+
+    def expand(fr: float) -> None:
+        w = 2 * np.pi * fr
+        U, fac = direct(w)
+        moments = [U]
+        for k in range(1, ROM_MOMENTS):  # derivatives in omega: A u^(k) = -k A' u^(k-1) - k(k-1)/2 A'' u^(k-2)
+            rhs = -k * (1j * (Cc @ moments[-1]) - 2 * w * (Mc @ moments[-1]))
+            if k >= 2:
+                rhs += k * (k - 1) * (Mc @ moments[-2])
+            moments.append(fac.solve(rhs))
+        proj.add(np.hstack([part for u in moments for part in (u.real, u.imag)]))
+        info.expansion_hz.append(float(fr))
+        if progress is not None:
+            progress(len(info.expansion_hz), ROM_MAX_POINTS)
+
+    H = None
+    for fr in (freqs.min(), freqs.max(), math.sqrt(freqs.min() * freqs.max())):
+        expand(fr)
+        H, H_prev = proj.outputs(omega), H
+    while True:
+        while len(info.expansion_hz) < ROM_MAX_POINTS:
+            change = _relative_change(H_prev[rows], H[rows])
+            if change.max() < tol:
+                break
+            change[np.isin(freqs, info.expansion_hz)] = -1.0
+            expand(freqs[int(np.argmax(change))])
+            H, H_prev = proj.outputs(omega), H
+        change = _relative_change(H_prev[rows], H[rows])
+        change[np.isin(freqs, info.expansion_hz)] = -1.0
+        # check where the last enrichment still moved the model most, and at the widest gap
+        gaps = np.array([min(abs(math.log(fr / e)) for e in info.expansion_hz) for fr in freqs])
+        checks = list(dict.fromkeys(int(i) for i in (np.argmax(change), np.argmax(gaps))))
+        errors = [float(_relative_change(H[rows][:, i:i + 1], np.asarray(observe @ direct(omega[i])[0])[rows][:, None])[0])
+                  for i in checks]
+        info.check_hz, info.check_error = [float(freqs[i]) for i in checks], max(errors)
+        if info.check_error <= ROM_CHECK_TOLERANCE or len(info.expansion_hz) >= ROM_MAX_POINTS:
+            break
+        for i in checks:
+            expand(freqs[i])
+        H, H_prev = proj.outputs(omega), H
+    info.basis_size = proj.V.shape[1]
+    return (H[:, :, 0] if single else H), info

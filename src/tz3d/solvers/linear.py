@@ -7,6 +7,7 @@ distributed backends (CHOLMOD, PARDISO, PETSc) register here as one class each.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Protocol
 
@@ -76,6 +77,9 @@ class PardisoFactor:
         self._A.sort_indices()
         mtype = 6 if self.dtype is complex else (-2 if indefinite else 2)
         self._ps = PyPardisoSolver(mtype=mtype)
+        # pypardiso searches the whole environment for libmkl_rt on every solver it creates (0.1-0.2 s);
+        # its documented PYPARDISO_MKL_RT variable, set to the library it found, makes that once per process
+        os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
         self._ps.set_iparm(12, 0)
         self._ps.set_phase(12)
         self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))

@@ -56,7 +56,8 @@ def bench_settlement() -> list[tuple[str, float, str, str]]:
 
 def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
     """A full diagnosis of an independent-form bundle (the acceptance suite's void-s5 case, or
-    with ``two`` its voids-5+12 case): targets 5 min for one effect, 8 min for two."""
+    with ``two`` its soft-10-12+dip-4.1 case, where a second round selects the dip): targets
+    5 min for one effect, 8 min for two."""
     import tempfile
     from pathlib import Path
 
@@ -65,7 +66,7 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
     from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import Effect
 
-    case = DOUBLE[0] if two else SINGLE[1]
+    case = DOUBLE[1] if two else SINGLE[1]
     site = default_site()
     channels = [c for c in default_channels() if c.kind != "settlement"]
     with tempfile.TemporaryDirectory() as tmp:

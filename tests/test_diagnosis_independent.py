@@ -1,7 +1,7 @@
 """Issue 11 acceptance: the diagnosis on data made by a model that differs in form from the one
 that fits it (tz3d.compare.acceptance: finer rail, clamped ends, Rayleigh damping, a dissipative
 integrator, unfitted parameters perturbed by up to 10 %, noise that is not white, truths off the
-screening grid). 22 full diagnoses (about 2 h on 2 cores): slow. Set TZ3D_ACCEPTANCE_DIR to a
+screening grid). 23 full diagnoses (about 2 h on 2 cores): slow. Set TZ3D_ACCEPTANCE_DIR to a
 folder to keep the records and resume an interrupted run.
 """
 

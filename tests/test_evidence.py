@@ -59,3 +59,24 @@ def test_intervals_spanning_the_bounds_are_not_pinned():
     assert iv["k_n_per_m"] == pytest.approx([1e7, 10**9.5]) and pinned == {"k_n_per_m": False}
     iv, pinned = ev.parameter_intervals(build, np.array([8.0]), np.array([0.01]), np.array([7.0]), np.array([9.5]))
     assert iv["k_n_per_m"][0] < 1e8 < iv["k_n_per_m"][1] and pinned == {"k_n_per_m": True}
+
+
+def test_one_channel_largely_explained_is_a_hint_not_a_finding():
+    """The void next to one sensor of the acceptance case void-s21 (per-channel misfits as
+    measured): it removes all of disp-s20's excess but its evidence stays below 2, so it is
+    reported as a hint and not selected; a candidate that removes little is neither."""
+    from tz3d.compare.diagnose import Diagnosis, Fit, judge
+
+    def make(kind, per_channel):
+        return Fit(kind, {}, sum(per_channel.values()), per_channel, {}, 1, 0, 0.0,
+                   J_data=sum(per_channel.values()))
+
+    base = make("baseline", {"disp-s20": 4.62, "disp-s11": 1.88, "moment-s20": 2.25, "rec-point": 8.38})
+    void = make("voided_sleepers", {"disp-s20": 1.78, "disp-s11": 1.88, "moment-s20": 2.09, "rec-point": 8.05})
+    pads = make("under_sleeper_pads", {"disp-s20": 4.60, "disp-s11": 1.88, "moment-s20": 2.25, "rec-point": 8.40})
+    ranked = judge(base, [pads, void], 4)
+    assert ranked[0] is void and not void.significant and 1.0 <= void.evidence < 2.0
+    assert void.hint and void.best_share[0] == "disp-s20" and void.best_share[1] > 0.9
+    assert not pads.hint
+    diag = Diagnosis(base, ranked, 4, 0.0, None)
+    assert diag.selected == [] and [h["kind"] for h in diag.to_json()["hints"]] == ["voided_sleepers"]

@@ -182,12 +182,15 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         path = save_site(new, out / "site.toml")
         log(args, f"updated site with {len(diag.selected)} effect(s) -> {path}")
     if args.json:
-        shown = ("baseline_error", "effects", "selected", "unexplained")
+        shown = ("baseline_error", "effects", "selected", "hints", "unexplained")
         from tz3d.results.io import _jsonable
 
         print(json.dumps({k: v for k, v in diag.to_json().items() if k in shown}, default=_jsonable))
     else:
         sig = ", ".join(f.kind for f in diag.selected) or "none"
+        for f in diag.hints:
+            log(args, f"below significance, worth a look: {f.kind} ({f.location}), evidence {f.evidence:.2f}, "
+                      f"{f.best_share[1]:.0%} of {f.best_share[0]}'s excess misfit")
         log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {out}/report.html")
     return 0
 

@@ -58,6 +58,10 @@ DOUBLE = (
                         _e("voided_sleepers", sleepers=(12,), gaps_m=(0.0020,))), 11),
     Case("soft-10-12+dip-4.1", (_e("support_stiffness_variation", sleepers=(10, 11, 12), factor=0.5),
                                 _e("rail_irregularity", center_x_m=4.1, length_m=0.7, depth_m=0.0028)), 12),
+    # the same kind twice where the sensors see both (the second void of voids-5+12, next to a
+    # sensor, leaves about 3.6 noise variances in one channel: below what this data shows)
+    Case("voids-11+20", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0014,)),
+                         _e("voided_sleepers", sleepers=(20,), gaps_m=(0.0012,))), 13),
 )
 NULL = tuple(Case(f"none-{k}", (), 100 + k) for k in range(1, 11))
 CASES = SINGLE + DOUBLE + NULL

@@ -39,6 +39,7 @@ TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its s
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
 MIN_EVIDENCE = 2.0  # evidence (compare/evidence.py) a significant effect must reach ...
 MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's misfit above its discrepancy level
+HINT_EVIDENCE = 1.0  # a candidate below significance with this evidence (and the share) is reported as a hint
 NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
 REPEATABLE = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity")  # local kinds: may occur twice
@@ -75,6 +76,8 @@ class Fit:
     evidence: float = float("nan")  # misfit removed per channel in units of its discrepancy level, summed
     intervals: dict = field(default_factory=dict)  # 95 % intervals of the fitted keys and nuisance factors
     pinned: dict = field(default_factory=dict)  # per key: False when the interval spans the bounds
+    best_share: tuple[str, float] = ("", 0.0)  # the channel whose excess misfit it removes most, and the share
+    hint: bool = False  # below significance, but the best candidate removes half of one channel's excess
 
 
 class _NuisanceResidual:
@@ -307,14 +310,19 @@ def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     for f in fits:
         f.error = math.sqrt(f.J_data / n_channels) if np.isfinite(f.J) else float("inf")
         f.evidence = ev.evidence(baseline, f, levels)
-        shares = [(j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
-                  if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR]
-        f.significant = bool(np.isfinite(f.J) and f.evidence >= MIN_EVIDENCE
-                             and max(shares, default=0.0) >= MIN_CHANNEL_SHARE)
+        shares = {c: (j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
+                  if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR}
+        f.best_share = max(shares.items(), key=lambda cs: cs[1], default=("", 0.0))
+        f.significant = bool(np.isfinite(f.J) and f.evidence >= MIN_EVIDENCE and f.best_share[1] >= MIN_CHANNEL_SHARE)
         gains = ev.channel_gains(baseline.per_channel, f.per_channel, levels) if np.isfinite(f.J) else {}
         f.explains = sorted(c for c, g in gains.items()
                             if g >= 0.5 and f.per_channel[c] < 0.6 * baseline.per_channel[c])
     ranked = sorted(fits, key=lambda f: -f.evidence)
+    top = ranked[0] if ranked else None
+    if top is not None and not top.significant and np.isfinite(top.J):
+        # what a careful analyst would still look at: one channel's excess largely removed, too
+        # little evidence in all to claim it (typically one sensor next to a local defect)
+        top.hint = bool(top.evidence >= HINT_EVIDENCE and top.best_share[1] >= MIN_CHANNEL_SHARE)
     kept: list[Fit] = []
     for f in ranked:
         if not f.significant:
@@ -353,6 +361,11 @@ class Diagnosis:
                 chain.append(f)
         return chain
 
+    @property
+    def hints(self) -> list[Fit]:
+        """Below significance but worth a look (Fit.hint); never applied."""
+        return [f for f in self.fits if f.hint and not f.significant]
+
     def to_json(self) -> dict:
         return {"baseline_error": self.baseline.error,
                 "effects": [{"kind": f.kind, "parameters": f.parameters, "error": f.error,
@@ -360,6 +373,8 @@ class Diagnosis:
                              "intervals": f.intervals, "pinned": f.pinned,
                              "alternative_to": f.alternative_to, "given": f.given} for f in self.fits],
                 "selected": [f.kind for f in self.selected],
+                "hints": [{"kind": f.kind, "location": f.location, "parameters": f.parameters, "evidence": f.evidence,
+                           "channel": f.best_share[0], "share": f.best_share[1]} for f in self.hints],
                 "unexplained": self.unexplained,
                 "discrepancy_levels": self.discrepancy,
                 "baseline": asdict(self.baseline),

@@ -89,6 +89,12 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "") -> None:
         words = ("<p><b>No effect is significant.</b> After the uncertain nominal parameters were fitted, no "
                  "effect of the catalogue removes enough misfit above the noise to be told apart from it: "
                  f"the baseline model explains the data to {diag.baseline.error:.2f} times its noise.</p>")
+    words += "".join(
+        f"<p><i>Below significance, worth a look:</i> {html.escape(f.kind)} "
+        f"({html.escape(describe_parameters(f.kind, f.parameters))}) removes {f.best_share[1]:.0%} of "
+        f"{html.escape(f.best_share[0])}'s misfit above its discrepancy level, but its evidence ({f.evidence:.2f}) "
+        "is below significance: the data hold it in too few channels to claim it. A sensor at the neighbouring "
+        "sleepers, or a second pass-by, would decide.</p>" for f in diag.hints)
     from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
     from tz3d.reports.compare_report import provenance
 

@@ -79,7 +79,7 @@ def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
     assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
                  "--kinds", "voided_sleepers", "--dt", "0.004"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert set(printed) == {"baseline_error", "effects", "selected", "unexplained"}
+    assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained"}
     e = printed["effects"][0]
     assert {"kind", "parameters", "error", "evidence", "significant", "explains", "intervals", "pinned"} <= set(e)
     lo, hi = e["intervals"]["gaps_m"]

@@ -111,6 +111,36 @@ def bench_startup() -> list[tuple[str, float, str, str]]:
              f"{travel:.1f} m travel: {wall / travel:.3f} s/m = {ratio:.2f}x the reference")]
 
 
+def bench_receptance3d() -> list[tuple[str, float, str, str]]:
+    """The 3D point receptance at the default mesh (ballasted sleeper 24): 200 frequencies over
+    1-500 Hz by the reduced-order model against today's 60-point direct sweep (the baseline,
+    timed in the same run), and the reduced curve against direct solves at 5 frequencies the
+    method did not use: target no slower than the baseline, error below 2 % (issue 12, item 2)."""
+    import numpy as np
+
+    from tz3d.reports.runs import receptance_peaks
+    from tz3d.simulate import assemble, compute_receptance
+
+    site = default_site()
+    system = assemble(site, "3d")
+    dense = np.geomspace(1.0, 500.0, 200)
+    t_rom, rom = timed(lambda: compute_receptance(site, 24, "3d", system=system, freqs=dense), repeat=1)
+    t_dir, _ = timed(lambda: compute_receptance(site, 24, "3d", system=system, freqs=np.geomspace(1.0, 500.0, 60),
+                                                method="direct"), repeat=1)
+    used = set(rom.attrs["rom_expansion_hz"]) | set(rom.attrs["rom_check_hz"])
+    check = np.array([f for f in dense[10::40] if f not in used])
+    ref = compute_receptance(site, 24, "3d", system=system, freqs=check, method="direct")
+    err = max(float(np.max(np.abs(rom.receptance_magnitude.sel(response=r).sel(frequency=check).values
+                                  / ref.receptance_magnitude.sel(response=r).values - 1)))
+              for r in ("point", "cross_railseat"))
+    peaks = receptance_peaks(dense, rom.receptance_magnitude.sel(response="point").values)
+    return [("3D receptance, 60 frequencies, direct (baseline)", t_dir, "baseline", f"{system.n_dof} dofs, 60 factorisations"),
+            ("3D receptance, 200 frequencies, reduced-order model", t_rom, "<= the baseline",
+             f"{rom.attrs['factorisations']} factorisations, basis {rom.attrs['rom_basis_size']}; error against "
+             f"direct solves at {', '.join(f'{f:.0f}' for f in check)} Hz: {err:.1e} (target < 2e-2); "
+             f"point peaks {', '.join(f'{p:.0f}' for p in peaks)} Hz")]
+
+
 def fe3d_child(mesh_size: float, backend: str) -> dict:
     """One 3D size in a fresh process (so that its peak memory is its own): mesh, assembly,
     factorisation of the Newmark matrix (dt = 2 ms) and one solve, or an AMG static solve."""
@@ -214,7 +244,8 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
-CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance, "settlement": bench_settlement,
+CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
+         "receptance3d": bench_receptance3d, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
          "passby3d": bench_passby3d}
 

@@ -209,7 +209,11 @@ def table(records: list[dict]) -> str:
             hit = [s for s in rec["selected"] if s["kind"] == t["kind"] and located(t["kind"], s["parameters"],
                                                                                    t["parameters"])]
             loc = _location(hit[0]["parameters"], t["kind"]) if hit else "-"
-            rows.append(f"| {rec['case']} | {t['kind']} | {'yes' if e['found'] else 'no'} | {loc} | {mag} | "
+            verdict = "yes" if e["found"] else "no"
+            top = rec["ranking"][0] if rec["ranking"] else None
+            if not e["found"] and top and top[0] == t["kind"] and not top[2] and len(rec["truth"]) == 1:
+                verdict = f"no: ranked first, evidence {top[1]:.2f} ({top[3]})"
+            rows.append(f"| {rec['case']} | {t['kind']} | {verdict} | {loc} | {mag} | "
                         f"{rec['error_before']:.2f} -> {rec['error_after']:.2f} | {rec['wall_time_s']:.0f} s |")
     return "\n".join(rows)
 

@@ -114,3 +114,21 @@ def test_the_forward_round_refits_only_kinds_that_can_explain_what_is_left():
     explained_all = _fit("voided_sleepers", {}, 5.5, {"disp-s5": 1.5, "moment-s11": 2.5, "disp-s20": 2.0}, 1.0)
     explained_all.explains = ["disp-s5", "moment-s11"]
     assert D.promising_kinds(base, [explained_all, spot, dip], [explained_all]) == ()
+
+
+def test_a_sensor_at_twice_its_peers_level_refits_the_local_kind_again():
+    """Two voids at sensed sleepers: the first explains disp-s11; disp-s20 (the second void)
+    stays at 2.4 times the other displacement sensors' level, which no first-round candidate
+    lowered, so its own discrepancy level hides it: the peers' level sends voids round again."""
+    from tz3d.compare import diagnose as D
+
+    others = {"disp-s2": 1.9, "disp-s5": 1.8, "moment-s2": 2.0, "moment-s5": 1.7, "moment-s11": 2.1}
+    base = _fit("baseline", {}, 30.0, {**others, "disp-s11": 6.0, "disp-s20": 4.6}, 1.0)
+    void = _fit("voided_sleepers", {}, 20.0, {**others, "disp-s11": 1.9, "disp-s20": 4.6}, 1.0)
+    void.explains = ["disp-s11"]
+    groups = {c: ("sleeper_displacement" if c.startswith("disp") else "rail_bending_moment") for c in base.per_channel}
+    assert D.promising_kinds(base, [void], [void]) == ()  # disp-s20 at its own level: nothing left
+    assert D.promising_kinds(base, [void], [void], groups) == ("voided_sleepers",)
+    calm = _fit("voided_sleepers", {}, 20.0, {**others, "disp-s11": 1.9, "disp-s20": 2.5}, 1.0)
+    calm.explains = ["disp-s11"]
+    assert D.promising_kinds(base, [calm], [calm], groups) == ()  # 1.3 times its peers: form error

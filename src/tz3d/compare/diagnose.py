@@ -408,7 +408,8 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         ranked = judge(base, fits, obj.n_channels)
         accepted = [f for f in ranked[:1] if f.significant]
         # refitted with the accepted effects: the kinds that showed evidence on their own
-        promising = promising_kinds(base, ranked, accepted)
+        groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
+        promising = promising_kinds(base, ranked, accepted, groups)
         while accepted and len(accepted) < MAX_EFFECTS and promising:
             nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client)
             if nxt is None:
@@ -441,12 +442,31 @@ def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
     diag.unexplained = ev.unexplained(cmp, last.per_channel, excitation)
 
 
-def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit]) -> tuple[str, ...]:
+def peer_levels(levels: dict[str, float], groups: dict[str, str]) -> dict[str, float]:
+    """Each time-history channel's discrepancy level, or the median level of the channels of its
+    quantity if lower: a sensor next to a defect that no fitted candidate explains (a second
+    void) keeps a high level of its own, while its peers show what the data's form error is.
+    Channels without a group (receptances: each side differs in form) keep their own level."""
+    out = dict(levels)
+    by_group: dict[str, list[float]] = {}
+    for c, g in groups.items():
+        if c in levels and g:
+            by_group.setdefault(g, []).append(levels[c])
+    for c, g in groups.items():
+        if c in levels and g and len(by_group[g]) >= 3:
+            out[c] = min(levels[c], float(np.median(by_group[g])))
+    return out
+
+
+def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit],
+                    groups: dict[str, str] | None = None) -> tuple[str, ...]:
     """The kinds worth refitting once ``accepted`` are in the model: those whose own fit gained
     at least 1 (evidence units) in channels the accepted effects do not explain, and the local
     kinds already accepted when such channels keep at least 1 of excess misfit over their
-    discrepancy level (a second void elsewhere). Refitting nothing when no channel is left to
-    explain saves the forward selection's round (some 250 s) after a single effect."""
+    discrepancy level in all, or one of them stays at twice its peers' level (``groups``: the
+    time-history channels' quantities; a second void next to a sensor that no first-round
+    candidate explained). Refitting nothing when no channel is left to explain saves the
+    forward selection's round (some 250 s) after a single effect."""
     if not accepted:
         return ()
     levels = ev.discrepancy_levels(baseline.per_channel, fits)
@@ -461,7 +481,10 @@ def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit]) -> tupl
             out.append(f.kind)
     last = accepted[-1]
     excess = sum(max(0.0, last.per_channel.get(c, 0.0) / levels[c] - 1.0) for c in rest)
-    out += [a.kind for a in accepted if a.kind in REPEATABLE and excess >= 1.0 and a.kind not in out]
+    peers = peer_levels(levels, groups or {})
+    worst = max((last.per_channel.get(c, 0.0) / peers[c] - 1.0 for c in rest if (groups or {}).get(c)), default=0.0)
+    again = excess >= 1.0 or worst >= 1.0
+    out += [a.kind for a in accepted if a.kind in REPEATABLE and again and a.kind not in out]
     return tuple(out)
 
 

@@ -45,19 +45,18 @@ class Triplets:
         self.n += count
         return out
 
-    @staticmethod
-    def _block(store: list, dofs: np.ndarray, mat: np.ndarray) -> None:
-        r, c = np.meshgrid(dofs, dofs, indexing="ij")
-        store.append((r.ravel(), c.ravel(), mat.ravel()))
-
     def beam_chain(self, w: np.ndarray, th: np.ndarray, ei: float, m: float, h: float, g: float) -> None:
         """A chain of equal beam elements over consecutive nodes."""
         ke, me, fe = beam_stiffness(ei, h), beam_mass(m, h), beam_gravity(m, h, g)
-        for a in range(w.size - 1):
-            d = np.array([w[a], th[a], w[a + 1], th[a + 1]])
-            self._block(self.k, d, ke)
-            self._block(self.m, d, me)
-            self.load.append((d, fe))
+        d = np.stack([w[:-1], th[:-1], w[1:], th[1:]], axis=1)  # (elements, 4), element by element
+        if d.size == 0:
+            return
+        rows = np.repeat(d, 4, axis=1).ravel()  # the entries in the order of one block per element
+        cols = np.tile(d, (1, 4)).ravel()
+        n_el = d.shape[0]
+        self.k.append((rows, cols, np.tile(ke.ravel(), n_el)))
+        self.m.append((rows, cols, np.tile(me.ravel(), n_el)))
+        self.load.append((d.ravel(), np.tile(fe, n_el)))
 
     def spring(self, a: np.ndarray, b: np.ndarray, k: np.ndarray, c: np.ndarray) -> None:
         """Spring-dampers between dofs a and b (b = -1: ground)."""

@@ -97,6 +97,14 @@ def test_stress_based_settlement(small):
     assert np.all(s[0] == 0) and np.all(np.diff(s, axis=0) > 0)  # grows with traffic
     assert 0.2e-3 < s[-1].mean() < 20e-3  # millimetres, not metres
     assert ds.attrs["s_unit"] == "kPa"
+    # per layer: shares of the settlement add up to one; the capped elements' share is reported
+    assert float(ds.layer_share.sum()) == pytest.approx(1.0)
+    assert np.all((ds.capped_share.values >= 0) & (ds.capped_share.values <= 1))
+    assert list(ds.layer.values) == ["ballast", "sub_ballast", "soil_1", "soil_2"]
+    from tz3d.reports.runs import settlement_summary
+
+    layers = settlement_summary(ds)["layers"]
+    assert layers["ballast"]["share_from_capped_elements"] == pytest.approx(float(ds.capped_share.sel(layer="ballast")))
 
 
 @functools.cache

@@ -119,3 +119,17 @@ def test_a_run_that_would_take_forever_stops_naming_the_rate():
     site = site_with(alpha_m_per_cycle=[1.0])
     with pytest.raises(SiteError, match="alpha_m_per_cycle = \\[1.0\\]"):
         accumulate_settlement(site, 1.0, force_model=constant_force_model(100e3))
+
+
+def test_layer_shares_and_the_capped_part():
+    """Two ballast elements (one capped) and one sub-ballast element under one sleeper."""
+    from tz3d.params.solid import MATERIALS
+    from tz3d.settlement.stress_based import layer_shares
+
+    eps = np.array([1e-3, 3e-3, 2e-3])
+    W = np.array([[0.1, 0.1, 0.2]])  # element heights x plan shares under the one sleeper
+    mat = np.array([MATERIALS.index("ballast"), MATERIALS.index("ballast"), MATERIALS.index("sub_ballast")])
+    layer, capped = layer_shares(eps, W, mat, np.array([False, True, False]))
+    total = 1e-4 + 3e-4 + 4e-4
+    assert layer[:2] == pytest.approx([4e-4 / total, 4e-4 / total]) and layer[2:].sum() == 0
+    assert capped[0] == pytest.approx(0.75) and capped[1] == 0.0

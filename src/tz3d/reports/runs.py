@@ -126,6 +126,11 @@ def settlement_summary(ds: xr.Dataset) -> dict:
     for s in (5, 11):
         if s in ds.sleeper:
             out[f"settlement_sleeper_{s}_m"] = float(last.settlement.sel(sleeper=s))
+    if "capped_share" in ds:  # 3D: how much of each layer's settlement rests on the denominator floor
+        out["elements_at_limit"] = int(ds.attrs.get("elements_at_limit", 0))
+        out["layers"] = {str(k): {"share": float(ds.layer_share.sel(layer=k)),
+                                  "share_from_capped_elements": float(ds.capped_share.sel(layer=k))}
+                         for k in ds.layer.values}
     return out
 
 

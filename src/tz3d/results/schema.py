@@ -56,6 +56,8 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "q_am": ("Pa", "train-induced deviatoric stress: maximum over the pass-by of q(sigma - sigma_ini)"),
     "displacement_frames": ("m", "3D: nodal displacement increment over the gravity state at a few instants"),
     "permanent_strain": ("-", "permanent vertical strain eps1p per element (Eq. 14)"),
+    "layer_share": ("-", "3D: share of the settlement (summed over the sleepers) from each geomaterial layer"),
+    "capped_share": ("-", "3D: share of a layer's settlement from its elements at the Eq. 14 denominator floor"),
 }
 
 COORDS: dict[str, tuple[str, str]] = {
@@ -75,6 +77,7 @@ COORDS: dict[str, tuple[str, str]] = {
     "element_z": ("m", "element centre depth z"),
     "frame": ("-", "snapshot number of the pass-by"), "frame_time": ("s", "time of the snapshot"),
     "point": ("-", "rail point given by x"), "point_x": ("m", "x of the rail point"),
+    "layer": ("-", "geomaterial layer of the 3D model"),
 }
 
 

@@ -92,13 +92,15 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
     W = column_operator(tmesh, e, tmesh.geometry.sleepers)
     settle = eps @ W.T  # (n_traffic, n_sleepers)
     sleepers = np.arange(1, W.shape[0] + 1)
+    layer_share, capped_share = layer_shares(eps[-1], W, mat, np.nan_to_num(denom, nan=1.0) < DENOMINATOR_FLOOR)
     ds = xr.Dataset(
         {"settlement": (("traffic_mgt", "sleeper"), settle),
+         "layer_share": (("layer",), layer_share), "capped_share": (("layer",), capped_share),
          "permanent_strain": (("element",), eps[-1]),
          "p_am": (("element",), passby.p_am.values), "q_am": (("element",), passby.q_am.values),
          "p_ini": (("element",), passby.p_ini.values), "q_ini": (("element",), passby.q_ini.values),
          "material": (("element",), mat)},
-        coords={"traffic_mgt": traffic_mgt, "sleeper": sleepers,
+        coords={"traffic_mgt": traffic_mgt, "sleeper": sleepers, "layer": list(GEOMATERIALS),
                 "x": ("sleeper", [0.5 * (f.x0 + f.x1) for f in tmesh.geometry.sleepers]),
                 "element": e, **{k: ("element", passby[k].values) for k in ("element_x", "element_y", "element_z")}})
     ds.attrs.update(run_metadata("3d", site.digest(), time.perf_counter() - t0, int(passby.attrs["dofs"]),
@@ -109,6 +111,22 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
                                  passby_wall_time_s=float(passby.attrs["wall_time_s"]),
                                  mesh_digest=tmesh.digest))
     return annotate(ds)
+
+
+def layer_shares(eps: np.ndarray, W: np.ndarray, material: np.ndarray, capped: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per geomaterial layer: its share of the settlement summed over the sleepers, and the share
+    of that settlement that comes from its elements at the denominator floor (a result that
+    rests on them rests on the cap, not on Eq. 14)."""
+    per_element = eps * W.sum(axis=0)  # each element's contribution, summed over the sleepers
+    total = per_element.sum()
+    layer, capped_of_layer = [], []
+    for name in GEOMATERIALS:
+        sel = material == MATERIALS.index(name)
+        amount = per_element[sel].sum()
+        layer.append(amount / total if total > 0 else 0.0)
+        capped_of_layer.append(per_element[sel & capped].sum() / amount if amount > 0 else 0.0)
+    return np.array(layer), np.array(capped_of_layer)
 
 
 def passby_digest(site: Site) -> str:

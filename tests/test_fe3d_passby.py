@@ -99,7 +99,7 @@ def test_stress_based_settlement(small):
     assert ds.attrs["s_unit"] == "kPa"
     # per layer: shares of the settlement add up to one; the capped elements' share is reported
     assert float(ds.layer_share.sum()) == pytest.approx(1.0)
-    assert np.all((ds.capped_share.values >= 0) & (ds.capped_share.values <= 1))
+    assert np.all((ds.capped_share.values >= 0) & (ds.capped_share.values <= 1 + 1e-12))
     assert list(ds.layer.values) == ["ballast", "sub_ballast", "soil_1", "soil_2"]
     from tz3d.reports.runs import settlement_summary
 

@@ -56,7 +56,7 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
 ROM_TOLERANCE = 2e-3  # relative change of the observed magnitudes between successive models that stops the greedy
 ROM_CHECK_TOLERANCE = 0.01  # error against a direct solve at a check frequency that sends it back to enrich
 ROM_MAX_POINTS = 40
-ROM_MOMENTS = 8  # the response and its first three frequency derivatives per factorisation
+ROM_MOMENTS = 8  # the response and its first seven frequency derivatives per factorisation (one solve each)
 
 
 @dataclass
@@ -138,8 +138,8 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
 
     Multi-point rational Krylov (a Galerkin projection of K, C, M on a real basis, so the
     reduced model is again a damped second-order system): at each expansion frequency the
-    response and its frequency derivative (one more solve with the same factor) join the
-    basis. The next expansion point is where the last enrichment changed the model most; the
+    response and its first ROM_MOMENTS - 1 frequency derivatives (one more solve each with the
+    same factor) join the basis. The next expansion point is where the last enrichment changed the model most; the
     greedy stops when the observed magnitudes (rows ``check_rows``) change by less than ``tol``
     between successive models. The result is then checked by direct solves at two grid
     frequencies that were not expansion points (where the last enrichment moved the model

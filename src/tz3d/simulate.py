@@ -234,8 +234,9 @@ REDUCED_FROM = 12  # the 3D sweep uses the reduced-order model above this many f
 
 
 def frequencies(site: Site, model: str = "2d") -> np.ndarray:
-    """The receptance sweep: uniform steps for the 2D model; for the 3D model (one complex
-    factorisation per frequency) ``solid3d.receptance_points`` log-spaced frequencies."""
+    """The receptance sweep: uniform steps for the 2D model; for the 3D model
+    ``solid3d.receptance_points`` log-spaced frequencies (a reduced-order sweep above
+    REDUCED_FROM of them, see compute_receptance)."""
     a = site.analysis
     if model == "3d":
         return np.geomspace(a.receptance_min_hz, a.receptance_max_hz, site.solid3d.receptance_points)

@@ -162,9 +162,10 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
         info.factorisations += 1
         return fac.solve(F.astype(complex)), fac
 
-    def expand(fr: float) -> None:
+    def expand(fr: float, solved: tuple | None = None) -> None:
+        """``solved``: the (response, factor) of a check at fr, reused rather than refactorised."""
         w = 2 * np.pi * fr
-        U, fac = direct(w)
+        U, fac = direct(w) if solved is None else solved
         moments = [U]
         for k in range(1, ROM_MOMENTS):  # derivatives in omega: A u^(k) = -k A' u^(k-1) - k(k-1)/2 A'' u^(k-2)
             rhs = -k * (1j * (Cc @ moments[-1]) - 2 * w * (Mc @ moments[-1]))
@@ -193,13 +194,14 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
         # check where the last enrichment still moved the model most, and at the widest gap
         gaps = np.array([min(abs(math.log(fr / e)) for e in info.expansion_hz) for fr in freqs])
         checks = list(dict.fromkeys(int(i) for i in (np.argmax(change), np.argmax(gaps))))
-        errors = [float(_relative_change(H[rows][:, i:i + 1], np.asarray(observe @ direct(omega[i])[0])[rows][:, None])[0])
+        solved = {i: direct(omega[i]) for i in checks}
+        errors = [float(_relative_change(H[rows][:, i:i + 1], np.asarray(observe @ solved[i][0])[rows][:, None])[0])
                   for i in checks]
         info.check_hz, info.check_error = [float(freqs[i]) for i in checks], max(errors)
         if info.check_error <= ROM_CHECK_TOLERANCE or len(info.expansion_hz) >= ROM_MAX_POINTS:
             break
         for i in checks:
-            expand(freqs[i])
+            expand(freqs[i], solved[i])
         H, H_prev = proj.outputs(omega), H
     info.basis_size = proj.V.shape[1]
     return (H[:, :, 0] if single else H), info

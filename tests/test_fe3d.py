@@ -243,3 +243,54 @@ def test_3d_inputs_are_validated():
         site_from_dict({"solid3d": {"sleeper_width_m": 0.0}}, "site.toml")
     with pytest.raises(SiteError, match="site.toml: solid3d.rail_offset_m"):
         site_from_dict({"solid3d": {"rail_offset_m": 1.2, "sleeper_length_m": 2.0}}, "site.toml")
+
+
+def test_the_base_slab_rests_on_the_sub_ballast_through_unilateral_contact(small_3d):
+    """A void under the slab end (solid3d.slab_end_gap_m) carries no force until it closes."""
+    from tz3d.simulate import assemble
+    from tz3d.solvers import solve_static
+    from tz3d.solvers.static import rail_point_load
+
+    site, system = small_3d
+    uni = system.unilateral
+    slab = np.flatnonzero(uni.sleeper == 0)
+    assert slab.size > 0  # the slab's bottom nodes, in contact with the sub-ballast
+    x = system.solid.mesh.p[0, _slab_node(system, slab)]
+    load = rail_point_load(system, np.array([-0.3]), np.array([200e3]))  # the slab seat next to the transition
+    closed = solve_static(system, load)
+    # resting on it: the slab carries its weight and the load through the contact alone
+    so, mats = site.solid3d, site.materials3d
+    slab_weight = 2.4 * so.base_slab_half_width_m * so.ballast_thickness_m * mats.base_slab_density_kg_per_m3 * 9.81
+    assert closed.force[slab].sum() > slab_weight
+    # a wide void under the last 0.6 m: no force there, the slab end hangs deeper
+    void = x >= -0.6 - 1e-9
+    gap = uni.gap.copy()
+    gap[slab[void]] = 5e-3
+    wide = solve_static(system.with_gap(gap), load)
+    assert np.all(wide.force[slab[void]] == 0.0)
+    d = (uni.selector(system.n_dof).T @ wide.u)[slab]
+    seat = system.probes.sleeper_dof[system.probes.sleeper == -1][0]
+    assert wide.u[seat] > 1.08 * closed.u[seat]  # measured: 2.32 against 2.07 mm (+12 %)
+    # a void of half the opening that wide void left: the nodes that reach it carry force, the others none
+    g = 0.5 * d[void].max()
+    gap[slab[void]] = g
+    half = solve_static(system.with_gap(gap), load)
+    d_half = (uni.selector(system.n_dof).T @ half.u)[slab[void]]
+    f_half = half.force[slab[void]]
+    assert np.any(f_half > 0) and np.any(f_half == 0)
+    assert np.all(f_half[d_half <= g] == 0.0) and np.all(f_half[d_half > g] > 0)
+    # the same void from the site file
+    voided = assemble(site.replace(solid3d={"slab_end_gap_m": 5e-3, "slab_end_gap_length_m": 0.6}), "3d",
+                      mesh_size=0.3)
+    assert np.array_equal(voided.unilateral.gap, np.where(np.isin(np.arange(uni.size), slab[void]), 5e-3, uni.gap))
+    # bonded (shared nodes) differs from the closed contact by the penalty's compliance only
+    bonded = assemble(site.replace(solid3d={"slab_support": "bonded"}), "3d", mesh_size=0.3)
+    assert not np.any(bonded.unilateral.sleeper == 0)
+    b = solve_static(bonded, rail_point_load(bonded, np.array([-0.3]), np.array([200e3])))
+    seat_b = bonded.probes.sleeper_dof[bonded.probes.sleeper == -1][0]
+    assert closed.u[seat] == pytest.approx(b.u[seat_b], rel=0.03)
+
+
+def _slab_node(system, slab):
+    """Mesh node of each slab contact element (its top dof, scikit-fem's numbering 3 node + component)."""
+    return system.solid.free[system.unilateral.dof_top[slab]] // 3

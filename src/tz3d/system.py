@@ -30,7 +30,7 @@ class Unilateral:
     stiffness: np.ndarray
     damping: np.ndarray
     gap: np.ndarray
-    sleeper: np.ndarray  # sleeper number of each element
+    sleeper: np.ndarray  # sleeper number of each element (0: under no sleeper, e.g. the 3D base slab)
 
     @property
     def size(self) -> int:
@@ -45,8 +45,9 @@ class Unilateral:
     def per_sleeper(self) -> tuple[np.ndarray, sp.csr_matrix]:
         """Sleeper numbers and the matrix S (n_sleepers x n_el) summing element values per sleeper
         (the identity in 2D, one row per sleeper over its contact nodes in 3D)."""
-        numbers, col = np.unique(self.sleeper, return_inverse=True)
-        S = sp.csr_matrix((np.ones(self.size), (col, np.arange(self.size))), shape=(numbers.size, self.size))
+        on = np.flatnonzero(self.sleeper != 0)  # 0: an element under no sleeper (the 3D slab's support)
+        numbers, col = np.unique(self.sleeper[on], return_inverse=True)
+        S = sp.csr_matrix((np.ones(on.size), (col, on)), shape=(numbers.size, self.size))
         return numbers, S
 
     def selector(self, n_dof: int) -> sp.csc_matrix:

@@ -295,6 +295,12 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
             for s, g in zip(e.parameters["sleepers"], e.parameters["gaps_m"], strict=True):
                 gap[sleeper_of_node == s] += g
 
+    # base slab on the sub-ballast (slab_support = "contact"): the same penalty contact, a void
+    # under the slab end where the site gives one
+    slab_nodes, slab_partner, k_slab, gap_slab = slab_support_contact(site, tmesh)
+    for axis in (0, 1):
+        t.spring(nodal[axis, slab_nodes], nodal[axis, slab_partner], k_slab, np.zeros_like(k_slab))
+
     # rail on rail pads, tied to the node under each rail seat
     lay = build_layout(site)
     nn = lay.n_nodes
@@ -334,8 +340,10 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
         return A[free][:, free].tocsc()
 
     # unilateral normal contact is part of K (closed state)
-    uni_top, uni_bot = nodal[2, sl_nodes], nodal[2, partner]
-    t.spring(uni_top, uni_bot, k_n, np.zeros_like(k_n))
+    uni_top = np.concatenate([nodal[2, sl_nodes], nodal[2, slab_nodes]])
+    uni_bot = np.concatenate([nodal[2, partner], nodal[2, slab_partner]])
+    k_uni = np.concatenate([k_n, k_slab])
+    t.spring(uni_top, uni_bot, k_uni, np.zeros_like(k_uni))
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
     f = np.concatenate([fs, np.zeros(n_full - n_solid)])
     for d, val in t.load:
@@ -348,8 +356,10 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     backend = resolve_backend(site.solid3d.linear_solver)
     options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend == "amg" else {}
     f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options)
-    uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_n, damping=np.zeros_like(k_n),
-                     gap=gap, sleeper=sleeper_of_node)
+    # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
+    uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,
+                     damping=np.zeros_like(k_uni), gap=np.concatenate([gap, gap_slab]),
+                     sleeper=np.concatenate([sleeper_of_node, np.zeros(slab_nodes.size, dtype=int)]))
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
@@ -357,6 +367,29 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                        seat_nodes, centre_nodes)
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
                        solver_options=options)
+
+
+def slab_support_contact(site: Site, tmesh: TransitionMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The base slab's bottom nodes, their sub-ballast partners, the normal (and tangential)
+    penalty k = factor * E_sub_ballast * A_node / h_element, and each node's initial gap (the
+    site's slab-end void over x in [-slab_end_gap_length_m, 0]). Empty when the slab is bonded."""
+    mesh, geom = tmesh.mesh, tmesh.geometry
+    facets = tmesh.boundaries.get("slab_contact", np.zeros(0, dtype=int))
+    if facets.size == 0:
+        empty = np.zeros(0)
+        return empty.astype(int), empty.astype(int), empty, empty
+    p = mesh.p
+    top = np.unique(mesh.facets[:, facets])
+    sub = np.unique(mesh.t[:, tmesh.material_of_element == MATERIALS.index("sub_ballast")])
+    depth = geom.layer_depths[1]
+    partner = _match_nodes(p, top, sub[np.abs(p[2, sub] - depth) < 1e-9])
+    h_below = geom.layer_divisions[1][0] * (geom.layer_depths[2] - geom.layer_depths[1])
+    E = site.materials3d.sub_ballast_youngs_modulus_pa
+    k = site.solid3d.contact_penalty_factor * E * nodal_areas(mesh, facets)[top] / h_below
+    so = site.solid3d
+    in_void = (so.slab_end_gap_length_m > 0) & (p[0, top] >= -so.slab_end_gap_length_m - 1e-9)
+    gap = np.where(in_void, so.slab_end_gap_m, 0.0)
+    return top, partner, k, gap
 
 
 def rigid_body_modes(p: np.ndarray, nodal: np.ndarray, free: np.ndarray, n_full: int) -> np.ndarray:

@@ -23,7 +23,7 @@ from tz3d.fe3d.geometry import Geometry, build_geometry, fractions_between
 from tz3d.params import Site
 
 MESH_VERSION = 1  # bump when the construction changes, so cached meshes are rebuilt
-BOUNDARIES = ("bottom", "lateral", "symmetry", "end_slab", "end_ballasted", "contact")
+BOUNDARIES = ("bottom", "lateral", "symmetry", "end_slab", "end_ballasted", "contact", "slab_contact")
 
 
 def mesh_cache_dir() -> Path:
@@ -197,6 +197,8 @@ def transition_mesh(site: Site, mesh_size: float | None = None, *, cache: Path |
     elif progress:
         progress(f"mesh from cache {path}")
     mesh = _tie_block_pads(read_mesh(path))
+    if site.solid3d.slab_support == "contact":
+        mesh = _split_slab_bottom(mesh, float(geom.layer_depths[1]))
     mat = -np.ones(mesh.t.shape[1], dtype=int)
     for k, name in enumerate(MATERIALS):
         if mesh.subdomains and name in mesh.subdomains:
@@ -235,4 +237,47 @@ def _tie_block_pads(mesh):
     for name, facets in (mesh.boundaries or {}).items():
         nodes = renumber[remap[mesh.facets[:, facets]]]
         boundaries[name] = np.array([lookup[tuple(np.sort(nodes[:, k]))] for k in range(nodes.shape[1])], dtype=int)
+    return MeshHex(new.p, new.t, _boundaries=boundaries, _subdomains=dict(sub))
+
+
+def _split_slab_bottom(mesh, depth: float):
+    """Give the base slab's bottom its own nodes, coincident with the sub-ballast's (boundary
+    "slab_contact"): the slab then rests on the sub-ballast through the unilateral contact of
+    the assembly, as the sleepers rest on the ballast, and a void under it can open.
+
+    Facets of the other boundaries keep the nodes of the element they bound (a slab end facet
+    takes the slab's new nodes, the sub-ballast's end facet the old ones).
+    """
+    from skfem import MeshHex
+
+    sub = mesh.subdomains or {}
+    if "base_slab" not in sub:
+        return mesh
+    p, t = mesh.p, mesh.t
+    slab = np.asarray(sub["base_slab"])
+    slab_nodes = np.unique(t[:, slab])
+    bottom = slab_nodes[np.abs(p[2, slab_nodes] - depth) < 1e-9]
+    new_of = -np.ones(p.shape[1], dtype=int)
+    new_of[bottom] = p.shape[1] + np.arange(bottom.size)
+    t2 = t.copy()
+    ts = t2[:, slab]
+    ts[np.isin(ts, bottom)] = new_of[ts[np.isin(ts, bottom)]]
+    t2[:, slab] = ts
+    p2 = np.concatenate([p, p[:, bottom]], axis=1)
+    new = MeshHex(p2, t2)
+    lookup = {tuple(np.sort(new.facets[:, k])): k for k in range(new.facets.shape[1])}
+    is_slab = np.zeros(t.shape[1], dtype=bool)
+    is_slab[slab] = True
+    boundaries = {}
+    for name, facets in (mesh.boundaries or {}).items():
+        facets = np.asarray(facets, dtype=int)
+        nodes = mesh.facets[:, facets].copy()
+        on_slab = is_slab[mesh.f2t[0, facets]]
+        moved = nodes[:, on_slab]
+        moved[new_of[moved] >= 0] = new_of[moved[new_of[moved] >= 0]]
+        nodes[:, on_slab] = moved
+        boundaries[name] = np.array([lookup[tuple(np.sort(nodes[:, k]))] for k in range(nodes.shape[1])], dtype=int)
+    new_bottom = np.zeros(p2.shape[1], dtype=bool)
+    new_bottom[new_of[bottom]] = True
+    boundaries["slab_contact"] = np.flatnonzero(new_bottom[new.facets].all(axis=0))
     return MeshHex(new.p, new.t, _boundaries=boundaries, _subdomains=dict(sub))

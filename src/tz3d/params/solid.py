@@ -63,6 +63,15 @@ class Solid3D:
         "site's pads, as in the 2D k_b = 50 MN/m); 0 = no pads", low=0)
     contact_penalty_factor: float = quantity(
         10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
+    slab_support: str = field(default="contact", metadata={
+        "unit": "-", "doc": "how the base slab rests on the sub-ballast: contact (unilateral normal penalty, "
+        "tangential ties; a void under the slab can open, as in the source) or bonded (shared nodes)",
+        "choices": ("contact", "bonded")})
+    slab_end_gap_m: float = quantity(0.0, "m", "void under the base slab next to the transition (slab_support = "
+                                     "contact): the support there carries nothing until the gap closes",
+                                     low=0.0, high=0.05)
+    slab_end_gap_length_m: float = quantity(0.0, "m", "length of that void along the track, from the slab end at "
+                                            "the transition (x = 0)", low=0.0, high=50.0)
     time_step_s: float = quantity(2e-3, "s", "Newmark time step of the 3D pass-by (the source used 5 ms)",
                                   low=1e-5, high=0.01)
     receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "

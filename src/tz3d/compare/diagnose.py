@@ -187,22 +187,48 @@ def periodic_wavelengths(obj: Objective, site: Site, r: np.ndarray, n: int = 3) 
     return [v / p for p in peaks]
 
 
-def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
-                  fidelity: Fidelity, max_nfev: int = 8, n_refine: int = 2) -> Fit:
-    """Fit one effect kind (with nuisance) to the bundle; ``jacobian`` is the baseline fit's."""
-    t0 = time.perf_counter()
+@dataclass
+class Screening:
+    """What the screening of one kind found: the proposals, the (estimated J, start theta,
+    nuisance moves, proposal index) of each screened one, sorted best first, and what it cost."""
+
+    kind: str
+    props: list
+    screened: list
+    J_ref: float
+    evaluations: int
+    wall_time_s: float
+    empty: Fit | None = None  # the kind cannot be fitted here (already in the model, invisible)
+
+
+SCREEN_CHUNK = 48  # proposals per screening task of a kind proposed by a list (rail dips: about 150)
+
+
+def _screen_setup(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
+                  fidelity: Fidelity):
     obj = Objective(bundle, fidelity)
+    scr = Objective(bundle, fidelity, kinds=("time_history",)) if kind in TIME_ONLY else obj
+    jac = jacobian[obj.rows([c.id for c in scr.channels])] if scr.channels else None
+    return obj, scr, jac
+
+
+def screen_kind(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
+                fidelity: Fidelity, part: tuple[int, int] = (0, 1)) -> Screening:
+    """Screen the proposals of one kind (``part`` = (i, n): only every n-th list proposal from
+    the i-th, so that a long list is screened by several workers; scans are not split)."""
+    t0 = time.perf_counter()
     base_site = baseline.apply(site)
     scanned_kinds = ("wheel_out_of_roundness", "support_stiffness_variation")
     props = PROPOSERS[kind](site, bundle) if kind not in scanned_kinds else None  # None: proposed by a scan
     if props == []:
-        return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="already part of the model")
+        return Screening(kind, [], [], 0.0, 0, 0.0, Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0,
+                                                         message="already part of the model"))
     # screening: effects a hammer test cannot see are screened on the time histories alone
-    scr = Objective(bundle, fidelity, kinds=("time_history",)) if kind in TIME_ONLY else obj
+    obj, scr, jac = _screen_setup(kind, site, bundle, baseline, jacobian, fidelity)
     if not scr.channels:
-        return Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0, message="invisible in these channels")
+        return Screening(kind, [], [], 0.0, 0, 0.0, Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0,
+                                                         message="invisible in these channels"))
     r_base = scr.residual(base_site)  # also fixes the alignment shifts for the screening
-    jac = jacobian[obj.rows([c.id for c in scr.channels])]
     lf0 = baseline.log_factors
     if kind == "wheel_out_of_roundness":
         from tz3d.compare.candidates import scan_wheel_defect
@@ -210,8 +236,7 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
         scanned = scan_wheel_defect(scr, base_site, r_base, periodic_wavelengths(scr, base_site, r_base))
         props = [p for _, p in scanned]
         prior0 = float(np.sum(prior_residual(lf0) ** 2))
-        screened = sorted(((J + prior0, p.theta0, np.zeros(lf0.size), k) for k, (J, p) in enumerate(scanned)),
-                          key=lambda t: t[0])
+        screened = [(J + prior0, p.theta0, np.zeros(lf0.size), k) for k, (J, p) in enumerate(scanned)]
     elif kind == "support_stiffness_variation":
         from tz3d.compare.candidates import scan_support_blocks
 
@@ -220,65 +245,161 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
 
         blocks = scan_support_blocks(scr, base_site, bundle, r_base, columns)
         props = [p for _, _, p in blocks]
-        screened = sorted(((J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(blocks)), key=lambda t: t[0])
-        n_refine = max(n_refine, 3)  # extents differ little in the linear screening: refine three
+        screened = [(J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(blocks)]
     else:
-        screened = sorted(((*_screen(scr, base_site, r_base, p, jac, lf0), k) for k, p in enumerate(props)),
-                          key=lambda t: t[0])
+        i, n = part
+        screened = [(*_screen(scr, base_site, r_base, props[k], jac, lf0), k) for k in range(i, len(props), n)]
     J_ref = float(r_base @ r_base + np.sum(prior_residual(lf0) ** 2))
-    keys = baseline.keys
-    best: Fit | None = None
+    return Screening(kind, props, screened, J_ref, scr.evaluations, time.perf_counter() - t0)
+
+
+def merge_screenings(parts: list[Screening]) -> Screening:
+    """One kind's screening from its parts, sorted by estimated J (ties: proposal order)."""
+    first = parts[0]
+    screened = sorted((c for p in parts for c in p.screened), key=lambda c: (c[0], c[3]))
+    return Screening(first.kind, first.props, screened, first.J_ref, sum(p.evaluations for p in parts),
+                     sum(p.wall_time_s for p in parts), first.empty)
+
+
+def chosen_proposals(sc: Screening, n_refine: int = 2) -> list[tuple]:
+    """The screened proposals to refine: the best, its variants (the same family: a spot's
+    extents, a dip's lengths), or others close to it when it has no family."""
+    props, screened = sc.props, sc.screened
+    if sc.kind == "support_stiffness_variation":
+        n_refine = max(n_refine, 3)  # extents differ little in the linear screening: refine three
     chosen = [screened[0]]
     family = props[screened[0][3]].family
     for cand in screened[1:]:
         if len(chosen) >= n_refine:
             break
         same_family = family is not None and props[cand[3]].family == family
-        close = cand[0] <= screened[0][0] + 0.2 * (J_ref - screened[0][0]) + 1.0
+        close = cand[0] <= screened[0][0] + 0.2 * (sc.J_ref - screened[0][0]) + 1.0
         if same_family or (close and family is None):
             chosen.append(cand)  # another variant at the same place (e.g. the spot's extent)
+    return chosen
+
+
+def refine_proposal(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
+                    fidelity: Fidelity, prop: Proposal, theta0: np.ndarray, moves: np.ndarray,
+                    max_nfev: int = 8) -> Fit:
+    """Refine one screened proposal jointly with the nuisance factors it is confounded with."""
+    t0 = time.perf_counter()
+    obj = Objective(bundle, fidelity)
+    keys = baseline.keys
     by_sensitivity = np.argsort(-np.linalg.norm(jacobian, axis=0))
-    for _j_est, theta0, moves, k in chosen:
-        prop = props[k]
-        # refit the factors the screening moved most (the effect is confounded with them: the
-        # baseline may have used them to mimic it) and the one the data is most sensitive to
-        confounded = np.argsort(-np.abs(moves))[:TOP_CONFOUNDED] if np.any(moves) else \
-            by_sensitivity[TOP_NUISANCE:TOP_NUISANCE + TOP_CONFOUNDED]
-        top = np.unique(np.concatenate([by_sensitivity[:TOP_NUISANCE], confounded]))
-        theta0 = np.clip(theta0, prop.lower, prop.upper)
-        n_th = theta0.size
-        lo = np.concatenate([prop.lower, np.full(top.size, math.log(NUISANCE_BOUNDS[0]))])
-        hi = np.concatenate([prop.upper, np.full(top.size, math.log(NUISANCE_BOUNDS[1]))])
-        x0 = np.concatenate([theta0, (lf0 + moves)[top]])
-        x0 = np.clip(x0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
+    # refit the factors the screening moved most (the effect is confounded with them: the
+    # baseline may have used them to mimic it) and the one the data is most sensitive to
+    confounded = np.argsort(-np.abs(moves))[:TOP_CONFOUNDED] if np.any(moves) else \
+        by_sensitivity[TOP_NUISANCE:TOP_NUISANCE + TOP_CONFOUNDED]
+    top = np.unique(np.concatenate([by_sensitivity[:TOP_NUISANCE], confounded]))
+    theta0 = np.clip(theta0, prop.lower, prop.upper)
+    n_th = theta0.size
+    lf0 = baseline.log_factors
+    lo = np.concatenate([prop.lower, np.full(top.size, math.log(NUISANCE_BOUNDS[0]))])
+    hi = np.concatenate([prop.upper, np.full(top.size, math.log(NUISANCE_BOUNDS[1]))])
+    x0 = np.concatenate([theta0, (lf0 + moves)[top]])
+    x0 = np.clip(x0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
 
-        def factors_of(x: np.ndarray, n_th=n_th, top=top) -> np.ndarray:
-            lf = baseline.log_factors.copy()
-            lf[top] = x[n_th:]
-            return lf
+    def factors_of(x: np.ndarray) -> np.ndarray:
+        lf = lf0.copy()
+        lf[top] = x[n_th:]
+        return lf
 
-        def fun(x: np.ndarray, prop=prop, n_th=n_th, factors_of=factors_of) -> np.ndarray:
-            lf = factors_of(x)
-            model = Nuisance(keys, lf).apply(site).with_effects(prop.build(x[:n_th]))
-            return np.concatenate([obj.residual(model), prior_residual(lf)])
+    def fun(x: np.ndarray) -> np.ndarray:
+        lf = factors_of(x)
+        model = Nuisance(keys, lf).apply(site).with_effects(prop.build(x[:n_th]))
+        return np.concatenate([obj.residual(model), prior_residual(lf)])
 
-        span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
-        steps = np.concatenate([np.broadcast_to(prop.diff_step, (n_th,)), np.full(top.size, 0.01)])
-        res = least_squares(fun, x0, bounds=(lo, hi), diff_step=steps, max_nfev=max_nfev, x_scale=0.1 * span)
-        r = fun(res.x)
-        J = float(r @ r)
-        if best is None or J < best.J:
-            eff = prop.build(res.x[:n_th])
-            best = Fit(kind, eff.to_dict(), J, obj.split(r[:-len(keys)]), Nuisance(keys, factors_of(res.x)).factors(), n_th,
-                       obj.evaluations, 0.0, location=prop.label,
-                       message=f"screened {len(props)} proposals; refined {prop.label}: {res.message}",
-                       J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
-            best.intervals, best.pinned = fit_intervals(obj, res.jac, r, prop, res.x, lo, hi, n_th,
-                                                        [keys[i] for i in top])
-    best.wall_time_s = time.perf_counter() - t0
-    best.evaluations = obj.evaluations + (scr.evaluations if scr is not obj else 0)
-    best.parameters.pop("kind", None)
+    span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
+    steps = np.concatenate([np.broadcast_to(prop.diff_step, (n_th,)), np.full(top.size, 0.01)])
+    res = least_squares(fun, x0, bounds=(lo, hi), diff_step=steps, max_nfev=max_nfev, x_scale=0.1 * span)
+    r = fun(res.x)
+    eff = prop.build(res.x[:n_th])
+    fit = Fit(kind, eff.to_dict(), float(r @ r), obj.split(r[:-len(keys)]), Nuisance(keys, factors_of(res.x)).factors(),
+              n_th, obj.evaluations, 0.0, location=prop.label, message=f"refined {prop.label}: {res.message}",
+              J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
+    fit.intervals, fit.pinned = fit_intervals(obj, res.jac, r, prop, res.x, lo, hi, n_th, [keys[i] for i in top])
+    fit.parameters.pop("kind", None)
+    fit.wall_time_s = time.perf_counter() - t0
+    return fit
+
+
+def best_refinement(sc: Screening, fits: list[Fit]) -> Fit:
+    """The kind's fit: its best refined proposal, with the whole kind's runs and time."""
+    best = min(fits, key=lambda f: f.J)  # the first of equals, as the refinements' order
+    best.message = f"screened {len(sc.props)} proposals; {best.message}"
+    best.evaluations = sc.evaluations + sum(f.evaluations for f in fits)
+    best.wall_time_s = sc.wall_time_s + sum(f.wall_time_s for f in fits)
     return best
+
+
+def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
+                  fidelity: Fidelity, max_nfev: int = 8, n_refine: int = 2) -> Fit:
+    """Fit one effect kind (with nuisance) to the bundle, in this process; ``jacobian`` is the
+    baseline fit's. (fit_kinds does the same for several kinds with its steps spread over Dask.)"""
+    sc = screen_kind(kind, site, bundle, baseline, jacobian, fidelity)
+    if sc.empty is not None:
+        return sc.empty
+    fits = [refine_proposal(kind, site, bundle, baseline, jacobian, fidelity, sc.props[k], theta0, moves, max_nfev)
+            for _j, theta0, moves, k in chosen_proposals(sc, n_refine)]
+    return best_refinement(sc, fits)
+
+
+# the kinds' typical cost, longest first (measured: dips ~130-150 s, wheel ~105-125 s, spots ~100 s,
+# voids ~50-80 s, pads ~35-60 s); tasks go to the workers in this order
+COST_ORDER = ("rail_irregularity", "wheel_out_of_roundness", "support_stiffness_variation", "voided_sleepers",
+              "under_sleeper_pads", "ballast_shear_coupling")
+
+
+def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
+              fidelity: Fidelity, client=None) -> list[Fit]:
+    """fit_candidate for every kind (results in ``kinds``' order). On Dask the work is split
+    finer than one task per kind, so that the two workers stay busy: the screening of a long
+    proposal list in parts, then every chosen proposal's refinement as its own task, submitted
+    as soon as its kind's screening is in (costly kinds first)."""
+    if client is None:
+        return [fit_candidate(k, site, bundle, baseline, jacobian, fidelity) for k in kinds]
+    from dask.distributed import as_completed
+
+    common = (site, bundle, baseline, jacobian, fidelity)
+    order = sorted(kinds, key=lambda k: COST_ORDER.index(k) if k in COST_ORDER else len(COST_ORDER))
+    futures, parts_of, pending = {}, {}, {}
+    for k in order:
+        n = 1 if k in ("wheel_out_of_roundness", "support_stiffness_variation") else \
+            max(1, math.ceil(len(PROPOSERS[k](site, bundle)) / SCREEN_CHUNK))
+        parts_of[k] = [None] * n
+        for i in range(n):
+            fut = client.submit(screen_kind, k, *common, (i, n), pure=False)
+            futures[fut] = ("screen", k, i)
+    screens: dict[str, Screening] = {}
+    refined: dict[str, list] = {}
+    done: dict[str, Fit] = {}
+    queue = as_completed(list(futures))
+    for fut in queue:
+        what, k, i = futures.pop(fut)
+        result = fut.result()
+        if what == "screen":
+            parts_of[k][i] = result
+            if any(p is None for p in parts_of[k]):
+                continue
+            sc = merge_screenings(parts_of[k])
+            if sc.empty is not None:
+                done[k] = sc.empty
+                continue
+            screens[k] = sc
+            chosen = chosen_proposals(sc)
+            refined[k] = [None] * len(chosen)
+            pending[k] = len(chosen)
+            for j, (_j, theta0, moves, idx) in enumerate(chosen):
+                nf = client.submit(refine_proposal, k, *common, sc.props[idx], theta0, moves, pure=False)
+                futures[nf] = ("refine", k, j)
+                queue.add(nf)
+        else:
+            refined[k][i] = result
+            pending[k] -= 1
+            if pending[k] == 0:
+                done[k] = best_refinement(screens[k], refined[k])
+    return [done[k] for k in kinds]
 
 
 def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal, x: np.ndarray, lo: np.ndarray,
@@ -394,7 +515,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     unknown = [k for k in kinds if k not in EFFECT_KEYS]
     if unknown:
         raise ValueError(f"unknown effect kind(s) {unknown}; allowed: {', '.join(EFFECT_KEYS)}")
-    from tz3d.compare.parallel import dask_client, map_parallel
+    from tz3d.compare.parallel import dask_client
 
     with (dask_client(scheduler) if parallel else contextlib.nullcontext()) as client:
         log(f"diagnose: {obj.n_channels} channels fitted; baseline nuisance fit ...")
@@ -402,7 +523,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         base.error = math.sqrt(base.J_data / obj.n_channels)
         log(f"diagnose: baseline error {base.error:.2f} (noise units) after {base.evaluations} runs, "
             f"{base.wall_time_s:.0f} s")
-        fits = map_parallel(fit_candidate, [(k, site, bundle, nuis, jac, fidelity) for k in kinds], client)
+        fits = fit_kinds(kinds, site, bundle, nuis, jac, fidelity, client)
         for f in fits:
             log(f"diagnose: {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
         ranked = judge(base, fits, obj.n_channels)
@@ -505,9 +626,7 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     nuis = Nuisance(keys, np.log([last.nuisance[k] for k in keys]))
     model = site.with_effects(*[Effect(f.kind, _typed(f.kind, f.parameters)) for f in accepted])
     log(f"diagnose: with {', '.join(given)} in the model (error {last.error:.2f}), refitting {', '.join(todo)} ...")
-    from tz3d.compare.parallel import map_parallel
-
-    fits = map_parallel(fit_candidate, [(k, model, bundle, nuis, jacobian, fidelity) for k in todo], client)
+    fits = fit_kinds(tuple(todo), model, bundle, nuis, jacobian, fidelity, client)
     for f in fits:
         f.given = given
         log(f"diagnose: + {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")

@@ -294,3 +294,44 @@ def test_the_base_slab_rests_on_the_sub_ballast_through_unilateral_contact(small
 def _slab_node(system, slab):
     """Mesh node of each slab contact element (its top dof, scikit-fem's numbering 3 node + component)."""
     return system.solid.free[system.unilateral.dof_top[slab]] // 3
+
+
+def _wheel_deflection(system, site, sleeper):
+    from tz3d.solvers import solve_static
+    from tz3d.solvers.static import rail_point_load
+
+    x = system.layout.sleeper_position(sleeper)
+    u0 = solve_static(system).u
+    u1 = solve_static(system, rail_point_load(system, np.array([x]), np.array([site.wheel_load_n]))).u
+    return float((system.rail.shape_matrix([x], system.n_dof) @ (u1 - u0))[0])
+
+
+def test_soft_spots_and_pads_in_3d_change_the_track_where_they_are(small_3d):
+    """support_stiffness_variation scales the moduli of the ballast, sub-ballast and first soil
+    layer under its sleepers; under_sleeper_pads adds pads in series with the contact."""
+    from tz3d.params import Effect
+    from tz3d.simulate import assemble
+
+    site, system = small_3d
+    spot = site.with_effects(Effect("support_stiffness_variation", {"sleepers": [6, 7, 8], "factor": 0.5}))
+    soft = assemble(spot, "3d", mesh_size=0.3)
+    f = soft.solid.modulus_factor
+    assert set(np.unique(f)) == {0.5, 1.0}
+    same = assemble(site.with_effects(Effect("support_stiffness_variation", {"sleepers": [6, 7, 8], "factor": 1.0})),
+                    "3d", mesh_size=0.3)
+    assert abs(same.K - system.K).max() == 0.0
+    w = {s: (_wheel_deflection(soft, site, s), _wheel_deflection(system, site, s)) for s in (7, 14)}
+    print({s: f"{a * 1e3:.3f} vs {b * 1e3:.3f} mm" for s, (a, b) in w.items()})
+    assert w[7][0] > 1.05 * w[7][1]  # softer over the spot
+    assert w[14][0] == pytest.approx(w[14][1], rel=0.01)  # and not six sleepers away
+    pads = assemble(site.with_effects(Effect("under_sleeper_pads", {"k_n_per_m": 30e6, "c_ns_per_m": 20e3})), "3d",
+                    mesh_size=0.3)
+    sl = pads.unilateral.sleeper > 0
+    assert np.all(pads.unilateral.stiffness[sl] < system.unilateral.stiffness[sl])
+    assert np.all(pads.unilateral.damping[sl] > 0)
+    k_sleeper = np.bincount(pads.unilateral.sleeper[sl], pads.unilateral.stiffness[sl])[1:]
+    assert np.all(k_sleeper < 30e6)  # in series with 30 MN/m per half sleeper
+    assert _wheel_deflection(pads, site, 7) > 1.1 * w[7][1]
+    with pytest.raises(ValueError, match="shear stiffness"):
+        assemble(site.with_effects(Effect("ballast_shear_coupling", {"k_w_n_per_m": 1e8, "c_w_ns_per_m": 1e5})),
+                 "3d", mesh_size=0.3)

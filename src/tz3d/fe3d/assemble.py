@@ -25,7 +25,11 @@ from tz3d.params.solid import MATERIALS, material
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets
 
-SUPPORTED_EFFECTS_3D = ("voided_sleepers", "wheel_out_of_roundness", "rail_irregularity")
+SUPPORTED_EFFECTS_3D = ("voided_sleepers", "support_stiffness_variation", "under_sleeper_pads",
+                        "wheel_out_of_roundness", "rail_irregularity")
+# the layers a soft or hard spot changes under its sleepers: the 2D model's ballast and subgrade
+# springs stand for the ballast, the sub-ballast and the first soil layer (docs/model3d.md)
+SPOT_LAYERS = ("ballast", "sub_ballast", "soil_1")
 
 
 def lame(E: float, nu: float) -> tuple[float, float]:
@@ -52,6 +56,7 @@ class SolidModel:
     contact_pairs: np.ndarray  # (n, 2) nodes (sleeper bottom, ballast top)
     seat_nodes: np.ndarray  # solid node under each rail seat, per probe support
     sleeper_centre_nodes: np.ndarray  # sleeper-top node at the track centre, per ballasted sleeper
+    modulus_factor: np.ndarray | None = None  # per element: the Young's modulus factor of a soft or hard spot
 
     @property
     def mesh(self):
@@ -171,7 +176,8 @@ def _box_assembly(mesh, nodal, elems, lam, mu, rho, n):
     return K, M
 
 
-def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "end_slab", "end_ballasted")):
+def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "end_slab", "end_ballasted"),
+                   modulus_factor: np.ndarray | None = None):
     """K, M, C (Rayleigh + Lysmer), gravity load over the full solid dofs, and the material properties.
 
     The transition mesh is made of axis-aligned boxes: their element matrices are scikit-fem's
@@ -207,6 +213,15 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         ez = np.zeros(n)
         ez[nodal[2]] = 1.0
         f += G * (Mm @ ez)  # consistent gravity load along +z (depth)
+        # soft or hard spots: (f - 1) times those elements' stiffness on top (linear in E at fixed nu)
+        if modulus_factor is not None:
+            for fac in np.unique(modulus_factor[elems]):
+                if fac == 1.0:
+                    continue
+                sub = elems[modulus_factor[elems] == fac]
+                fast = _box_assembly(mesh, nodal, sub, lam, mu, rho, n)
+                Ks = fast[0] if fast is not None else asm(stiffness, _vector_basis(mesh, sub), lam=lam, mu=mu)
+                Km = Km + (fac - 1.0) * Ks
         K = K + Km
         M = M + Mm
         C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km
@@ -250,9 +265,34 @@ def _match_nodes(p: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-7)
 
 def _check_effects(site: Site) -> None:
     for e in site.effects:
+        if e.kind == "ballast_shear_coupling":
+            raise ValueError("effect 'ballast_shear_coupling' is a 2D-model device (springs between the ballast "
+                             "masses); in the 3D continuum the ballast's shear stiffness (G = E / 2(1 + nu) of "
+                             "materials3d) couples neighbouring sleepers already: fit the ballast modulus instead")
         if e.kind not in SUPPORTED_EFFECTS_3D:
             raise ValueError(f"effect {e.kind!r} is not modelled in the 3D model yet; the 3D model takes "
                              f"{', '.join(SUPPORTED_EFFECTS_3D)}")
+
+
+def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
+    """Per element, the factor on its Young's modulus from the site's soft and hard spots
+    (support_stiffness_variation): the SPOT_LAYERS elements whose centre lies in the bays of
+    the spot's sleepers (x within half a spacing of each) and under the sleeper (y below half
+    its length). Ones without a spot."""
+    mesh = tmesh.mesh
+    out = np.ones(mesh.t.shape[1])
+    spots = [e for e in site.effects if e.kind == "support_stiffness_variation"]
+    if not spots:
+        return out
+    c = mesh.p[:, mesh.t].mean(axis=1)  # element centres (3, ne)
+    layers = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in SPOT_LAYERS])
+    L = site.layout.sleeper_spacing_m
+    under = layers & (c[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9)
+    for e in spots:
+        for s in e.parameters["sleepers"]:
+            x_s = (s - 0.5) * L
+            out[under & (np.abs(c[0] - x_s) <= L / 2 + 1e-9)] *= e.parameters["factor"]
+    return out
 
 
 def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,
@@ -266,7 +306,8 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     geom = tmesh.geometry
     if progress:
         progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
-    nodal, Ks, Ms, Cs, fs, props = solid_matrices(tmesh, site.materials3d)
+    factors = element_modulus_factors(site, tmesh)
+    nodal, Ks, Ms, Cs, fs, props = solid_matrices(tmesh, site.materials3d, modulus_factor=factors)
     n_solid = Ks.shape[0]
     p = mesh.p
     t = Triplets()
@@ -289,6 +330,11 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
         k_n = 1.0 / (1.0 / k_n + 1.0 / (k_usp * share))
     for axis in (0, 1):  # tangential ties
         t.spring(nodal[axis, sl_nodes], nodal[axis, partner], k_n, np.zeros_like(k_n))
+    c_n = np.zeros_like(k_n)
+    for e in site.effects:
+        if e.kind == "under_sleeper_pads":  # added pads, in series with the contact (and the site's pads)
+            k_n, c_n = pads_in_series(k_n, c_n, e.parameters["k_n_per_m"], e.parameters["c_ns_per_m"],
+                                      areas[sl_nodes], sleeper_of_node)
     gap = np.zeros(sl_nodes.size)
     for e in site.effects:
         if e.kind == "voided_sleepers":
@@ -343,7 +389,8 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     uni_top = np.concatenate([nodal[2, sl_nodes], nodal[2, slab_nodes]])
     uni_bot = np.concatenate([nodal[2, partner], nodal[2, slab_partner]])
     k_uni = np.concatenate([k_n, k_slab])
-    t.spring(uni_top, uni_bot, k_uni, np.zeros_like(k_uni))
+    c_uni = np.concatenate([c_n, np.zeros_like(k_slab)])
+    t.spring(uni_top, uni_bot, k_uni, c_uni)
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
     f = np.concatenate([fs, np.zeros(n_full - n_solid)])
     for d, val in t.load:
@@ -358,15 +405,29 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options)
     # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
     uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,
-                     damping=np.zeros_like(k_uni), gap=np.concatenate([gap, gap_slab]),
+                     damping=c_uni, gap=np.concatenate([gap, gap_slab]),
                      sleeper=np.concatenate([sleeper_of_node, np.zeros(slab_nodes.size, dtype=int)]))
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
-                       seat_nodes, centre_nodes)
+                       seat_nodes, centre_nodes, modulus_factor=factors)
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
                        solver_options=options)
+
+
+def pads_in_series(k: np.ndarray, c: np.ndarray, k_pad: float, c_pad: float, area: np.ndarray,
+                   sleeper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Contact springs (k, c per sleeper-bottom node) with an under-sleeper pad of k_pad, c_pad
+    per half sleeper in series, the pad spread over each sleeper's nodes by tributary area.
+
+    The series stiffness is exact; the pad's damper, in series too, is represented by the
+    parallel damper that dissipates the same at low frequency: c_pad (k_series / k_pad_node)^2
+    (a Kelvin pad in series with a stiffer spring; docs/model3d.md)."""
+    share = area / np.bincount(sleeper, area)[sleeper]
+    kp, cp = k_pad * share, c_pad * share
+    k_new = 1.0 / (1.0 / k + 1.0 / kp)
+    return k_new, c + cp * (k_new / kp) ** 2
 
 
 def slab_support_contact(site: Site, tmesh: TransitionMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

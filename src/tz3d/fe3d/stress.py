@@ -31,6 +31,8 @@ def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix
         if sel.any():
             p = solid.material_properties[name]
             lam[sel], mu[sel] = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
+    if solid.modulus_factor is not None:  # soft or hard spots
+        lam, mu = lam * solid.modulus_factor[elements], mu * solid.modulus_factor[elements]
     n_loc = b.Nbfun
     rows, cols, vals = [], [], []
     comps = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))

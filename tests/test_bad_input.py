@@ -79,6 +79,8 @@ BAD = [
          ["--mesh-size", "0 m", "[0.02, 2]", "solid3d.mesh_size_m"]),
     Case("bench --receptance-points 0", ["bench", "--receptance-points", "0"],
          ["--receptance-points", "[3, 2000]", "solid3d.receptance_points"]),
+    Case("calibrate --iterations 0", ["calibrate", "--model", "3d", "--data", "{b}", "--iterations", "0"],
+         ["--iterations", "0", "1 to 10000"], write_bundle),
     Case("receptance --at 250", ["receptance", "--at", "250"], ["--at", "250", "1..47"]),
     Case("synth --noise nan", ["synth", "--noise", "nan"], ["--noise", "nan", "[0, 0.5]"]),
     Case("synth --noise -1", ["synth", "--noise", "-1"], ["--noise", "-1"]),

@@ -259,6 +259,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from tz3d.compare.workflow import calibrate
 
     site = load_site(args.config)
+    if args.model == "3d":
+        from tz3d.compare.calibrate3d import calibrate_3d_to
+
+        summary = calibrate_3d_to(site, args.data, Path(args.out), mesh_size=args.mesh_size,
+                                  max_iterations=args.iterations, progress=None if args.quiet else print)
+        log(args, f"3D receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
+                  f"{summary['iterations']} iterations ({summary['factorisations']} factorisations, "
+                  f"{summary['wall_time_s']:.0f} s) -> {args.out}/calibrated_site.toml")
+        return 0
     _new, summary = calibrate(site, args.data, Path(args.out), max_evaluations=args.max_evaluations)
     log(args, f"receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
               f"{summary['evaluations']} runs -> {args.out}/calibrated_site.toml")
@@ -370,6 +379,17 @@ def declared(section: str, key: str, kind: type = float):
     return parse
 
 
+def iteration_count(text: str) -> int:
+    """--iterations, --max-evaluations: an integer from 1 to 10 000."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 1 <= n <= 10_000:
+        raise argparse.ArgumentTypeError(f"{n} is outside the allowed range 1 to 10000")
+    return n
+
+
 def noise_level(text: str) -> float:
     """--noise: a fraction of each channel's range in [0, 0.5]."""
     try:
@@ -476,9 +496,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     commands["history"] = cmd_history
 
-    p = sub.add_parser("calibrate", help="Nelder-Mead calibration on the receptances (source Sec. 4)")
-    common(p, model=False, data=True)
-    p.add_argument("--max-evaluations", type=int, default=400)
+    p = sub.add_parser("calibrate", help="calibration on the receptances (source Sec. 4): Nelder-Mead for the 2D "
+                                         "model, bounded least squares with exact gradients for the 3D model")
+    common(p, model=True, data=True)
+    p.add_argument("--max-evaluations", type=iteration_count, default=400, help="2D: Nelder-Mead model runs")
+    p.add_argument("--iterations", type=iteration_count, default=12, help="3D: least-squares iterations (each a sweep of "
+                                                               "30 frequencies per channel and its gradient)")
     commands["calibrate"] = cmd_calibrate
 
     p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")

@@ -278,13 +278,18 @@ def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
     """Per element, the factor on its Young's modulus from the site's soft and hard spots
     (support_stiffness_variation): the SPOT_LAYERS elements whose centre lies in the bays of
     the spot's sleepers (x within half a spacing of each) and under the sleeper (y below half
-    its length). Ones without a spot."""
+    its length); and solid3d.slab_support_modulus_factor on the sub-ballast and first soil
+    layer under the base slab. Ones without either."""
     mesh = tmesh.mesh
     out = np.ones(mesh.t.shape[1])
     spots = [e for e in site.effects if e.kind == "support_stiffness_variation"]
-    if not spots:
+    slab_factor = site.solid3d.slab_support_modulus_factor
+    if not spots and slab_factor == 1.0:
         return out
     c = mesh.p[:, mesh.t].mean(axis=1)  # element centres (3, ne)
+    if slab_factor != 1.0:  # the base slab's support
+        below = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in ("sub_ballast", "soil_1")])
+        out[below & (c[0] < 0) & (c[1] <= site.solid3d.base_slab_half_width_m + 1e-9)] *= slab_factor
     layers = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in SPOT_LAYERS])
     L = site.layout.sleeper_spacing_m
     under = layers & (c[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9)
@@ -296,8 +301,10 @@ def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
 
 
 def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,
-                      progress=None) -> TrackSystem:
-    """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh)."""
+                      progress=None, geostatic: bool = True) -> TrackSystem:
+    """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh).
+    ``geostatic=False`` leaves out the geostatic boundary tractions (one factorisation): for
+    K, M and C alone (receptances, their parameter derivatives)."""
     from tz3d.solvers.linear import resolve_backend
 
     _check_effects(site)
@@ -402,7 +409,7 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                                                                                 tmesh.boundaries["end_ballasted"]])])]])
     backend = resolve_backend(site.solid3d.linear_solver)
     options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend == "amg" else {}
-    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options)
+    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options) if geostatic else f[free]
     # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
     uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,
                      damping=c_uni, gap=np.concatenate([gap, gap_slab]),

@@ -72,6 +72,9 @@ class Solid3D:
                                      low=0.0, high=0.05)
     slab_end_gap_length_m: float = quantity(0.0, "m", "length of that void along the track, from the slab end at "
                                             "the transition (x = 0)", low=0.0, high=50.0)
+    slab_support_modulus_factor: float = quantity(
+        1.0, "-", "factor on the sub-ballast and first soil layer moduli under the base slab (the slab's "
+        "support, calibrated separately from the ballasted side's)", low=0.05, high=20.0)
     time_step_s: float = quantity(2e-3, "s", "Newmark time step of the 3D pass-by (the source used 5 ms)",
                                   low=1e-5, high=0.01)
     receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "

@@ -1,0 +1,315 @@
+"""Calibration of the 3D model on receptances (the source's Section 4 for the 3D model).
+
+The uncertain 3D inputs (log parameters, bounds in CALIBRATION_3D) are fitted to the bundle's
+receptance channels with the Eq. 17-18 error, Phi = sum over channels of e^T Q e with
+e = log10|H_data| - log10|H_model| and Q the extrema weights, by bounded least squares
+(trust-region reflective) on the residual sqrt(Q) e with its exact Jacobian:
+
+    A(w) u = f,  H = o^T u,  dH/dtheta = -(A^-1 o)^T (dK/dtheta + i w dC/dtheta) u
+
+(A complex symmetric), so each frequency costs one factorisation for the residual and its
+gradient together: the excitations and the observations are one multi-RHS solve. The matrix
+derivatives dK/dtheta, dC/dtheta (theta = ln of the parameter) come from forward differences of
+the assembled matrices on the same mesh, one assembly per parameter (exact up to rounding where
+K is linear in the parameter, as for the moduli and the rail pads; first order in the step
+1e-5 where it is not, as for the contact penalty in series with the pads and the Lysmer
+dashpots ~ sqrt(E)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from tz3d.compare.metrics import extrema_weights
+from tz3d.measurements import Bundle
+from tz3d.params import Site
+
+# (section, key, lower, upper): the uncertain inputs of the 3D model (docs/model3d.md, calibration)
+CALIBRATION_3D = (
+    ("materials3d", "ballast_youngs_modulus_pa", 10e6, 500e6),
+    ("materials3d", "sub_ballast_youngs_modulus_pa", 20e6, 1000e6),
+    ("solid3d", "under_sleeper_pad_stiffness_n_per_m", 10e6, 2000e6),
+    ("ballasted", "rail_pad_stiffness_n_per_m", 10e6, 1000e6),  # source Table 4
+    ("ballasted", "rail_pad_damping_ns_per_m", 5e3, 1000e3),  # source Table 4
+    ("slab", "rail_pad_stiffness_n_per_m", 5e6, 1000e6),
+    ("slab", "rail_pad_damping_ns_per_m", 2e3, 1000e3),
+    ("solid3d", "slab_support_modulus_factor", 0.05, 20.0),
+)
+SLAB_ONLY = {("slab", "rail_pad_stiffness_n_per_m"), ("slab", "rail_pad_damping_ns_per_m"),
+             ("solid3d", "slab_support_modulus_factor")}
+BALLASTED_ONLY = {("ballasted", "rail_pad_stiffness_n_per_m"), ("ballasted", "rail_pad_damping_ns_per_m"),
+                  ("solid3d", "under_sleeper_pad_stiffness_n_per_m")}
+CALIBRATION_BAND_HZ = (20.0, 500.0)
+CALIBRATION_FREQUENCIES_3D = 30  # log-spaced per channel inside the band and the channel's valid_hz
+MATRIX_STEP = 1e-5  # forward-difference step in ln(parameter) of the matrix derivatives
+
+
+@dataclass(frozen=True)
+class Parameter:
+    section: str
+    key: str
+    lower: float
+    upper: float
+
+    @property
+    def name(self) -> str:
+        return f"{self.section}.{self.key}"
+
+    def value(self, site: Site) -> float:
+        return float(getattr(getattr(site, self.section), self.key))
+
+
+def parameters_for(bundle: Bundle, names: tuple[str, ...] | None = None) -> list[Parameter]:
+    """The parameters the bundle's receptances can inform (slab ones only with a slab-side
+    channel, ballasted ones only with a ballasted one), or exactly ``names``."""
+    all_ = [Parameter(*p) for p in CALIBRATION_3D]
+    if names is not None:
+        known = {p.name: p for p in all_}
+        unknown = [n for n in names if n not in known]
+        if unknown:
+            raise ValueError(f"unknown 3D calibration parameter(s) {unknown}; allowed: {', '.join(known)}")
+        return [known[n] for n in names]
+    sides = {("slab" if c.excitation.get("sleeper", 1) < 0 else "ballasted")
+             for c in bundle.of_kind("receptance") if "sleeper" in (c.excitation or {})}
+    out = []
+    for p in all_:
+        if (p.section, p.key) in SLAB_ONLY and "slab" not in sides:
+            continue
+        if (p.section, p.key) in BALLASTED_ONLY and "ballasted" not in sides:
+            continue
+        out.append(p)
+    return out
+
+
+def site_with(site: Site, params: list[Parameter], x: np.ndarray) -> Site:
+    """The site with parameter k set to exp(x[k])."""
+    changes: dict[str, dict] = {}
+    for p, v in zip(params, x, strict=True):
+        changes.setdefault(p.section, {})[p.key] = float(math.exp(v))
+    return site.replace(**changes)
+
+
+@dataclass
+class ReceptanceData:
+    """The receptance channels on the rail points and frequencies the fit uses."""
+
+    ids: list[str]
+    exc_x: list[float]
+    resp_x: list[float]
+    pairs: list[tuple[int, int]]  # (response index, excitation index) per channel
+    freqs: np.ndarray  # all frequencies fitted (union over channels)
+    rows: list[np.ndarray]  # per channel: indices into freqs
+    log_data: list[np.ndarray]
+    weights: list[np.ndarray]  # sqrt of Eq. 18's Q
+
+
+def receptance_data(site: Site, bundle: Bundle, n_freq: int = CALIBRATION_FREQUENCIES_3D,
+                    band: tuple[float, float] = CALIBRATION_BAND_HZ) -> ReceptanceData:
+    from tz3d.layout import build_layout
+
+    lay = build_layout(site)
+    rec = bundle.of_kind("receptance")
+    if not rec:
+        raise ValueError(f"{bundle.path}: calibration needs receptance channels; the bundle has none")
+    exc = sorted({lay.point_x(c.excitation) for c in rec})
+    resp = sorted({lay.point_x(c.response) for c in rec})
+    picks = []
+    for c in rec:
+        lo, hi = c.valid_hz if c.valid_hz else (c.x[0], c.x[-1])
+        lo, hi = max(lo, band[0]), min(hi, band[1])
+        inside = np.flatnonzero((c.x >= lo) & (c.x <= hi))
+        if inside.size == 0:
+            raise ValueError(f"{bundle.path}: channel {c.id!r} has no frequency in {lo:g}-{hi:g} Hz")
+        k = np.unique(np.round(np.geomspace(1, inside.size, min(n_freq, inside.size))).astype(int) - 1)
+        picks.append(inside[k])
+    freqs = np.unique(np.concatenate([c.x[i] for c, i in zip(rec, picks, strict=True)]))
+    out = ReceptanceData([c.id for c in rec], exc, resp, [], freqs, [], [], [])
+    for c, i in zip(rec, picks, strict=True):
+        out.pairs.append((resp.index(lay.point_x(c.response)), exc.index(lay.point_x(c.excitation))))
+        out.rows.append(np.searchsorted(freqs, c.x[i]))
+        logd = np.log10(c.y[i])
+        out.log_data.append(logd)
+        out.weights.append(np.sqrt(extrema_weights(logd)))
+    return out
+
+
+class Calibration3D:
+    """Residual and exact Jacobian of the 3D receptance error on one mesh (``tmesh``)."""
+
+    def __init__(self, site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: ReceptanceData,
+                 state=None) -> None:
+        self.site, self.bundle, self.params, self.tmesh, self.data = site, bundle, params, tmesh, data
+        self.state = state  # the gravity contact state (which elements are open): kept from the start
+        self.factorisations = 0
+        self.assemblies = 0
+        self._last: tuple | None = None
+
+    def system(self, x: np.ndarray):
+        from tz3d.fe3d import assemble_track_3d
+
+        self.assemblies += 1
+        return assemble_track_3d(site_with(self.site, self.params, x), tmesh=self.tmesh, geostatic=False)
+
+    def _matrices(self, system):
+        from tz3d.solvers.harmonic import linearised_matrices
+
+        K, C, M = linearised_matrices(system, self.state)
+        return K, C, M
+
+    def solve(self, x: np.ndarray) -> tuple[np.ndarray, list, tuple]:
+        """Complex H (response, frequency, excitation), per frequency the solutions u (n, n_exc)
+        and adjoints lam (n, n_resp), and the matrices (K, C)."""
+        from tz3d.solvers.linear import factorize
+
+        system = self.system(x)
+        K, C, M = self._matrices(system)
+        n = system.n_dof
+        F = system.rail.shape_matrix(self.data.exc_x, n).T.toarray()
+        obs = system.rail.shape_matrix(self.data.resp_x, n)
+        rhs = np.hstack([F, obs.T.toarray()]).astype(complex)
+        H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
+        sols = []
+        Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+        for k, f in enumerate(self.data.freqs):
+            w = 2 * math.pi * f
+            sol = factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend).solve(rhs)
+            self.factorisations += 1
+            u, lam = sol[:, :F.shape[1]], sol[:, F.shape[1]:]
+            H[:, k, :] = obs @ u
+            sols.append((u, lam))
+        return H, sols, (K, C)
+
+    def residual_of(self, H: np.ndarray) -> np.ndarray:
+        parts = []
+        d = self.data
+        for (r, e), rows, logd, sw in zip(d.pairs, d.rows, d.log_data, d.weights, strict=True):
+            parts.append(sw * (logd - np.log10(np.abs(H[r, rows, e]))))
+        return np.concatenate(parts)
+
+    def residual(self, x: np.ndarray) -> np.ndarray:
+        H, sols, KC = self.solve(x)
+        self._last = (x.copy(), H, sols, KC)
+        return self.residual_of(H)
+
+    def matrix_derivatives(self, x: np.ndarray, K: sp.spmatrix, C: sp.spmatrix) -> list[tuple[sp.spmatrix, sp.spmatrix]]:
+        """(dK/dtheta_k, dC/dtheta_k) per parameter, by forward differences of the assembly
+        from (K, C) at ``x``."""
+        out = []
+        for k in range(len(self.params)):
+            step = np.zeros_like(x)
+            step[k] = MATRIX_STEP
+            Kp, Cp, _ = self._matrices(self.system(x + step))
+            out.append(((Kp - K) / MATRIX_STEP, (Cp - C) / MATRIX_STEP))
+        return out
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        if self._last is None or not np.array_equal(self._last[0], x):
+            self.residual(x)
+        _, H, sols, (K, C) = self._last
+        dA = self.matrix_derivatives(x, K, C)
+        d = self.data
+        n_p = len(self.params)
+        dH = np.empty((n_p, *H.shape), dtype=complex)
+        for k, f in enumerate(d.freqs):
+            w = 2 * math.pi * f
+            u, lam = sols[k]
+            for j, (dK, dC) in enumerate(dA):
+                dH[j, :, k, :] = -(lam.T @ (dK @ u + 1j * w * (dC @ u)))
+        cols = []
+        for j in range(n_p):
+            parts = []
+            for (r, e), rows, sw in zip(d.pairs, d.rows, d.weights, strict=True):
+                h = H[r, rows, e]
+                # d log10|H| = Re(dH / H) / ln 10; the residual is minus that, weighted
+                parts.append(-sw * np.real(dH[j, r, rows, e] / h) / math.log(10))
+            cols.append(np.concatenate(parts))
+        return np.stack(cols, axis=1)
+
+
+def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, names: tuple[str, ...] | None = None,
+                 max_iterations: int = 12, n_freq: int = CALIBRATION_FREQUENCIES_3D, progress=None) -> dict:
+    """Fit the 3D inputs to the bundle's receptances; returns the summary (parameters and error
+    before and after, iterations, runs, wall time) with the calibrated site under "site"."""
+    from scipy.optimize import least_squares
+
+    from tz3d.fe3d import assemble_track_3d, transition_mesh
+    from tz3d.solvers import solve_static
+
+    t0 = time.perf_counter()
+    tmesh = transition_mesh(site, mesh_size)
+    params = parameters_for(bundle, names)
+    x0 = np.array([math.log(min(max(p.value(site), p.lower), p.upper)) for p in params])
+    lo = np.array([math.log(p.lower) for p in params])
+    hi = np.array([math.log(p.upper) for p in params])
+    state = solve_static(assemble_track_3d(site, tmesh=tmesh))
+    data = receptance_data(site, bundle, n_freq)
+    cal = Calibration3D(site, bundle, params, tmesh, data, state)
+    calls = {"n": 0}
+
+    def fun(x):
+        calls["n"] += 1
+        r = cal.residual(x)
+        if progress:
+            progress(f"calibrate 3D: run {calls['n']}, Phi {float(r @ r):.4g}")
+        return r
+
+    r0 = fun(x0)
+    H0 = cal._last[1]
+    res = least_squares(fun, x0, jac=cal.jacobian, bounds=(lo, hi), method="trf", x_scale=1.0,
+                        max_nfev=max_iterations, xtol=1e-4, ftol=1e-5)
+    r1 = cal.residual(res.x)
+    H1 = cal._last[1]
+    curves = {}
+    for cid, (r, e), rows in zip(data.ids, data.pairs, data.rows, strict=True):
+        curves[cid] = {"frequency_hz": data.freqs[rows].tolist(), "before": np.abs(H0[r, rows, e]).tolist(),
+                       "after": np.abs(H1[r, rows, e]).tolist()}
+    new = dataclasses.replace(site_with(site, params, res.x), name=f"{site.name} (3D calibrated)")
+    at_bound = [p.name for p, v in zip(params, res.x, strict=True) if min(v - math.log(p.lower),
+                                                                           math.log(p.upper) - v) < 1e-3]
+    return {"site": new, "model": "3d", "mesh_size_m": tmesh.geometry.mesh_size,
+            "objective_before": float(r0 @ r0), "objective_after": float(r1 @ r1),
+            "parameters_before": {p.name: p.value(site) for p in params},
+            "parameters": {p.name: float(math.exp(v)) for p, v in zip(params, res.x, strict=True)},
+            "bounds": {p.name: [p.lower, p.upper] for p in params}, "at_bounds": at_bound,
+            "iterations": int(res.nfev), "jacobians": int(res.njev), "factorisations": cal.factorisations,
+            "assemblies": cal.assemblies, "frequencies": data.freqs.tolist(), "message": str(res.message),
+            "curves": curves, "wall_time_s": time.perf_counter() - t0}
+
+
+def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = None, max_iterations: int = 12,
+                    progress=None) -> dict:
+    """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
+    and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
+    from pathlib import Path
+
+    from tz3d.compare.predict import site_for_bundle
+    from tz3d.measurements import read_bundle
+    from tz3d.params import save_site
+    from tz3d.reports.plots import plot_receptances
+    from tz3d.results import atomic_write_json
+
+    bundle = read_bundle(bundle_path)
+    site = site_for_bundle(site, bundle)
+    summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    save_site(summary.pop("site"), out / "calibrated_site.toml")
+    curves = []
+    for c in bundle.of_kind("receptance"):
+        m = summary["curves"][c.id]
+        curves += [(f"{c.id} data", c.x, c.y), (f"{c.id} before", np.array(m["frequency_hz"]), np.array(m["before"])),
+                   (f"{c.id} after", np.array(m["frequency_hz"]), np.array(m["after"]))]
+    plot_receptances(curves, out / "calibration.png",
+                     title=f"3D calibration: Phi {summary['objective_before']:.3g} -> {summary['objective_after']:.3g}")
+    summary["bundle"] = str(bundle.path)
+    atomic_write_json(out / "calibration.json", summary)
+    return summary
+
+
+__all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "calibrate_3d_to", "parameters_for", "receptance_data"]

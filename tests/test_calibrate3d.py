@@ -1,0 +1,95 @@
+"""3D calibration on receptances (issue 12, item 3): exact gradient, and recovery of perturbed inputs."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from tz3d.measurements.bundle import Bundle, Channel  # noqa: E402
+from tz3d.params import default_site  # noqa: E402
+
+SMALL = dict(layout={"ballasted_length_m": 6.0, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
+FIT = ("materials3d.ballast_youngs_modulus_pa", "ballasted.rail_pad_stiffness_n_per_m",
+       "slab.rail_pad_stiffness_n_per_m")
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    import os
+
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
+    return default_site().replace(**SMALL)
+
+
+def _truth(site):
+    return {"materials3d": {"ballast_youngs_modulus_pa": 0.7 * 50e6},
+            "ballasted": {"rail_pad_stiffness_n_per_m": 1.3 * site.ballasted.rail_pad_stiffness_n_per_m},
+            "slab": {"rail_pad_stiffness_n_per_m": 0.7 * site.slab.rail_pad_stiffness_n_per_m}}
+
+
+@pytest.fixture(scope="module")
+def bundle(small):
+    """The fitted frequencies only (30 log-spaced over 20-500 Hz): the data cost 60 solves."""
+    return _bundle(small.replace(**_truth(small)), np.geomspace(20, 500, 30))
+
+
+def _bundle(site, freqs):
+    """Point and cross receptances on both sides, from the 3D model of ``site`` (mesh 0.6 m)."""
+    from tz3d.simulate import assemble, compute_receptance
+
+    system = assemble(site, "3d", mesh_size=0.6)
+    channels = []
+    for side, s in (("ballasted", 5), ("slab", -2)):
+        ds = compute_receptance(site, s, "3d", system=system, freqs=freqs, method="direct")
+        exc = {"sleeper": s, "at": "midspan"}
+        for resp, name, where in (("point", "point", exc), ("cross_railseat", "cross", {"sleeper": s, "at": "railseat"})):
+            channels.append(Channel(f"rec-{side}-{name}", "receptance", Path(f"{side}-{name}.csv"), freqs,
+                                    ds.receptance_magnitude.sel(response=resp).values, excitation=exc, response=where,
+                                    valid_hz=(20.0, 500.0)))
+    return Bundle(Path("in-memory"), {}, None, tuple(channels))
+
+
+def test_receptance_error_gradient_matches_finite_differences(small, bundle):
+    from tz3d.compare.calibrate3d import Calibration3D, parameters_for, receptance_data
+    from tz3d.fe3d import assemble_track_3d, transition_mesh
+    from tz3d.solvers import solve_static
+
+    # linear (pad damping, slab support) and nonlinear (the ballast modulus also sets the contact
+    # penalty in series with the pads and the Lysmer dashpots; the pads) dependences
+    names = ("materials3d.ballast_youngs_modulus_pa", "ballasted.rail_pad_damping_ns_per_m",
+             "solid3d.under_sleeper_pad_stiffness_n_per_m", "solid3d.slab_support_modulus_factor")
+    params = parameters_for(bundle, names)
+    tmesh = transition_mesh(small, 0.6)
+    state = solve_static(assemble_track_3d(small, tmesh=tmesh))
+    cal = Calibration3D(small, bundle, params, tmesh, receptance_data(small, bundle, 4), state)
+    x = np.array([math.log(p.value(small)) for p in params])
+    J = cal.jacobian(x)
+    h = 1e-5
+    for k in range(len(params)):
+        e = np.zeros_like(x)
+        e[k] = h
+        phi = [float(r @ r) for r in (cal.residual(x + e), cal.residual(x - e))]
+        fd = (phi[0] - phi[1]) / (2 * h)
+        r = cal.residual(x)
+        exact = 2 * float(r @ J[:, k])
+        assert exact == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(r @ r))), params[k].name
+
+
+def test_calibration_recovers_three_perturbed_inputs(small, bundle):
+    """Three inputs perturbed by -30 / +30 / -30 % from the nominal start come back within 5 %
+    (a test of the optimiser and its gradient: the data are this model's own, by design; with
+    12 frequencies instead of 30 the fit stops in a local minimum, Phi 0.22)."""
+    from tz3d.compare.calibrate3d import calibrate_3d
+
+    truth = _truth(small)
+    out = calibrate_3d(small, bundle, mesh_size=0.6, names=FIT)
+    print({k: (v, out["parameters_before"][k]) for k, v in out["parameters"].items()}, out["iterations"],
+          out["objective_before"], out["objective_after"])
+    for name in FIT:
+        section, key = name.split(".")
+        assert out["parameters"][name] == pytest.approx(truth[section][key], rel=0.05), name
+    assert out["objective_after"] < 1e-3 * out["objective_before"]

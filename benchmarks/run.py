@@ -226,6 +226,141 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
             "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
 
 
+CONVERGENCE_LEVELS = (0.6, 0.3, 0.15)  # mesh_size_m; ballast 2, 2, 4 and sub-ballast 1, 2, 4 elements thick
+CONVERGENCE_SLEEPERS = (5, 11)
+CONVERGENCE_QUANTITIES = ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment")
+CONVERGENCE_HZ = (24.0, 54.0, 119.0)  # the default mesh's point-receptance resonances at sleeper 24
+
+
+def convergence_child(mesh_size: float) -> dict:
+    """One mesh level in a fresh process: a pass-by over the sensed span (the leading wheel from
+    5 m before sleeper 11 to the rear wheel 2 m past sleeper 5; dt 2 ms) and the point receptance
+    at sleeper 24 by direct solves at CONVERGENCE_HZ."""
+    import resource
+
+    import numpy as np
+
+    from tz3d.layout import build_layout
+    from tz3d.simulate import assemble, compute_receptance, passby_span, simulate_passby, train_induced
+    from tz3d.vehicle import build_vehicle
+
+    site = default_site()
+    lay = build_layout(site)
+    span = float(np.ptp(build_vehicle(site).positions(0.0)))
+    x11, x5 = lay.sleeper_position(11), lay.sleeper_position(5)
+    x_start, _ = passby_span(site)
+    short = site.replace(analysis={"lead_in_m": site.analysis.lead_in_m + x_start - (x11 + 5.0)})
+    t0 = time.perf_counter()
+    system = assemble(short, "3d", mesh_size=mesh_size)
+    t_asm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ds = simulate_passby(short, "3d", system=system, dt=2e-3, x_lead_end=x5 - 2.0 - span)
+    t_run = time.perf_counter() - t0
+    out = {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "assembly_s": t_asm,
+           "passby_s": t_run}
+    for q in CONVERGENCE_QUANTITIES:
+        for sl in CONVERGENCE_SLEEPERS:
+            out[f"{q}_s{sl}"] = float(np.nanmax(np.abs(train_induced(ds, q).sel(sleeper=sl).values)))
+    t0 = time.perf_counter()
+    rec = compute_receptance(site, 24, "3d", system=system, freqs=np.array(CONVERGENCE_HZ), method="direct")
+    out["receptance_s"] = time.perf_counter() - t0
+    for f, m in zip(CONVERGENCE_HZ, rec.receptance_magnitude.sel(response="point").values, strict=True):
+        out[f"receptance_{f:g}hz"] = float(m)
+    out["peak_memory_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    return out
+
+
+def richardson(values: list[float], ratio: float = 2.0) -> tuple[float, float]:
+    """The extrapolated value and the observed order from three levels refined by ``ratio``
+    (coarse first); (nan, nan) when the differences do not shrink (not in the asymptotic range)."""
+    import math
+
+    f1, f2, f3 = values
+    d1, d2 = f2 - f1, f3 - f2
+    if d1 == 0 or d2 == 0 or d2 / d1 <= 0 or abs(d2) >= abs(d1):
+        return float("nan"), float("nan")
+    p = math.log(d1 / d2) / math.log(ratio)
+    return f3 + d2 / (ratio**p - 1), p
+
+
+def bench_convergence3d() -> list[tuple[str, float, str, str]]:
+    """Mesh convergence of the 3D model (issue 12, item 1): per level the dofs, the pass-by peaks
+    (train-induced) at sleepers 5 and 11 and the receptance at the resonances; the Richardson
+    value from the three levels and the default mesh's (0.3 m) error against it. The wall time
+    is the three levels' total; the table goes to docs/model3d.md."""
+    import json
+    import subprocess
+
+    levels = []
+    t_all = time.perf_counter()
+    for h in CONVERGENCE_LEVELS:
+        r = subprocess.run([sys.executable, __file__, "--convergence-child", f"{h}"], capture_output=True, text=True)
+        if r.returncode != 0:
+            return [(f"3D mesh convergence h={h:g} m", float("nan"), "-", "failed: " + r.stderr.strip()[-300:])]
+        levels.append(json.loads(r.stdout.strip().splitlines()[-1]))
+    total = time.perf_counter() - t_all
+    print(json.dumps(levels), file=sys.stderr)
+    keys = [f"{q}_s{sl}" for q in CONVERGENCE_QUANTITIES for sl in CONVERGENCE_SLEEPERS] + \
+        [f"receptance_{f:g}hz" for f in CONVERGENCE_HZ]
+    default = CONVERGENCE_LEVELS.index(0.3)
+    notes = []
+    for k in keys:
+        vals = [lv[k] for lv in levels]
+        ext, p = richardson(vals)
+        err = (vals[default] / ext - 1) * 100 if ext == ext else float("nan")
+        last = (vals[default] / vals[-1] - 1) * 100
+        notes.append(f"{k}: {' / '.join(f'{v:.4g}' for v in vals)}; Richardson {ext:.4g} (order {p:.2f}), "
+                     f"0.3 m error {err:+.1f} % ({last:+.1f} % against 0.15 m)")
+    dofs = " / ".join(str(lv["dofs"]) for lv in levels)
+    times = " / ".join(f"{lv['assembly_s'] + lv['passby_s'] + lv['receptance_s']:.0f}" for lv in levels)
+    return [(f"3D mesh convergence, h = {' / '.join(f'{h:g}' for h in CONVERGENCE_LEVELS)} m: {dofs} dofs", total,
+             "-", f"per level {times} s; " + "; ".join(notes))]
+
+
+def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
+    """``tz3d calibrate --model 3d`` at the default mesh against the default 2D site's
+    receptances (ballasted point and cross at sleeper 25, slab point at -16; noise-free, so
+    the remaining error is the models' difference in form), then the like-with-like pass-by
+    peaks of the calibrated 3D model against the 2D model's at sleepers 5 and 11 (issue 12,
+    items 3 and 4): targets 30 min, 20 %."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    from tz3d.compare.calibrate3d import calibrate_3d_to
+    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.params import load_site
+    from tz3d.simulate import simulate_passby, train_induced
+
+    site = default_site()
+    channels = [c for c in default_channels() if c.id in ("rec-ballasted-point", "rec-ballasted-cross",
+                                                         "rec-slab-point")]
+    with tempfile.TemporaryDirectory() as tmp:
+        bundle = synthesize(site, [], Path(tmp) / "bundle", noise=0.0, parameter_spread=0.0, channels=channels)
+        t, summary = timed(lambda: calibrate_3d_to(site, bundle, Path(tmp) / "cal", progress=print), repeat=1)
+        calibrated = load_site(Path(tmp) / "cal" / "calibrated_site.toml")
+    print(json.dumps({k: summary[k] for k in ("parameters_before", "parameters", "objective_before",
+                                              "objective_after", "iterations", "factorisations")}), file=sys.stderr)
+    pb2 = simulate_passby(site, "2d")
+    pb3 = {name: simulate_passby(s, "3d") for name, s in (("nominal", site), ("calibrated", calibrated))}
+    agree = []
+    for q in ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"):
+        for sl in (5, 11):
+            a = float(np.nanmax(np.abs(train_induced(pb2, q).sel(sleeper=sl).values)))
+            b = {n: float(np.nanmax(np.abs(train_induced(d, q).sel(sleeper=sl).values))) for n, d in pb3.items()}
+            agree.append(f"{q} s{sl}: 3D/2D - 1 = {(b['nominal'] / a - 1) * 100:+.0f} % -> "
+                         f"{(b['calibrated'] / a - 1) * 100:+.0f} %")
+    params = ", ".join(f"{k.split('.')[-1]} {summary['parameters_before'][k]:.3g} -> {v:.3g}"
+                       for k, v in summary["parameters"].items())
+    return [("3D calibration on the 2D site's receptances, default mesh", t, "< 1800 s",
+             f"Phi {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in {summary['iterations']} "
+             f"iterations, {summary['factorisations']} factorisations; {params}; at bounds: "
+             f"{', '.join(summary['at_bounds']) or 'none'}"),
+            ("calibrated 3D against 2D, train-induced pass-by peaks", float("nan"), "within 20 %", "; ".join(agree))]
+
+
 def bench_passby3d() -> list[tuple[str, float, str, str]]:
     import json
     import subprocess
@@ -247,7 +382,7 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
 CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
-         "passby3d": bench_passby3d}
+         "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d}
 
 
 def main() -> int:
@@ -255,12 +390,18 @@ def main() -> int:
     parser.add_argument("cases", nargs="*", default=list(CASES), help=f"subset of {list(CASES)}")
     parser.add_argument("--fe3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--passby3d-child", help=argparse.SUPPRESS)
+    parser.add_argument("--convergence-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.fe3d_child:
         import json
 
         h, backend = args.fe3d_child.split(":")
         print(json.dumps(fe3d_child(float(h), backend)))
+        return 0
+    if args.convergence_child:
+        import json
+
+        print(json.dumps(convergence_child(float(args.convergence_child))))
         return 0
     if args.passby3d_child:
         import json

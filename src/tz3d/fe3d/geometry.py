@@ -126,7 +126,9 @@ def build_geometry(site: Site, mesh_size: float | None = None) -> Geometry:
     names = ("ballast", "sub_ballast", "soil_1", "soil_2")
     thick = [so.ballast_thickness_m, so.sub_ballast_thickness_m, so.soil_1_thickness_m, so.soil_2_thickness_m]
     depths = np.concatenate([[0.0], np.cumsum(thick)])
-    z_div = [uniform_fractions(thick[0], min(h, thick[0] / 2)), uniform_fractions(thick[1], h)]
+    # the ballast at least two elements thick and its elements at most half as tall as long, so that
+    # refining h refines it too (0.6 and 0.3 m: 2 elements through 0.3 m of ballast, 0.15 m: 4)
+    z_div = [uniform_fractions(thick[0], min(h / 2, thick[0] / 2)), uniform_fractions(thick[1], h)]
     last = thick[1] / z_div[1].size
     for t in thick[2:]:
         d = graded_fractions(t, last * so.mesh_growth, so.mesh_growth, so.mesh_max_size_m)

@@ -251,19 +251,21 @@ def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, 
     data = receptance_data(site, bundle, n_freq)
     cal = Calibration3D(site, bundle, params, tmesh, data, state)
     calls = {"n": 0}
+    first: dict = {}
 
     def fun(x):
         calls["n"] += 1
         r = cal.residual(x)
+        if not first:  # least squares starts at x0: the "before" of the summary
+            first.update(r=r, H=cal._last[1])
         if progress:
             progress(f"calibrate 3D: run {calls['n']}, Phi {float(r @ r):.4g}")
         return r
 
-    r0 = fun(x0)
-    H0 = cal._last[1]
     res = least_squares(fun, x0, jac=cal.jacobian, bounds=(lo, hi), method="trf", x_scale=1.0,
                         max_nfev=max_iterations, xtol=1e-4, ftol=1e-5)
-    r1 = cal.residual(res.x)
+    r0, H0 = first["r"], first["H"]
+    r1 = cal.residual(res.x) if not np.array_equal(cal._last[0], res.x) else cal.residual_of(cal._last[1])
     H1 = cal._last[1]
     curves = {}
     for cid, (r, e), rows in zip(data.ids, data.pairs, data.rows, strict=True):

@@ -156,8 +156,9 @@ def _reference_boxes(sizes: np.ndarray, lam: float, mu: float, rho: float) -> tu
     return K.reshape(nu, 24, 24), M.reshape(nu, 24, 24)
 
 
-def _box_assembly(mesh, nodal, elems, lam, mu, rho, n):
-    """K, M of the box elements ``elems`` from one reference element per distinct size."""
+def _box_assembly(mesh, nodal, elems, lam, mu, rho, n, k_scale: np.ndarray | None = None):
+    """K, M of the box elements ``elems`` from one reference element per distinct size; each
+    element's stiffness times ``k_scale`` (its modulus factor: K is linear in E at fixed nu)."""
     boxes = _box_corners(mesh, elems)
     if boxes is None:
         return None
@@ -171,7 +172,8 @@ def _box_assembly(mesh, nodal, elems, lam, mu, rho, n):
     dofs = nodal[:, corner_node].transpose(1, 2, 0).reshape(elems.size, 24)  # (ne, 24): 3 corner + comp
     rows = np.repeat(dofs, 24, axis=1).ravel()
     cols = np.tile(dofs, (1, 24)).ravel()
-    K = sp.csr_matrix((Ku[inv].ravel(), (rows, cols)), shape=(n, n))
+    Ke = Ku[inv] if k_scale is None else Ku[inv] * k_scale[:, None, None]
+    K = sp.csr_matrix((Ke.ravel(), (rows, cols)), shape=(n, n))
     M = sp.csr_matrix((Mu[inv].ravel(), (rows, cols)), shape=(n, n))
     return K, M
 
@@ -204,24 +206,19 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         props[name] = p
         lam, mu = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
         rho = p["density_kg_per_m3"]
-        fast = _box_assembly(mesh, nodal, elems, lam, mu, rho, n)
+        scale = None if modulus_factor is None or np.all(modulus_factor[elems] == 1.0) else modulus_factor[elems]
+        fast = _box_assembly(mesh, nodal, elems, lam, mu, rho, n, scale)
         if fast is None:
             b = _vector_basis(mesh, elems)
             Km, Mm = asm(stiffness, b, lam=lam, mu=mu), asm(mass, b, rho=rho)
+            if scale is not None:  # soft or hard spots on a mesh of other elements than boxes
+                for fac in np.unique(scale[scale != 1.0]):
+                    Km = Km + (fac - 1.0) * asm(stiffness, _vector_basis(mesh, elems[scale == fac]), lam=lam, mu=mu)
         else:
             Km, Mm = fast
         ez = np.zeros(n)
         ez[nodal[2]] = 1.0
         f += G * (Mm @ ez)  # consistent gravity load along +z (depth)
-        # soft or hard spots: (f - 1) times those elements' stiffness on top (linear in E at fixed nu)
-        if modulus_factor is not None:
-            for fac in np.unique(modulus_factor[elems]):
-                if fac == 1.0:
-                    continue
-                sub = elems[modulus_factor[elems] == fac]
-                fast = _box_assembly(mesh, nodal, sub, lam, mu, rho, n)
-                Ks = fast[0] if fast is not None else asm(stiffness, _vector_basis(mesh, sub), lam=lam, mu=mu)
-                Km = Km + (fac - 1.0) * Ks
         K = K + Km
         M = M + Mm
         C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km

@@ -7,11 +7,14 @@ Each case runs once after a warm-up (imports, first-call overheads); wall times 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
 import time
 from collections.abc import Callable
+
+import numpy as np
 
 from tz3d.params import default_site
 
@@ -379,10 +382,50 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def bench_settlement3d() -> list[tuple[str, float, str, str]]:
+    """The iterative 3D settlement loop (issue 15, items 2-4) to 12 MGT at the default mesh beside the
+    2D loop: steps, time per step, the settlement at sleepers 5 and 11 at 2, 8 and 12 MGT and the
+    profile along the zone (benchmarks/out/settlement3d/: result.nc, the checkpoint, profile.png).
+    Resumes from its checkpoint when interrupted."""
+    from pathlib import Path
+
+    from tz3d.reports.plots import plot_profile
+    from tz3d.settlement import accumulate_settlement
+    from tz3d.settlement.loop3d import settle_3d_loop
+
+    site = default_site()
+    out = Path(__file__).parent / "out" / "settlement3d"
+    out.mkdir(parents=True, exist_ok=True)
+    t3, ds3 = timed(lambda: settle_3d_loop(site, 12.0, out, log=lambda m: print(m, flush=True)), repeat=1)
+    ds2 = accumulate_settlement(site, 12.0)
+    rows = []
+    steps = json.loads(ds3.attrs["passby_wall_times_s"])
+    rows.append(("3D settlement loop to 12 MGT, default mesh", t3, "< 3600 s, >= 6 steps",
+                 f"{ds3.attrs['steps']} steps at {', '.join(f'{v:.3g}' for v in ds3.traffic_mgt.values[1:])} MGT; "
+                 f"pass-bys {', '.join(f'{v:.0f}' for v in steps)} s ({ds3.attrs['passbys_this_run']} in this run)"))
+    for s in (5, 11):
+        a3 = ds3.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values * 1e3
+        a2 = ds2.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values * 1e3
+        rows.append((f"settlement at sleeper {s}, 2/8/12 MGT: 3D vs 2D", float("nan"),
+                     "3D(2) >= 3D(12)/2; 8, 12 MGT within 30 %",
+                     f"3D {a3[0]:.2f}/{a3[1]:.2f}/{a3[2]:.2f} mm, 2D {a2[0]:.2f}/{a2[1]:.2f}/{a2[2]:.2f} mm: "
+                     f"{100 * (a3[1] / a2[1] - 1):+.0f} % / {100 * (a3[2] / a2[2] - 1):+.0f} %"))
+    shares = ", ".join(f"{k} {100 * float(ds3.layer_share.sel(layer=k)):.0f} % "
+                       f"({100 * float(ds3.capped_share.sel(layer=k)):.0f} % capped)" for k in ds3.layer.values)
+    rows.append(("3D settlement per layer (share from elements at the floor)", float("nan"), "-", shares))
+    plot_profile(ds3.x.values, [("3D, 12 MGT", ds3.settlement.isel(traffic_mgt=-1).values * 1e3),
+                                ("2D, 12 MGT", np.interp(ds3.x.values, ds2.x.values,
+                                                         ds2.settlement.isel(traffic_mgt=-1).values) * 1e3)],
+                 out / "profile.png", "Settlement [mm]", title="settlement along the zone at 12 MGT",
+                 xlabel="x [m]", transition=False)
+    return rows
+
+
 CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
-         "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d}
+         "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
+         "settlement3d": bench_settlement3d}
 
 
 def main() -> int:

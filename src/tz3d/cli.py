@@ -114,16 +114,20 @@ def cmd_settle(args: argparse.Namespace) -> int:
         raise ValueError(f"--sleepers {args.sleepers}: {bad[0]} is not a ballasted sleeper (1..{site.n_sleepers})")
     if args.model == "3d":
         from tz3d.reports.render3d import render_element_fields
+        from tz3d.results import write_netcdf
+        from tz3d.settlement.loop3d import settle_3d_loop
         from tz3d.settlement.stress_based import settle_3d
 
         system = system_for(args, site)
         bar = Progress(args.quiet, "3d pass-by for the stresses")
-        ds = settle_3d(site, args.traffic_mgt, out, system=system, progress=bar, log=lambda m: log(args, m),
-                       restart=args.restart)
+        if args.single_pass:
+            ds = settle_3d(site, args.traffic_mgt, out, system=system, progress=bar, log=lambda m: log(args, m),
+                           restart=args.restart)
+            write_netcdf(ds, out / "result.nc")
+        else:  # the loop checkpoints every step and writes result.nc itself
+            ds = settle_3d_loop(site, args.traffic_mgt, out, system=system, progress=bar,
+                                log=lambda m: log(args, m), restart=args.restart)
         bar.close()
-        from tz3d.results import write_netcdf
-
-        write_netcdf(ds, out / "result.nc")
         if not args.no_renders:
             render_element_fields(system.solid.mesh, ds, out, names=("p_am", "q_am", "permanent_strain"))
     else:
@@ -434,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sleepers", default="5,11", help="sleepers for the settlement-versus-traffic plot")
     p.add_argument("--at-mgt", default="1,4,8,12", help="traffic points for the longitudinal-level plot")
     p.add_argument("--no-renders", action="store_true", help="3D: skip the PNG renders")
+    p.add_argument("--single-pass", action="store_true",
+                   help="3D: Eqs. 14-15 from one pass-by of the virgin track (the source's estimate) instead of "
+                        "the iterative loop of its Fig. 4")
     commands["settle"] = cmd_settle
 
     p = sub.add_parser("mesh", help="build (or fetch from meshes/) the 3D transition mesh; statistics and a render")

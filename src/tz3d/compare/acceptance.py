@@ -65,6 +65,55 @@ DOUBLE = (
 )
 NULL = tuple(Case(f"none-{k}", (), 100 + k) for k in range(1, 11))
 CASES = SINGLE + DOUBLE + NULL
+# no-effect bundles of their own seeds, used only to set the significance threshold
+# (diagnose.MIN_EVIDENCE, by threshold_from_nulls); NULL then measures the false-positive rate
+NULL_CALIBRATION = tuple(Case(f"cal-none-{k}", (), 200 + k) for k in range(1, 11))
+THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
+THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
+
+
+def first_round(record: dict):
+    """The baseline and the first-round fits of a record's diagnosis, re-judged by today's rule
+    (diagnose.judge: evidence, channel shares, significance), best first."""
+    from tz3d.compare.diagnose import Fit, judge
+
+    d = record["diagnosis"]
+    fields = set(Fit.__dataclass_fields__)
+
+    def fit(x: dict) -> Fit:
+        f = Fit(**{k: v for k, v in x.items() if k in fields})
+        f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
+        return f
+
+    base = fit(d["baseline"])
+    fits = [fit(x) for x in d["fits"] if not x.get("given")]
+    return base, judge(base, fits, d["n_channels"])
+
+
+def null_statistic(record: dict) -> float:
+    """What decides a false positive on a no-effect bundle: the top-ranked first-round fit's
+    evidence when it removes MIN_CHANNEL_SHARE of some channel's excess (else it can never be
+    selected, whatever the threshold: -inf)."""
+    from tz3d.compare.diagnose import MIN_CHANNEL_SHARE
+
+    _, ranked = first_round(record)
+    top = ranked[0] if ranked else None
+    if top is None or not np.isfinite(top.J) or top.best_share[1] < MIN_CHANNEL_SHARE:
+        return -np.inf
+    return float(top.evidence)
+
+
+def threshold_from_nulls(records: list[dict]) -> float:
+    """The significance threshold from no-effect bundles (rule fixed before they were run): their
+    largest null statistic rounded up to THRESHOLD_STEP, at least THRESHOLD_FLOOR. With n
+    calibration bundles the chance that a new no-effect bundle exceeds the largest of them is
+    1/(n + 1) (9 % for 10); the rounding adds a margin."""
+    import math
+
+    stats = [null_statistic(r) for r in records]
+    top = max([s for s in stats if np.isfinite(s)], default=-np.inf)
+    return max(THRESHOLD_FLOOR, math.ceil(top / THRESHOLD_STEP) * THRESHOLD_STEP) if np.isfinite(top) \
+        else THRESHOLD_FLOOR
 
 
 def magnitude(kind: str, p: dict) -> float:

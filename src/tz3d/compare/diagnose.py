@@ -85,9 +85,15 @@ class _NuisanceResidual:
 
     def __init__(self, site: Site, obj: Objective, keys: tuple[str, ...]) -> None:
         self.site, self.obj, self.keys = site, obj, keys
+        self._last: tuple[np.ndarray, np.ndarray] | None = None
 
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        return np.concatenate([self.obj.residual(Nuisance(self.keys, v).apply(self.site)), prior_residual(v)])
+        # least squares asks for the Jacobian at the point it has just evaluated: remember it
+        if self._last is not None and np.array_equal(self._last[0], v):
+            return self._last[1].copy()
+        r = np.concatenate([self.obj.residual(Nuisance(self.keys, v).apply(self.site)), prior_residual(v)])
+        self._last = (np.array(v, dtype=float, copy=True), r.copy())
+        return r
 
 
 def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit, np.ndarray]:
@@ -115,7 +121,7 @@ def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit
 
     res = least_squares(fun, x, jac=jac, bounds=bounds, max_nfev=4, x_scale=0.2)
     nuis = Nuisance(keys, res.x)
-    r = fun(res.x)
+    r = res.fun  # the residual at res.x (the objective is deterministic: no run to repeat it)
     J = float(r @ r)  # data misfit plus the nuisance prior
     fit = Fit("baseline", {}, J, obj.split(r[:-len(keys)]), nuis.factors(), len(keys),
               obj.evaluations + rec.evaluations + runs["n"], time.perf_counter() - t0,
@@ -313,7 +319,7 @@ def refine_proposal(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, j
     span = np.where(np.isfinite(hi - lo), hi - lo, 1.0)
     steps = np.concatenate([np.broadcast_to(prop.diff_step, (n_th,)), np.full(top.size, 0.01)])
     res = least_squares(fun, x0, bounds=(lo, hi), diff_step=steps, max_nfev=max_nfev, x_scale=0.1 * span)
-    r = fun(res.x)
+    r = res.fun
     eff = prop.build(res.x[:n_th])
     fit = Fit(kind, eff.to_dict(), float(r @ r), obj.split(r[:-len(keys)]), Nuisance(keys, factors_of(res.x)).factors(),
               n_th, obj.evaluations, 0.0, location=prop.label, message=f"refined {prop.label}: {res.message}",
@@ -467,6 +473,7 @@ class Diagnosis:
     fidelity: Fidelity
     discrepancy: dict[str, float] = field(default_factory=dict)  # per channel, after the selected effects
     unexplained: list[dict] = field(default_factory=list)  # what no selected effect explains
+    later_rounds: list[Fit] = field(default_factory=list)  # every fit of the forward selection's later rounds
 
     @property
     def significant(self) -> list[Fit]:
@@ -500,6 +507,7 @@ class Diagnosis:
                 "discrepancy_levels": self.discrepancy,
                 "baseline": asdict(self.baseline),
                 "fits": [asdict(f) for f in self.fits],
+                "later_rounds": [asdict(f) for f in self.later_rounds],
                 "n_channels": self.n_channels, "wall_time_s": self.wall_time_s}
 
 
@@ -531,13 +539,15 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         # refitted with the accepted effects: the kinds that showed evidence on their own
         groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
         promising = promising_kinds(base, ranked, accepted, groups)
+        later: list[Fit] = []
         while accepted and len(accepted) < MAX_EFFECTS and promising:
-            nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client)
+            nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
             if nxt is None:
                 break
             accepted.append(nxt)
     rest = [f for f in ranked if all(f is not a for a in accepted)]
     diag = Diagnosis(base, accepted + rest, obj.n_channels, 0.0, fidelity)
+    diag.later_rounds = later
     what_remains(site, bundle, diag)
     diag.wall_time_s = time.perf_counter() - t0
     return diag
@@ -610,7 +620,7 @@ def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit],
 
 
 def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[str, ...], jacobian: np.ndarray,
-                fidelity: Fidelity, n_channels: int, client=None) -> Fit | None:
+                fidelity: Fidelity, n_channels: int, client=None, record: list | None = None) -> Fit | None:
     """Forward selection: with the accepted effects (and their nuisance values) in the model,
     refit the other kinds, and the local kinds again (a second void or spot elsewhere); the
     best is the next effect if it is significant against that model. Nothing is refitted when
@@ -630,7 +640,10 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     for f in fits:
         f.given = given
         log(f"diagnose: + {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
-    best = judge(last, fits, n_channels)[0]
+    ranked = judge(last, fits, n_channels)
+    if record is not None:  # every fit of the round, so that a rule can be re-judged from the record
+        record.extend(ranked)
+    best = ranked[0]
     return best if best.significant else None
 
 

@@ -125,8 +125,11 @@ def _settlement_fields() -> list[tuple[str, type, object]]:
             out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0)))
     out.append(("reference_pressure_pa", float, quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric "
                                                                  "reference pressure (printed as 100 Pa)", low=0, low_open=True)))
-    out.append(("cycles_scale", float, quantity(1e5, "cycles", "N in exp(-B N) counts this many load cycles "
+    out.append(("cycles_scale", float, quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
                                                 "(see docs/assumptions.md)", low=0, low_open=True)))
+    out.append(("max_increment_m", float, quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement "
+                                                   "in one step (sets how many MGT a step covers)", low=0, high=0.05,
+                                                   low_open=True)))
     return out
 
 

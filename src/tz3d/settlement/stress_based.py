@@ -9,8 +9,10 @@ the increment over the gravity state) and the initial stresses p_ini, q_ini:
 and the settlement under a sleeper is the sum of eps1p_e H_e over its column (Eq. 15).
 Unit choices (docs/assumptions.md): s is read in kPa (printed as Pa in the source, which would
 make it negligible beside stresses of kPa); N counts load cycles in units of
-``settlement3d.cycles_scale`` (1e5 by default; with N in single cycles and B = 0.2 the law would
-saturate within 20 axles); p_a is likewise read as 100 kPa. Elements whose denominator falls
+``settlement3d.cycles_scale`` (5 000 by default, chosen by the shape of the tuned 2D curve; with
+N in single cycles and B = 0.2 the law would saturate within 20 axles); p_a is likewise read
+as 100 kPa. This module evaluates the law once from one pass-by (the source's estimate,
+``--single-pass``); the iterative loop of the source's Fig. 4 is ``settlement/loop3d.py``. Elements whose denominator falls
 below DENOMINATOR_FLOOR (stress state at or beyond the law's limit line, which a linear elastic
 analysis reaches under the sleeper edges) are capped there and counted (``elements_at_limit``).
 """

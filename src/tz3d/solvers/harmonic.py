@@ -28,26 +28,106 @@ def linearised_matrices(system: TrackSystem, state: StaticState | None = None
     return K.tocsc(), C.tocsc(), system.M
 
 
+class BandedSweep:
+    """K + i w C - w^2 M for many w on one band (reverse Cuthill-McKee), LAPACK zgbsv per w.
+
+    The 2D track's matrices have a half-bandwidth of ~13 after reordering: a banded complex
+    LU then costs ~0.5 ms at 1 300 dofs against ~1.9 ms for SuperLU with its sparse sums
+    (docs/benchmarks.md). The band arrays of K, C and M are built once; per frequency they are
+    only combined.
+    """
+
+    def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix) -> None:
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        pattern = (abs(K) + abs(C) + abs(M)).tocsr()
+        pattern.eliminate_zeros()
+        self.perm = reverse_cuthill_mckee(pattern, symmetric_mode=True)
+        n = K.shape[0]
+        bands = []
+        for A in (K, C, M):
+            Ap = sp.csr_matrix(A)[self.perm][:, self.perm].tocoo()
+            keep = Ap.data != 0  # stored zeros (the mass matrix has some off the band) widen nothing
+            bands.append(sp.coo_matrix((Ap.data[keep], (Ap.row[keep], Ap.col[keep])), shape=Ap.shape))
+        self.bw = max((int(np.max(np.abs(Ap.col - Ap.row))) if Ap.nnz else 0) for Ap in bands)
+        kl = ku = self.bw
+        self.abs = []
+        for Ap in bands:  # gbsv storage: A(i, j) at row kl + ku + i - j (the first kl rows hold the LU's fill)
+            ab = np.zeros((2 * kl + ku + 1, n))
+            np.add.at(ab, (kl + ku + Ap.row - Ap.col, Ap.col), Ap.data)
+            self.abs.append(ab)
+        from scipy.linalg import lapack
+
+        self._gbsv = lapack.zgbsv
+
+    def solve(self, omega: float, b: np.ndarray) -> np.ndarray:
+        abK, abC, abM = self.abs
+        ab = abK + (1j * omega) * abC - (omega * omega) * abM
+        x, info = self._gbsv(self.bw, self.bw, ab, np.asarray(b, dtype=complex)[self.perm])[2:]
+        if info != 0:
+            raise np.linalg.LinAlgError(f"banded LU failed at {omega / (2 * np.pi):g} Hz (info={info}): singular")
+        out = np.empty_like(x)
+        out[self.perm] = x
+        return out
+
+
+_SWEEP_CACHE: dict[bytes, np.ndarray] = {}  # digest of the sweep's inputs -> responses (a few recent ones)
+SWEEP_CACHE_SIZE = 8
+
+
+def _sweep_digest(mats, frequencies, force, observe) -> bytes:
+    """Digest of everything a harmonic sweep depends on: equal digests, equal responses. Lets a
+    fit that changes only the vehicle or the rail profile (no track matrix) skip the sweep."""
+    import hashlib
+
+    h = hashlib.blake2b(digest_size=20)
+    for A in (*mats, sp.csr_matrix(observe)):
+        A = sp.csr_matrix(A)
+        for part in (A.indptr, A.indices, A.data):
+            h.update(np.ascontiguousarray(part).tobytes())
+    for part in (frequencies, force):
+        h.update(np.ascontiguousarray(part).tobytes())
+    return h.digest()
+
+
 def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.ndarray,
                       observe: sp.spmatrix, state: StaticState | None = None, progress=None) -> np.ndarray:
     """Complex responses ``observe @ u`` to unit-amplitude force vectors.
 
     ``force`` is one vector (result n_obs x n_freq) or a matrix of them, one per column (result
     n_obs x n_freq x n_forces): each frequency is factorised once for all of them. ``state`` is
-    the gravity state if the caller has it already.
+    the gravity state if the caller has it already. The 2D model uses a banded LU
+    (:class:`BandedSweep`); the last few sweeps are remembered by a digest of their inputs.
     """
     K, C, M = linearised_matrices(system, state)
-    K, C, M = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+    frequencies = np.asarray(frequencies, dtype=float)
     f = np.asarray(force, dtype=complex)
     single = f.ndim == 1
     f2 = f[:, None] if single else f
-    out = np.empty((observe.shape[0], frequencies.size, f2.shape[1]), dtype=complex)
-    for k, fr in enumerate(frequencies):
-        w = 2 * np.pi * fr
-        u = factorize(K + 1j * w * C - w * w * M, system.backend).solve(f2)
-        out[:, k, :] = observe @ u
-        if progress is not None:
-            progress(k + 1, frequencies.size)
+    key = _sweep_digest((K, C, M), frequencies, f2, observe)
+    out = _SWEEP_CACHE.get(key)
+    if out is None:
+        out = np.empty((observe.shape[0], frequencies.size, f2.shape[1]), dtype=complex)
+        if system.solid is None:  # a beam model: narrow band (a 3D mesh's band is wide: sparse LU)
+            band = BandedSweep(K, C, M)
+            solve = band.solve
+        else:
+            Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+
+            def solve(w, b):
+                return factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend).solve(b)
+        for k, fr in enumerate(frequencies):
+            u = solve(2 * np.pi * fr, f2)
+            out[:, k, :] = observe @ u
+            if progress is not None:
+                progress(k + 1, frequencies.size)
+        while _SWEEP_CACHE and len(_SWEEP_CACHE) >= SWEEP_CACHE_SIZE:
+            _SWEEP_CACHE.pop(next(iter(_SWEEP_CACHE)))
+        if SWEEP_CACHE_SIZE:
+            _SWEEP_CACHE[key] = out
+    elif progress is not None:
+        progress(frequencies.size, frequencies.size)
+    out = out.copy()
     return out[:, :, 0] if single else out
 
 

@@ -98,3 +98,21 @@ def test_compare_3d_cli(tmp_path, small_site):
     history = json.loads((tmp_path / "runs" / "history.json").read_text())
     assert history[-1]["model"] == "3d" and history[-1]["revision"].endswith("(3D)")
     assert (out / "report.html").stat().st_size > 2000
+
+
+def test_settle_3d_cli_runs_the_iterative_loop(tmp_path, small_site):
+    """`tz3d settle --model 3d`: the Fig. 4 loop, its result and summary; run again, it returns
+    the finished result from its checkpoint without a pass-by."""
+    out = tmp_path / "settle"
+    args = ["settle", "--model", "3d", "--config", str(small_site), "--mesh-size", "0.6", "--traffic-mgt", "0.3",
+            "--no-renders", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    ds = xr.open_dataset(out / "result.nc")
+    assert ds.attrs["steps"] >= 2 and float(ds.traffic_mgt[-1]) == pytest.approx(0.3)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["steps"] == ds.attrs["steps"] and "layers" in summary
+    assert (out / "checkpoint3d.npz").exists() and (out / "settlement_vs_traffic.png").exists()
+    assert main(args) == 0
+    again = xr.open_dataset(out / "result.nc")
+    assert again.attrs["passbys_this_run"] == 0
+    np.testing.assert_array_equal(again.settlement.values, ds.settlement.values)

@@ -26,9 +26,6 @@ def records(which: str) -> list[dict]:
     return recs
 
 
-@pytest.mark.xfail(strict=True, reason="measured 8/10 on 2026-12-16: the voids of 2.0 and 2.2 mm next to a sensor "
-                   "(sleepers 12 and 21) leave 3.6 and 4.3 noise variances in one channel; the one at 21 is ranked "
-                   "first (evidence 1.25, a hint), the one at 12 loses to a spot (docs/diagnosis.md)")
 def test_single_effects_ranked_first_and_significant_in_9_of_10():
     recs = records("single")
     found = [judge_case(r)["truths"][0]["found"] for r in recs]
@@ -55,3 +52,12 @@ def test_two_effect_bundles_find_both():
 def test_at_most_one_false_positive_in_10_bundles_without_an_effect():
     recs = records("null")
     assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
+
+
+def test_the_threshold_is_that_of_the_calibration_nulls():
+    """The calibration no-effect set, re-run: the rule gives today's MIN_EVIDENCE."""
+    from tz3d.compare import diagnose as D
+    from tz3d.compare.acceptance import NULL_CALIBRATION, threshold_from_nulls
+
+    folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
+    assert threshold_from_nulls(run_suite(folder, NULL_CALIBRATION)) == D.MIN_EVIDENCE

@@ -61,11 +61,13 @@ def test_intervals_spanning_the_bounds_are_not_pinned():
     assert iv["k_n_per_m"][0] < 1e8 < iv["k_n_per_m"][1] and pinned == {"k_n_per_m": True}
 
 
-def test_one_channel_largely_explained_is_a_hint_not_a_finding():
+def test_one_channel_largely_explained_is_found_or_a_hint():
     """The void next to one sensor of the acceptance case void-s21 (per-channel misfits as
-    measured): it removes all of disp-s20's excess but its evidence stays below 2, so it is
-    reported as a hint and not selected; a candidate that removes little is neither."""
-    from tz3d.compare.diagnose import Diagnosis, Fit, judge
+    measured): it removes all of disp-s20's excess, 1 <= E < 2: significant at the calibrated
+    threshold (it was a hint below the guessed threshold 2). The same share of a smaller
+    excess is a hint (below significance, worth a look), never selected; a candidate that
+    removes little is neither."""
+    from tz3d.compare.diagnose import HINT_EVIDENCE, MIN_EVIDENCE, Diagnosis, Fit, judge
 
     def make(kind, per_channel):
         return Fit(kind, {}, sum(per_channel.values()), per_channel, {}, 1, 0, 0.0,
@@ -75,8 +77,33 @@ def test_one_channel_largely_explained_is_a_hint_not_a_finding():
     void = make("voided_sleepers", {"disp-s20": 1.78, "disp-s11": 1.88, "moment-s20": 2.09, "rec-point": 8.05})
     pads = make("under_sleeper_pads", {"disp-s20": 4.60, "disp-s11": 1.88, "moment-s20": 2.25, "rec-point": 8.40})
     ranked = judge(base, [pads, void], 4)
-    assert ranked[0] is void and not void.significant and 1.0 <= void.evidence < 2.0
-    assert void.hint and void.best_share[0] == "disp-s20" and void.best_share[1] > 0.9
-    assert not pads.hint
+    assert ranked[0] is void and void.significant and MIN_EVIDENCE <= void.evidence < 2.0
+    assert not pads.hint and not pads.significant
+    assert Diagnosis(base, ranked, 4, 0.0, None).selected == [void]
+
+    base = make("baseline", {"disp-s20": 6.0, "disp-s11": 1.88, "moment-s20": 2.25, "rec-point": 8.38})
+    weak = make("voided_sleepers", {"disp-s20": 3.6, "disp-s11": 1.88, "moment-s20": 2.09, "rec-point": 8.05})
+    pads = make("under_sleeper_pads", {"disp-s20": 5.98, "disp-s11": 1.88, "moment-s20": 2.25, "rec-point": 8.40})
+    ranked = judge(base, [pads, weak], 4)
+    assert ranked[0] is weak and not weak.significant and HINT_EVIDENCE <= weak.evidence < MIN_EVIDENCE
+    assert weak.hint and weak.best_share[0] == "disp-s20" and weak.best_share[1] > 0.9
     diag = Diagnosis(base, ranked, 4, 0.0, None)
     assert diag.selected == [] and [h["kind"] for h in diag.to_json()["hints"]] == ["voided_sleepers"]
+
+
+def test_significance_threshold_follows_from_the_calibration_nulls():
+    """MIN_EVIDENCE is threshold_from_nulls of the recorded calibration no-effect diagnoses
+    (docs/acceptance/2026-12-16-calibration, independent-form bundles of seeds used nowhere
+    else), and the hint level is half of it."""
+    import json
+    from pathlib import Path
+
+    from tz3d.compare import diagnose as D
+    from tz3d.compare.acceptance import NULL_CALIBRATION, null_statistic, threshold_from_nulls
+
+    folder = Path(__file__).parents[1] / "docs" / "acceptance" / "2026-12-16-calibration"
+    recs = [json.loads((folder / f"{c.name}.json").read_text()) for c in NULL_CALIBRATION]
+    assert all(not r["truth"] and not r["selected"] for r in recs)
+    assert D.MIN_EVIDENCE == threshold_from_nulls(recs)
+    assert D.HINT_EVIDENCE == 0.5 * D.MIN_EVIDENCE
+    assert all(null_statistic(r) < D.MIN_EVIDENCE for r in recs)

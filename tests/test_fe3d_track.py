@@ -32,6 +32,7 @@ def wheel_deflection(system, site, at):
     return float((system.rail.shape_matrix([x], system.n_dof) @ (u1 - u0))[0])
 
 
+@pytest.mark.slow  # 26 s at the default mesh; the default suite's 3D checks use small meshes
 def test_3d_static_rail_deflection_within_30_percent_of_2d(mesh_cache):
     site = default_site()
     w3 = wheel_deflection(assemble(site, "3d"), site, 24)

@@ -37,9 +37,9 @@ from tz3d.params import EFFECT_KEYS, Effect, Site
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
-MIN_EVIDENCE = 2.0  # evidence (compare/evidence.py) a significant effect must reach ...
+MIN_EVIDENCE = 1.0  # evidence (compare/evidence.py) a significant effect must reach (from the calibration nulls) ...
 MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's misfit above its discrepancy level
-HINT_EVIDENCE = 1.0  # a candidate below significance with this evidence (and the share) is reported as a hint
+HINT_EVIDENCE = 0.5 * MIN_EVIDENCE  # a candidate below significance with this evidence (and the share) is a hint
 NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
 REPEATABLE = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity")  # local kinds: may occur twice

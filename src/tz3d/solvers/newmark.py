@@ -215,7 +215,10 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr()
     qd = np.zeros(8)
     qdd = np.zeros(8)
-    f_ext = system.f_gravity
+    # an element closed over a gap pushes k gap more than the closed element of K: that part is a
+    # constant load, so only open elements need a correction (a settled 3D track has every
+    # contact element over a gap, and would otherwise carry them all as unknowns at every step)
+    f_ext = system.f_gravity + B @ (kb * gap)
     fv = vehicle.f_static
     BT = B.T.tocsr()
 
@@ -246,7 +249,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     d_cur, dv_cur, da_cur = BT @ u, np.zeros(uni.size), np.zeros(uni.size)
     record(0, d_cur, dv_cur)
     closed0 = d_cur > gap
-    active = np.flatnonzero((gap > 0) | ~closed0)  # elements whose correction is not zero
+    active = np.flatnonzero(~closed0)  # elements whose correction is not zero: the open ones
     closed_a = closed0[active]
     r_act = np.zeros(active.size)
     total_iter = 0
@@ -293,16 +296,16 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         A_DW = Dv + W
 
         # Outer loop: contact state of the unilateral elements. For a fixed state the
-        # corrections are linear, r_A = D d_A + e (open: D = -(k + c a1), e = -c v0; closed with
-        # a gap: D = 0, e = -k gap), so they are eliminated exactly and Newton runs on the four
-        # Hertz forces only.
+        # corrections are linear, r_A = D d_A + e (open: D = -(k + c a1), e = -c v0 + k gap, the
+        # load k gap of f_ext taken back; closed: r = 0), so they are eliminated exactly and
+        # Newton runs on the four Hertz forces only.
         for outer in range(MAX_STATE_SWEEPS):
             if active.size:
                 Va = V[:, active]
                 Sa = cc.S(active)
                 ka, ca, ga = kb[active], cb[active], gap[active]
                 Dg = np.where(closed_a, 0.0, -(ka + ca * a1))
-                e = np.where(closed_a, -ka * ga, -ca * vel_const[active])
+                e = np.where(closed_a, 0.0, ka * ga - ca * vel_const[active])
                 Mx = np.eye(active.size) + Dg[:, None] * Sa[active]
                 rhs_r = np.empty((active.size, 5))
                 rhs_r[:, 0] = Dg * d_lin[active] + e
@@ -345,7 +348,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                 # (after MAX_STATE_SWEEPS the state is kept: the damper makes the force jump where
                 # a gap closes with speed, and the state can then cycle between two neighbours)
                 break
-            active = np.flatnonzero((gap > 0) | ~closed_all)
+            active = np.flatnonzero(~closed_all)
             closed_a = closed_all[active]
         # the new state
         u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
@@ -365,9 +368,9 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         da_new = a0 * (d_all - d_cur) - a2 * dv_cur - a3 * da_cur
         dv_cur = dv_cur + dt * ((1 - gamma) * da_cur + gamma * da_new)
         d_cur, da_cur = d_all, da_new
-        # the next step starts from this step's state (elements closed without a gap leave)
+        # the next step starts from this step's state (elements that closed leave)
         if active.size:
-            keep = (gap[active] > 0) | ~closed_a
+            keep = ~closed_a
             active, closed_a = active[keep], closed_a[keep]
         record(k, d_cur, dv_cur)
         if on_step is not None:

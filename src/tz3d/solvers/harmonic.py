@@ -32,7 +32,7 @@ class BandedSweep:
     """K + i w C - w^2 M for many w on one band (reverse Cuthill-McKee), LAPACK zgbsv per w.
 
     The 2D track's matrices have a half-bandwidth of ~13 after reordering: a banded complex
-    LU then costs ~0.5 ms at 1 300 dofs against ~1.9 ms for SuperLU with its sparse sums
+    LU then costs ~0.7 ms at 1 300 dofs against ~1.7 ms for SuperLU with its sparse sums
     (docs/benchmarks.md). The band arrays of K, C and M are built once; per frequency they are
     only combined.
     """

@@ -4,8 +4,8 @@ The linear track (every unilateral element closed) is factorised once:
 K_eff = K + a0 M + a1 C. Each step splits the new displacement into
 u = u_lin + K_eff^-1 (N F - B_A r_A), where u_lin answers the linear predictor, F are the
 four Hertz wheel-rail forces entering the rail through Hermite shape functions N(x(t)),
-and r_A are the corrections of the unilateral elements whose state differs from closed
-(open voids, gaps). The nonlinear problem is then only (4 + |A|) unknowns, solved by Newton
+and r_A are the corrections of the open unilateral elements (a closed element over a gap is
+a constant load k gap on the right-hand side, no unknown). The nonlinear problem is then only (4 + |A|) unknowns, solved by Newton
 with dense algebra on precomputed columns of K_eff^-1 (rail dofs and unilateral elements):
 no refactorisation, ever. See docs/solvers.md.
 """

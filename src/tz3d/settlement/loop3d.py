@@ -37,7 +37,7 @@ import xarray as xr
 from tz3d.params import Site, SiteError
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 from tz3d.results import annotate, atomic_write_bytes, run_metadata, write_netcdf
-from tz3d.settlement.stress_based import DENOMINATOR_FLOOR, column_operator, law_parameters, layer_shares, permanent_strain
+from tz3d.settlement.stress_based import DENOMINATOR_FLOOR, column_operator, law_parameters, layer_shares, passby_strain
 
 MAX_STEPS_3D = 200
 # what the result keeps of the last pass-by, per geomaterial element (also in the checkpoint)
@@ -139,18 +139,15 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_siz
         settled = settled_system(system, gap0, np.asarray(hist["settlement"][-1]))
         pb = simulate_passby(site, "3d", system=settled, dt=dt, progress=progress)
         passbys += 1
-        mat = pb.material.values
-        par = law_parameters(site, mat)
-        E, denom = permanent_strain(pb.p_am.values, pb.q_am.values, pb.p_ini.values, pb.q_ini.values,
-                                    m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"],
-                                    cycles=[np.inf], p_a=p3.reference_pressure_pa)
+        E, denom = passby_strain(site, pb, [np.inf])  # the asymptote at this pass-by's stresses
         E = E[0]
+        b = law_parameters(site, pb.material.values)["b"]
         if W is None:
             W = column_operator(tmesh, pb.element.values, tmesh.geometry.sleepers)
         if eps is None:
             eps = np.zeros(E.size)
-        dn = step_length(eps, E, par["b"], W, p3.max_increment_m, target - cycles)
-        eps = strain_step(eps, E, par["b"], dn)
+        dn = step_length(eps, E, b, W, p3.max_increment_m, target - cycles)
+        eps = strain_step(eps, E, b, dn)
         hist["cycles"].append(cycles + dn)
         hist["settlement"].append(W @ eps)
         hist["peak_force"].append(pb.sleeper_ballast_force.sel(sleeper=np.arange(1, n_sl + 1)).max("time").values)

@@ -61,6 +61,15 @@ def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+def passby_strain(site: Site, passby: xr.Dataset, cycles) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 14 for every element of a 3D pass-by (its p_am, q_am, p_ini, q_ini and materials)
+    after ``cycles`` scaled cycles: (strain (n_cycles, ne), denominator before capping)."""
+    par = law_parameters(site, passby.material.values)
+    return permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_ini.values,
+                            m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"], cycles=cycles,
+                            p_a=site.settlement3d.reference_pressure_pa)
+
+
 def column_operator(tmesh, elements: np.ndarray, footprints) -> np.ndarray:
     """(n_sleepers, n_elements) weights: row i sums eps_e H_e over the columns under sleeper i,
     averaged over the sleeper footprint by plan area (Eq. 15)."""
@@ -85,12 +94,8 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
     traffic_mgt = np.atleast_1d(np.asarray(traffic_mgt, dtype=float))
     e = passby.element.values
     mat = passby.material.values
-    par = law_parameters(site, mat)
     p3 = site.settlement3d
-    cycles = traffic_mgt * site.cycles_per_mgt / p3.cycles_scale
-    eps, denom = permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_ini.values,
-                                  m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"],
-                                  cycles=cycles, p_a=p3.reference_pressure_pa)
+    eps, denom = passby_strain(site, passby, traffic_mgt * site.cycles_per_mgt / p3.cycles_scale)
     W = column_operator(tmesh, e, tmesh.geometry.sleepers)
     settle = eps @ W.T  # (n_traffic, n_sleepers)
     sleepers = np.arange(1, W.shape[0] + 1)

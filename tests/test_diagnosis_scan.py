@@ -3,6 +3,7 @@ noise and perturbed parameters, are slow: tests/test_diagnosis_catalogue.py)."""
 
 import math
 
+import numpy as np
 import pytest
 
 from tz3d.compare.candidates import scan_wheel_defect
@@ -132,3 +133,31 @@ def test_a_sensor_at_twice_its_peers_level_refits_the_local_kind_again():
     calm = _fit("voided_sleepers", {}, 20.0, {**others, "disp-s11": 1.9, "disp-s20": 2.5}, 1.0)
     calm.explains = ["disp-s11"]
     assert D.promising_kinds(base, [calm], [calm], groups) == ()  # 1.3 times its peers: form error
+
+
+def test_an_accepted_local_kind_is_screened_again_and_refined_only_past_the_gate(monkeypatch):
+    """A second void next to a sensor leaves no channel misfit beyond the null range, so the
+    accepted local kind is always screened again; its refinements run only when the screening
+    gains at least MIN_EVIDENCE (noise variances), which bounds the evidence from above."""
+    from tz3d.compare import diagnose as D
+
+    def screening(gain):
+        return D.Screening("voided_sleepers", [None], [(50.0 - gain, None, None, 0)], 50.0, 25, 3.0)
+
+    assert D.gated_out(screening(D.MIN_EVIDENCE + 0.1)) is None
+    out = D.gated_out(screening(0.4))
+    assert out is not None and not np.isfinite(out.J) and out.evaluations == 25 and "not refined" in out.message
+
+    void = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.001]}, 20.0, {"a": 1.0, "b": 11.0}, 1.1)
+    calls = []
+
+    def fake_fit(kind, model, bundle, nuis, jac, fidelity, gated=False):
+        calls.append((kind, gated))
+        return _fit(kind, {"sleepers": [12], "gaps_m": [0.002]}, 10.0, {"a": 1.0, "b": 1.0}, 1.1)
+
+    monkeypatch.setattr(D, "fit_candidate", fake_fit)
+    nxt = D.next_effect(default_site(), None, [void], (), None, None, 2)  # nothing promising on its own
+    assert calls == [("voided_sleepers", True)] and nxt.kind == "voided_sleepers" and nxt.significant
+    calls.clear()
+    pads = _fit("under_sleeper_pads", {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 20.0, {"a": 1.0, "b": 11.0}, 1.1)
+    assert D.next_effect(default_site(), None, [pads], (), None, None, 2) is None and calls == []

@@ -339,13 +339,30 @@ def best_refinement(sc: Screening, fits: list[Fit]) -> Fit:
     return best
 
 
+def gated_out(sc: Screening) -> Fit | None:
+    """A kind screened again only to look for a second occurrence is refined only when its
+    screening gains at least MIN_EVIDENCE (in noise variances, summed over channels): with every
+    discrepancy level at least 1 the evidence of a fit cannot exceed the misfit it removes, so
+    a screening below that rarely refines to a significant effect, and its refinements (half
+    to two thirds of a kind's cost) are saved."""
+    gain = sc.J_ref - sc.screened[0][0] if sc.screened else 0.0
+    if gain >= MIN_EVIDENCE:
+        return None
+    return Fit(sc.kind, {}, float("inf"), {}, {}, 0, sc.evaluations, sc.wall_time_s,
+               message=f"screened again for a second occurrence: best screening gain {gain:.2f} "
+                       f"< {MIN_EVIDENCE:g}, not refined")
+
+
 def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
-                  fidelity: Fidelity, max_nfev: int = 8, n_refine: int = 2) -> Fit:
+                  fidelity: Fidelity, max_nfev: int = 8, n_refine: int = 2, gated: bool = False) -> Fit:
     """Fit one effect kind (with nuisance) to the bundle, in this process; ``jacobian`` is the
-    baseline fit's. (fit_kinds does the same for several kinds with its steps spread over Dask.)"""
+    baseline fit's; ``gated``: refine only past the screening gate (:func:`gated_out`).
+    (fit_kinds does the same for several kinds with its steps spread over Dask.)"""
     sc = screen_kind(kind, site, bundle, baseline, jacobian, fidelity)
     if sc.empty is not None:
         return sc.empty
+    if gated and (out := gated_out(sc)) is not None:
+        return out
     fits = [refine_proposal(kind, site, bundle, baseline, jacobian, fidelity, sc.props[k], theta0, moves, max_nfev)
             for _j, theta0, moves, k in chosen_proposals(sc, n_refine)]
     return best_refinement(sc, fits)
@@ -358,13 +375,15 @@ COST_ORDER = ("rail_irregularity", "wheel_out_of_roundness", "support_stiffness_
 
 
 def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
-              fidelity: Fidelity, client=None) -> list[Fit]:
-    """fit_candidate for every kind (results in ``kinds``' order). On Dask the work is split
-    finer than one task per kind, so that the two workers stay busy: the screening of a long
-    proposal list in parts, then every chosen proposal's refinement as its own task, submitted
-    as soon as its kind's screening is in (costly kinds first)."""
+              fidelity: Fidelity, client=None, gated: tuple[str, ...] = ()) -> list[Fit]:
+    """fit_candidate for every kind (results in ``kinds``' order; those in ``gated`` refined
+    only past the screening gate). On Dask the work is split finer than one task per kind, so
+    that the two workers stay busy: the screening of a long proposal list in parts, then every
+    chosen proposal's refinement as its own task, submitted as soon as its kind's screening is
+    in (costly kinds first)."""
     if client is None:
-        return [fit_candidate(k, site, bundle, baseline, jacobian, fidelity) for k in kinds]
+        return [fit_candidate(k, site, bundle, baseline, jacobian, fidelity, **({"gated": True} if k in gated else {}))
+                for k in kinds]
     from dask.distributed import as_completed
 
     common = (site, bundle, baseline, jacobian, fidelity)
@@ -391,6 +410,9 @@ def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuis
             sc = merge_screenings(parts_of[k])
             if sc.empty is not None:
                 done[k] = sc.empty
+                continue
+            if k in gated and (out := gated_out(sc)) is not None:
+                done[k] = out
                 continue
             screens[k] = sc
             chosen = chosen_proposals(sc)
@@ -540,7 +562,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
         promising = promising_kinds(base, ranked, accepted, groups)
         later: list[Fit] = []
-        while accepted and len(accepted) < MAX_EFFECTS and promising:
+        while accepted and len(accepted) < MAX_EFFECTS and (promising or accepted[-1].kind in REPEATABLE):
             nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
             if nxt is None:
                 break
@@ -622,21 +644,26 @@ def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit],
 def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[str, ...], jacobian: np.ndarray,
                 fidelity: Fidelity, n_channels: int, client=None, record: list | None = None) -> Fit | None:
     """Forward selection: with the accepted effects (and their nuisance values) in the model,
-    refit the other kinds, and the local kinds again (a second void or spot elsewhere); the
-    best is the next effect if it is significant against that model. Nothing is refitted when
-    the accepted effects leave less than MIN_EVIDENCE above the noise."""
+    refit ``kinds`` (the other kinds, and the local kinds again: a second void or spot
+    elsewhere); the best is the next effect if it is significant against that model. The last
+    accepted kind, when local, is always screened again, and refined past the screening gate
+    (:func:`gated_out`): a second void next to a sensor leaves no channel misfit that tells it
+    from model-form error (docs/diagnosis.md). Nothing is refitted when the accepted effects
+    leave less than MIN_EVIDENCE above the noise."""
     last = accepted[-1]
     if last.J_data - NOISE_FLOOR * n_channels < MIN_EVIDENCE:
         return None
     given = [f.kind for f in accepted]
     todo = [k for k in kinds if k not in given or k in REPEATABLE]
+    gated = () if last.kind not in REPEATABLE or last.kind in todo else (last.kind,)
+    todo += list(gated)
     if not todo:
         return None
     keys = tuple(last.nuisance)
     nuis = Nuisance(keys, np.log([last.nuisance[k] for k in keys]))
     model = site.with_effects(*[Effect(f.kind, _typed(f.kind, f.parameters)) for f in accepted])
     log(f"diagnose: with {', '.join(given)} in the model (error {last.error:.2f}), refitting {', '.join(todo)} ...")
-    fits = fit_kinds(tuple(todo), model, bundle, nuis, jacobian, fidelity, client)
+    fits = fit_kinds(tuple(todo), model, bundle, nuis, jacobian, fidelity, client, gated)
     for f in fits:
         f.given = given
         log(f"diagnose: + {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")

@@ -3,9 +3,10 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.tz3d-installed
+PETSC  := $(VENV)/.tz3d-petsc
 OUT    ?= out
 
-.PHONY: demo test test-slow bench lint clean
+.PHONY: demo test test-slow bench lint clean petsc
 
 $(STAMP): pyproject.toml scripts/system-deps.sh
 	bash scripts/system-deps.sh
@@ -14,17 +15,24 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 	$(BIN)/python -m pip install --quiet -e ".[dev,fe3d]"
 	touch $(STAMP)
 
+# PETSc (Debian's) and petsc4py built for the venv: the 3D model under MPI (solid3d.linear_solver = "petsc")
+$(PETSC): $(STAMP) scripts/petsc.sh
+	bash scripts/petsc.sh $(BIN)/python
+	touch $(PETSC)
+
+petsc: $(PETSC)
+
 # the main job: the 2D and the 3D model side by side (examples/benchmark_2d_vs_3d.py = tz3d bench)
 demo: $(STAMP)
 	$(BIN)/tz3d bench --out $(OUT) --dt 0.004
 
-test: $(STAMP)
+test: $(STAMP) $(PETSC)
 	$(BIN)/python -m pytest -m "not slow" -q
 
-test-slow: $(STAMP)
+test-slow: $(STAMP) $(PETSC)
 	$(BIN)/python -m pytest -m slow -q
 
-bench: $(STAMP)
+bench: $(STAMP) $(PETSC)
 	$(BIN)/python benchmarks/run.py
 
 lint: $(STAMP)

@@ -138,7 +138,8 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,
         axle_load_kg=site.vehicle.axle_load_kg, site_name=site.name,
         newton_iterations=h.newton_iterations, solver_wall_time_s=h.wall_time_s,
-        initial_state="static equilibrium under gravity with the vehicle at its start position"))
+        initial_state="static equilibrium under gravity with the vehicle at its start position",
+        **(solver_metadata(system) if system.solid is not None else {})))
     return annotate(ds)
 
 
@@ -199,12 +200,20 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
                        "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
                        "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])})
         extra = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
-                 "mesh_size_m": solid.tmesh.geometry.mesh_size}
+                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **solver_metadata(system)}
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, 0, kind="static",
                                  site_name=site.name, contact_iterations=st.iterations,
                                  open_contacts=int((~st.closed).sum()), **extra))
     return annotate(ds)
+
+
+def solver_metadata(system: TrackSystem) -> dict:
+    """Which linear solver ran, and on how many MPI ranks (result attributes of 3D runs)."""
+    from tz3d import mpi
+
+    method = system.solver_options.get("method")
+    return {"linear_solver": system.backend + (f" ({method})" if method else ""), "mpi_ranks": mpi.size()}
 
 
 def _solid_passby_fields(system: TrackSystem, h, centre: np.ndarray, tracker) -> xr.Dataset:

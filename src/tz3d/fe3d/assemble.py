@@ -405,7 +405,9 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                               nodal[0, np.unique(mesh.facets[:, np.concatenate([tmesh.boundaries["end_slab"],
                                                                                 tmesh.boundaries["end_ballasted"]])])]])
     backend = resolve_backend(site.solid3d.linear_solver)
-    options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend == "amg" else {}
+    options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend in ("amg", "petsc") else {}
+    if backend == "petsc":
+        options["method"] = site.solid3d.petsc_method
     f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options) if geostatic else f[free]
     # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
     uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,

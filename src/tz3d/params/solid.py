@@ -81,9 +81,15 @@ class Solid3D:
                                       "model from about 20 complex factorisations, checked by direct solves)",
                                       low=3, high=2000)
     linear_solver: str = field(default="auto", metadata={
-        "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, or amg "
-        "(smoothed-aggregation AMG + CG, for meshes too large to factorise; static solves)",
-        "choices": ("auto", "pardiso", "superlu", "amg")})
+        "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, amg "
+        "(smoothed-aggregation AMG + CG, for meshes too large to factorise; static solves), or petsc (PETSc "
+        "through petsc4py, distributed over the ranks of mpiexec; static solves and pass-bys)",
+        "choices": ("auto", "pardiso", "superlu", "amg", "petsc")})
+    petsc_method: str = field(default="mumps", metadata={
+        "unit": "-", "doc": "the petsc solver's method: mumps (distributed direct; the default: on this model "
+        "the AMG options need 230-320 CG iterations), gamg (CG with smoothed aggregation and the rigid-body "
+        "near-nullspace) or hypre (CG with BoomerAMG, nodal coarsening)",
+        "choices": ("mumps", "gamg", "hypre")})
 
 
 def _material_fields() -> list[tuple[str, type, object]]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.solvers.linear import factorize
+from tz3d.solvers.linear import complex_backend, factorize
 from tz3d.solvers.static import StaticState, solve_static
 from tz3d.system import TrackSystem
 
@@ -115,7 +115,7 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
             Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
 
             def solve(w, b):
-                return factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend).solve(b)
+                return factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend)).solve(b)
         for k, fr in enumerate(frequencies):
             u = solve(2 * np.pi * fr, f2)
             out[:, k, :] = observe @ u
@@ -238,7 +238,7 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
     Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
 
     def direct(w: float) -> tuple[np.ndarray, object]:
-        fac = factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend)
+        fac = factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend))
         info.factorisations += 1
         return fac.solve(F.astype(complex)), fac
 

@@ -125,9 +125,153 @@ class AMGSolver:
         return out.reshape(b.shape)
 
 
+PETSC_METHODS = {  # name: (KSP type, PC type, PETSc options)
+    "gamg": ("cg", "gamg", {"pc_gamg_threshold": 0.01, "mg_levels_ksp_max_it": 2}),
+    "hypre": ("cg", "hypre", {"pc_hypre_type": "boomeramg", "pc_hypre_boomeramg_nodal_coarsen": 6,
+                              "pc_hypre_boomeramg_vec_interp_variant": 3, "pc_hypre_boomeramg_strong_threshold": 0.5}),
+    "mumps": ("preonly", "lu", {"pc_factor_mat_solver_type": "mumps"}),
+}
+
+
+class PETScSolver:
+    """A Krylov solver with a preconditioner, or MUMPS, through petsc4py; under ``mpiexec -n N``
+    the matrix is distributed by rows over the ranks (tz3d/mpi.py).
+
+    Every rank holds the same global matrix (the assembly is replicated, deterministic) and
+    contributes its own block of rows; the solution is gathered to every rank, so that the
+    rest of the pipeline (contact Newton, time stepping) runs unchanged and in step on all
+    ranks. ``method``: ``mumps`` (distributed direct), ``gamg`` (smoothed aggregation with the
+    rigid-body near-nullspace, CG) or ``hypre`` (BoomerAMG with nodal coarsening, CG); on the
+    default mesh the AMG options need 321 (gamg) and 234 (hypre) iterations to 1e-9, 49 and
+    116 s, against MUMPS's 5.3 s factorisation (docs/benchmarks.md). Each
+    solve starts from the previous solution of the same shape (a time step's neighbour);
+    ``iterations`` records the Krylov iterations of every solve. Real matrices only (Debian's
+    petsc4py is the real build): complex harmonic systems go to another backend.
+    """
+
+    def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-9,
+                 method: str = "mumps", max_iterations: int = 2000) -> None:
+        from tz3d.mpi import petsc
+
+        PETSc = petsc()
+        if np.iscomplexobj(A.data if sp.issparse(A) else A):
+            raise ValueError("the 'petsc' backend solves real systems only (this petsc4py is the real build); "
+                             "use solid3d.linear_solver = 'pardiso' or 'superlu' for receptances")
+        if method not in PETSC_METHODS:
+            raise ValueError(f"unknown PETSc method {method!r}; allowed: {', '.join(PETSC_METHODS)}")
+        self._PETSc = PETSc
+        comm = PETSc.COMM_WORLD
+        A = sp.csr_matrix(A, dtype=float)
+        n = A.shape[0]
+        self.n = n
+        lo, hi = _row_block(n, comm.getSize(), comm.getRank())
+        self._lo, self._hi = lo, hi
+        local = A[lo:hi]
+        local.sort_indices()
+        self._M = PETSc.Mat().createAIJ(size=((hi - lo, n), (hi - lo, n)),
+                                        csr=(local.indptr.astype(PETSc.IntType), local.indices.astype(PETSc.IntType),
+                                             local.data), comm=comm)
+        self._M.assemble()
+        ksp_type, pc_type, opts = PETSC_METHODS[method]
+        if near_nullspace is not None and method == "gamg":
+            q, _ = np.linalg.qr(np.asarray(near_nullspace, dtype=float))  # NullSpace wants orthonormal vectors
+            vecs = []
+            for j in range(q.shape[1]):
+                v = self._M.createVecRight()
+                v.setArray(q[lo:hi, j])
+                vecs.append(v)
+            self._M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs, comm=comm))
+        options = PETSc.Options()
+        prefix = "tz3d_"  # PETSC_OPTIONS="-tz3d_ksp_monitor -tz3d_pc_gamg_threshold 0.05" reaches this solver
+        ours = [key for key in opts if not options.hasName(prefix + key)]  # the user's options win
+        for key in ours:
+            options.setValue(prefix + key, opts[key])
+        self._ksp = PETSc.KSP().create(comm)
+        self._ksp.setOptionsPrefix(prefix)
+        self._ksp.setOperators(self._M)
+        self._ksp.setType(ksp_type)
+        self._ksp.getPC().setType(pc_type)
+        self._ksp.setTolerances(rtol=tol, max_it=max_iterations)
+        self._ksp.setFromOptions()  # the prefixed defaults above; -ksp_* / -pc_* on the command line as usual
+        self._ksp.setUp()
+        for key in ours:
+            options.delValue(prefix + key)
+        self.method = method
+        self.iterations: list[int] = []
+        self._x, self._b = self._M.createVecs()
+        self._scatter, self._full = PETSc.Scatter().toAll(self._x)
+        self._last: dict[tuple, np.ndarray] = {}
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=float)
+        cols = b.reshape(b.shape[0], -1)
+        if self.method == "mumps" and cols.shape[1] > 1:
+            return self._solve_block(cols).reshape(b.shape)
+        out = np.empty_like(cols)
+        guess = self._last.get(cols.shape)
+        self._ksp.setInitialGuessNonzero(guess is not None and self.method != "mumps")
+        PETSc = self._PETSc
+        for j in range(cols.shape[1]):
+            self._b.setArray(cols[self._lo:self._hi, j])
+            if guess is not None:
+                self._x.setArray(guess[self._lo:self._hi, j])
+            self._ksp.solve(self._b, self._x)
+            reason = self._ksp.getConvergedReason()
+            if reason < 0:
+                raise RuntimeError(f"PETSc {self.method} did not converge (KSP reason {reason}, "
+                                   f"{self._ksp.getIterationNumber()} iterations)")
+            self.iterations.append(self._ksp.getIterationNumber())
+            self._scatter.scatter(self._x, self._full, addv=PETSc.InsertMode.INSERT,
+                                  mode=PETSc.ScatterMode.FORWARD)
+            out[:, j] = self._full.getArray()
+        self._last[cols.shape] = out.copy()
+        return out.reshape(b.shape)
+
+    def _solve_block(self, cols: np.ndarray) -> np.ndarray:
+        """Several right-hand sides in one MUMPS solve (MatMatSolve with the factor at hand: the
+        pass-by's rail and contact columns), each column then gathered to every rank."""
+        PETSc = self._PETSc
+        comm = PETSc.COMM_WORLD
+        m, k = self._hi - self._lo, cols.shape[1]
+        factor = self._ksp.getPC().getFactorMatrix()
+        B = PETSc.Mat().createDense(((m, self.n), (None, k)), array=np.asfortranarray(cols[self._lo:self._hi]),
+                                    comm=comm)
+        X = PETSc.Mat().createDense(((m, self.n), (None, k)), comm=comm)
+        X.setUp()
+        B.assemble()
+        X.assemble()
+        factor.matSolve(B, X)
+        local = np.array(X.getDenseArray(), copy=True)
+        out = np.empty_like(cols)
+        for j in range(k):
+            self._x.setArray(local[:, j])
+            self._scatter.scatter(self._x, self._full, addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
+            out[:, j] = self._full.getArray()
+        self.iterations += [1] * k
+        B.destroy()
+        X.destroy()
+        return out
+
+    def __del__(self) -> None:
+        for name in ("_ksp", "_M", "_x", "_b", "_full", "_scatter"):
+            obj = getattr(self, name, None)
+            if obj is not None:
+                try:
+                    obj.destroy()
+                except Exception:  # noqa: BLE001 - interpreter shutdown
+                    pass
+
+
+def _row_block(n: int, size: int, rank: int) -> tuple[int, int]:
+    """Rows [lo, hi) of ``rank``: n split into ``size`` near-equal blocks, as PETSc splits them."""
+    base, extra = divmod(n, size)
+    lo = rank * base + min(rank, extra)
+    return lo, lo + base + (1 if rank < extra else 0)
+
+
 BACKENDS: dict[str, Callable[[sp.spmatrix], Factor]] = {
     "superlu": SuperLUFactor, "banded-cholesky": BandedCholeskyFactor, "pardiso": PardisoFactor,
-    "amg": AMGSolver,
+    "amg": AMGSolver, "petsc": PETScSolver,
 }
 
 
@@ -144,6 +288,13 @@ def resolve_backend(name: str) -> str:
     if name == "auto":
         return "pardiso" if pardiso_available() else "superlu"
     return name
+
+
+def complex_backend(name: str) -> str:
+    """The backend for complex (harmonic) systems: the named one when it takes them, else the
+    direct solver 'auto' picks (AMG/CG and the real PETSc build solve real SPD systems only;
+    under mpiexec every rank then sweeps the receptance on its own)."""
+    return resolve_backend("auto") if name in ("amg", "petsc") else resolve_backend(name)
 
 
 def factorize(A: sp.spmatrix, backend: str = "superlu", **options) -> Factor:

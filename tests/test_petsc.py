@@ -1,0 +1,117 @@
+"""The PETSc backend (issue 16): the same displacements as the direct solver, in one process and
+under ``mpiexec -n 2``, with only rank 0 writing. `make test` installs petsc4py (scripts/petsc.sh);
+these tests skip, with the reason, only where it is absent."""
+
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+pytest.importorskip("gmsh")
+pytest.importorskip("petsc4py", reason="petsc4py is not installed: scripts/petsc.sh (make petsc) builds it")
+
+from tz3d.cli import main  # noqa: E402
+from tz3d.params import default_site  # noqa: E402
+from tz3d.simulate import assemble  # noqa: E402
+from tz3d.solvers.linear import PETSC_METHODS, factorize  # noqa: E402
+from tz3d.solvers.static import solve_static  # noqa: E402
+
+SMALL = dict(layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
+SMALL_TOML = """
+[layout]
+ballasted_length_m = 7.2
+slab_length_m = 2.4
+[analysis]
+lead_in_m = 0.5
+lead_out_m = 0.5
+[solid3d]
+lateral_extent_m = 3.0
+soil_1_thickness_m = 1.0
+soil_2_thickness_m = 1.0
+"""
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TZ3D_MESH_CACHE", str(tmp_path / "meshes"))
+    return tmp_path / "meshes"
+
+
+def _rel(a, b):
+    return float(np.linalg.norm(a - b) / np.linalg.norm(b))
+
+
+@pytest.mark.parametrize("method", sorted(PETSC_METHODS))
+def test_petsc_static_contact_state_equals_the_direct_solvers(cache, method):
+    """The gravity state with its contact Newton: every PETSc method against PARDISO/SuperLU."""
+    site = default_site().replace(**SMALL)
+    ref = solve_static(assemble(site, "3d", mesh_size=0.5))
+    site_p = site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc", "petsc_method": method})
+    system = assemble(site_p, "3d", mesh_size=0.5)
+    assert system.backend == "petsc" and system.solver_options["method"] == method
+    st = solve_static(system)
+    assert _rel(st.u, ref.u) < 1e-6
+    assert np.array_equal(st.closed, ref.closed)
+
+
+def test_petsc_solver_counts_iterations_and_starts_from_the_last_solution(cache):
+    site = default_site().replace(**{**SMALL, "solid3d": {**SMALL["solid3d"], "linear_solver": "petsc"}})
+    system = assemble(site, "3d", mesh_size=0.5)
+    solver = factorize(system.K, "petsc", near_nullspace=system.solver_options["near_nullspace"], method="gamg")
+    b = system.f_gravity
+    x1 = solver.solve(b)
+    x2 = solver.solve(b)  # the same right-hand side again: the first solution is already converged
+    assert solver.iterations[0] > 3 and solver.iterations[1] <= 1
+    assert _rel(x2, x1) < 1e-8
+    with pytest.raises(ValueError, match="real systems only"):
+        factorize(system.K.astype(complex), "petsc")
+    with pytest.raises(ValueError, match="allowed: gamg, hypre, mumps"):
+        factorize(system.K, "petsc", method="ilu")
+
+
+def _mpiexec() -> list[str]:
+    exe = shutil.which("mpiexec")
+    if exe is None:
+        pytest.fail("mpiexec not found: scripts/petsc.sh installs openmpi-bin")
+    return [exe, "-n", "2", "--oversubscribe"]
+
+
+def test_static_under_mpiexec_matches_pardiso_and_only_rank_0_writes(tmp_path, cache):
+    """`mpiexec -n 2 tz3d static --model 3d --solver petsc`: the displacements of the one-process
+    direct solve to 1e-6 (2-norm), and the output folder holds exactly what a one-process run
+    writes (no scratch folders, no partial files of the second rank)."""
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(SMALL_TOML)
+    ref_out, mpi_out = tmp_path / "direct", tmp_path / "mpi"
+    assert main(["static", "--model", "3d", "--config", str(cfg), "--mesh-size", "0.5", "--out", str(ref_out),
+                 "--no-renders", "--quiet"]) == 0
+    env = {**os.environ, "OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1", "OMP_NUM_THREADS": "1"}
+    cmd = [*_mpiexec(), sys.executable, "-m", "tz3d.cli", "static", "--model", "3d", "--config", str(cfg),
+           "--mesh-size", "0.5", "--solver", "petsc", "--out", str(mpi_out), "--no-renders"]
+    run = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    a = xr.open_dataset(mpi_out / "result.nc")
+    b = xr.open_dataset(ref_out / "result.nc")
+    assert a.attrs["mpi_ranks"] == 2 and b.attrs["mpi_ranks"] == 1
+    assert _rel(a.displacement.values, b.displacement.values) < 1e-6
+    assert sorted(p.name for p in Path(mpi_out).iterdir()) == sorted(p.name for p in Path(ref_out).iterdir())
+    assert "petsc" in run.stderr  # rank 0 reports its solver; the other rank is silent
+    assert run.stderr.count("static gravity state") == 1
+
+
+def test_mumps_solves_several_right_hand_sides_at_once(cache):
+    """The pass-by's multi-column solves (rail and contact columns) in one MUMPS call."""
+    site = default_site().replace(**{**SMALL, "solid3d": {**SMALL["solid3d"], "linear_solver": "petsc"}})
+    system = assemble(site, "3d", mesh_size=0.5)
+    rng = np.random.default_rng(3)
+    B = np.column_stack([system.f_gravity, rng.standard_normal((system.n_dof, 4))])
+    X = system.factorize(system.K).solve(B)
+    ref = factorize(system.K, "superlu").solve(B)
+    assert X.shape == B.shape and _rel(X, ref) < 1e-9

@@ -320,30 +320,43 @@ def bench_convergence3d() -> list[tuple[str, float, str, str]]:
              "-", f"per level {times} s; " + "; ".join(notes))]
 
 
+CALIBRATION_BENCH_BAND_HZ = (2.0, 500.0)  # the 2D model's receptances exist below a hammer test's 20 Hz
+
+
 def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
-    """``tz3d calibrate --model 3d`` at the default mesh against the default 2D site's
-    receptances (ballasted point and cross at sleeper 25, slab point at -16; noise-free, so
-    the remaining error is the models' difference in form), then the like-with-like pass-by
-    peaks of the calibrated 3D model against the 2D model's at sleepers 5 and 11 (issue 12,
-    items 3 and 4): targets 30 min, 20 %."""
+    """``tz3d calibrate --model 3d`` at the default mesh (coarse to fine) against the default
+    2D site's receptances (ballasted point and cross at sleeper 25, slab point at -16;
+    noise-free, so the remaining error is the models' difference in form) over 2-500 Hz: the
+    model's data go below a hammer test's 20 Hz, where the quasi-static stiffness under a
+    passing bogie shows. Then the like-with-like pass-by peaks of the calibrated 3D model
+    against the 2D model's at sleepers 5 and 11 (issue 12, items 3 and 4): targets 30 min, 20 %."""
+    import dataclasses
     import json
     import tempfile
     from pathlib import Path
 
     import numpy as np
 
-    from tz3d.compare.calibrate3d import calibrate_3d_to
+    from tz3d.compare.calibrate3d import calibrate_3d
+    from tz3d.measurements import read_bundle
     from tz3d.measurements.synth import default_channels, synthesize
-    from tz3d.params import load_site
     from tz3d.simulate import simulate_passby, train_induced
 
     site = default_site()
     channels = [c for c in default_channels() if c.id in ("rec-ballasted-point", "rec-ballasted-cross",
                                                          "rec-slab-point")]
     with tempfile.TemporaryDirectory() as tmp:
-        bundle = synthesize(site, [], Path(tmp) / "bundle", noise=0.0, parameter_spread=0.0, channels=channels)
-        t, summary = timed(lambda: calibrate_3d_to(site, bundle, Path(tmp) / "cal", progress=print), repeat=1)
-        calibrated = load_site(Path(tmp) / "cal" / "calibrated_site.toml")
+        path = synthesize(site, [], Path(tmp) / "bundle", noise=0.0, parameter_spread=0.0, channels=channels)
+        bundle = read_bundle(path)
+        bundle = dataclasses.replace(bundle, channels=tuple(dataclasses.replace(c, valid_hz=CALIBRATION_BENCH_BAND_HZ)
+                                                            for c in bundle.channels))
+        t, summary = timed(lambda: calibrate_3d(site, bundle, progress=print, band=CALIBRATION_BENCH_BAND_HZ),
+                           repeat=1)
+        calibrated = summary.pop("site")
+        (Path(__file__).parent / "out").mkdir(exist_ok=True)
+        from tz3d.params import save_site
+
+        save_site(calibrated, Path(__file__).parent / "out" / "calibrated_3d_on_2d.toml")
     print(json.dumps({k: summary[k] for k in ("parameters_before", "parameters", "objective_before",
                                               "objective_after", "iterations", "factorisations")}), file=sys.stderr)
     pb2 = simulate_passby(site, "2d")
@@ -357,9 +370,13 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
                          f"{(b['calibrated'] / a - 1) * 100:+.0f} %")
     params = ", ".join(f"{k.split('.')[-1]} {summary['parameters_before'][k]:.3g} -> {v:.3g}"
                        for k, v in summary["parameters"].items())
-    return [("3D calibration on the 2D site's receptances, default mesh", t, "< 1800 s",
+    coarse = summary.get("coarse", {})
+    stages = (f"coarse {coarse['mesh_size_m']:g} m: {coarse['iterations']} iterations, {coarse['wall_time_s']:.0f} s, "
+              f"Phi -> {coarse['objective_after']:.3g}; target mesh from {summary['objective_start_on_target_mesh']:.3g}; "
+              if coarse else "")
+    return [("3D calibration on the 2D site's receptances (2-500 Hz), default mesh", t, "< 1800 s",
              f"Phi {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in {summary['iterations']} "
-             f"iterations, {summary['factorisations']} factorisations; {params}; at bounds: "
+             f"iterations, {summary['factorisations']} factorisations ({stages}); {params}; at bounds: "
              f"{', '.join(summary['at_bounds']) or 'none'}"),
             ("calibrated 3D against 2D, train-induced pass-by peaks", float("nan"), "within 20 %", "; ".join(agree))]
 
@@ -379,6 +396,104 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
                      f"{d['steps']} steps, {d['passby_s'] / d['steps']:.2f} s/step; assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
                      f"peak {d['peak_memory_gb']:.1f} GB"))
+    return rows
+
+
+def petsc_child(mesh_size: float, methods: list[str], passby_m: float) -> dict:
+    """One configuration of the PETSc backend (run under mpiexec by bench_petsc3d): the default
+    site's closed-contact K u = f_gravity by each method, with setup, solve, Krylov iterations
+    (a second solve from the first's solution beside it) and the difference from PARDISO's
+    solution (kept in a file by the one-process run), then a short pass-by with the first
+    method. Times are rank 0's; memory is rank 0's peak."""
+    import resource
+    import tempfile
+    from pathlib import Path
+
+    from tz3d import mpi
+    from tz3d.simulate import assemble, passby_span, simulate_passby
+    from tz3d.solvers.linear import factorize
+
+    site = default_site().replace(solid3d={"linear_solver": "petsc", "petsc_method": methods[0]})
+    t0 = time.perf_counter()
+    system = assemble(site, "3d", mesh_size=mesh_size)
+    out = {"dofs": system.n_dof, "ranks": mpi.size(), "assembly_s": time.perf_counter() - t0}
+    K, f = system.K, system.f_gravity
+    ref_path = Path(tempfile.gettempdir()) / f"tz3d-bench-pardiso-{mesh_size:g}.npy"
+    if mpi.size() == 1:
+        t0 = time.perf_counter()
+        fac = factorize(K, "pardiso")
+        t1 = time.perf_counter()
+        ref = fac.solve(f)
+        out["pardiso"] = {"setup_s": t1 - t0, "solve_s": time.perf_counter() - t1}
+        np.save(ref_path, ref)
+        del fac
+    ref = np.load(ref_path)
+    for m in methods:
+        t0 = time.perf_counter()
+        solver = factorize(K, "petsc", near_nullspace=system.solver_options["near_nullspace"], method=m)
+        t1 = time.perf_counter()
+        x = solver.solve(f)
+        t2 = time.perf_counter()
+        solver.solve(1.01 * f)
+        out[m] = {"setup_s": t1 - t0, "solve_s": t2 - t1, "resolve_s": time.perf_counter() - t2,
+                  "iterations": solver.iterations, "relative_difference": float(np.linalg.norm(x - ref) /
+                                                                                 np.linalg.norm(ref))}
+        del solver
+    if passby_m > 0:
+        x_start, _ = passby_span(site)
+        t0 = time.perf_counter()
+        ds = simulate_passby(site, "3d", system=system, dt=2e-3, x_lead_end=x_start - passby_m)
+        out["passby"] = {"steps": int(ds.attrs["steps"]), "s_per_step": (time.perf_counter() - t0) / ds.attrs["steps"]}
+        if mpi.size() == 1:  # the baseline in the same run: PARDISO's pass-by
+            direct = assemble(default_site(), "3d", mesh_size=mesh_size)
+            t0 = time.perf_counter()
+            ds = simulate_passby(default_site(), "3d", system=direct, dt=2e-3, x_lead_end=x_start - passby_m)
+            out["passby_pardiso"] = {"steps": int(ds.attrs["steps"]),
+                                     "s_per_step": (time.perf_counter() - t0) / ds.attrs["steps"]}
+    out["peak_memory_gb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+    return out
+
+
+def bench_petsc3d() -> list[tuple[str, float, str, str]]:
+    """The PETSc backend on the default mesh (issue 16): iterations of the AMG options, MUMPS on
+    1 and 2 ranks against PARDISO, and a 2 m pass-by's time per step with each direct solver."""
+    import json
+    import shutil
+    import subprocess
+
+    env = {**os.environ, "OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+    mpiexec = shutil.which("mpiexec")
+    rows = []
+    for ranks, methods, passby in ((1, "mumps,gamg,hypre", 2.0), (2, "mumps", 2.0)):
+        cmd = [sys.executable, __file__, "--petsc-child", f"0.3:{methods}:{passby}"]
+        if ranks > 1:
+            if mpiexec is None:
+                rows.append((f"PETSc on {ranks} ranks", float("nan"), "-", "skipped: no mpiexec"))
+                continue
+            cmd = [mpiexec, "-n", str(ranks), "--oversubscribe", *cmd]
+        r = subprocess.run(cmd, capture_output=True, text=True, env=env)
+        if r.returncode != 0:
+            rows.append((f"PETSc on {ranks} ranks", float("nan"), "-", "failed: " + r.stderr.strip()[-300:]))
+            continue
+        d = json.loads(r.stdout.strip().splitlines()[-1])
+        if "pardiso" in d:
+            p = d["pardiso"]
+            rows.append((f"static K u = f, {d['dofs']} dofs: PARDISO (1 process)", p["setup_s"] + p["solve_s"], "baseline",
+                         f"factor {p['setup_s']:.1f} s, solve {p['solve_s']:.2f} s"))
+        for m in methods.split(","):
+            q = d[m]
+            rows.append((f"static K u = f, {d['dofs']} dofs: PETSc {m}, {ranks} rank(s)", q["setup_s"] + q["solve_s"],
+                         "-", f"setup {q['setup_s']:.1f} s, solve {q['solve_s']:.2f} s, iterations {q['iterations'][0]} "
+                              f"(again from that solution: {q['iterations'][1]}, {q['resolve_s']:.2f} s); "
+                              f"difference from PARDISO {q['relative_difference']:.1e}"))
+        if "passby_pardiso" in d:
+            rows.append((f"3D pass-by step, {d['dofs']} dofs: PARDISO (1 process)", d["passby_pardiso"]["s_per_step"],
+                         "baseline", f"{d['passby_pardiso']['steps']} steps of 2 ms"))
+        if "passby" in d:
+            rows.append((f"3D pass-by step, {d['dofs']} dofs: PETSc {methods.split(',')[0]}, {ranks} rank(s)",
+                         d["passby"]["s_per_step"], "-", f"{d['passby']['steps']} steps of 2 ms; assembly "
+                         f"{d['assembly_s']:.0f} s; peak {d['peak_memory_gb']:.1f} GB per rank"))
     return rows
 
 
@@ -425,7 +540,7 @@ CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_r
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
-         "settlement3d": bench_settlement3d}
+         "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d}
 
 
 def main() -> int:
@@ -434,7 +549,18 @@ def main() -> int:
     parser.add_argument("--fe3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--passby3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--convergence-child", help=argparse.SUPPRESS)
+    parser.add_argument("--petsc-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.petsc_child:
+        import json
+
+        from tz3d import mpi
+
+        h, methods, passby = args.petsc_child.split(":")
+        d = petsc_child(float(h), methods.split(","), float(passby))
+        if mpi.is_root():
+            print(json.dumps(d))
+        return 0
     if args.fe3d_child:
         import json
 

@@ -93,3 +93,33 @@ def test_calibration_recovers_three_perturbed_inputs(small, bundle):
         section, key = name.split(".")
         assert out["parameters"][name] == pytest.approx(truth[section][key], rel=0.05), name
     assert out["objective_after"] < 1e-3 * out["objective_before"]
+
+
+def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
+    """At the default mesh the fit runs on the 0.6 m mesh first, then refines from that optimum on
+    the target mesh in at most FINE_ITERATIONS evaluations; the summary keeps both stages, and
+    'before' stays the nominal site's."""
+    from tz3d.compare import calibrate3d as C
+
+    calls = []
+
+    def fake(site, bundle, mesh_size, names, max_iterations, n_freq, progress, start=None, band=None):
+        calls.append((mesh_size, max_iterations, start))
+        coarse = start is None
+        return {"site": f"optimum on {mesh_size}", "mesh_size_m": mesh_size, "objective_before": 12.0 if coarse else 9.6,
+                "objective_after": 9.5 if coarse else 9.3, "iterations": 12 if coarse else 3, "jacobians": 10 if coarse else 3,
+                "factorisations": 300 if coarse else 90, "assemblies": 90 if coarse else 25,
+                "parameters_before": {"a": 1.0} if coarse else {"a": 2.0}, "parameters": {"a": 2.0 if coarse else 2.1},
+                "wall_time_s": 700.0 if coarse else 900.0,
+                "curves": {"c": {"before": [1.0] if coarse else [2.0], "after": [2.0] if coarse else [2.1]}}}
+
+    monkeypatch.setattr(C, "_calibrate_on_mesh", fake)
+    out = C.calibrate_3d(default_site(), None)  # the default mesh, 0.3 m
+    assert calls == [(C.COARSE_MESH_M, 12, None), (None, C.FINE_ITERATIONS, "optimum on 0.6")]
+    assert out["site"] == "optimum on None" and out["coarse"]["mesh_size_m"] == C.COARSE_MESH_M
+    assert out["objective_before"] == 12.0 and out["objective_start_on_target_mesh"] == 9.6
+    assert out["objective_after"] == 9.3 and out["iterations"] == 15 and out["factorisations"] == 390
+    assert out["parameters_before"] == {"a": 1.0} and out["curves"]["c"]["before"] == [1.0]
+    calls.clear()
+    C.calibrate_3d(default_site(), None, mesh_size=0.6)  # not finer than the coarse mesh: one stage
+    assert calls == [(0.6, 12, None)]

@@ -52,6 +52,14 @@ def log(args: argparse.Namespace, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def site_of(args: argparse.Namespace):
+    """The command's site: --config (or the default site) with --solver applied."""
+    site = load_site(args.config)
+    if getattr(args, "solver", None):
+        site = site.replace(solid3d={"linear_solver": args.solver})
+    return site
+
+
 def system_for(args: argparse.Namespace, site):
     """The assembled model the command asked for (3D: mesh from the cache or built, with progress)."""
     from tz3d.simulate import assemble
@@ -63,7 +71,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from tz3d.reports.runs import write_passby
     from tz3d.simulate import simulate_passby
 
-    site = load_site(args.config)
+    site = site_of(args)
     system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} pass-by")
     frames = args.frames if args.frames is not None else (6 if args.model == "3d" else 0)
@@ -87,7 +95,7 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     from tz3d.reports.runs import write_receptance
     from tz3d.simulate import compute_receptance
 
-    site = load_site(args.config)
+    site = site_of(args)
     if not 1 <= args.at < site.n_sleepers and not -site.n_railseats < args.at <= -1:
         raise ValueError(f"--at {args.at}: needs a sleeper with a bay beyond it: 1..{site.n_sleepers - 1} "
                          f"(ballasted) or -1..-{site.n_railseats - 1} (slab)")
@@ -104,7 +112,7 @@ def cmd_settle(args: argparse.Namespace) -> int:
     from tz3d.reports.runs import write_settlement
     from tz3d.settlement import accumulate_settlement
 
-    site = load_site(args.config)
+    site = site_of(args)
     out = Path(args.out)
     if not 0 < args.traffic_mgt < float("inf"):  # also refuses nan
         raise ValueError(f"--traffic-mgt {args.traffic_mgt}: must be a positive number of MGT")
@@ -157,7 +165,7 @@ def parse_floats(text: str) -> list[float]:
 def cmd_compare(args: argparse.Namespace) -> int:
     from tz3d.compare.workflow import run_compare
 
-    site = load_site(args.config)
+    site = site_of(args)
     cmp, bd = run_compare(site, args.data, Path(args.out), history=Path(args.history) if args.history else None,
                           revision=args.revision, model=args.model, mesh_size=args.mesh_size)
     log(args, f"total error {cmp.total:.2f} x noise; worst channel {bd['channels'][0]['id']} "
@@ -174,7 +182,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     from tz3d.params import save_site
     from tz3d.reports.diagnosis_report import write_diagnosis
 
-    site = load_site(args.config)
+    site = site_of(args)
     bundle = read_bundle(args.data)
     kinds = tuple(args.kinds.split(",")) if args.kinds else None
     fidelity = DIAGNOSIS_FIDELITY if args.dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=args.dt)
@@ -203,7 +211,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
     from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import Effect, parse_effect
 
-    site = load_site(args.config)
+    site = site_of(args)
     effects: list[Effect] = []
     for k, (kind, sets) in enumerate(args.effects):
         table: dict = {"kind": kind}
@@ -262,12 +270,15 @@ def cmd_history(args: argparse.Namespace) -> int:
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from tz3d.compare.workflow import calibrate
 
-    site = load_site(args.config)
+    site = site_of(args)
     if args.model == "3d":
         from tz3d.compare.calibrate3d import calibrate_3d_to
 
+        if args.band[0] >= args.band[1]:
+            raise ValueError(f"--band {args.band[0]:g} {args.band[1]:g}: the lower edge must lie below the upper")
         summary = calibrate_3d_to(site, args.data, Path(args.out), mesh_size=args.mesh_size,
-                                  max_iterations=args.iterations, progress=None if args.quiet else print)
+                                  max_iterations=args.iterations, progress=None if args.quiet else print,
+                                  band=tuple(args.band))
         log(args, f"3D receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
                   f"{summary['iterations']} iterations ({summary['factorisations']} factorisations, "
                   f"{summary['wall_time_s']:.0f} s) -> {args.out}/calibrated_site.toml")
@@ -281,7 +292,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_mesh(args: argparse.Namespace) -> int:
     from tz3d.reports.runs3d import write_mesh
 
-    site = load_site(args.config)
+    site = site_of(args)
     summary = write_mesh(site, Path(args.out), args.mesh_size, log=lambda m: log(args, m))
     log(args, f"mesh: {summary['nodes']} nodes, {summary['hexahedra']} hexahedra, {summary['dofs']} dofs "
               f"-> {args.out}/summary.json")
@@ -292,7 +303,7 @@ def cmd_static(args: argparse.Namespace) -> int:
     from tz3d.reports.runs3d import write_static
     from tz3d.simulate import compute_static
 
-    site = load_site(args.config)
+    site = site_of(args)
     system = system_for(args, site)
     log(args, f"static gravity state, {system.n_dof} dofs ({system.backend})")
     ds = compute_static(site, args.model, system=system)
@@ -305,14 +316,14 @@ def cmd_static(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from tz3d.reports.demo import run_demo
 
-    run_demo(load_site(args.config), Path(args.out), quiet=args.quiet)
+    run_demo(site_of(args), Path(args.out), quiet=args.quiet)
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     from tz3d.reports.bench import BenchSettings, run_benchmark
 
-    site = load_site(args.config)
+    site = site_of(args)
     settings = BenchSettings(mesh_size=args.mesh_size, dt_3d=args.dt, receptance_points_3d=args.receptance_points,
                              traffic_mgt=args.traffic_mgt)
     bar = Progress(args.quiet, "3d pass-by")
@@ -333,7 +344,7 @@ def cmd_effects(args: argparse.Namespace) -> int:
 def cmd_site(args: argparse.Namespace) -> int:
     from tz3d.params import save_site
 
-    site = load_site(args.config)
+    site = site_of(args)
     if args.write:
         save_site(site, args.write)
         log(args, f"site written to {args.write}")
@@ -351,9 +362,23 @@ def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, dat
     if model:
         p.add_argument("--model", default="2d", choices=["2d", "3d"], help="model to run")
         mesh_size_option(p)
+        p.add_argument("--solver", choices=["auto", "pardiso", "superlu", "amg", "petsc"], default=None,
+                       help="3D linear solver (default: the site's solid3d.linear_solver); petsc runs under "
+                            "mpiexec -n N (README, Running on more cores)")
     if out:
         p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+
+
+def band_hz(text: str) -> float:
+    """--band: a frequency from 0.1 to 5000 Hz."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.1 <= value <= 5000.0:
+        raise argparse.ArgumentTypeError(f"{text} Hz is outside the allowed range [0.1, 5000] Hz of --band")
+    return value
 
 
 def declared(section: str, key: str, kind: type = float):
@@ -509,6 +534,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-evaluations", type=iteration_count, default=400, help="2D: Nelder-Mead model runs")
     p.add_argument("--iterations", type=iteration_count, default=12, help="3D: least-squares iterations (each a sweep of "
                                                                "30 frequencies per channel and its gradient)")
+    p.add_argument("--band", type=band_hz, nargs=2, default=[20.0, 500.0], metavar=("LO", "HI"),
+                   help="3D: the fitted band [Hz], from 0.1 to 5000 (default 20 500, a hammer test's; data from a "
+                        "model may start lower)")
     commands["calibrate"] = cmd_calibrate
 
     p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")
@@ -553,6 +581,16 @@ def output_folder(args: argparse.Namespace):
     import fcntl
     import os
 
+    from tz3d import mpi
+
+    if not mpi.is_root():  # under mpiexec only rank 0 writes: the others into a scratch folder, removed after
+        import tempfile
+
+        with tempfile.TemporaryDirectory(prefix=f"tz3d-rank{mpi.rank()}-") as scratch:
+            args.out, args.quiet = scratch, True
+            yield
+        return
+
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: is a file, not a folder")
@@ -582,6 +620,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     parser.add_argument("--version", action="version", version=f"tz3d {__version__}")
     args = parser.parse_args(argv)
+    from tz3d import mpi
+
+    if not mpi.is_root():  # rank 0 speaks for all ranks
+        args.quiet = True
     configure_logging(quiet=getattr(args, "quiet", False))
     try:
         with output_folder(args):

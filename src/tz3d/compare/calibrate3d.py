@@ -165,7 +165,7 @@ class Calibration3D:
     def solve(self, x: np.ndarray) -> tuple[np.ndarray, list, tuple]:
         """Complex H (response, frequency, excitation), per frequency the solutions u (n, n_exc)
         and adjoints lam (n, n_resp), and the matrices (K, C)."""
-        from tz3d.solvers.linear import factorize
+        from tz3d.solvers.linear import complex_backend, factorize
 
         system = self.system(x)
         K, C, M = self._matrices(system)
@@ -178,7 +178,7 @@ class Calibration3D:
         Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
         for k, f in enumerate(self.data.freqs):
             w = 2 * math.pi * f
-            sol = factorize(Kc + 1j * w * Cc - w * w * Mc, system.backend).solve(rhs)
+            sol = factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend)).solve(rhs)
             self.factorisations += 1
             u, lam = sol[:, :F.shape[1]], sol[:, F.shape[1]:]
             H[:, k, :] = obs @ u
@@ -232,10 +232,55 @@ class Calibration3D:
         return np.stack(cols, axis=1)
 
 
+COARSE_MESH_M = 0.6  # the coarse-to-fine start: calibrate on this mesh first when the target is finer ...
+FINE_ITERATIONS = 4  # ... then at most this many evaluations on the target mesh
+
+
 def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, names: tuple[str, ...] | None = None,
-                 max_iterations: int = 12, n_freq: int = CALIBRATION_FREQUENCIES_3D, progress=None) -> dict:
+                 max_iterations: int = 12, n_freq: int = CALIBRATION_FREQUENCIES_3D, progress=None,
+                 coarse_mesh_size: float | None = COARSE_MESH_M, fine_iterations: int = FINE_ITERATIONS,
+                 band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
     """Fit the 3D inputs to the bundle's receptances; returns the summary (parameters and error
-    before and after, iterations, runs, wall time) with the calibrated site under "site"."""
+    before and after, iterations, runs, wall time) with the calibrated site under "site".
+
+    Coarse to fine: when the target mesh is finer than ``coarse_mesh_size`` (None: off), the
+    fit runs there first (``max_iterations``; an evaluation costs about a sixth), and the
+    target mesh refines from its optimum in at most ``fine_iterations`` evaluations (the
+    parameters move little between the meshes: the receptances differ by a few per cent). The
+    summary's ``coarse`` entry records the first stage. ``band``: the fitted frequencies (Hz;
+    the source's 20-500 Hz of a hammer test; data from a model, such as the 2D model's
+    receptances, may go lower, where the quasi-static stiffness shows)."""
+    from tz3d.fe3d.mesh import build_geometry
+
+    target = build_geometry(site, mesh_size).mesh_size
+    if coarse_mesh_size is None or target >= coarse_mesh_size - 1e-9:
+        return _calibrate_on_mesh(site, bundle, mesh_size, names, max_iterations, n_freq, progress, band=band)
+    t0 = time.perf_counter()
+    coarse = _calibrate_on_mesh(site, bundle, coarse_mesh_size, names, max_iterations, n_freq, progress, band=band)
+    fine = _calibrate_on_mesh(site, bundle, mesh_size, names, fine_iterations, n_freq, progress,
+                              start=coarse["site"], band=band)
+    fine["parameters_before"] = coarse["parameters_before"]
+    fine["coarse"] = {k: coarse[k] for k in ("mesh_size_m", "objective_before", "objective_after", "iterations",
+                                             "factorisations", "parameters", "wall_time_s")}
+    # "before" is the nominal site, evaluated on the coarse mesh only (the target mesh starts from
+    # the coarse optimum: its error there is "objective_start_on_target_mesh")
+    fine["objective_start_on_target_mesh"] = fine["objective_before"]
+    for cid, c in fine["curves"].items():
+        c["start_on_target_mesh"] = c["before"]
+        c["before"] = coarse["curves"][cid]["before"]
+    fine["objective_before"] = coarse["objective_before"]
+    fine["iterations"] += coarse["iterations"]
+    fine["jacobians"] += coarse["jacobians"]
+    fine["factorisations"] += coarse["factorisations"]
+    fine["assemblies"] += coarse["assemblies"]
+    fine["wall_time_s"] = time.perf_counter() - t0
+    return fine
+
+
+def _calibrate_on_mesh(site: Site, bundle: Bundle, mesh_size: float | None, names: tuple[str, ...] | None,
+                       max_iterations: int, n_freq: int, progress, start: Site | None = None,
+                       band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
+    """One least-squares fit on one mesh, from the parameters of ``start`` (default ``site``)."""
     from scipy.optimize import least_squares
 
     from tz3d.fe3d import assemble_track_3d, transition_mesh
@@ -244,11 +289,12 @@ def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, 
     t0 = time.perf_counter()
     tmesh = transition_mesh(site, mesh_size)
     params = parameters_for(bundle, names)
-    x0 = np.array([math.log(min(max(p.value(site), p.lower), p.upper)) for p in params])
+    begin = site if start is None else start
+    x0 = np.array([math.log(min(max(p.value(begin), p.lower), p.upper)) for p in params])
     lo = np.array([math.log(p.lower) for p in params])
     hi = np.array([math.log(p.upper) for p in params])
     state = solve_static(assemble_track_3d(site, tmesh=tmesh))
-    data = receptance_data(site, bundle, n_freq)
+    data = receptance_data(site, bundle, n_freq, band)
     cal = Calibration3D(site, bundle, params, tmesh, data, state)
     calls = {"n": 0}
     first: dict = {}
@@ -281,11 +327,11 @@ def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, 
             "bounds": {p.name: [p.lower, p.upper] for p in params}, "at_bounds": at_bound,
             "iterations": int(res.nfev), "jacobians": int(res.njev), "factorisations": cal.factorisations,
             "assemblies": cal.assemblies, "frequencies": data.freqs.tolist(), "message": str(res.message),
-            "curves": curves, "wall_time_s": time.perf_counter() - t0}
+            "curves": curves, "band_hz": list(band), "wall_time_s": time.perf_counter() - t0}
 
 
 def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = None, max_iterations: int = 12,
-                    progress=None) -> dict:
+                    progress=None, band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
     """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
     and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
     from pathlib import Path
@@ -298,7 +344,8 @@ def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = N
 
     bundle = read_bundle(bundle_path)
     site = site_for_bundle(site, bundle)
-    summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress)
+    summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress,
+                           band=band)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_site(summary.pop("site"), out / "calibrated_site.toml")

@@ -41,6 +41,23 @@ def test_slow_moving_load_gives_the_static_deflection(small):
     assert h.wheel_rail_force[-1] == pytest.approx(np.full(4, site.wheel_load_n), rel=0.02)
 
 
+def test_the_split_inertia_predictor_gives_the_same_histories(small, monkeypatch):
+    """Above SPLIT_INERTIA_DOFS the predictor multiplies M and C on combined vectors instead of
+    the block matrix over [u; v; a]: the same pass-by to rounding."""
+    from tz3d.solvers import newmark
+
+    site, system = small
+    veh, irr = build_vehicle(site), build_irregularity(site)
+    obs = system.rail.shape_matrix(np.array([3.0, 4.2]), system.n_dof)
+    runs = []
+    for limit in (10**9, 0):
+        monkeypatch.setattr(newmark, "SPLIT_INERTIA_DOFS", limit)
+        runs.append(simulate_passby_system(system, veh, irr, x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=obs))
+    a, b = runs
+    assert np.max(np.abs(a.observed - b.observed)) <= 1e-9 * np.max(np.abs(a.observed))
+    assert np.max(np.abs(a.wheel_rail_force - b.wheel_rail_force)) <= 1e-9 * np.max(a.wheel_rail_force)
+
+
 @pytest.mark.slow
 def test_3d_passby_converges_in_time_step(small):
     site, system = small

@@ -128,9 +128,9 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M = system.K, system.M
     C = system.C if damping else sp.csc_matrix(K.shape)
-    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky" if system.solid is None else system.backend)
+    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky") if system.solid is None else system.factorize(K + a0 * M + a1 * C)
     u, v = u0.copy(), np.zeros_like(u0)
-    acc = factorize(M, "superlu" if system.solid is None else system.backend).solve(-(K @ u))  # initial M a = -K u
+    acc = (factorize(M, "superlu") if system.solid is None else system.factorize(M)).solve(-(K @ u))  # M a = -K u
     out = np.empty(steps + 1)
     out[0] = 0.5 * u @ (K @ u)
     for k in range(1, steps + 1):
@@ -160,6 +160,9 @@ def initial_state(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity,
     return st.u, vehicle.static_state(z_w), P
 
 
+SPLIT_INERTIA_DOFS = 20_000  # above this many dofs the predictor multiplies M and C separately (inertia())
+
+
 def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
                            x_lead_start: float, x_lead_end: float, dt: float, beta: float = 0.25,
                            gamma: float = 0.5, observe=None, observe_acc=None,
@@ -178,7 +181,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     K, M, C = system.K, system.M, system.C
     if backend is None:  # the 2D matrices are narrow-banded after reordering; 3D: the system's solver
         backend = "banded-cholesky" if system.solid is None else system.backend
-    lu = factorize(K + a0 * M + a1 * C, backend)
+    lu = factorize(K + a0 * M + a1 * C, backend, **(system.solver_options if backend == system.backend else {}))
 
     # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
     # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
@@ -212,7 +215,16 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     z = np.zeros(3 * n)  # track state [u; v; a], one array so the predictor is one matvec
     z[:n] = u0
     u, v, acc = z[:n], z[n:2 * n], z[2 * n:]
-    H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr()
+    H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() if n <= SPLIT_INERTIA_DOFS else None
+    Mr, Cr = (M.tocsr(), C.tocsr()) if H is None else (None, None)
+
+    def inertia() -> np.ndarray:
+        """The Newmark predictor's (a0 M + a1 C) u + (a2 M + a4 C) v + (a3 M + a5 C) a: one matvec
+        over [u; v; a] for small systems; for large ones M and C once each on combined vectors
+        (two matrices of K's pattern instead of three blocks of it: a third fewer operations)."""
+        if H is not None:
+            return H @ z
+        return Mr @ (a0 * u + a2 * v + a3 * acc) + Cr @ (a1 * u + a4 * v + a5 * acc)
     qd = np.zeros(8)
     qdd = np.zeros(8)
     # an element closed over a gap pushes k gap more than the closed element of K: that part is a
@@ -277,7 +289,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     F_prev = F.copy()
     progress_every = 200 if system.solid is None else 5
     for k in range(1, n_steps + 1):
-        u_lin = lu.solve(f_ext + H @ z)
+        u_lin = lu.solve(f_ext + inertia())
         qz[:8], qz[8:16], qz[16:] = q, qd, qdd
         q_lin = qv_const + Hv @ qz
         vals = vals_all[k]

@@ -12,7 +12,7 @@ import sys
 from pathlib import Path
 
 from tz3d.params import default_site
-from tz3d.reports.bench import BenchSettings, run_benchmark
+from tz3d.workflows.bench import BenchSettings, run_benchmark
 
 
 def main(fast: bool = False, out: Path = Path("out/examples/benchmark_2d_vs_3d")) -> dict:

@@ -8,10 +8,10 @@ import pytest
 
 from tz3d.cli import main
 from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, diagnose
-from tz3d.compare.workflow import run_compare
 from tz3d.measurements import read_bundle
 from tz3d.measurements.synth import default_channels, synthesize
 from tz3d.params import Effect, default_site, load_site
+from tz3d.workflows.compare import run_compare
 
 NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
 FAST = dataclasses.replace(DIAGNOSIS_FIDELITY, dt=4e-3)  # a 4 ms pass-by: twice as fast as the default
@@ -114,7 +114,7 @@ def test_synth_cli(tmp_path):
 
 
 def test_calibrate_lowers_the_receptance_error(tmp_path):
-    from tz3d.compare.workflow import calibrate
+    from tz3d.workflows.compare import calibrate
 
     chans = [c for c in default_channels() if c.kind == "receptance"]
     path = synthesize(default_site(), [], tmp_path / "rec", noise=0.02, seed=4, channels=chans,
@@ -125,7 +125,7 @@ def test_calibrate_lowers_the_receptance_error(tmp_path):
     assert (tmp_path / "cal" / "calibration.png").stat().st_size > 10_000
     for key, value in summary["parameters"].items():
         if key.startswith("ballasted."):
-            from tz3d.compare.workflow import TABLE4_BOUNDS
+            from tz3d.workflows.compare import TABLE4_BOUNDS
 
             lo, hi = TABLE4_BOUNDS[key.split(".")[1]]
             assert lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9)

@@ -5,46 +5,13 @@ from __future__ import annotations
 import argparse
 import contextlib
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 from tz3d import __version__
 from tz3d.measurements import BundleError
 from tz3d.params import SiteError, load_site
-
-
-class Progress:
-    """A tqdm progress bar on stderr (silent with --quiet)."""
-
-    def __init__(self, quiet: bool, desc: str, unit: str = "step", min_interval_s: float = 0.5) -> None:
-        self.bar = None
-        self.min_interval_s = min_interval_s
-        self.last = -float("inf")
-        if not quiet:
-            from tqdm import tqdm
-
-            # MGT and other fractional totals are shown with two decimals, not as raw floats
-            fmt = "{l_bar}{bar}| {n:.2f}/{total:.2f} " + unit + " [{elapsed}<{remaining}{postfix}]" \
-                if unit == "MGT" else None
-            self.bar = tqdm(total=0, desc=desc, unit=unit, file=sys.stderr, leave=False, bar_format=fmt)
-
-    def __call__(self, done: float, total: float, postfix: str | None = None) -> None:
-        if self.bar is None:
-            return
-        now = time.monotonic()
-        if now - self.last < self.min_interval_s and done < total:
-            return  # throttled: at most two redraws a second
-        self.last = now
-        self.bar.total = total
-        self.bar.n = done
-        if postfix:
-            self.bar.set_postfix_str(postfix, refresh=False)
-        self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
+from tz3d.workflows.progress import Progress
 
 
 def log(args: argparse.Namespace, msg: str) -> None:
@@ -163,7 +130,7 @@ def parse_floats(text: str) -> list[float]:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    from tz3d.compare.workflow import run_compare
+    from tz3d.workflows.compare import run_compare
 
     site = site_of(args)
     cmp, bd = run_compare(site, args.data, Path(args.out), history=Path(args.history) if args.history else None,
@@ -268,11 +235,11 @@ def cmd_history(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    from tz3d.compare.workflow import calibrate
+    from tz3d.workflows.compare import calibrate
 
     site = site_of(args)
     if args.model == "3d":
-        from tz3d.compare.calibrate3d import calibrate_3d_to
+        from tz3d.workflows.compare import calibrate_3d_to
 
         if args.band[0] >= args.band[1]:
             raise ValueError(f"--band {args.band[0]:g} {args.band[1]:g}: the lower edge must lie below the upper")
@@ -314,14 +281,14 @@ def cmd_static(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from tz3d.reports.demo import run_demo
+    from tz3d.workflows.demo import run_demo
 
     run_demo(site_of(args), Path(args.out), quiet=args.quiet)
     return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from tz3d.reports.bench import BenchSettings, run_benchmark
+    from tz3d.workflows.bench import BenchSettings, run_benchmark
 
     site = site_of(args)
     settings = BenchSettings(mesh_size=args.mesh_size, dt_3d=args.dt, receptance_points_3d=args.receptance_points,

@@ -330,35 +330,4 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, mesh_size: float | None, name
             "curves": curves, "band_hz": list(band), "wall_time_s": time.perf_counter() - t0}
 
 
-def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = None, max_iterations: int = 12,
-                    progress=None, band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
-    """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
-    and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
-    from pathlib import Path
-
-    from tz3d.compare.predict import site_for_bundle
-    from tz3d.measurements import read_bundle
-    from tz3d.params import save_site
-    from tz3d.reports.plots import plot_receptances
-    from tz3d.results import atomic_write_json
-
-    bundle = read_bundle(bundle_path)
-    site = site_for_bundle(site, bundle)
-    summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress,
-                           band=band)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    save_site(summary.pop("site"), out / "calibrated_site.toml")
-    curves = []
-    for c in bundle.of_kind("receptance"):
-        m = summary["curves"][c.id]
-        curves += [(f"{c.id} data", c.x, c.y), (f"{c.id} before", np.array(m["frequency_hz"]), np.array(m["before"])),
-                   (f"{c.id} after", np.array(m["frequency_hz"]), np.array(m["after"]))]
-    plot_receptances(curves, out / "calibration.png",
-                     title=f"3D calibration: Phi {summary['objective_before']:.3g} -> {summary['objective_after']:.3g}")
-    summary["bundle"] = str(bundle.path)
-    atomic_write_json(out / "calibration.json", summary)
-    return summary
-
-
-__all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "calibrate_3d_to", "parameters_for", "receptance_data"]
+__all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "parameters_for", "receptance_data"]

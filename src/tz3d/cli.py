@@ -337,17 +337,6 @@ def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, dat
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
 
-def band_hz(text: str) -> float:
-    """--band: a frequency from 0.1 to 5000 Hz."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.1 <= value <= 5000.0:
-        raise argparse.ArgumentTypeError(f"{text} Hz is outside the allowed range [0.1, 5000] Hz of --band")
-    return value
-
-
 def declared(section: str, key: str, kind: type = float):
     """An argparse type for an option that sets a site quantity: parsed as ``kind`` and checked
     against that quantity's declared range (params/), so the option and the site file refuse the
@@ -375,26 +364,26 @@ def declared(section: str, key: str, kind: type = float):
     return parse
 
 
-def iteration_count(text: str) -> int:
-    """--iterations, --max-evaluations: an integer from 1 to 10 000."""
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 1 <= n <= 10_000:
-        raise argparse.ArgumentTypeError(f"{n} is outside the allowed range 1 to 10000")
-    return n
+def bounded(kind: type, low: float, high: float, unit: str = "", name: str = "") -> Callable[[str], float]:
+    """An argparse type: ``kind`` within [low, high] (nan refused), the range in the message."""
+    shown = f"{low:g} to {high:g}" if kind is int else f"[{low:g}, {high:g}]"
+    suffix = f" {unit}" if unit else ""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{text}{suffix} is outside the allowed range {shown}{suffix}"
+                                             f"{' of ' + name if name else ''}")
+        return value
+    return parse
 
 
-def noise_level(text: str) -> float:
-    """--noise: a fraction of each channel's range in [0, 0.5]."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 <= value <= 0.5:  # also refuses nan
-        raise argparse.ArgumentTypeError(f"{text} is outside the allowed range [0, 0.5]")
-    return value
+iteration_count = bounded(int, 1, 10_000)  # --iterations, --max-evaluations
+noise_level = bounded(float, 0.0, 0.5)  # --noise: a fraction of each channel's range
+band_hz = bounded(float, 0.1, 5000.0, "Hz", "--band")  # --band: the fitted frequencies
 
 
 def mesh_size_option(p: argparse.ArgumentParser) -> None:

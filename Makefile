@@ -8,7 +8,7 @@ OUT    ?= out
 
 .PHONY: demo test test-slow bench lint clean petsc
 
-$(STAMP): pyproject.toml scripts/system-deps.sh
+$(STAMP): pyproject.toml scripts/system-deps.sh scripts/apt-missing.sh
 	bash scripts/system-deps.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml scripts/system-deps.sh
 	touch $(STAMP)
 
 # PETSc (Debian's) and petsc4py built for the venv: the 3D model under MPI (solid3d.linear_solver = "petsc")
-$(PETSC): $(STAMP) scripts/petsc.sh
+$(PETSC): $(STAMP) scripts/petsc.sh scripts/apt-missing.sh
 	bash scripts/petsc.sh $(BIN)/python
 	touch $(PETSC)
 

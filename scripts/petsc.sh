@@ -9,18 +9,8 @@ set -euo pipefail
 PY=${1:-.venv/bin/python}
 PETSC_VERSION=3.18.5
 PACKAGES="libpetsc-real3.18-dev openmpi-bin libopenblas0-pthread"  # OpenBLAS: MUMPS factorises 3.3x faster than on the reference BLAS
-missing=()
-for p in $PACKAGES; do
-  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
-done
-if [ ${#missing[@]} -gt 0 ]; then
-  if [ "$(id -u)" != 0 ]; then
-    echo "petsc: missing ${missing[*]}; run as root or install them" >&2
-    exit 1
-  fi
-  apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
-fi
+# shellcheck disable=SC2086
+bash "$(dirname "$0")/apt-missing.sh" petsc $PACKAGES
 if "$PY" -c "import petsc4py; assert petsc4py.__version__ == '$PETSC_VERSION'" 2>/dev/null; then
   exit 0
 fi

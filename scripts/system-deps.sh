@@ -6,15 +6,5 @@ set -euo pipefail
 # Xinerama/gomp (without them: "OSError: libGLU.so.1"), VTK renders off-screen through EGL with
 # Mesa's llvmpipe (libegl1 libgl1-mesa-dri; without any GL library VTK segfaults).
 TZ3D_SYSTEM_PACKAGES=${TZ3D_SYSTEM_PACKAGES:-libglu1-mesa libgl1 libxcursor1 libxft2 libxinerama1 libgomp1 libegl1 libgl1-mesa-dri}
-missing=()
-for p in $TZ3D_SYSTEM_PACKAGES; do
-  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
-done
-if [ ${#missing[@]} -gt 0 ]; then
-  if [ "$(id -u)" != 0 ]; then
-    echo "system-deps: missing ${missing[*]}; run as root or install them" >&2
-    exit 1
-  fi
-  apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${missing[@]}"
-fi
+# shellcheck disable=SC2086
+bash "$(dirname "$0")/apt-missing.sh" system-deps $TZ3D_SYSTEM_PACKAGES

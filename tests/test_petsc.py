@@ -16,25 +16,13 @@ pytest.importorskip("gmsh")
 pytest.importorskip("petsc4py", reason="petsc4py is not installed: scripts/petsc.sh (make petsc) builds it")
 
 from tz3d.cli import main  # noqa: E402
-from tz3d.params import default_site  # noqa: E402
+from tz3d.params import default_site, save_site  # noqa: E402
 from tz3d.simulate import assemble  # noqa: E402
 from tz3d.solvers.linear import PETSC_METHODS, factorize  # noqa: E402
 from tz3d.solvers.static import solve_static  # noqa: E402
 
 SMALL = dict(layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
              solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
-SMALL_TOML = """
-[layout]
-ballasted_length_m = 7.2
-slab_length_m = 2.4
-[analysis]
-lead_in_m = 0.5
-lead_out_m = 0.5
-[solid3d]
-lateral_extent_m = 3.0
-soil_1_thickness_m = 1.0
-soil_2_thickness_m = 1.0
-"""
 
 
 @pytest.fixture
@@ -87,7 +75,7 @@ def test_static_under_mpiexec_matches_pardiso_and_only_rank_0_writes(tmp_path, c
     direct solve to 1e-6 (2-norm), and the output folder holds exactly what a one-process run
     writes (no scratch folders, no partial files of the second rank)."""
     cfg = tmp_path / "small.toml"
-    cfg.write_text(SMALL_TOML)
+    save_site(default_site().replace(**SMALL), cfg)
     ref_out, mpi_out = tmp_path / "direct", tmp_path / "mpi"
     assert main(["static", "--model", "3d", "--config", str(cfg), "--mesh-size", "0.5", "--out", str(ref_out),
                  "--no-renders", "--quiet"]) == 0

@@ -142,8 +142,8 @@ class PETScSolver:
     rest of the pipeline (contact Newton, time stepping) runs unchanged and in step on all
     ranks. ``method``: ``mumps`` (distributed direct), ``gamg`` (smoothed aggregation with the
     rigid-body near-nullspace, CG) or ``hypre`` (BoomerAMG with nodal coarsening, CG); on the
-    default mesh the AMG options need 321 (gamg) and 234 (hypre) iterations to 1e-9, 49 and
-    116 s, against MUMPS's 5.3 s factorisation (docs/benchmarks.md). Each
+    default mesh the AMG options need 323 (gamg) and 234 (hypre) iterations to 1e-9, 53 and
+    147 s, against MUMPS's 5.6 s factorisation (docs/benchmarks.md). Each
     solve starts from the previous solution of the same shape (a time step's neighbour);
     ``iterations`` records the Krylov iterations of every solve. Real matrices only (Debian's
     petsc4py is the real build): complex harmonic systems go to another backend.

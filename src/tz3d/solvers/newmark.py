@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg import lapack
+from scipy.linalg.blas import daxpy
 
 from tz3d.solvers.linear import factorize
 from tz3d.solvers.static import rail_point_load, solve_static
@@ -84,6 +85,21 @@ class ContactColumns:
     def G(self, active: np.ndarray) -> np.ndarray:
         """(n, |active|) columns K_eff^-1 B_active."""
         return self._take(self.cols, active)
+
+    def G_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """K_eff^-1 B_active r without gathering the (n, |active|) columns: in 3D a pass-by step
+        has a few hundred open elements, and copying their columns (strided, 330 MB at the
+        default mesh) cost half a back-substitution per step; one axpy per column reads each
+        column once."""
+        if self.eager:
+            return self.cols[:, active] @ r
+        missing = active[~self.have[active]]
+        if missing.size:
+            self._compute(missing)
+        out = np.zeros(self.B.shape[0])
+        for j, rj in zip(active.tolist(), r.tolist(), strict=True):
+            daxpy(self.cols[j], out, a=rj)  # out += rj col_j, in place
+        return out
 
     def S(self, active: np.ndarray) -> np.ndarray:
         """(nb, |active|) block of B^T K_eff^-1 B."""
@@ -365,7 +381,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         # the new state
         u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
         if active.size:
-            u_new -= cc.G(active) @ r_act
+            u_new -= cc.G_dot(active, r_act)
         else:
             r_act = np.zeros(0)
         acc_new = a0 * (u_new - u) - a2 * v - a3 * acc

@@ -138,8 +138,8 @@ def default_passbys(cache: str):
     "sleeper_ballast_force",
     pytest.param("sleeper_displacement", marks=pytest.mark.xfail(
         reason="issue 12: the 3D foundation (Table 2 moduli) is stiffer than the calibrated 2D springs: "
-               "train-induced 1.5 vs 2.5 mm (-40 %); calibrated on the 2D receptances -27 % "
-               "(docs/model3d.md): the receptances do not pin the quasi-static stiffness", strict=False)),
+               "train-induced 1.5 vs 2.5 mm (-40 %); calibrated on the 2D receptances -27 % over 20-500 Hz, "
+               "-19 / -29 % over 2-500 Hz (docs/model3d.md)", strict=False)),
 ])
 @pytest.mark.slow
 def test_default_site_3d_and_2d_agree_at_sleepers_5_and_11(q, tmp_path_factory):

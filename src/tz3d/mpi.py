@@ -18,8 +18,9 @@ PETSC_HINT = ("the 'petsc' backend needs petsc4py: `make petsc` installs Debian'
 
 @functools.cache
 def petsc():
-    """petsc4py's PETSc module, initialised once per process (with the command line's -options
-    left to PETSc's options database: only those after a ``--petsc`` marker, none by default)."""
+    """petsc4py's PETSc module, initialised once per process without the command line's
+    arguments (they are tz3d's); PETSc options come from the PETSC_OPTIONS environment
+    variable, e.g. ``PETSC_OPTIONS="-tz3d_ksp_monitor"`` (solvers/linear.py)."""
     try:
         import petsc4py
     except ImportError:

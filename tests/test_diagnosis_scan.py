@@ -64,7 +64,7 @@ def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatc
                                                                                "d": 4.0}, 1.1)
     calls = []
 
-    def fake_fit(kind, model, bundle, nuis, jac, fidelity):
+    def fake_fit(kind, model, bundle, nuis, jac, fidelity, gated=False):
         calls.append(kind)
         assert len(model.effects) == 1  # the accepted effect
         assert nuis.factors()["ballasted.ballast_stiffness_n_per_m"] == pytest.approx(1.1)
@@ -94,10 +94,10 @@ def test_forward_selection_adds_a_second_effect_only_when_significant(monkeypatc
     assert site.ballasted.ballast_stiffness_n_per_m == pytest.approx(1.05 * default_site().ballasted.ballast_stiffness_n_per_m)
 
     # an insignificant best refit ends the chain; nothing is refitted once the model is at the noise
-    monkeypatch.setattr(D, "fit_candidate", lambda kind, *a: _fit(kind, {}, 19.5, {}, 1.1))
+    monkeypatch.setattr(D, "fit_candidate", lambda kind, *a, **kw: _fit(kind, {}, 19.5, {}, 1.1))
     assert D.next_effect(default_site(), None, [void], kinds, None, None, 4) is None
     done = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.001]}, 4.2, {}, 1.1)
-    monkeypatch.setattr(D, "fit_candidate", lambda *a: pytest.fail("refitted although at the noise"))
+    monkeypatch.setattr(D, "fit_candidate", lambda *a, **kw: pytest.fail("refitted although at the noise"))
     assert D.next_effect(default_site(), None, [done], kinds, None, None, 4) is None
 
 

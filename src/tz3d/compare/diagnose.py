@@ -382,8 +382,7 @@ def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuis
     chosen proposal's refinement as its own task, submitted as soon as its kind's screening is
     in (costly kinds first)."""
     if client is None:
-        return [fit_candidate(k, site, bundle, baseline, jacobian, fidelity, **({"gated": True} if k in gated else {}))
-                for k in kinds]
+        return [fit_candidate(k, site, bundle, baseline, jacobian, fidelity, gated=k in gated) for k in kinds]
     from dask.distributed import as_completed
 
     common = (site, bundle, baseline, jacobian, fidelity)

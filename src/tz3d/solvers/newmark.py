@@ -74,28 +74,18 @@ class ContactColumns:
                     self.S_cols[j] = S[:, k]
         self.have[idx] = True
 
-    def _take(self, store, active: np.ndarray) -> np.ndarray:
+    def _ensure(self, active: np.ndarray) -> None:
         missing = active[~self.have[active]]
         if missing.size:
             self._compute(missing)
-        if self.eager:
-            return store[:, active]
-        return np.stack([store[j] for j in active], axis=1)
-
-    def G(self, active: np.ndarray) -> np.ndarray:
-        """(n, |active|) columns K_eff^-1 B_active."""
-        return self._take(self.cols, active)
 
     def G_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """K_eff^-1 B_active r without gathering the (n, |active|) columns: in 3D a pass-by step
-        has a few hundred open elements, and copying their columns (strided, 330 MB at the
-        default mesh) cost half a back-substitution per step; one axpy per column reads each
-        column once."""
+        """K_eff^-1 B_active r without gathering the (n, |active|) columns: in 3D the strided
+        copy of the open elements' columns cost half a back-substitution per default-mesh step
+        (113 ms, against 49 ms for one axpy per column, which reads each column once)."""
+        self._ensure(active)
         if self.eager:
             return self.cols[:, active] @ r
-        missing = active[~self.have[active]]
-        if missing.size:
-            self._compute(missing)
         out = np.zeros(self.B.shape[0])
         for j, rj in zip(active.tolist(), r.tolist(), strict=True):
             daxpy(self.cols[j], out, a=rj)  # out += rj col_j, in place
@@ -103,7 +93,10 @@ class ContactColumns:
 
     def S(self, active: np.ndarray) -> np.ndarray:
         """(nb, |active|) block of B^T K_eff^-1 B."""
-        return self._take(self.S_cols, active)
+        self._ensure(active)
+        if self.eager:
+            return self.S_cols[:, active]
+        return np.stack([self.S_cols[j] for j in active], axis=1)
 
 
 @dataclass(frozen=True)
@@ -278,7 +271,6 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     record(0, d_cur, dv_cur)
     closed0 = d_cur > gap
     active = np.flatnonzero(~closed0)  # elements whose correction is not zero: the open ones
-    closed_a = closed0[active]
     r_act = np.zeros(active.size)
     total_iter = 0
     shape = system.rail.shape
@@ -332,8 +324,8 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                 Va = V[:, active]
                 Sa = cc.S(active)
                 ka, ca, ga = kb[active], cb[active], gap[active]
-                Dg = np.where(closed_a, 0.0, -(ka + ca * a1))
-                e = np.where(closed_a, 0.0, ka * ga - ca * vel_const[active])
+                Dg = -(ka + ca * a1)
+                e = ka * ga - ca * vel_const[active]
                 Mx = np.eye(active.size) + Dg[:, None] * Sa[active]
                 rhs_r = np.empty((active.size, 5))
                 rhs_r[:, 0] = Dg * d_lin[active] + e
@@ -365,10 +357,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                 d_all = d_lin + V.T @ F
             vel_all = a1 * d_all + vel_const
             closed_all = (d_all > gap) & (kb * (d_all - gap) + cb * vel_all > 0)
-            if active.size:
-                state_ok = np.array_equal(closed_all[active], closed_a)
-            else:
-                state_ok = True
+            state_ok = not closed_all[active].any()
             outside = np.ones(kb.size, dtype=bool)
             outside[active] = False
             state_ok &= bool(closed_all[outside].all())
@@ -377,7 +366,6 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                 # a gap closes with speed, and the state can then cycle between two neighbours)
                 break
             active = np.flatnonzero(~closed_all)
-            closed_a = closed_all[active]
         # the new state
         u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
         if active.size:
@@ -396,11 +384,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
         da_new = a0 * (d_all - d_cur) - a2 * dv_cur - a3 * da_cur
         dv_cur = dv_cur + dt * ((1 - gamma) * da_cur + gamma * da_new)
         d_cur, da_cur = d_all, da_new
-        # the next step starts from this step's state (elements that closed leave)
-        if active.size:
-            keep = ~closed_a
-            active, closed_a = active[keep], closed_a[keep]
-        record(k, d_cur, dv_cur)
+        record(k, d_cur, dv_cur)  # the next step starts from this step's set of open elements
         if on_step is not None:
             on_step(k, u)
         if progress is not None and (k % progress_every == 0 or k == n_steps):

@@ -7,6 +7,7 @@ distributed backends (CHOLMOD, PARDISO, PETSc) register here as one class each.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from collections.abc import Callable
 from typing import Protocol
@@ -295,6 +296,23 @@ def complex_backend(name: str) -> str:
     direct solver 'auto' picks (AMG/CG and the real PETSc build solve real SPD systems only;
     under mpiexec every rank then sweeps the receptance on its own)."""
     return resolve_backend("auto") if name in ("amg", "petsc") else resolve_backend(name)
+
+
+def blas_beside(backend: str):
+    """Context in which the BLAS thread pool of NumPy and SciPy (OpenBLAS) runs on one thread
+    while ``backend`` solves with threads of its own (PARDISO: MKL's OpenMP threads). OpenBLAS's
+    idle workers spin after every dense call and take the cores PARDISO needs: in a 3D pass-by at
+    the 0.6 m mesh a back-substitution took 98 ms between the step's small dense products
+    against 46 ms alone (docs/benchmarks.md). The dense work beside the solves is small (the
+    contact Newton's 4x4 and open-element systems), so one thread loses nothing there."""
+    if backend != "pardiso":
+        return contextlib.nullcontext()
+    try:
+        from threadpoolctl import threadpool_info, threadpool_limits
+    except ImportError:  # without the fe3d extra's threadpoolctl: as before, only slower
+        return contextlib.nullcontext()
+    # keyed by library prefix (an "openblas" key would be ignored; "blas" would take MKL too)
+    return threadpool_limits(limits={i["prefix"]: 1 for i in threadpool_info() if i["internal_api"] == "openblas"})
 
 
 def factorize(A: sp.spmatrix, backend: str = "superlu", **options) -> Factor:

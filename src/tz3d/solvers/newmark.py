@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 from scipy.linalg.blas import daxpy
 
-from tz3d.solvers.linear import factorize
+from tz3d.solvers.linear import blas_beside, factorize
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
@@ -29,6 +29,7 @@ from tz3d.vehicle import Irregularity, VehicleModel
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
 RHS_BLOCK = 64  # right-hand sides per multi-RHS solve when the columns are computed
+PREFETCH_SLEEPERS = 1  # a sleeper's first open contact element brings this many neighbours' columns
 
 
 def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
@@ -47,13 +48,18 @@ class ContactColumns:
 
     The 2D model has a few dozen elements: all columns are computed at once. The 3D model has a
     contact element per sleeper-bottom node (about a thousand): a column is computed the first
-    time its element opens or carries a gap, and kept.
+    time its element opens or carries a gap, and kept. With ``groups`` (each element's sleeper,
+    0 for none) the first element of a sleeper to open brings the columns of every element of
+    that sleeper and its PREFETCH_SLEEPERS neighbours on either side in one multi-RHS solve: a
+    passing bogie opens every sleeper's elements, a few at a time, and at the default mesh a
+    block of 54 columns costs 37 ms per column against 145 ms for a single one (docs/benchmarks.md).
     """
 
-    def __init__(self, lu, B: sp.csc_matrix, eager: bool) -> None:
+    def __init__(self, lu, B: sp.csc_matrix, eager: bool, groups: np.ndarray | None = None) -> None:
         self.lu, self.B, self.BT = lu, B.tocsc(), B.T.tocsr()
         n, nb = B.shape
         self.eager = eager
+        self.groups = None if groups is None else np.asarray(groups)
         self.have = np.zeros(nb, dtype=bool)
         self.cols = np.zeros((n, nb)) if eager else {}
         self.S_cols = np.zeros((nb, nb)) if eager else {}
@@ -69,13 +75,19 @@ class ContactColumns:
                 self.cols[:, blk] = G
                 self.S_cols[:, blk] = S
             else:
-                for k, j in enumerate(blk):
+                G = np.asfortranarray(G)  # one contiguous column per element: a strided view of
+                for k, j in enumerate(blk):  # a row-major block cost 35x per axpy in G_dot (0.6 m mesh)
                     self.cols[j] = G[:, k]
                     self.S_cols[j] = S[:, k]
         self.have[idx] = True
 
     def _ensure(self, active: np.ndarray) -> None:
         missing = active[~self.have[active]]
+        if missing.size and self.groups is not None:
+            g = np.unique(self.groups[missing])
+            g = g[g > 0]
+            near = np.unique((g[:, None] + np.arange(-PREFETCH_SLEEPERS, PREFETCH_SLEEPERS + 1)).ravel())
+            missing = np.union1d(missing, np.flatnonzero(np.isin(self.groups, near[near > 0]) & ~self.have))
         if missing.size:
             self._compute(missing)
 
@@ -183,13 +195,23 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     ``on_step(k, u)`` is called after every step with the track displacement (read-only; e.g.
     the 3D model's running maxima of the element stresses).
     """
+    if backend is None:  # the 2D matrices are narrow-banded after reordering; 3D: the system's solver
+        backend = "banded-cholesky" if system.solid is None else system.backend
+    with blas_beside(backend):
+        return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end, dt=dt, beta=beta,
+                          gamma=gamma, observe=observe, observe_acc=observe_acc, progress=progress,
+                          backend=backend, on_step=on_step)
+
+
+def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *, x_lead_start: float,
+               x_lead_end: float, dt: float, beta: float, gamma: float, observe, observe_acc,
+               progress: Callable[[int, int], None] | None, backend: str,
+               on_step: Callable[[int, np.ndarray], None] | None) -> PassbyHistory:
     t0 = _time.perf_counter()
     n = system.n_dof
     nc = NewmarkConstants(dt, beta, gamma)
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M, C = system.K, system.M, system.C
-    if backend is None:  # the 2D matrices are narrow-banded after reordering; 3D: the system's solver
-        backend = "banded-cholesky" if system.solid is None else system.backend
     lu = factorize(K + a0 * M + a1 * C, backend, **(system.solver_options if backend == system.backend else {}))
 
     # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
@@ -204,7 +226,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     B = uni.selector(n)
     top, bot = uni.dof_top, uni.dof_bottom
     GBR_T = GR_T[:, top] - np.where(bot >= 0, GR_T[:, np.maximum(bot, 0)], 0.0)  # (n_rail, nb) = E^T K^-1 B
-    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS)
+    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper)
     kb, cb, gap = uni.stiffness, uni.damping, uni.gap
 
     # vehicle

@@ -25,3 +25,17 @@ def uniform_ballasted_site(**changes):
 @pytest.fixture
 def rng():
     return np.random.default_rng(1)
+
+
+@pytest.fixture(scope="module")
+def mesh_cache(tmp_path_factory):
+    """A fresh 3D mesh cache for the module (TZ3D_MESH_CACHE), restored afterwards."""
+    import os
+
+    old = os.environ.get("TZ3D_MESH_CACHE")
+    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
+    yield
+    if old is None:
+        os.environ.pop("TZ3D_MESH_CACHE", None)
+    else:
+        os.environ["TZ3D_MESH_CACHE"] = old

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from tz3d.compare.candidates import scan_wheel_defect
 from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY
 from tz3d.compare.objective import Objective
+from tz3d.effects.kinds.wheel_out_of_roundness import scan_wheel_defect
 from tz3d.layout import build_layout
 from tz3d.measurements import read_bundle
 from tz3d.measurements.synth import default_channels, synthesize

@@ -11,19 +11,6 @@ from tz3d.simulate import assemble, compute_receptance  # noqa: E402
 from tz3d.solvers import rail_point_load, solve_static  # noqa: E402
 
 
-@pytest.fixture(scope="module")
-def mesh_cache(tmp_path_factory):
-    import os
-
-    old = os.environ.get("TZ3D_MESH_CACHE")
-    os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
-    yield
-    if old is None:
-        os.environ.pop("TZ3D_MESH_CACHE")
-    else:
-        os.environ["TZ3D_MESH_CACHE"] = old
-
-
 def wheel_deflection(system, site, at):
     """Rail deflection under one static wheel load above sleeper ``at`` (gravity state removed)."""
     x = system.layout.sleeper_position(at)

@@ -154,17 +154,27 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     kinds = tuple(args.kinds.split(",")) if args.kinds else None
     fidelity = DIAGNOSIS_FIDELITY if args.dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=args.dt)
     diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler, fidelity=fidelity)
+    d3 = None
+    if args.model == "3d":
+        from tz3d.compare.diagnose3d import apply_diagnosis_3d, diagnose_3d
+
+        site3 = site.replace(solid3d={"mesh_size_m": args.mesh_size}) if args.mesh_size else site
+        d3 = diagnose_3d(site3, bundle, diag)
     out = Path(args.out)
-    write_diagnosis(diag, bundle, out, site_name=site.name)
+    write_diagnosis(diag, bundle, out, site_name=site.name, d3=d3)
     if args.apply:
-        new = apply_diagnosis(site, diag, bundle)
+        new = apply_diagnosis(site, diag, bundle) if d3 is None else apply_diagnosis_3d(site, d3)
         path = save_site(new, out / "site.toml")
-        log(args, f"updated site with {len(diag.selected)} effect(s) -> {path}")
+        n = len(diag.selected) if d3 is None else int(d3.best is not None)
+        log(args, f"updated site with {n} effect(s) -> {path}")
     if args.json:
         shown = ("baseline_error", "effects", "selected", "hints", "unexplained")
         from tz3d.results.io import _jsonable
 
-        print(json.dumps({k: v for k, v in diag.to_json().items() if k in shown}, default=_jsonable))
+        doc = {k: v for k, v in diag.to_json().items() if k in shown}
+        if d3 is not None:
+            doc |= {k: v for k, v in d3.to_json().items() if k != "diagnosis_2d"}
+        print(json.dumps(doc, default=_jsonable))
     else:
         sig = ", ".join(f.kind for f in diag.selected) or "none"
         for f in diag.hints:
@@ -456,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("diagnose", help="find which physical effect the model is missing")
     common(p, model=False, data=True)
+    p.add_argument("--model", default="2d", choices=["2d", "3d"],
+                   help="3d: the 2D diagnosis's best candidates refitted in the 3D model (its error before and after)")
+    mesh_size_option(p)
     p.add_argument("--json", action="store_true", help="print the ranking as one JSON object on stdout")
     p.add_argument("--apply", action="store_true", help="write DIR/site.toml with the significant effects")
     p.add_argument("--kinds", help="comma-separated subset of effect kinds")
@@ -471,9 +484,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=noise_level, default=0.03,
                    help="noise level: fraction of each channel's range, in [0, 0.5] (default 0.03)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--form", choices=["same", "independent"], default="same",
-                   help="generating model: tz3d's own 2D model with white noise, or one that differs in form "
-                        "(finer rail, clamped ends, Rayleigh damping, unfitted parameters +-10 %%, non-white noise)")
+    p.add_argument("--form", choices=["same", "independent", "3d"], default="same",
+                   help="generating model: tz3d's own 2D model with white noise, one that differs in form "
+                        "(finer rail, clamped ends, Rayleigh damping, unfitted parameters +-10 %%, non-white noise), "
+                        "or the 3D model (solid3d.mesh_size_m) with that noise")
     p.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     p.add_argument("--no-settlement", action="store_true", help="leave out the settlement channels (fast)")
     commands["synth"] = cmd_synth

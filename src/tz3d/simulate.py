@@ -87,22 +87,17 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     x_start, x_end = passby_span(site)
     x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
     a = site.analysis
-    if dt is None:
-        dt = a.time_step_s if system.solid is None else site.solid3d.time_step_s
+    dt = system.time_step_s if dt is None else dt
     u_gravity = solve_static(system).u
-    tracker = None
-    if system.solid is not None:
-        from tz3d.fe3d.stress import StressTracker
-
-        centre = system.solid.index[system.solid.nodal_dofs[2, system.solid.sleeper_centre_nodes]]
-        observe = sp.vstack([observe, sp.csr_matrix((np.ones(centre.size), (np.arange(centre.size), centre)),
-                                                    shape=(centre.size, n))]).tocsr()
+    observer = None
+    n_own = observe.shape[0]
+    if system.passby_observer is not None:  # the model's extra outputs (3D: stresses, frames)
         n_steps = int(np.ceil((x_start - x_end) / (site.vehicle.speed_m_per_s * dt) - 1e-9))
-        tracker = StressTracker(system, u_gravity, np.unique(np.linspace(0, n_steps, frames).round().astype(int))
-                                if frames else ())
+        observer = system.passby_observer(system, u_gravity, n_steps, frames)
+        observe = sp.vstack([observe, observer.rows]).tocsr()
     h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
                                beta=a.newmark_beta, gamma=a.newmark_gamma, observe=observe,
-                               observe_acc=sel, progress=progress, on_step=tracker)
+                               observe_acc=sel, progress=progress, on_step=observer)
     o = h.observed
     parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
         ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",
@@ -131,15 +126,15 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
             "rail_bending_moment_at_point": (("time", "point"), o[:, 5 * ns + npt:5 * ns + 2 * npt]),
             "static_rail_displacement_at_point": (("point",), g[:npt]),
             "static_rail_bending_moment_at_point": (("point",), g[npt:])}).assign_coords(point_x=("point", points))
-    if tracker is not None:
-        ds = ds.merge(_solid_passby_fields(system, h, o[:, 5 * ns + 2 * npt:], tracker))
+    if observer is not None:
+        ds = ds.merge(observer.fields(h.time, o[:, n_own:]))
     ds.attrs.update(run_metadata(
         model, site.digest(), time.perf_counter() - t0, n + 8, h.time.size - 1, kind="passby",
         dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,
         axle_load_kg=site.vehicle.axle_load_kg, site_name=site.name,
         newton_iterations=h.newton_iterations, solver_wall_time_s=h.wall_time_s,
         initial_state="static equilibrium under gravity with the vehicle at its start position",
-        **(solver_metadata(system) if system.solid is not None else {})))
+        **(observer.attrs if observer is not None else {})))
     return annotate(ds)
 
 
@@ -200,43 +195,12 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
                        "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
                        "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])})
         extra = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
-                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **solver_metadata(system)}
+                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **system.solver_metadata()}
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, 0, kind="static",
                                  site_name=site.name, contact_iterations=st.iterations,
                                  open_contacts=int((~st.closed).sum()), **extra))
     return annotate(ds)
-
-
-def solver_metadata(system: TrackSystem) -> dict:
-    """Which linear solver ran, and on how many MPI ranks (result attributes of 3D runs)."""
-    from tz3d import mpi
-
-    method = system.solver_options.get("method")
-    return {"linear_solver": system.backend + (f" ({method})" if method else ""), "mpi_ranks": mpi.size()}
-
-
-def _solid_passby_fields(system: TrackSystem, h, centre: np.ndarray, tracker) -> xr.Dataset:
-    """The 3D pass-by's extra variables: sleeper-centre displacement, element stresses, frames."""
-    from tz3d.fe3d.stress import element_centres
-
-    pr = system.probes
-    full = np.full((h.time.size, pr.sleeper.size), np.nan)
-    full[:, pr.sleeper > 0] = centre
-    e = tracker.elements
-    c = element_centres(system)[e]
-    data = {"sleeper_displacement_centre": (("time", "sleeper"), full),
-            "p_ini": (("element",), tracker.p_ini), "q_ini": (("element",), tracker.q_ini),
-            "p_am": (("element",), tracker.p_am), "q_am": (("element",), tracker.q_am),
-            "material": (("element",), system.solid.tmesh.material_of_element[e].astype(np.int32))}
-    coords = {"element": e, "element_x": ("element", c[:, 0]), "element_y": ("element", c[:, 1]),
-              "element_z": ("element", c[:, 2])}
-    if tracker.frames:
-        steps = sorted(tracker.frames)
-        data["displacement_frames"] = (("frame", "node", "component"), np.stack([tracker.frames[k] for k in steps]))
-        coords.update({"frame": np.arange(len(steps)), "frame_time": ("frame", h.time[steps]),
-                       "component": ["x", "y", "z"]})
-    return xr.Dataset(data, coords=coords)
 
 
 REDUCED_FROM = 12  # the 3D sweep uses the reduced-order model above this many frequencies

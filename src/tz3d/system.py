@@ -9,12 +9,34 @@ springs / contact) and named probes.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 import scipy.sparse as sp
 
 from tz3d.layout import Layout
+
+if TYPE_CHECKING:
+    import xarray
+
+    from tz3d.fe3d.assemble import SolidModel
+
+
+class PassbyObserver(Protocol):
+    """A model's extra outputs of a pass-by (the 3D model: sleeper-centre displacements, the
+    element stresses of the settlement law, displacement frames), made by the system's
+    ``passby_observer``. The pass-by observes ``rows`` with its own observations, calls the
+    observer after every step with the track displacement (read-only), and merges
+    ``fields(time, observed_rows)`` into its result; ``attrs`` go to the result's attributes."""
+
+    rows: sp.csr_matrix
+    attrs: dict
+
+    def __call__(self, k: int, u: np.ndarray) -> None: ...
+
+    def fields(self, time: np.ndarray, observed: np.ndarray) -> xarray.Dataset: ...
 
 
 @dataclass(frozen=True)
@@ -138,14 +160,31 @@ class TrackSystem:
     probes: Probes
     layout: Layout
     backend: str = "superlu"  # sparse direct solver for this system's size (solvers.linear)
-    solid: object = None  # the 3D model's mesh and dof maps (fe3d.SolidModel); None in 2D
+    solid: SolidModel | None = None  # the 3D model's mesh and dof maps; None in 2D
     solver_options: dict = dataclasses.field(default_factory=dict)  # extra arguments of the backend
+    banded: bool = False  # narrow-banded matrices (a beam model): banded solvers for time steps and sweeps
+    time_step_s: float = 1e-3  # the model's pass-by time step unless a run asks for another
+    # (system, u_gravity, n_steps, frames) -> PassbyObserver: the model's extra pass-by outputs
+    passby_observer: Callable[..., PassbyObserver] | None = None
 
     def factorize(self, A: sp.spmatrix):
         """Factorise (or precondition) a matrix of this system with its backend."""
         from tz3d.solvers.linear import factorize
 
         return factorize(A, self.backend, **self.solver_options)
+
+    def solver_metadata(self) -> dict:
+        """Which linear solver runs, and on how many MPI ranks (result attributes of 3D runs)."""
+        from tz3d import mpi
+
+        method = self.solver_options.get("method")
+        return {"linear_solver": self.backend + (f" ({method})" if method else ""), "mpi_ranks": mpi.size()}
+
+    @property
+    def step_backend(self) -> str:
+        """The solver of the time integration's effective stiffness: banded Cholesky for a
+        beam model, else the system's backend."""
+        return "banded-cholesky" if self.banded else self.backend
 
     @property
     def n_dof(self) -> int:

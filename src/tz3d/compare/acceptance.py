@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tz3d.effects.registry import get
 from tz3d.params import Effect, default_site
 
 KW0 = {"ballasted": {"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}}
@@ -117,27 +118,14 @@ def threshold_from_nulls(records: list[dict]) -> float:
 
 
 def magnitude(kind: str, p: dict) -> float:
-    """The one number a user quotes for an effect."""
-    return {"voided_sleepers": lambda: p["gaps_m"][0], "ballast_shear_coupling": lambda: p["k_w_n_per_m"],
-            "support_stiffness_variation": lambda: p["factor"], "under_sleeper_pads": lambda: p["k_n_per_m"],
-            "wheel_out_of_roundness": lambda: p["amplitude_m"], "rail_irregularity": lambda: p["depth_m"]}[kind]()
-
-
-MAGNITUDE_KEY = {"voided_sleepers": "gaps_m", "ballast_shear_coupling": "k_w_n_per_m",
-                 "support_stiffness_variation": "factor", "under_sleeper_pads": "k_n_per_m",
-                 "wheel_out_of_roundness": "amplitude_m", "rail_irregularity": "depth_m"}
+    """The one number a user quotes for an effect (its registry entry's magnitude_key)."""
+    return get(kind).magnitude(p)
 
 
 def located(kind: str, fitted: dict, truth: dict) -> bool:
-    """At the right place: sleepers within one of the truth's centre, the right wheel, a dip
-    within one bay."""
-    if kind in ("voided_sleepers", "support_stiffness_variation"):
-        return abs(float(np.mean(fitted["sleepers"])) - float(np.mean(truth["sleepers"]))) <= 1.0
-    if kind == "wheel_out_of_roundness":
-        return fitted["wheel"] == truth["wheel"]
-    if kind == "rail_irregularity":
-        return abs(fitted["center_x_m"] - truth["center_x_m"]) <= default_site().layout.sleeper_spacing_m
-    return True
+    """At the right place, as the kind's registry entry says (sleepers within one of the
+    truth's centre, the right wheel, a dip within one bay)."""
+    return get(kind).near(fitted, truth, default_site().layout.sleeper_spacing_m)
 
 
 def visibility(case: Case) -> dict[str, float]:
@@ -208,7 +196,7 @@ def judge_case(record: dict) -> dict:
         hit = same[0] if same else None
         entry = {"kind": kind, "found": hit is not None, "located": bool(hit) and located(kind, hit["parameters"], p)}
         if hit:
-            key = MAGNITUDE_KEY[kind]
+            key = get(kind).magnitude_key
             entry["magnitude"] = magnitude(kind, hit["parameters"])
             entry["truth"] = magnitude(kind, p)
             iv = hit["intervals"].get(key)
@@ -268,11 +256,4 @@ def table(records: list[dict]) -> str:
 
 
 def _location(p: dict, kind: str) -> str:
-    if "sleepers" in p:
-        s = p["sleepers"]
-        return f"sleepers {s[0]}-{s[-1]}" if len(s) > 1 else f"sleeper {s[0]}"
-    if kind == "wheel_out_of_roundness":
-        return f"wheel {p['wheel']}, {p['wavelength_m']:.3f} m"
-    if kind == "rail_irregularity":
-        return f"x {p['center_x_m']:.2f} m, {p['length_m']:.2f} m long"
-    return "-"
+    return get(kind).location(p)

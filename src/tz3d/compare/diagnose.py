@@ -29,11 +29,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare import evidence as ev
-from tz3d.compare.candidates import PROPOSERS, Proposal
+from tz3d.compare.candidates import Proposal
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
+from tz3d.effects.registry import get
+from tz3d.effects.registry import kinds as registered_kinds
 from tz3d.measurements import Bundle, read_bundle
-from tz3d.params import EFFECT_KEYS, Effect, Site
+from tz3d.params import Effect, Site
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
@@ -42,9 +44,7 @@ MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's mis
 HINT_EVIDENCE = 0.5 * MIN_EVIDENCE  # a candidate below significance with this evidence (and the share) is a hint
 NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
-REPEATABLE = ("voided_sleepers", "support_stiffness_variation", "rail_irregularity")  # local kinds: may occur twice
 DIAGNOSIS_FIDELITY = Fidelity(dt=2e-3, max_frequencies=80, settlement=False)
-TIME_ONLY = ("wheel_out_of_roundness", "rail_irregularity")  # effects invisible in a hammer test
 
 
 LOGGER = logging.getLogger("tz3d.diagnose")
@@ -193,6 +193,26 @@ def periodic_wavelengths(obj: Objective, site: Site, r: np.ndarray, n: int = 3) 
     return [v / p for p in peaks]
 
 
+@dataclass(frozen=True)
+class ScreenContext:
+    """What a kind's own screening (its registry entry's ``scan``) works with: the screening
+    objective and the baseline model, the bundle, the baseline residual, ``columns(cols, r0,
+    bounds)`` (the least misfit of r0 plus a bounded combination of response columns, the
+    nuisance factors profiled: J, coefficients, nuisance moves), the prior's share of J and
+    the number of nuisance factors."""
+
+    obj: Objective
+    site: Site
+    bundle: Bundle
+    r_base: np.ndarray
+    columns: object
+    prior0: float
+    n_nuisance: int
+
+    def periodic_wavelengths(self) -> list[float]:
+        return periodic_wavelengths(self.obj, self.site, self.r_base)
+
+
 @dataclass
 class Screening:
     """What the screening of one kind found: the proposals, the (estimated J, start theta,
@@ -213,7 +233,7 @@ SCREEN_CHUNK = 48  # proposals per screening task of a kind proposed by a list (
 def _screen_setup(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
                   fidelity: Fidelity):
     obj = Objective(bundle, fidelity)
-    scr = Objective(bundle, fidelity, kinds=("time_history",)) if kind in TIME_ONLY else obj
+    scr = Objective(bundle, fidelity, kinds=("time_history",)) if get(kind).time_only else obj
     jac = jacobian[obj.rows([c.id for c in scr.channels])] if scr.channels else None
     return obj, scr, jac
 
@@ -224,8 +244,8 @@ def screen_kind(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacob
     the i-th, so that a long list is screened by several workers; scans are not split)."""
     t0 = time.perf_counter()
     base_site = baseline.apply(site)
-    scanned_kinds = ("wheel_out_of_roundness", "support_stiffness_variation")
-    props = PROPOSERS[kind](site, bundle) if kind not in scanned_kinds else None  # None: proposed by a scan
+    entry = get(kind)
+    props = entry.propose(site, bundle) if entry.scan is None else None  # None: proposed by the kind's scan
     if props == []:
         return Screening(kind, [], [], 0.0, 0, 0.0, Fit(kind, {}, float("inf"), {}, {}, 0, 0, 0.0,
                                                          message="already part of the model"))
@@ -236,22 +256,15 @@ def screen_kind(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacob
                                                          message="invisible in these channels"))
     r_base = scr.residual(base_site)  # also fixes the alignment shifts for the screening
     lf0 = baseline.log_factors
-    if kind == "wheel_out_of_roundness":
-        from tz3d.compare.candidates import scan_wheel_defect
-
-        scanned = scan_wheel_defect(scr, base_site, r_base, periodic_wavelengths(scr, base_site, r_base))
-        props = [p for _, p in scanned]
-        prior0 = float(np.sum(prior_residual(lf0) ** 2))
-        screened = [(J + prior0, p.theta0, np.zeros(lf0.size), k) for k, (J, p) in enumerate(scanned)]
-    elif kind == "support_stiffness_variation":
-        from tz3d.compare.candidates import scan_support_blocks
-
+    if entry.scan is not None:
         def columns(cols, r0, bounds):
             return _screen_columns(cols, r0, jac, lf0, bounds)
 
-        blocks = scan_support_blocks(scr, base_site, bundle, r_base, columns)
-        props = [p for _, _, p in blocks]
-        screened = [(J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(blocks)]
+        ctx = ScreenContext(scr, base_site, bundle, r_base, columns, float(np.sum(prior_residual(lf0) ** 2)),
+                            lf0.size)
+        scanned = entry.scan(ctx)
+        props = [p for _, _, p in scanned]
+        screened = [(J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(scanned)]
     else:
         i, n = part
         screened = [(*_screen(scr, base_site, r_base, props[k], jac, lf0), k) for k in range(i, len(props), n)]
@@ -271,8 +284,7 @@ def chosen_proposals(sc: Screening, n_refine: int = 2) -> list[tuple]:
     """The screened proposals to refine: the best, its variants (the same family: a spot's
     extents, a dip's lengths), or others close to it when it has no family."""
     props, screened = sc.props, sc.screened
-    if sc.kind == "support_stiffness_variation":
-        n_refine = max(n_refine, 3)  # extents differ little in the linear screening: refine three
+    n_refine = max(n_refine, get(sc.kind).refine_n)  # e.g. a spot's extents: three
     chosen = [screened[0]]
     family = props[screened[0][3]].family
     for cand in screened[1:]:
@@ -368,12 +380,6 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
     return best_refinement(sc, fits)
 
 
-# the kinds' typical cost, longest first (measured: dips ~130-150 s, wheel ~105-125 s, spots ~100 s,
-# voids ~50-80 s, pads ~35-60 s); tasks go to the workers in this order
-COST_ORDER = ("rail_irregularity", "wheel_out_of_roundness", "support_stiffness_variation", "voided_sleepers",
-              "under_sleeper_pads", "ballast_shear_coupling")
-
-
 def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
               fidelity: Fidelity, client=None, gated: tuple[str, ...] = ()) -> list[Fit]:
     """fit_candidate for every kind (results in ``kinds``' order; those in ``gated`` refined
@@ -386,11 +392,12 @@ def fit_kinds(kinds: tuple[str, ...], site: Site, bundle: Bundle, baseline: Nuis
     from dask.distributed import as_completed
 
     common = (site, bundle, baseline, jacobian, fidelity)
-    order = sorted(kinds, key=lambda k: COST_ORDER.index(k) if k in COST_ORDER else len(COST_ORDER))
+    # the kinds' typical cost, longest first (cost_rank; measured: dips ~130-150 s, wheel ~105-125 s,
+    # spots ~100 s, voids ~50-80 s, pads ~35-60 s); tasks go to the workers in this order
+    order = sorted(kinds, key=lambda k: get(k).cost_rank)
     futures, parts_of, pending = {}, {}, {}
     for k in order:
-        n = 1 if k in ("wheel_out_of_roundness", "support_stiffness_variation") else \
-            max(1, math.ceil(len(PROPOSERS[k](site, bundle)) / SCREEN_CHUNK))
+        n = 1 if get(k).scan is not None else max(1, math.ceil(len(get(k).propose(site, bundle)) / SCREEN_CHUNK))
         parts_of[k] = [None] * n
         for i in range(n):
             fut = client.submit(screen_kind, k, *common, (i, n), pure=False)
@@ -540,10 +547,11 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     bundle = read_bundle(bundle) if not isinstance(bundle, Bundle) else bundle
     site = site_for_bundle(site, bundle)
     obj = Objective(bundle, fidelity)
-    kinds = tuple(EFFECT_KEYS) if kinds is None else kinds
-    unknown = [k for k in kinds if k not in EFFECT_KEYS]
+    every = registered_kinds()
+    kinds = tuple(k for k, e in every.items() if e.screened_by_default) if kinds is None else kinds
+    unknown = [k for k in kinds if k not in every]
     if unknown:
-        raise ValueError(f"unknown effect kind(s) {unknown}; allowed: {', '.join(EFFECT_KEYS)}")
+        raise ValueError(f"unknown effect kind(s) {unknown}; allowed: {', '.join(every)}")
     from tz3d.compare.parallel import dask_client
 
     with (dask_client(scheduler) if parallel else contextlib.nullcontext()) as client:
@@ -561,7 +569,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
         promising = promising_kinds(base, ranked, accepted, groups)
         later: list[Fit] = []
-        while accepted and len(accepted) < MAX_EFFECTS and (promising or accepted[-1].kind in REPEATABLE):
+        while accepted and len(accepted) < MAX_EFFECTS and (promising or get(accepted[-1].kind).repeatable):
             nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
             if nxt is None:
                 break
@@ -636,7 +644,7 @@ def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit],
     peers = peer_levels(levels, groups or {})
     worst = max((last.per_channel.get(c, 0.0) / peers[c] - 1.0 for c in rest if (groups or {}).get(c)), default=0.0)
     again = excess >= 1.0 or worst >= 1.0
-    out += [a.kind for a in accepted if a.kind in REPEATABLE and again and a.kind not in out]
+    out += [a.kind for a in accepted if get(a.kind).repeatable and again and a.kind not in out]
     return tuple(out)
 
 
@@ -653,8 +661,8 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     if last.J_data - NOISE_FLOOR * n_channels < MIN_EVIDENCE:
         return None
     given = [f.kind for f in accepted]
-    todo = [k for k in kinds if k not in given or k in REPEATABLE]
-    gated = () if last.kind not in REPEATABLE or last.kind in todo else (last.kind,)
+    todo = [k for k in kinds if k not in given or get(k).repeatable]
+    gated = () if not get(last.kind).repeatable or last.kind in todo else (last.kind,)
     todo += list(gated)
     if not todo:
         return None

@@ -1,10 +1,15 @@
-"""The effects catalogue (``tz-effects/1``): meaning, bounds and signature of each kind.
+"""The effects (``tz-effects/1``): one module per kind in :mod:`tz3d.effects.kinds`, each
+registering an :class:`~tz3d.effects.registry.EffectKind` with its keys and bounds, its
+meaning and signature, how it changes the 2D and the 3D model, and how the diagnosis looks
+for it. The assemblers, the diagnosis and the reports read the registry
+(:func:`tz3d.effects.registry.kinds`)."""
 
-The keys and bounds are declared in :mod:`tz3d.params.effects`; the 2D model applies them in
-:func:`tz3d.track2d.support_properties` (track) and :func:`tz3d.vehicle.build_irregularity`
-(wheel and rail).
-"""
+from tz3d.effects.registry import EffectKind, KeySpec
 
-from tz3d.effects.catalogue import CATALOGUE, EffectInfo, describe_effects
+__all__ = ["EffectKind", "KeySpec", "describe_effects"]
 
-__all__ = ["CATALOGUE", "EffectInfo", "describe_effects"]
+
+def describe_effects() -> str:
+    from tz3d.effects.catalogue import describe_effects as describe
+
+    return describe()

@@ -18,15 +18,14 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from tz3d.effects.registry import EffectKind, SolidContact, SolidElements, get, kinds
 from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.params.solid import MATERIALS, material
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
-from tz3d.track2d.elements import Triplets
+from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 
-SUPPORTED_EFFECTS_3D = ("voided_sleepers", "support_stiffness_variation", "under_sleeper_pads",
-                        "wheel_out_of_roundness", "rail_irregularity")
 # the layers a soft or hard spot changes under its sleepers: the 2D model's ballast and subgrade
 # springs stand for the ballast, the sub-ballast and the first soil layer (docs/model3d.md)
 SPOT_LAYERS = ("ballast", "sub_ballast", "soil_1")
@@ -260,40 +259,47 @@ def _match_nodes(p: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-7)
     return b[j]
 
 
+def acts_in_3d(kind: EffectKind) -> bool:
+    return not kind.refused_in_3d and any(h is not None for h in (kind.solid_elements, kind.solid_contact,
+                                                                  kind.irregularity))
+
+
+def supported_effects_3d() -> tuple[str, ...]:
+    return tuple(name for name, kind in kinds().items() if acts_in_3d(kind))
+
+
 def _check_effects(site: Site) -> None:
     for e in site.effects:
-        if e.kind == "ballast_shear_coupling":
-            raise ValueError("effect 'ballast_shear_coupling' is a 2D-model device (springs between the ballast "
-                             "masses); in the 3D continuum the ballast's shear stiffness (G = E / 2(1 + nu) of "
-                             "materials3d) couples neighbouring sleepers already: fit the ballast modulus instead")
-        if e.kind not in SUPPORTED_EFFECTS_3D:
+        kind = get(e.kind)
+        if kind.refused_in_3d:
+            raise ValueError(f"effect {e.kind!r} is {kind.in_3d}")
+        if not acts_in_3d(kind):
             raise ValueError(f"effect {e.kind!r} is not modelled in the 3D model yet; the 3D model takes "
-                             f"{', '.join(SUPPORTED_EFFECTS_3D)}")
+                             f"{', '.join(supported_effects_3d())}")
 
 
 def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
-    """Per element, the factor on its Young's modulus from the site's soft and hard spots
-    (support_stiffness_variation): the SPOT_LAYERS elements whose centre lies in the bays of
-    the spot's sleepers (x within half a spacing of each) and under the sleeper (y below half
-    its length); and solid3d.slab_support_modulus_factor on the sub-ballast and first soil
-    layer under the base slab. Ones without either."""
+    """Per element, the factor on its Young's modulus: from the site's effects that change the
+    support (soft and hard spots, wedges: their ``solid_elements``, given the SPOT_LAYERS
+    elements under the sleepers, y below half the sleeper length), and
+    solid3d.slab_support_modulus_factor on the sub-ballast and first soil layer under the base
+    slab. Ones without either."""
     mesh = tmesh.mesh
     out = np.ones(mesh.t.shape[1])
-    spots = [e for e in site.effects if e.kind == "support_stiffness_variation"]
+    element_kinds = [(get(e.kind).solid_elements, e.parameters) for e in site.effects
+                     if get(e.kind).solid_elements is not None]
     slab_factor = site.solid3d.slab_support_modulus_factor
-    if not spots and slab_factor == 1.0:
+    if not element_kinds and slab_factor == 1.0:
         return out
     c = mesh.p[:, mesh.t].mean(axis=1)  # element centres (3, ne)
     if slab_factor != 1.0:  # the base slab's support
         below = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in ("sub_ballast", "soil_1")])
         out[below & (c[0] < 0) & (c[1] <= site.solid3d.base_slab_half_width_m + 1e-9)] *= slab_factor
     layers = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in SPOT_LAYERS])
-    L = site.layout.sleeper_spacing_m
-    under = layers & (c[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9)
-    for e in spots:
-        for s in e.parameters["sleepers"]:
-            x_s = (s - 0.5) * L
-            out[under & (np.abs(c[0] - x_s) <= L / 2 + 1e-9)] *= e.parameters["factor"]
+    ctx = SolidElements(out, c, layers & (c[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9),
+                        site.layout.sleeper_spacing_m)
+    for apply, params in element_kinds:  # soft and hard spots, wedges: as each kind's registry entry says
+        apply(params, ctx)
     return out
 
 
@@ -334,16 +340,11 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
         k_n = 1.0 / (1.0 / k_n + 1.0 / (k_usp * share))
     for axis in (0, 1):  # tangential ties
         t.spring(nodal[axis, sl_nodes], nodal[axis, partner], k_n, np.zeros_like(k_n))
-    c_n = np.zeros_like(k_n)
-    for e in site.effects:
-        if e.kind == "under_sleeper_pads":  # added pads, in series with the contact (and the site's pads)
-            k_n, c_n = pads_in_series(k_n, c_n, e.parameters["k_n_per_m"], e.parameters["c_ns_per_m"],
-                                      areas[sl_nodes], sleeper_of_node)
-    gap = np.zeros(sl_nodes.size)
-    for e in site.effects:
-        if e.kind == "voided_sleepers":
-            for s, g in zip(e.parameters["sleepers"], e.parameters["gaps_m"], strict=True):
-                gap[sleeper_of_node == s] += g
+    contact = SolidContact(k_n, np.zeros_like(k_n), np.zeros(sl_nodes.size), areas[sl_nodes], sleeper_of_node)
+    for e in site.effects:  # added pads (in series), voids (gaps): as each kind's registry entry says
+        if (apply := get(e.kind).solid_contact) is not None:
+            apply(e.parameters, contact)
+    k_n, c_n, gap = contact.k, contact.c, contact.gap
 
     # base slab on the sub-ballast (slab_support = "contact"): the same penalty contact, a void
     # under the slab end where the site gives one
@@ -353,10 +354,7 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
 
     # rail on rail pads, tied to the node under each rail seat
     lay = build_layout(site)
-    nn = lay.n_nodes
-    rail_dofs = t.new_dofs(2 * nn).reshape(nn, 2)
-    rw, rth = rail_dofs[:, 0], rail_dofs[:, 1]
-    t.beam_chain(rw, rth, site.rail.bending_stiffness_n_m2, site.rail.mass_per_length_kg_per_m, lay.element_length, G)
+    rw, rth = t.rail(site, lay, G)
     z_top = np.where(lay.sleeper > 0, -geom.sleeper_height, -(geom.pad_thickness + geom.block_height))
     seat_pts = np.stack([lay.sleeper_x, np.full(lay.sleeper.size, geom.rail_offset), z_top])
     seat_nodes = _nodes_at(p, seat_pts)
@@ -375,13 +373,10 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
 
     # constraints: fixed bottom, u_y = 0 on the symmetry plane, rail-end slopes (as in 2D)
     fixed = [nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel(),
-             nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])], np.array([rth[0], rth[-1]])]
-    if site.layout.rail_end_condition == "clamped":
-        fixed.append(np.array([rw[0], rw[-1]]))
+             nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])],
+             rail_end_constraints(rw, rth, site.layout.rail_end_condition)]
     n_full = t.n
-    free = np.setdiff1d(np.arange(n_full), np.concatenate(fixed))
-    index = -np.ones(n_full, dtype=int)
-    index[free] = np.arange(free.size)
+    free, index = free_dofs(n_full, np.concatenate(fixed))
 
     def full(A, store):
         extra = _coo(store, n_full)
@@ -396,9 +391,7 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     c_uni = np.concatenate([c_n, np.zeros_like(k_slab)])
     t.spring(uni_top, uni_bot, k_uni, c_uni)
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
-    f = np.concatenate([fs, np.zeros(n_full - n_solid)])
-    for d, val in t.load:
-        np.add.at(f, d, val)
+    f = t.load_vector(np.concatenate([fs, np.zeros(n_full - n_solid)]))
     # geostatic state: rollers on the absorbing boundaries; their reactions become constant
     # boundary tractions, so that the dashpot-bounded model rests in that state under gravity
     rollers = np.concatenate([nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["lateral"]])],
@@ -418,8 +411,11 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                     rail_node=lay.node_at(lay.sleeper_x))
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
                        seat_nodes, centre_nodes, modulus_factor=factors)
+    from tz3d.fe3d.stress import SolidPassbyObserver
+
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
-                       solver_options=options)
+                       solver_options=options, time_step_s=site.solid3d.time_step_s,
+                       passby_observer=SolidPassbyObserver)
 
 
 def pads_in_series(k: np.ndarray, c: np.ndarray, k_pad: float, c_pad: float, area: np.ndarray,

@@ -112,3 +112,46 @@ class StressTracker:
         np.maximum(self.q_am, q, out=self.q_am)
         if k in self.frame_steps:
             self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)
+
+
+class SolidPassbyObserver:
+    """The 3D model's extra pass-by outputs (a :class:`tz3d.system.PassbyObserver`): the
+    vertical displacement at each sleeper's centre, the geomaterial elements' stresses of the
+    settlement law (:class:`StressTracker`: p_ini, q_ini, p_am, q_am) and, with ``frames`` > 0,
+    that many snapshots of the nodal displacement increment (renders)."""
+
+    def __init__(self, system, u_gravity: np.ndarray, n_steps: int, frames: int = 0) -> None:
+        solid = system.solid
+        self.system = system
+        centre = solid.index[solid.nodal_dofs[2, solid.sleeper_centre_nodes]]
+        self.rows = sp.csr_matrix((np.ones(centre.size), (np.arange(centre.size), centre)),
+                                  shape=(centre.size, system.n_dof))
+        steps = np.unique(np.linspace(0, n_steps, frames).round().astype(int)) if frames else ()
+        self.tracker = StressTracker(system, u_gravity, steps)
+        self.attrs = system.solver_metadata()
+
+    def __call__(self, k: int, u: np.ndarray) -> None:
+        self.tracker(k, u)
+
+    def fields(self, time: np.ndarray, observed: np.ndarray):
+        import xarray as xr
+
+        system, tracker = self.system, self.tracker
+        pr = system.probes
+        full = np.full((time.size, pr.sleeper.size), np.nan)
+        full[:, pr.sleeper > 0] = observed
+        e = tracker.elements
+        c = element_centres(system)[e]
+        data = {"sleeper_displacement_centre": (("time", "sleeper"), full),
+                "p_ini": (("element",), tracker.p_ini), "q_ini": (("element",), tracker.q_ini),
+                "p_am": (("element",), tracker.p_am), "q_am": (("element",), tracker.q_am),
+                "material": (("element",), system.solid.tmesh.material_of_element[e].astype(np.int32))}
+        coords = {"element": e, "element_x": ("element", c[:, 0]), "element_y": ("element", c[:, 1]),
+                  "element_z": ("element", c[:, 2])}
+        if tracker.frames:
+            steps = sorted(tracker.frames)
+            data["displacement_frames"] = (("frame", "node", "component"),
+                                           np.stack([tracker.frames[k] for k in steps]))
+            coords.update({"frame": np.arange(len(steps)), "frame_time": ("frame", time[steps]),
+                           "component": ["x", "y", "z"]})
+        return xr.Dataset(data, coords=coords)

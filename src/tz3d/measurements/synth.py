@@ -13,7 +13,11 @@ Two forms of the generating model:
   masses and suspension) perturbed by up to 10 %, and noise that is not white: low-pass
   coloured noise, a slow drift, a sensor zero offset and a few outliers in time histories;
   frequency-correlated errors, more scatter where the coherence is low, and outliers in
-  receptances.
+  receptances;
+- ``form="3d"``: the 3D solid-FE model (mesh ``solid3d.mesh_size_m``, its own time step) with
+  the independent form's noise: data for the 3D stage of a diagnosis (``diagnose --model 3d``)
+  and a 2D diagnosis that must work across model forms (settlement channels, if asked for,
+  still come from the 2D loop).
 """
 
 from __future__ import annotations
@@ -57,7 +61,7 @@ UNFITTED_SPREAD = 0.1
 INDEPENDENT_FORM = {"layout": {"elements_per_bay": 8, "rail_end_condition": "clamped"},
                     "analysis": {"newmark_beta": 0.3025, "newmark_gamma": 0.6}}
 RAYLEIGH_BETA_S = 2e-5  # stiffness-proportional damping added to C (zeta = pi f beta: 0.6 % at 100 Hz)
-FORMS = ("same", "independent")
+FORMS = ("same", "independent", "3d")
 
 
 @dataclass(frozen=True)
@@ -175,15 +179,23 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
 
     if form not in FORMS:
         raise ValueError(f"form {form!r}: allowed {', '.join(FORMS)}")
-    independent = form == "independent"
+    independent = form in ("independent", "3d")  # the 3d form: the independent form's noise
     rng = np.random.default_rng(seed)
     channels = default_channels() if channels is None else channels
     truth_site, factors = perturbed(site, rng, parameter_spread)
     unfitted: dict[str, float] = {}
-    if independent:
+    if form == "independent":
         truth_site, unfitted = perturbed(truth_site.replace(**INDEPENDENT_FORM), rng, UNFITTED_SPREAD, UNFITTED)
     truth_site = truth_site.with_effects(*effects)
-    system = independent_system(truth_site) if independent else None
+    model = "3d" if form == "3d" else "2d"
+    if form == "3d":
+        from tz3d.simulate import assemble
+
+        system = assemble(truth_site, "3d")
+        dt = truth_site.solid3d.time_step_s  # the 3D model's own step; sampled at least that coarsely
+        sample_dt = max(sample_dt, dt)
+    else:
+        system = independent_system(truth_site) if independent else None
     out = Path(out)
     files: dict[str, bytes] = {}
     tables = []
@@ -195,7 +207,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     for c in rec:
         key = (c.excitation["sleeper"], c.excitation["at"])
         if key not in recs:
-            recs[key] = compute_receptance(truth_site, c.excitation["sleeper"], excitation=c.excitation["at"],
+            recs[key] = compute_receptance(truth_site, c.excitation["sleeper"], model, excitation=c.excitation["at"],
                                            system=system)
         ds = recs[key]
         resp = "point" if c.response == c.excitation else (
@@ -215,7 +227,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
         from tz3d.compare.predict import model_time_history
 
         LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th)} time histories ...")
-        ds = simulate_passby(truth_site, dt=dt, system=system)
+        ds = simulate_passby(truth_site, model, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
         t = ds.time.values[::step]
         origin = float(rng.uniform(-0.5, 0.5))

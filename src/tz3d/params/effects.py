@@ -1,57 +1,24 @@
 """Effect tables of a site file (vocabulary ``tz-effects/1``, see docs/effects.md).
 
-An effect is a piece of physics a baseline model may lack. Here each kind declares its
-keys, units and bounds; :mod:`tz3d.effects` explains each kind and applies it to a model.
+An effect is a piece of physics a baseline model may lack. Each kind declares its keys,
+units and bounds in its module of :mod:`tz3d.effects.kinds` (the registry); here a site
+file's tables are validated against them.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from tz3d.effects.registry import KeysByKind, KeySpec, get
 from tz3d.params.fields import SiteError
 
-
-@dataclass(frozen=True)
-class KeySpec:
-    unit: str
-    low: float
-    high: float
-    kind: str = "float"  # float | int | int_list | float_list
-    doc: str = ""
+__all__ = ["EFFECT_KEYS", "Effect", "KeySpec", "parse_effect"]
 
 
-# kind -> {key: KeySpec}. Bounds are the physically meaningful ranges the diagnosis fits within.
-EFFECT_KEYS: dict[str, dict[str, KeySpec]] = {
-    "voided_sleepers": {
-        "sleepers": KeySpec("-", 1, 10_000, "int_list", "ballasted sleeper numbers (i >= 1)"),
-        "gaps_m": KeySpec("m", 0.0, 0.01, "float_list", "gap between sleeper and ballast, one per sleeper"),
-    },
-    "ballast_shear_coupling": {
-        "k_w_n_per_m": KeySpec("N/m", 0.0, 1e9, "float", "shear spring between adjacent ballast masses"),
-        "c_w_ns_per_m": KeySpec("N s/m", 0.0, 1e6, "float", "shear damper between adjacent ballast masses"),
-    },
-    "support_stiffness_variation": {
-        "sleepers": KeySpec("-", 1, 10_000, "int_list", "ballasted sleeper numbers (i >= 1)"),
-        "factor": KeySpec("-", 0.05, 20.0, "float", "multiplies ballast and subgrade stiffness there"),
-    },
-    "under_sleeper_pads": {
-        "k_n_per_m": KeySpec("N/m", 1e6, 1e10, "float", "pad stiffness per sleeper (half track), in series with k_b"),
-        "c_ns_per_m": KeySpec("N s/m", 0.0, 1e7, "float", "pad damping per sleeper"),
-    },
-    "wheel_out_of_roundness": {
-        "wheel": KeySpec("-", 1, 4, "int", "wheel number, 1 = leading wheel"),
-        "wavelength_m": KeySpec("m", 0.05, 3.2, "float", "wavelength along the tread (<= circumference)"),
-        "amplitude_m": KeySpec("m", 0.0, 0.002, "float", "radial amplitude"),
-        "phase_rad": KeySpec("rad", -2 * math.pi, 2 * math.pi, "float", "phase at the start of the run"),
-    },
-    "rail_irregularity": {
-        "center_x_m": KeySpec("m", -1e4, 1e4, "float", "centre of the dip along the track"),
-        "length_m": KeySpec("m", 0.05, 50.0, "float", "length of the cosine-shaped dip"),
-        "depth_m": KeySpec("m", -0.01, 0.01, "float", "depth of the dip, positive downward"),
-    },
-}
+# kind -> {key: KeySpec}, from the effect registry (one module per kind in tz3d/effects/kinds/).
+# Bounds are the physically meaningful ranges the diagnosis fits within.
+EFFECT_KEYS = KeysByKind()
 
 
 @dataclass(frozen=True)
@@ -105,7 +72,7 @@ def parse_effect(table: dict, where: str) -> Effect:
             params[key] = int(value)
         else:
             params[key] = float(value)
-    if kind == "voided_sleepers" and len(params["sleepers"]) != len(params["gaps_m"]):
-        raise SiteError(f"{where} (voided_sleepers): 'gaps_m' needs one value per sleeper "
-                        f"({len(params['sleepers'])} sleepers, {len(params['gaps_m'])} gaps)")
+    check = get(kind).validate
+    if check is not None and (msg := check(params, where)) is not None:
+        raise SiteError(msg)
     return Effect(kind, params)

@@ -5,30 +5,16 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-from tz3d.effects import CATALOGUE
+from tz3d.effects.registry import get, kinds
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
 
 def describe_parameters(kind: str, p: dict) -> str:
-    if kind == "voided_sleepers":
-        return ", ".join(f"sleeper {s}: gap {g * 1e3:.2f} mm" for s, g in zip(p["sleepers"], p["gaps_m"], strict=True))
-    if kind == "ballast_shear_coupling":
-        return f"k_w = {p['k_w_n_per_m'] / 1e6:.0f} MN/m, c_w = {p['c_w_ns_per_m'] / 1e3:.0f} kNs/m"
-    if kind == "support_stiffness_variation":
-        s = p["sleepers"]
-        what = "soft" if p["factor"] < 1 else "hard"
-        return f"{what} spot at sleepers {s[0]}-{s[-1]}: stiffness x {p['factor']:.2f}"
-    if kind == "under_sleeper_pads":
-        return f"pads of {p['k_n_per_m'] / 1e6:.0f} MN/m per sleeper"
-    if kind == "wheel_out_of_roundness":
-        return (f"wheel {p['wheel']}: wavelength {p['wavelength_m']:.2f} m, amplitude {p['amplitude_m'] * 1e3:.2f} mm")
-    if kind == "rail_irregularity":
-        return (f"dip of {p['depth_m'] * 1e3:.2f} mm over {p['length_m']:.2f} m centred at x = {p['center_x_m']:.2f} m")
-    return str(p)
+    return get(kind).describe(p) if kind in kinds() else str(p)
 
 
 def explanation(fit, diag) -> str:
-    info = CATALOGUE[fit.kind]
+    info = get(fit.kind)
     gained = {c: diag.baseline.per_channel.get(c, 0) - fit.per_channel.get(c, 0) for c in fit.explains}
     where = ", ".join(f"{c} (misfit {diag.baseline.per_channel[c]:.1f} -> {fit.per_channel[c]:.1f})"
                       for c in sorted(gained, key=lambda c: -gained[c]))
@@ -72,9 +58,30 @@ def unexplained_section(diag) -> str:
             f"removes; the physics that could lie behind each:</p><ul>{items}</ul>")
 
 
-def write_diagnosis(diag, bundle, out: Path, site_name: str = "") -> None:
+def section_3d(d3) -> str:
+    """The 3D stage of ``diagnose --model 3d``: the 3D model's error before and after each refit."""
+    if d3 is None:
+        return ""
+    rows = "".join(
+        f"<tr><td>{html.escape(r.kind)}</td><td>{html.escape(describe_parameters(r.kind, r.parameters_2d))}</td>"
+        f"<td>{html.escape(describe_parameters(r.kind, r.parameters))} (x {r.scale:.2f})</td>"
+        f"<td>{r.error_before:.3f}</td><td>{r.error_after:.3f}</td><td>{len(r.runs)}</td><td>{r.wall_time_s:.0f} s</td></tr>"
+        for r in d3.refits)
+    best = d3.best
+    verdict = (f"<p>In the 3D model <b>{html.escape(best.kind)}</b> lowers the total error from "
+               f"{d3.baseline_error:.3f} to {best.error_after:.3f} ({1 - best.error_after / d3.baseline_error:.0%}); "
+               "<code>--apply</code> writes the site with it.</p>" if best is not None else
+               f"<p>No refitted candidate lowers the 3D model's error ({d3.baseline_error:.3f}).</p>")
+    return (f"<h2>3D model (mesh {d3.mesh_size_m:g} m)</h2>{verdict}<p>Each candidate's magnitude refitted by 3D "
+            "runs (the 2D value, half and twice it, and the parabola's minimum), its location kept from 2D; the "
+            "2D nuisance factors are not carried over. Error: <code>tz3d compare --model 3d</code>'s total.</p>"
+            "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>3D error without</th><th>with</th>"
+            f"<th>3D runs</th><th>time</th></tr>{rows}</table>")
+
+
+def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out / "diagnosis.json", diag.to_json())
+    atomic_write_json(out / "diagnosis.json", diag.to_json() if d3 is None else d3.to_json())
     rows = "".join(ranking_row(k, f) for k, f in enumerate(diag.fits))
     sig = diag.selected
     alts = [f for f in diag.significant if f.alternative_to is not None]
@@ -107,6 +114,7 @@ td,th{{border:1px solid #ccc;padding:2px 6px;font-size:13px}}</style></head><bod
 <p>Baseline error {diag.baseline.error:.2f} times the noise ({diag.n_channels} channels fitted; settlement
 channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {diag.wall_time_s:.0f} s.</p>
 <h2>Verdict</h2>{words}
+{section_3d(d3)}
 <h2>Unexplained</h2>{unexplained_section(diag)}
 <h2>Ranking</h2><p>Evidence: the misfit an effect removes in each channel, in units of that channel's
 discrepancy level (the misfit no explanation removes), summed; significant from {min_evidence:g} when it

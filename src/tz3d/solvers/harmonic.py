@@ -108,7 +108,7 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
     out = _SWEEP_CACHE.get(key)
     if out is None:
         out = np.empty((observe.shape[0], frequencies.size, f2.shape[1]), dtype=complex)
-        if system.solid is None:  # a beam model: narrow band (a 3D mesh's band is wide: sparse LU)
+        if system.banded:  # a beam model: narrow band (a 3D mesh's band is wide: sparse LU)
             band = BandedSweep(K, C, M)
             solve = band.solve
         else:

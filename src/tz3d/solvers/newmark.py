@@ -149,9 +149,9 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M = system.K, system.M
     C = system.C if damping else sp.csc_matrix(K.shape)
-    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky") if system.solid is None else system.factorize(K + a0 * M + a1 * C)
+    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky") if system.banded else system.factorize(K + a0 * M + a1 * C)
     u, v = u0.copy(), np.zeros_like(u0)
-    acc = (factorize(M, "superlu") if system.solid is None else system.factorize(M)).solve(-(K @ u))  # M a = -K u
+    acc = (factorize(M, "superlu") if system.banded else system.factorize(M)).solve(-(K @ u))  # M a = -K u
     out = np.empty(steps + 1)
     out[0] = 0.5 * u @ (K @ u)
     for k in range(1, steps + 1):
@@ -195,8 +195,8 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     ``on_step(k, u)`` is called after every step with the track displacement (read-only; e.g.
     the 3D model's running maxima of the element stresses).
     """
-    if backend is None:  # the 2D matrices are narrow-banded after reordering; 3D: the system's solver
-        backend = "banded-cholesky" if system.solid is None else system.backend
+    if backend is None:  # a beam model's matrices are narrow-banded after reordering; 3D: the system's solver
+        backend = system.step_backend
     with blas_beside(backend):
         return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end, dt=dt, beta=beta,
                           gamma=gamma, observe=observe, observe_acc=observe_acc, progress=progress,
@@ -317,7 +317,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
                                               for k in range(n_steps + 1)])
     dgesv = lapack.dgesv
     F_prev = F.copy()
-    progress_every = 200 if system.solid is None else 5
+    progress_every = 200 if system.banded else 5
     for k in range(1, n_steps + 1):
         u_lin = lu.solve(f_ext + inertia())
         qz[:8], qz[8:16], qz[16:] = q, qd, qdd

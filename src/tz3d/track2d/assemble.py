@@ -17,10 +17,11 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
+from tz3d.effects.registry import Support2D, get
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
-from tz3d.track2d.elements import Triplets
+from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 
 
 def support_properties(site: Site) -> dict[str, np.ndarray]:
@@ -34,21 +35,10 @@ def support_properties(site: Site) -> dict[str, np.ndarray]:
         "c_w": np.full(max(n - 1, 0), b.shear_damping_ns_per_m),
         "gap": np.zeros(n), "k_usp": np.zeros(n), "c_usp": np.zeros(n),
     }
-    for e in site.effects:
-        p = e.parameters
-        if e.kind == "voided_sleepers":
-            for s, gap in zip(p["sleepers"], p["gaps_m"], strict=True):
-                props["gap"][s - 1] += gap
-        elif e.kind == "ballast_shear_coupling":
-            props["k_w"][:] = p["k_w_n_per_m"]
-            props["c_w"][:] = p["c_w_ns_per_m"]
-        elif e.kind == "support_stiffness_variation":
-            idx = np.asarray(p["sleepers"]) - 1
-            props["k_b"][idx] *= p["factor"]
-            props["k_sb"][idx] *= p["factor"]
-        elif e.kind == "under_sleeper_pads":
-            props["k_usp"][:] = p["k_n_per_m"]
-            props["c_usp"][:] = p["c_ns_per_m"]
+    support = Support2D(props, (np.arange(1, n + 1) - 0.5) * site.layout.sleeper_spacing_m)
+    for e in site.effects:  # each kind changes the support as its registry entry says
+        if (apply := get(e.kind).support_2d) is not None:
+            apply(e.parameters, support)
     return props
 
 
@@ -57,12 +47,9 @@ def assemble_track_2d(site: Site) -> TrackSystem:
     lay = build_layout(site)
     t = Triplets()
     h = lay.element_length
-    nn = lay.n_nodes
 
     # rail
-    rail_dofs = t.new_dofs(2 * nn).reshape(nn, 2)
-    rw, rth = rail_dofs[:, 0], rail_dofs[:, 1]
-    t.beam_chain(rw, rth, site.rail.bending_stiffness_n_m2, site.rail.mass_per_length_kg_per_m, h, G)
+    rw, rth = t.rail(site, lay, G)
 
     # ballasted side
     bal = site.ballasted
@@ -121,13 +108,8 @@ def assemble_track_2d(site: Site) -> TrackSystem:
         t.spring(rw[seat_nodes], seat_block_dof, slab.rail_pad_stiffness_n_per_m, slab.rail_pad_damping_ns_per_m)
 
     # rail ends (at midspan): slope fixed (symmetry), w too if clamped; reduce to free dofs
-    fixed = np.array([rth[0], rth[-1]])
-    if site.layout.rail_end_condition == "clamped":
-        fixed = np.concatenate([fixed, [rw[0], rw[-1]]])
     n_full = t.n
-    free = np.setdiff1d(np.arange(n_full), fixed)
-    index = -np.ones(n_full, dtype=int)
-    index[free] = np.arange(free.size)
+    free, index = free_dofs(n_full, rail_end_constraints(rw, rth, site.layout.rail_end_condition))
 
     def matrix(store: list) -> sp.csc_matrix:
         r = np.concatenate([s[0] for s in store])
@@ -136,9 +118,7 @@ def assemble_track_2d(site: Site) -> TrackSystem:
         A = sp.csr_matrix((v, (r, c)), shape=(n_full, n_full))
         return A[free][:, free].tocsc()
 
-    f = np.zeros(n_full)
-    for d, val in t.load:
-        np.add.at(f, d, val)
+    f = t.load_vector()
 
     uni = Unilateral(dof_top=index[contact_top], dof_bottom=index[ballast_dof], stiffness=props["k_b"],
                      damping=props["c_b"], gap=props["gap"], sleeper=np.arange(1, ns + 1))
@@ -149,4 +129,5 @@ def assemble_track_2d(site: Site) -> TrackSystem:
         sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=support_dof,
         rail_node=lay.node_at(lay.sleeper_x),
     )
-    return TrackSystem("2d", matrix(t.k), matrix(t.m), matrix(t.c), f[free], rail, uni, probes, lay)
+    return TrackSystem("2d", matrix(t.k), matrix(t.m), matrix(t.c), f[free], rail, uni, probes, lay, banded=True,
+                       time_step_s=site.analysis.time_step_s)

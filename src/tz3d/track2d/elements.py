@@ -1,4 +1,5 @@
-"""Element matrices of the 2D model (Euler-Bernoulli beams, discrete spring-dampers)."""
+"""Element matrices of the 2D model (Euler-Bernoulli beams, discrete spring-dampers), and the
+parts both assemblers share: the rail beam, its end conditions and the reduction to free dofs."""
 
 from __future__ import annotations
 
@@ -75,3 +76,33 @@ class Triplets:
         m = np.broadcast_to(m, a.shape).astype(float)
         self.m.append((a, a, m))
         self.load.append((a, m * g))
+
+    def rail(self, site, lay, g: float) -> tuple[np.ndarray, np.ndarray]:
+        """The rail: an Euler-Bernoulli beam chain over the layout's rail nodes (the same in both
+        models). Returns its deflection and slope dofs."""
+        dofs = self.new_dofs(2 * lay.n_nodes).reshape(lay.n_nodes, 2)
+        self.beam_chain(dofs[:, 0], dofs[:, 1], site.rail.bending_stiffness_n_m2, site.rail.mass_per_length_kg_per_m,
+                        lay.element_length, g)
+        return dofs[:, 0], dofs[:, 1]
+
+    def load_vector(self, f: np.ndarray | None = None) -> np.ndarray:
+        """The collected loads added to ``f`` (default zeros over every dof)."""
+        f = np.zeros(self.n) if f is None else f
+        for d, val in self.load:
+            np.add.at(f, d, val)
+        return f
+
+
+def rail_end_constraints(rw: np.ndarray, rth: np.ndarray, condition: str) -> np.ndarray:
+    """The rail ends sit at midspan: their slope is fixed (symmetry: an infinite periodic track
+    under gravity), their deflection too when ``condition`` is "clamped"."""
+    fixed = [rth[0], rth[-1]] + ([rw[0], rw[-1]] if condition == "clamped" else [])
+    return np.array(fixed, dtype=int)
+
+
+def free_dofs(n_full: int, fixed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The free dofs (full numbering) and each full dof's free index (-1 constrained)."""
+    free = np.setdiff1d(np.arange(n_full), fixed)
+    index = -np.ones(n_full, dtype=int)
+    index[free] = np.arange(free.size)
+    return free, index

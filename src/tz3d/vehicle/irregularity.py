@@ -45,11 +45,13 @@ class Irregularity:
 
 
 def build_irregularity(site: Site) -> Irregularity:
-    dips, oor = [], []
+    """The wheel and rail irregularities of the site's effects (each kind's ``irregularity``
+    in the registry); the same for both models."""
+    from tz3d.effects.registry import get
+
+    parts: dict[str, list] = {"rail_dips": [], "wheel_oor": []}
     for e in site.effects:
-        p = e.parameters
-        if e.kind == "rail_irregularity":
-            dips.append((p["center_x_m"], p["length_m"], p["depth_m"]))
-        elif e.kind == "wheel_out_of_roundness":
-            oor.append((p["wheel"] - 1, p["wavelength_m"], p["amplitude_m"], p["phase_rad"]))
-    return Irregularity(tuple(dips), tuple(oor))
+        if (entry := get(e.kind).irregularity) is not None:
+            where, item = entry(e.parameters)
+            parts[where].append(item)
+    return Irregularity(tuple(parts["rail_dips"]), tuple(parts["wheel_oor"]))

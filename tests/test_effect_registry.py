@@ -1,0 +1,189 @@
+"""The effect registry's contract (issue 14): every registered kind, applied in both models,
+changes the response where its entry says it acts (the channel kinds it declares visible, the
+place it names) and nowhere it says it does not. Adding a kind is adding one module in
+tz3d/effects/kinds/ and passing this file.
+
+Each kind is applied at its bounds' midpoint (float keys), except where the midpoint is no
+effect or no place: location keys (sleepers, the dip's centre, a wheel) come from
+``LOCATIONS``, and a signed range's midpoint (a dip of depth 0) is replaced by ``MAGNITUDES``.
+"""
+
+import functools
+
+import numpy as np
+import pytest
+
+from tests.test_fe3d_passby import SMALL as SMALL3D
+from tz3d.effects.registry import kinds
+from tz3d.params import Effect, default_site, parse_effect
+from tz3d.simulate import assemble, compute_receptance, compute_static, simulate_passby
+
+SLEEPER = 5  # where local kinds are put: a sensor sleeper of the default bundles
+FAR = 14  # a sleeper far from it on the ballasted side (9 bays away)
+LOCATIONS = {"sleepers": (SLEEPER,), "gaps_m": (0.005,), "center_x_m": (SLEEPER - 0.5) * 0.6, "wheel": 1}
+MAGNITUDES = {"depth_m": 0.003, "length_m": 1.0}  # rail dip: a 0 mm dip is none; a 25 m one is not local
+FREQS = np.array([20.0, 60.0, 150.0, 400.0])
+
+
+def example(name: str) -> Effect:
+    kind = kinds()[name]
+    p = {}
+    for key, ks in kind.keys.items():
+        if key in LOCATIONS and (ks.kind.startswith("int") or key in ("center_x_m", "gaps_m")):
+            p[key] = LOCATIONS[key]
+        elif name == "rail_irregularity" and key in MAGNITUDES:
+            p[key] = MAGNITUDES[key]
+        else:
+            p[key] = 0.5 * (ks.low + ks.high)
+    p = {k: list(v) if isinstance(v, tuple) else v for k, v in p.items()}
+    return parse_effect({"kind": name, **p}, f"contract example of {name}")  # within its own bounds
+
+
+def test_every_kind_has_an_example_within_its_bounds_and_the_catalogue_text():
+    for name, kind in kinds().items():
+        example(name)
+        assert kind.meaning and kind.receptance and kind.time_history and kind.settlement and kind.in_3d, name
+        assert kind.describe(example(name).parameters), name
+        assert kind.propose is not None or kind.scan is not None, f"{name}: the diagnosis cannot look for it"
+        assert set(kind.channels) <= {"receptance", "time_history"}, name
+
+
+def _rel(a, b) -> float:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-30))
+
+
+@functools.cache
+def _2d(name: str | None):
+    site = default_site()
+    if name is not None:
+        site = site.with_effects(example(name))
+    rec = compute_receptance(site, SLEEPER, freqs=FREQS)
+    pb = simulate_passby(site, dt=2e-3)
+    return rec, pb
+
+
+@pytest.mark.parametrize("name", list(kinds()))
+def test_the_2d_model_changes_where_the_kind_says(name):
+    kind = kinds()[name]
+    rec0, pb0 = _2d(None)
+    rec, pb = _2d(name)
+    d_rec = _rel(rec.receptance_magnitude, rec0.receptance_magnitude)
+    if "receptance" in kind.channels:
+        assert d_rec > 1e-3, f"{name} declares receptances can see it, but they change by {d_rec:.1e}"
+    else:
+        assert d_rec < 1e-12, f"{name} declares receptances cannot see it, but they change by {d_rec:.1e}"
+    # time histories see every kind: the train-induced sleeper displacement or wheel-rail force
+    dw = np.abs((pb.sleeper_displacement - pb0.sleeper_displacement).values).max(axis=0)
+    df = _rel(pb.wheel_rail_force, pb0.wheel_rail_force)
+    assert max(float(dw.max()) / float(np.abs(pb0.sleeper_displacement.values).max()), df) > 1e-3, name
+    if "sleepers" in example(name).parameters:  # local: the change is at its sleeper, not 9 bays away
+        s = list(pb.sleeper.values)
+        assert dw[s.index(SLEEPER)] > 5 * dw[s.index(FAR)], (name, dw[s.index(SLEEPER)], dw[s.index(FAR)])
+
+
+MESH3D = 0.6
+
+
+def _3d_response(site):
+    """The gravity state's sleeper displacements, receptances at sleeper SLEEPER and a short
+    pass-by over sleepers 6-4 (the wheel-rail force, for the wheel-rail path's kinds)."""
+    from tz3d.solvers.newmark import simulate_passby_system
+    from tz3d.vehicle import build_irregularity, build_vehicle
+
+    system = assemble(site, "3d", mesh_size=MESH3D)
+    st = compute_static(site, "3d", system=system)
+    rec = compute_receptance(site, SLEEPER, "3d", system=system, freqs=FREQS[:2], method="direct")
+    x0 = (SLEEPER + 1) * 0.6
+    h = simulate_passby_system(system, build_vehicle(site), build_irregularity(site), x_lead_start=x0,
+                               x_lead_end=x0 - 1.2, dt=2e-3)
+    return st.static_sleeper_displacement, rec.receptance_magnitude, h.wheel_rail_force
+
+
+@pytest.fixture(scope="module")
+def base3d(mesh_cache):
+    return _3d_response(default_site().replace(**SMALL3D))
+
+
+@pytest.mark.parametrize("name", list(kinds()))
+def test_the_3d_model_changes_where_the_kind_says(name, base3d):
+    kind = kinds()[name]
+    site = default_site().replace(**SMALL3D).with_effects(example(name))
+    if kind.refused_in_3d:
+        with pytest.raises(ValueError, match=name):
+            assemble(site, "3d", mesh_size=MESH3D)
+        return
+    st0, rec0, F0 = base3d
+    st, rec, F = _3d_response(site)
+    d_rec = _rel(rec, rec0)
+    if "receptance" in kind.channels:
+        assert d_rec > 1e-3, f"{name}: 3D receptances change by {d_rec:.1e} only"
+        dst = np.abs((st - st0).values)
+        s = list(st.sleeper.values)
+        assert dst.max() > 1e-3 * np.abs(st0.values).max(), name  # the track under its own weight changes
+        if "sleepers" in example(name).parameters:
+            assert dst[s.index(SLEEPER)] > 5 * dst[s.index(FAR)], (name, dst[s.index(SLEEPER)], dst[s.index(FAR)])
+    else:  # the wheel-rail path: the track is unchanged, the contact force is not
+        assert d_rec < 1e-12 and _rel(st, st0) < 1e-12, name
+        assert _rel(F, F0) > 1e-3, name
+
+
+@pytest.mark.slow
+def test_the_2d_diagnosis_finds_a_transition_wedge_in_data_it_did_not_make(tmp_path):
+    """A stiff wedge (x 2.6 at the transition, graded over 4.7 m: off the screened lengths 1.8,
+    3.6 and 7.2 m) in a bundle of the independent form (finer rail, clamped ends, Rayleigh
+    damping, unfitted parameters perturbed, coloured noise): the diagnosis, asked for the wedge
+    beside the kinds that could mimic it (spots over 1-7 sleepers, pads), ranks it first,
+    significant, with its length within two bays."""
+    from tz3d.compare.diagnose import diagnose
+    from tz3d.measurements.synth import default_channels, synthesize
+
+    truth = {"factor": 2.6, "length_m": 4.7}
+    path = synthesize(default_site(), [Effect("stiffness_transition_wedge", truth)], tmp_path / "b", seed=31,
+                      channels=[c for c in default_channels() if c.kind != "settlement"], form="independent",
+                      noise=0.03)
+    diag = diagnose(default_site(), path, kinds=("stiffness_transition_wedge", "support_stiffness_variation",
+                                                 "under_sleeper_pads"), parallel=False)
+    assert diag.selected, [(f.kind, round(f.evidence, 2)) for f in diag.fits]
+    best = diag.selected[0]
+    assert best.kind == "stiffness_transition_wedge", [(f.kind, round(f.evidence, 2)) for f in diag.fits]
+    assert abs(best.parameters["length_m"] - truth["length_m"]) <= 1.2, best.parameters
+    assert best.parameters["factor"] > 1.5, best.parameters
+
+
+@pytest.mark.slow
+def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(tmp_path, mesh_cache):
+    """A bundle made by the 3D model (small site, 0.6 m mesh, a soft spot under sleepers 6-7 at
+    x 0.45, the independent form's noise): ``tz3d diagnose --model 3d --apply`` ranks the spot
+    first in 2D, refits it in 3D, and the applied site's 3D error (``compare --model 3d``) is at
+    most half of the site's without it."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from tz3d.compare.objective import full_comparison
+    from tz3d.compare.predict import Fidelity
+    from tz3d.measurements import read_bundle
+    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.params import load_site, save_site
+
+    site = default_site().replace(**SMALL3D, solid3d={**SMALL3D["solid3d"], "mesh_size_m": MESH3D})
+    cfg = save_site(site, tmp_path / "site.toml")
+    channels = default_channels(sensor_sleepers=(3, 6, 9), settlement_sleepers=(), ballasted_hammer=12, slab_hammer=-3)
+    spot = Effect("support_stiffness_variation", {"sleepers": (6, 7), "factor": 0.45})
+    path = synthesize(site, [spot], tmp_path / "b", seed=5, channels=channels, form="3d", noise=0.03,
+                      parameter_spread=0.0)
+    out = tmp_path / "d"
+    r = subprocess.run([str(Path(sys.executable).parent / "tz3d"), "diagnose", "--config", str(cfg), "--data", str(path),
+                        "--out", str(out), "--model", "3d", "--apply", "--json", "--quiet",
+                        "--kinds", "support_stiffness_variation,voided_sleepers,under_sleeper_pads"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads(r.stdout.strip().splitlines()[-1])
+    assert doc["refits_3d"][0]["kind"] == "support_stiffness_variation", doc["refits_3d"]
+    fid = Fidelity(settlement=False)
+    bundle = read_bundle(path)
+    before = full_comparison(site, bundle, fid, "3d").total
+    after = full_comparison(load_site(out / "site.toml"), bundle, fid, "3d").total
+    assert after <= 0.5 * before, (before, after, doc["refits_3d"])

@@ -207,6 +207,24 @@ def bench_fe3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def bare_back_substitution(system, dt: float, repeat: int = 10) -> float:
+    """One back-substitution of the pass-by's Newmark matrix, alone (the floor of a step: issue
+    15 item 1), the best of ``repeat``."""
+    import numpy as np
+
+    from tz3d.solvers.linear import blas_beside
+
+    lu = system.factorize(system.K + (4 / dt**2) * system.M + (2 / dt) * system.C)
+    b = np.array(system.f_gravity)
+    best = float("inf")
+    with blas_beside(system.backend):
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            lu.solve(b)
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def passby3d_child(mesh_size: float, dt: float) -> dict:
     import resource
 
@@ -222,8 +240,9 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     t0 = time.perf_counter()
     ds2 = simulate_passby(site, "2d", dt=dt)
     t_2d = time.perf_counter() - t0
+    bare = bare_back_substitution(system, dt)
     return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "dt_s": dt,
-            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d,
+            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d, "bare_solve_s": bare,
             "peak_s5_force_3d": float(ds.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_s5_force_2d": float(ds2.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
@@ -386,14 +405,16 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
     import subprocess
 
     rows = []
-    for h, dt in ((0.15, 2e-3),):
+    for h, dt in ((0.3, 2e-3), (0.15, 2e-3)):
         r = subprocess.run([sys.executable, __file__, "--passby3d-child", f"{h}:{dt}"], capture_output=True, text=True)
         if r.returncode != 0:
-            rows.append((f"3D pass-by h={h:g} m", float("nan"), "< 1200 s", "failed: " + r.stderr.strip()[-300:]))
+            rows.append((f"3D pass-by h={h:g} m", float("nan"), "< 900 s at 0.15 m", "failed: " + r.stderr.strip()[-300:]))
             continue
         d = json.loads(r.stdout.strip().splitlines()[-1])
-        rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 1200 s",
-                     f"{d['steps']} steps, {d['passby_s'] / d['steps']:.2f} s/step; assembly {d['assembly_s']:.0f} s; "
+        rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 900 s at 0.15 m",
+                     f"{d['steps']} steps, {d['passby_s'] / d['steps']:.3f} s/step (set-up included), bare "
+                     f"back-substitution {d['bare_solve_s']:.3f} s: {d['passby_s'] / d['steps'] / d['bare_solve_s']:.2f}x "
+                     f"(target 1.3x); assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
                      f"peak {d['peak_memory_gb']:.1f} GB"))
     return rows

@@ -5,6 +5,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.tz3d-installed
 PETSC  := $(VENV)/.tz3d-petsc
 OUT    ?= out
+# the test files spread over this many processes (pytest-xdist, one file per process at a time:
+# its module fixtures are built once); most tests are single-threaded Python
+TEST_WORKERS ?= 2
 
 .PHONY: demo test test-slow bench lint clean petsc
 
@@ -27,10 +30,10 @@ demo: $(STAMP)
 	$(BIN)/tz3d bench --out $(OUT) --dt 0.004
 
 test: $(STAMP) $(PETSC)
-	$(BIN)/python -m pytest -m "not slow" -q
+	$(BIN)/python -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: $(STAMP) $(PETSC)
-	$(BIN)/python -m pytest -m slow -q
+	$(BIN)/python -m pytest -m slow -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP) $(PETSC)
 	$(BIN)/python benchmarks/run.py

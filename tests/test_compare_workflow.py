@@ -14,6 +14,10 @@ from tz3d.params import Effect, default_site, load_site
 from tz3d.workflows.compare import run_compare
 
 NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
+# the CLI contract needs a diagnosis, not all twelve channels: the sensors at 5 and 11 (a
+# shorter sensed span, fewer void proposals) with the ballasted and slab point receptances
+NEAR_11 = [c for c in NO_SETTLEMENT if c.id in ("rec-ballasted-point", "rec-ballasted-cross", "rec-slab-point",
+                                                 "disp-s5", "moment-s5", "disp-s11", "moment-s11")]
 FAST = dataclasses.replace(DIAGNOSIS_FIDELITY, dt=4e-3)  # a 4 ms pass-by: twice as fast as the default
 
 
@@ -71,13 +75,15 @@ def test_compare_report_and_history(void_bundle, tmp_path):
     assert folder_digest(void_bundle) == before
 
 
-def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
+def test_diagnose_cli_json_apply(tmp_path, capsys):
     """The CLI contract (--json on stdout, --apply writes a site); the physics of the diagnosis
     itself is checked by examples/diagnosis_tutorial.py and tests/test_diagnosis_catalogue.py."""
-    before = folder_digest(void_bundle)
+    bundle = synthesize(default_site(), [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
+                        tmp_path / "void", noise=0.03, seed=11, channels=NEAR_11, form="independent")
+    before = folder_digest(bundle)
     out = tmp_path / "diag"
-    assert main(["diagnose", "--data", str(void_bundle), "--out", str(out), "--apply", "--json", "--quiet",
-                 "--kinds", "voided_sleepers", "--dt", "0.004"]) == 0
+    assert main(["diagnose", "--data", str(bundle), "--out", str(out), "--apply", "--json", "--quiet",
+                 "--kinds", "voided_sleepers", "--dt", "0.008"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained"}
     e = printed["effects"][0]
@@ -87,9 +93,10 @@ def test_diagnose_cli_json_apply(void_bundle, tmp_path, capsys):
     assert e["kind"] == "voided_sleepers" and e["significant"] and e["parameters"]["sleepers"] == [11]
     assert load_site(out / "site.toml").effects[0].kind == "voided_sleepers"
     assert (out / "report.html").stat().st_size > 1000
-    assert folder_digest(void_bundle) == before
+    assert folder_digest(bundle) == before
 
 
+@pytest.mark.slow  # 145 s; the default suite keeps the tutorial's void and its unexplained slab band
 def test_nothing_significant_without_a_hidden_effect(null_bundle):
     """Model-form error is no effect: the baseline stays well above the noise (the slab
     receptance's antiresonance sits elsewhere in the data), nothing is significant, and the

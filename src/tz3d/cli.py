@@ -76,42 +76,18 @@ def cmd_receptance(args: argparse.Namespace) -> int:
 
 
 def cmd_settle(args: argparse.Namespace) -> int:
-    from tz3d.reports.runs import write_settlement
-    from tz3d.settlement import accumulate_settlement
+    from tz3d.workflows.settle import check_settle_request, run_settle
 
     site = site_of(args)
-    out = Path(args.out)
-    if not 0 < args.traffic_mgt < float("inf"):  # also refuses nan
-        raise ValueError(f"--traffic-mgt {args.traffic_mgt}: must be a positive number of MGT")
-    sleepers = parse_ints(args.sleepers)
-    bad = [s for s in sleepers if not 1 <= s <= site.n_sleepers]
-    if bad:
-        raise ValueError(f"--sleepers {args.sleepers}: {bad[0]} is not a ballasted sleeper (1..{site.n_sleepers})")
-    if args.model == "3d":
-        from tz3d.reports.render3d import render_element_fields
-        from tz3d.results import write_netcdf
-        from tz3d.settlement.loop3d import settle_3d_loop
-        from tz3d.settlement.stress_based import settle_3d
-
-        system = system_for(args, site)
-        bar = Progress(args.quiet, "3d pass-by for the stresses")
-        if args.single_pass:
-            ds = settle_3d(site, args.traffic_mgt, out, system=system, progress=bar, log=lambda m: log(args, m),
-                           restart=args.restart)
-            write_netcdf(ds, out / "result.nc")
-        else:  # the loop checkpoints every step and writes result.nc itself
-            ds = settle_3d_loop(site, args.traffic_mgt, out, system=system, progress=bar,
-                                log=lambda m: log(args, m), restart=args.restart)
-        bar.close()
-        if not args.no_renders:
-            render_element_fields(system.solid.mesh, ds, out, names=("p_am", "q_am", "permanent_strain"))
-    else:
-        bar = Progress(args.quiet, f"{args.model} settlement", unit="MGT")
-        ds = accumulate_settlement(site, args.traffic_mgt, model=args.model, out=out, restart=args.restart,
-                                   progress=bar)
-        bar.close()
-    summary = write_settlement(ds, out, sleepers=sleepers, at_mgt=parse_floats(args.at_mgt), site=site)
-    log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {out}/result.nc")
+    check_settle_request(site, args.traffic_mgt, parse_ints(args.sleepers))
+    system = system_for(args, site) if args.model == "3d" else None
+    bar = Progress(args.quiet, "3d pass-by for the stresses" if system else f"{args.model} settlement",
+                   unit="step" if system else "MGT")
+    summary = run_settle(site, args.model, args.traffic_mgt, Path(args.out), sleepers=parse_ints(args.sleepers),
+                         at_mgt=parse_floats(args.at_mgt), system=system, progress=bar, log=lambda m: log(args, m),
+                         restart=args.restart, single_pass=args.single_pass, renders=not args.no_renders)
+    bar.close()
+    log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {args.out}/result.nc")
     return 0
 
 
@@ -141,46 +117,26 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
 
 def cmd_diagnose(args: argparse.Namespace) -> int:
-    import dataclasses
     import json
 
-    from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, apply_diagnosis, diagnose
-    from tz3d.measurements import read_bundle
-    from tz3d.params import save_site
-    from tz3d.reports.diagnosis_report import write_diagnosis
+    from tz3d.results.io import _jsonable
+    from tz3d.workflows.diagnose import run_diagnose
 
     site = site_of(args)
-    bundle = read_bundle(args.data)
-    kinds = tuple(args.kinds.split(",")) if args.kinds else None
-    fidelity = DIAGNOSIS_FIDELITY if args.dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=args.dt)
-    diag = diagnose(site, bundle, kinds=kinds, scheduler=args.scheduler, fidelity=fidelity)
-    d3 = None
-    if args.model == "3d":
-        from tz3d.compare.diagnose3d import apply_diagnosis_3d, diagnose_3d
-
-        site3 = site.replace(solid3d={"mesh_size_m": args.mesh_size}) if args.mesh_size else site
-        d3 = diagnose_3d(site3, bundle, diag)
-    out = Path(args.out)
-    write_diagnosis(diag, bundle, out, site_name=site.name, d3=d3)
-    if args.apply:
-        new = apply_diagnosis(site, diag, bundle) if d3 is None else apply_diagnosis_3d(site, d3)
-        path = save_site(new, out / "site.toml")
-        n = len(diag.selected) if d3 is None else int(d3.best is not None)
-        log(args, f"updated site with {n} effect(s) -> {path}")
+    run = run_diagnose(site, args.data, Path(args.out), model=args.model,
+                       kinds=tuple(args.kinds.split(",")) if args.kinds else None, scheduler=args.scheduler,
+                       dt=args.dt, mesh_size=args.mesh_size, apply=args.apply)
+    diag = run.diagnosis
+    if run.site_path is not None:
+        log(args, f"updated site with {run.applied} effect(s) -> {run.site_path}")
     if args.json:
-        shown = ("baseline_error", "effects", "selected", "hints", "unexplained")
-        from tz3d.results.io import _jsonable
-
-        doc = {k: v for k, v in diag.to_json().items() if k in shown}
-        if d3 is not None:
-            doc |= {k: v for k, v in d3.to_json().items() if k != "diagnosis_2d"}
-        print(json.dumps(doc, default=_jsonable))
+        print(json.dumps(run.to_json(), default=_jsonable))
     else:
         sig = ", ".join(f.kind for f in diag.selected) or "none"
         for f in diag.hints:
             log(args, f"below significance, worth a look: {f.kind} ({f.location}), evidence {f.evidence:.2f}, "
                       f"{f.best_share[1]:.0%} of {f.best_share[0]}'s excess misfit")
-        log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {out}/report.html")
+        log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {args.out}/report.html")
     return 0
 
 

@@ -6,8 +6,10 @@ STAMP  := $(VENV)/.tz3d-installed
 PETSC  := $(VENV)/.tz3d-petsc
 OUT    ?= out
 # the test files spread over this many processes (pytest-xdist, one file per process at a time:
-# its module fixtures are built once); most tests are single-threaded Python
+# its module fixtures are built once); most tests are single-threaded Python, and the solvers'
+# thread pools are held to one thread each so that two processes do not spin on each other's cores
 TEST_WORKERS ?= 2
+TEST_ENV := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 
 .PHONY: demo test test-slow bench lint clean petsc
 
@@ -30,10 +32,10 @@ demo: $(STAMP)
 	$(BIN)/tz3d bench --out $(OUT) --dt 0.004
 
 test: $(STAMP) $(PETSC)
-	$(BIN)/python -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile
+	$(TEST_ENV) $(BIN)/python -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadfile
 
 test-slow: $(STAMP) $(PETSC)
-	$(BIN)/python -m pytest -m slow -q -n $(TEST_WORKERS) --dist loadfile
+	$(TEST_ENV) $(BIN)/python -m pytest -m slow -q -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP) $(PETSC)
 	$(BIN)/python benchmarks/run.py

@@ -39,3 +39,21 @@ def mesh_cache(tmp_path_factory):
         os.environ.pop("TZ3D_MESH_CACHE", None)
     else:
         os.environ["TZ3D_MESH_CACHE"] = old
+
+
+def sigkill_when(argv: list[str], ready, timeout_s: float) -> None:
+    """Start ``argv`` in its own process group and SIGKILL the group once ``ready()`` is true
+    (a checkpoint written); fails if the run ends first or ``timeout_s`` passes."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    proc = subprocess.Popen(argv, start_new_session=True)
+    t0 = time.time()
+    while not ready():
+        assert proc.poll() is None, "the run ended before it could be killed"
+        assert time.time() - t0 < timeout_s, f"not ready after {timeout_s} s"
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()

@@ -100,19 +100,33 @@ def test_compare_3d_cli(tmp_path, small_site):
     assert (out / "report.html").stat().st_size > 2000
 
 
-def test_settle_3d_cli_runs_the_iterative_loop(tmp_path, small_site):
-    """`tz3d settle --model 3d`: the Fig. 4 loop, its result and summary; run again, it returns
-    the finished result from its checkpoint without a pass-by."""
-    out = tmp_path / "settle"
-    args = ["settle", "--model", "3d", "--config", str(small_site), "--mesh-size", "0.6", "--traffic-mgt", "0.3",
-            "--no-renders", "--out", str(out), "--quiet"]
-    assert main(args) == 0
-    ds = xr.open_dataset(out / "result.nc")
+def test_settle_3d_cli_runs_the_iterative_loop_and_resumes_after_sigkill(tmp_path, small_site):
+    """`tz3d settle --model 3d`: the Fig. 4 loop, its result and summary. A run killed with
+    SIGKILL after its first checkpointed step and started again gives the uninterrupted run's
+    result; run once more, it returns the finished result from its checkpoint without a pass-by."""
+    import sys
+
+    from .conftest import sigkill_when
+
+    def args(out):
+        return ["settle", "--model", "3d", "--config", str(small_site), "--mesh-size", "0.6", "--traffic-mgt", "0.3",
+                "--no-renders", "--out", str(out), "--quiet"]
+
+    killed, clean = tmp_path / "killed", tmp_path / "settle"
+    sigkill_when([sys.executable, "-m", "tz3d.cli", *args(killed)], (killed / "checkpoint3d.npz").exists, 300)
+    assert not (killed / "result.nc").exists()
+    assert main(args(killed)) == 0  # resumes from the checkpoint
+    assert main(args(clean)) == 0
+    ds = xr.open_dataset(clean / "result.nc")
+    resumed = xr.open_dataset(killed / "result.nc")
     assert ds.attrs["steps"] >= 2 and float(ds.traffic_mgt[-1]) == pytest.approx(0.3)
-    summary = json.loads((out / "summary.json").read_text())
+    assert resumed.attrs["passbys_this_run"] < ds.attrs["passbys_this_run"]  # it did resume
+    np.testing.assert_allclose(resumed.settlement.values, ds.settlement.values, rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(resumed.traffic_mgt.values, ds.traffic_mgt.values, rtol=1e-12)
+    summary = json.loads((clean / "summary.json").read_text())
     assert summary["steps"] == ds.attrs["steps"] and "layers" in summary
-    assert (out / "checkpoint3d.npz").exists() and (out / "settlement_vs_traffic.png").exists()
-    assert main(args) == 0
-    again = xr.open_dataset(out / "result.nc")
+    assert (clean / "checkpoint3d.npz").exists() and (clean / "settlement_vs_traffic.png").exists()
+    assert main(args(clean)) == 0
+    again = xr.open_dataset(clean / "result.nc")
     assert again.attrs["passbys_this_run"] == 0
     np.testing.assert_array_equal(again.settlement.values, ds.settlement.values)

@@ -75,24 +75,47 @@ def test_compare_report_and_history(void_bundle, tmp_path):
     assert folder_digest(void_bundle) == before
 
 
+def diagnose_cli(bundle, out, kinds, capsys):
+    assert main(["diagnose", "--data", str(bundle), "--out", str(out), "--apply", "--json", "--quiet",
+                 "--kinds", kinds, "--dt", "0.008"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained"}
+    assert (out / "report.html").stat().st_size > 1000
+    return printed
+
+
+def test_diagnose_cli_json_apply_on_a_bundle_without_an_effect(tmp_path, capsys):
+    """The CLI contract (--json on stdout, intervals around the estimates, --apply writes a
+    site) on independent-form data with no hidden effect: pads (a global kind, the cheapest to
+    fit) are fitted and not significant, and the written site has no effect. The physics of the
+    diagnosis is checked by examples/diagnosis_tutorial.py and tests/test_diagnosis_catalogue.py."""
+    bundle = synthesize(default_site(), [], tmp_path / "none", noise=0.03, seed=12, channels=NEAR_11,
+                        form="independent")
+    before = folder_digest(bundle)
+    out = tmp_path / "diag"
+    printed = diagnose_cli(bundle, out, "under_sleeper_pads", capsys)
+    e = printed["effects"][0]
+    assert {"kind", "parameters", "error", "evidence", "significant", "explains", "intervals", "pinned"} <= set(e)
+    lo, hi = e["intervals"]["k_n_per_m"]
+    assert lo <= e["parameters"]["k_n_per_m"] <= hi
+    assert e["kind"] == "under_sleeper_pads" and not e["significant"] and printed["selected"] == []
+    assert load_site(out / "site.toml").effects == ()
+    assert folder_digest(bundle) == before
+
+
+@pytest.mark.slow  # 90-160 s (a repeatable kind gets a second round)
 def test_diagnose_cli_json_apply(tmp_path, capsys):
-    """The CLI contract (--json on stdout, --apply writes a site); the physics of the diagnosis
-    itself is checked by examples/diagnosis_tutorial.py and tests/test_diagnosis_catalogue.py."""
+    """The same with a void hidden under sleeper 11: found, sized, applied."""
     bundle = synthesize(default_site(), [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
                         tmp_path / "void", noise=0.03, seed=11, channels=NEAR_11, form="independent")
     before = folder_digest(bundle)
     out = tmp_path / "diag"
-    assert main(["diagnose", "--data", str(bundle), "--out", str(out), "--apply", "--json", "--quiet",
-                 "--kinds", "voided_sleepers", "--dt", "0.008"]) == 0
-    printed = json.loads(capsys.readouterr().out)
-    assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained"}
+    printed = diagnose_cli(bundle, out, "voided_sleepers", capsys)
     e = printed["effects"][0]
-    assert {"kind", "parameters", "error", "evidence", "significant", "explains", "intervals", "pinned"} <= set(e)
     lo, hi = e["intervals"]["gaps_m"]
     assert lo <= e["parameters"]["gaps_m"][0] <= hi
     assert e["kind"] == "voided_sleepers" and e["significant"] and e["parameters"]["sleepers"] == [11]
     assert load_site(out / "site.toml").effects[0].kind == "voided_sleepers"
-    assert (out / "report.html").stat().st_size > 1000
     assert folder_digest(bundle) == before
 
 

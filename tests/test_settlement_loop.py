@@ -1,10 +1,7 @@
 """The long-term loop on the 2D model: physics of the result, checkpoints and resume."""
 
-import os
-import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -12,6 +9,8 @@ import xarray as xr
 
 from tz3d.params import SiteError, default_site, save_site
 from tz3d.settlement import accumulate_settlement, differential_settlement
+
+from .conftest import sigkill_when
 
 
 @pytest.fixture(scope="module")
@@ -94,14 +93,7 @@ def checkpoint_step(out):
 def test_kill_and_resume_gives_the_same_result(tmp_path):
     cfg = save_site(quick_site(), tmp_path / "site.toml")
     killed, clean = tmp_path / "killed", tmp_path / "clean"
-    proc = subprocess.Popen(settle_cmd(cfg, killed), start_new_session=True)
-    t0 = time.time()
-    while checkpoint_step(killed) < 4:
-        assert proc.poll() is None, "the run ended before it could be killed"
-        assert time.time() - t0 < 120
-        time.sleep(0.05)
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    sigkill_when(settle_cmd(cfg, killed), lambda: checkpoint_step(killed) >= 4, 120)
     assert not (killed / "result.nc").exists()
     step_at_kill = checkpoint_step(killed)
     subprocess.run(settle_cmd(cfg, killed), check=True)

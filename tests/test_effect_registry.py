@@ -168,7 +168,7 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
     from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import load_site, save_site
 
-    site = default_site().replace(**SMALL3D, solid3d={**SMALL3D["solid3d"], "mesh_size_m": MESH3D})
+    site = default_site().replace(**{**SMALL3D, "solid3d": {**SMALL3D["solid3d"], "mesh_size_m": MESH3D}})
     cfg = save_site(site, tmp_path / "site.toml")
     channels = default_channels(sensor_sleepers=(3, 6, 9), settlement_sleepers=(), ballasted_hammer=12, slab_hammer=-3)
     spot = Effect("support_stiffness_variation", {"sleepers": (6, 7), "factor": 0.45})

@@ -154,9 +154,9 @@ def test_the_2d_diagnosis_finds_a_transition_wedge_in_data_it_did_not_make(tmp_p
 @pytest.mark.slow
 def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(tmp_path, mesh_cache):
     """A bundle made by the 3D model (small site, 0.6 m mesh, a soft spot under sleepers 6-7 at
-    x 0.45, the independent form's noise): ``tz3d diagnose --model 3d --apply`` ranks the spot
-    first in 2D, refits it in 3D, and the applied site's 3D error (``compare --model 3d``) is at
-    most half of the site's without it."""
+    x 0.45, the independent form's noise): ``tz3d diagnose --model 3d --apply`` refits the 2D
+    ranking's best two in 3D, picks the spot there (near sleepers 6-7), and the applied site's 3D
+    error (``compare --model 3d``) is at most half of the site's without it."""
     import json
     import subprocess
     import sys
@@ -181,9 +181,15 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(r.stdout.strip().splitlines()[-1])
-    assert doc["refits_3d"][0]["kind"] == "support_stiffness_variation", doc["refits_3d"]
+    # the 3D stage picks the spot (on this bundle the 2D ranking put a void at sleeper 1 first, a
+    # 2D-versus-3D form difference at the transition, and the spot second: both are refitted in 3D)
+    assert doc["best_3d"] == "support_stiffness_variation", doc["refits_3d"]
+    spot_3d = next(r for r in doc["refits_3d"] if r["kind"] == "support_stiffness_variation")
+    assert set(spot_3d["parameters"]["sleepers"]) <= {5, 6, 7, 8}, spot_3d
     fid = Fidelity(settlement=False)
     bundle = read_bundle(path)
     before = full_comparison(site, bundle, fid, "3d").total
     after = full_comparison(load_site(out / "site.toml"), bundle, fid, "3d").total
+    print(f"3D error {before:.3f} -> {after:.3f};", [(r["kind"], r["parameters"], round(r["error_after"], 3))
+                                                      for r in doc["refits_3d"]])
     assert after <= 0.5 * before, (before, after, doc["refits_3d"])

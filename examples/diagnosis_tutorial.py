@@ -34,8 +34,8 @@ def main(fast: bool = False, out: Path = Path("out/examples/diagnosis_tutorial")
     site = default_site()
     # fast: the pass-by sensors at sleepers 5 and 11 only (and no settlement), all four receptances
     channels = [c for c in default_channels()
-                if not fast or c.kind == "receptance" or (c.location or {}).get("sleeper") in (5, 11)
-                and c.kind != "settlement"]
+                if not fast or c.kind == "receptance"
+                or (c.kind == "time_history" and c.location["sleeper"] in (5, 11))]
     bundle_path = synthesize(site, [Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.0012,)})],
                              out / "field-bundle", noise=0.03, seed=11, channels=channels, form="independent")
 

@@ -76,15 +76,13 @@ def cmd_receptance(args: argparse.Namespace) -> int:
 
 
 def cmd_settle(args: argparse.Namespace) -> int:
-    from tz3d.workflows.settle import check_settle_request, run_settle
+    from tz3d.workflows.settle import run_settle
 
-    site = site_of(args)
-    check_settle_request(site, args.traffic_mgt, parse_ints(args.sleepers))
-    system = system_for(args, site) if args.model == "3d" else None
-    bar = Progress(args.quiet, "3d pass-by for the stresses" if system else f"{args.model} settlement",
-                   unit="step" if system else "MGT")
-    summary = run_settle(site, args.model, args.traffic_mgt, Path(args.out), sleepers=parse_ints(args.sleepers),
-                         at_mgt=parse_floats(args.at_mgt), system=system, progress=bar, log=lambda m: log(args, m),
+    bar = Progress(args.quiet, "3d pass-by for the stresses" if args.model == "3d" else f"{args.model} settlement",
+                   unit="step" if args.model == "3d" else "MGT")
+    summary = run_settle(site_of(args), args.model, args.traffic_mgt, Path(args.out),
+                         sleepers=parse_ints(args.sleepers), at_mgt=parse_floats(args.at_mgt),
+                         mesh_size=getattr(args, "mesh_size", None), progress=bar, log=lambda m: log(args, m),
                          restart=args.restart, single_pass=args.single_pass, renders=not args.no_renders)
     bar.close()
     log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {args.out}/result.nc")

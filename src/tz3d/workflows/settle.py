@@ -21,8 +21,10 @@ def check_settle_request(site: Site, traffic_mgt: float, sleepers: list[int]) ->
 
 
 def run_settle(site: Site, model: str, traffic_mgt: float, out: Path, *, sleepers: list[int],
-               at_mgt: list[float], system=None, progress=None, log: Callable[[str], None] = print,
-               restart: bool = False, single_pass: bool = False, renders: bool = True) -> dict:
+               at_mgt: list[float], mesh_size: float | None = None, progress=None,
+               log: Callable[[str], None] = print, restart: bool = False, single_pass: bool = False,
+               renders: bool = True) -> dict:
+    """The request is checked before any model is assembled (3D: the mesh from the cache or built)."""
     check_settle_request(site, traffic_mgt, sleepers)
     if model == "3d":
         from tz3d.results import write_netcdf
@@ -30,7 +32,7 @@ def run_settle(site: Site, model: str, traffic_mgt: float, out: Path, *, sleeper
         from tz3d.settlement.stress_based import settle_3d
         from tz3d.simulate import assemble
 
-        system = system if system is not None else assemble(site, "3d")
+        system = assemble(site, "3d", mesh_size=mesh_size, progress=log)
         if single_pass:
             ds = settle_3d(site, traffic_mgt, out, system=system, progress=progress, log=log, restart=restart)
             write_netcdf(ds, out / "result.nc")

@@ -62,19 +62,13 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
     with ``two`` its soft-10-12+dip-4.1 case, where a second round selects the dip): targets
     5 min for one effect, 8 min for two."""
     import tempfile
-    from pathlib import Path
 
-    from tz3d.compare.acceptance import DOUBLE, SINGLE
+    from tz3d.compare.acceptance import DOUBLE, SINGLE, case_bundle
     from tz3d.compare.diagnose import diagnose
-    from tz3d.measurements.synth import default_channels, synthesize
-    from tz3d.params import Effect
 
     case = DOUBLE[1] if two else SINGLE[1]
-    site = default_site()
-    channels = [c for c in default_channels() if c.kind != "settlement"]
     with tempfile.TemporaryDirectory() as tmp:
-        path = synthesize(site, [Effect(k, p) for k, p in case.effects], Path(tmp) / "bundle", noise=0.03,
-                          seed=case.seed, channels=channels, form="independent")
+        site, path = case_bundle(case, tmp)
         t, diag = timed(lambda: diagnose(site, path), repeat=1)
     runs = diag.baseline.evaluations + sum(f.evaluations for f in diag.fits)
     return [(f"diagnosis, whole catalogue, {case.name} (independent form, 4 rec + 8 th)", t,

@@ -41,9 +41,9 @@ def test_single_effects_are_located_and_sized():
             assert r["error_after"] < r["error_before"], r
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2/3 on 2026-12-16: the second void of voids-5+12 (2 mm next to "
-                   "sensor 11) is not found; voids-11+20 and the spot with a dip are (docs/diagnosis.md)")
 def test_two_effect_bundles_find_both():
+    """3 of 3 since the evidence counts a time history by its best window (2026-12-17; the second
+    void of voids-5+12, 2 mm next to sensor 11, was missed before: docs/diagnosis.md)."""
     recs = records("double")
     for r in recs:
         assert all(t["found"] and t["located"] for t in judge_case(r)["truths"]), table([r])

@@ -12,7 +12,7 @@ from tz3d.measurements.synth import coloured_noise
 
 def fit(per_channel, J_data=None, prior=0.0, n=1):
     J_data = sum(per_channel.values()) if J_data is None else J_data
-    return SimpleNamespace(per_channel=per_channel, J=J_data + prior, J_data=J_data, n_parameters=n)
+    return SimpleNamespace(per_channel=per_channel, J=J_data + prior, J_data=J_data, n_parameters=n, per_cell={})
 
 
 def test_a_channel_no_effect_improves_does_not_dilute_the_evidence():
@@ -27,6 +27,45 @@ def test_a_channel_no_effect_improves_does_not_dilute_the_evidence():
     alone = ev.evidence(fit({"disp": 10.0}), fit({"disp": 1.5}), {"disp": 1.5})
     assert e == pytest.approx(alone + 1 / 149, rel=1e-9) and e > 5
     assert ev.evidence(base, other, levels) < 0.5
+
+
+def _cells_fit(residual: np.ndarray, n_parameters: int = 1):
+    """A Fit-like object of one time-history channel's residual (in noise units), with the
+    channel's J and its cell misfits as the objective makes them."""
+    ch = SimpleNamespace(id="disp", kind="time_history")
+    r = residual / math.sqrt(residual.size)
+    J = float(r @ r)
+    return SimpleNamespace(per_channel={"disp": J}, J=J, J_data=J, n_parameters=n_parameters,
+                           per_cell=ev.cell_misfits([ch], r, lambda c: r.size))
+
+
+def test_a_local_gain_counts_in_its_time_window():
+    """A model-form residual over the whole record (misfit 2, smooth) and a local defect's
+    signature in one window (energy 1 over the record, as the second void of voids-5+12).
+    Counted over the whole record the defect's fit earns 1/2 - 1/4, below the threshold; in its
+    window it earns that window's gain over the window's level. A fit that shaves 20 % off the
+    form error everywhere is counted once (its best window), not once per window, and stays
+    below the threshold; one that gains in the defect's window what it loses in the others
+    earns nothing. The channel's J is the mean of its windows."""
+    t = np.linspace(0.0, 1.0, 2000)
+    wave = np.sin(2 * np.pi * 25 * t)  # two periods per window: nearly orthogonal to the bump
+    form = math.sqrt(2.0 / np.mean(wave ** 2)) * wave
+    in_window = (t > 0.40) & (t < 0.48)  # inside window 3 of 8
+    bump = np.where(in_window, np.sin(np.pi * (t - 0.40) / 0.08), 0.0)
+    bump *= math.sqrt(1.0 / np.mean(bump ** 2))
+    base, found, shaved = _cells_fit(form + bump), _cells_fit(form), _cells_fit(0.8 * form + bump)
+    moved = _cells_fit(np.where(in_window | (t < 0.375), 1.0, 1.4) * form)  # the bump's gain spent elsewhere
+    assert np.mean(list(base.per_cell.values())) == pytest.approx(base.J, rel=1e-12)
+    fits = [found, shaved, moved]
+    levels = ev.discrepancy_levels(base.per_channel, fits)
+    windows = ev.cell_levels(base, fits)
+    whole = {id(f): ev.evidence(base, f, levels) for f in fits}
+    local = {id(f): ev.evidence(base, f, levels, windows) for f in fits}
+    assert base.J == pytest.approx(3.0, abs=0.05)
+    assert whole[id(found)] < 0.5 and local[id(found)] > 3.0
+    assert whole[id(shaved)] < 1.0 and local[id(shaved)] < 1.0
+    assert local[id(moved)] < 0.5
+    assert ev.cell_levels(base, [*fits, fit({"disp": 1.0})]) is None  # a record without windows
 
 
 def test_gauss_newton_intervals_cover_a_model_form_error():

@@ -149,22 +149,95 @@ def visibility(case: Case) -> dict[str, float]:
     return out
 
 
-def run_case(case: Case, folder: Path) -> dict:
-    """Make the case's bundle, diagnose it, apply the selection and score before and after."""
-    from tz3d.compare.diagnose import apply_diagnosis, diagnose
-    from tz3d.compare.objective import full_comparison
-    from tz3d.compare.predict import Fidelity
-    from tz3d.measurements import read_bundle
+def case_bundle(case: Case, folder: Path) -> tuple:
+    """The case's site and its bundle (made by the independent form, once: kept in
+    ``folder/bundles``)."""
     from tz3d.measurements.synth import default_channels, synthesize
 
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
-    effects = [Effect(k, p) for k, p in case.effects]
-    channels = [c for c in default_channels() if c.kind != "settlement"]
-    path = synthesize(site, effects, folder / "bundles" / case.name, seed=case.seed, channels=channels,
-                      form="independent", noise=0.03)
+    path = Path(folder) / "bundles" / case.name
+    if not (path / "bundle.toml").exists():
+        channels = [c for c in default_channels() if c.kind != "settlement"]
+        path = synthesize(site, [Effect(k, p) for k, p in case.effects], path, seed=case.seed, channels=channels,
+                          form="independent", noise=0.03)
+    return site, path
+
+
+def run_case(case: Case, folder: Path) -> dict:
+    """Make the case's bundle, diagnose it, apply the selection and score before and after."""
+    from tz3d.compare.diagnose import diagnose
+
+    site, path = case_bundle(case, folder)
     t0 = time.perf_counter()
     diag = diagnose(site, path)
-    wall = time.perf_counter() - t0
+    return case_record(case, site, path, diag, time.perf_counter() - t0)
+
+
+def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
+    """A record's diagnosis judged again by today's rule: its first-round fits (they minimise the
+    misfit and do not depend on the judgement) are evaluated once each for what the rule needs
+    (their time windows' misfits), and the forward selection runs again from them with today's
+    code. When the first round selects something the baseline is refitted (deterministic; its
+    Jacobian seeds the later rounds). The record's ``wall_time_s`` becomes that of the first
+    round as recorded plus today's judgement."""
+    from tz3d.compare.diagnose import (
+        DIAGNOSIS_FIDELITY,
+        Fit,
+        _typed,
+        fit_baseline,
+        forward_selection,
+        judge,
+        what_remains,
+        with_factors,
+    )
+    from tz3d.compare.objective import Objective
+    from tz3d.compare.parallel import dask_client
+    from tz3d.compare.predict import site_for_bundle
+    from tz3d.measurements import read_bundle
+
+    site0, path = case_bundle(case, folder)
+    t0 = time.perf_counter()
+    bundle = read_bundle(path)
+    site = site_for_bundle(site0, bundle)
+    obj = Objective(bundle, DIAGNOSIS_FIDELITY)
+    d = record["diagnosis"]
+    fields = set(Fit.__dataclass_fields__)
+
+    def restored(x: dict) -> Fit:
+        f = Fit(**{k: v for k, v in x.items() if k in fields})
+        f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
+        if np.isfinite(f.J) and not f.per_cell:
+            model = with_factors(site, f.nuisance)
+            if f.kind != "baseline":
+                model = model.with_effects(Effect(f.kind, _typed(f.kind, f.parameters)))
+            f.per_cell = obj.cells(obj.residual(model))
+        return f
+
+    base = restored(d["baseline"])
+    fits = [restored(x) for x in d["fits"] if not x.get("given")]
+    first_round = d["wall_time_s"] - sum(x.get("wall_time_s", 0.0) for x in d.get("later_rounds", []))
+    ranked = judge(base, fits, obj.n_channels)
+    if ranked and ranked[0].significant:  # later rounds start from the baseline fit's Jacobian
+        with dask_client(None) as client:
+            _nuis, base, jac = fit_baseline(site, obj, client)
+            base.error = float(np.sqrt(base.J_data / obj.n_channels))
+            diag = forward_selection(site, bundle, obj, base, fits, jac, DIAGNOSIS_FIDELITY, client)
+    else:
+        diag = forward_selection(site, bundle, obj, base, fits, None, DIAGNOSIS_FIDELITY)
+    what_remains(site, bundle, diag)
+    diag.wall_time_s = first_round + time.perf_counter() - t0
+    rec = case_record(case, site0, path, diag, diag.wall_time_s)
+    rec["rejudged_from"] = {"wall_time_s": record["wall_time_s"], "selected": record["selected"]}
+    return rec
+
+
+def case_record(case: Case, site, path, diag, wall: float) -> dict:
+    """The JSON-able record of a diagnosed case: truth, selection, scores before and after."""
+    from tz3d.compare.diagnose import apply_diagnosis
+    from tz3d.compare.objective import full_comparison
+    from tz3d.compare.predict import Fidelity
+    from tz3d.measurements import read_bundle
+
     bundle = read_bundle(path)
     fid = Fidelity(settlement=False)
     before = full_comparison(site, bundle, fid).total
@@ -257,3 +330,25 @@ def table(records: list[dict]) -> str:
 
 def _location(p: dict, kind: str) -> str:
     return get(kind).location(p)
+
+
+def rejudge_suite(old: Path, folder: Path, cases=CASES, log=print) -> list[dict]:
+    """Every case's record in ``old`` judged again (rejudge_case), cached as
+    ``folder/records/<case>.json`` (resumes); a case without a record in ``old`` is run."""
+    from tz3d.results import atomic_write_json
+
+    folder = Path(folder)
+    (folder / "records").mkdir(parents=True, exist_ok=True)
+    out = []
+    for case in cases:
+        rec_path = folder / "records" / f"{case.name}.json"
+        if rec_path.exists():
+            out.append(json.loads(rec_path.read_text()))
+            continue
+        src = Path(old) / f"{case.name}.json"
+        rec = rejudge_case(case, json.loads(src.read_text()), folder) if src.exists() else run_case(case, folder)
+        atomic_write_json(rec_path, rec)
+        log(f"{case.name}: selected {[s['kind'] for s in rec['selected']]}, "
+            f"{rec['error_before']:.2f} -> {rec['error_after']:.2f}, {rec['wall_time_s']:.0f} s")
+        out.append(rec)
+    return out

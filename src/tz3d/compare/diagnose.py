@@ -7,9 +7,10 @@ significant ones.
    one or two runs each (linear in the effect's magnitude; the nuisance factors profiled out
    linearly; a wavelength scan for wheel defects), then refine its parameters jointly with the
    nuisance factors it is confounded with (bounded least squares).
-3. Significance: the misfit a candidate removes in each channel, in units of that channel's
-   discrepancy level (what no explanation removes: model-form error), after a penalty per
-   fitted parameter (compare/evidence.py, docs/diagnosis.md).
+3. Significance: the misfit a candidate removes in each channel (over the whole record, or in
+   the time window where it gains most), in units of the discrepancy level there (what no
+   explanation removes: model-form error), after a penalty per fitted parameter
+   (compare/evidence.py, docs/diagnosis.md).
 4. Forward selection: with the best significant effect in the model, the kinds that showed
    evidence are refitted (local kinds again too: a second void elsewhere), and the best is the
    next effect if significant against that model.
@@ -78,6 +79,7 @@ class Fit:
     pinned: dict = field(default_factory=dict)  # per key: False when the interval spans the bounds
     best_share: tuple[str, float] = ("", 0.0)  # the channel whose excess misfit it removes most, and the share
     hint: bool = False  # below significance, but the best candidate removes half of one channel's excess
+    per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window ("id|w") and receptance
 
 
 class _NuisanceResidual:
@@ -125,7 +127,8 @@ def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit
     J = float(r @ r)  # data misfit plus the nuisance prior
     fit = Fit("baseline", {}, J, obj.split(r[:-len(keys)]), nuis.factors(), len(keys),
               obj.evaluations + rec.evaluations + runs["n"], time.perf_counter() - t0,
-              message=f"least squares: {res.message}", J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
+              message=f"least squares: {res.message}", J_data=float(r[:-len(keys)] @ r[:-len(keys)]),
+              per_cell=obj.cells(r[:-len(keys)]))
     return nuis, fit, np.asarray(res.jac)[:-len(keys)]
 
 
@@ -335,7 +338,7 @@ def refine_proposal(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, j
     eff = prop.build(res.x[:n_th])
     fit = Fit(kind, eff.to_dict(), float(r @ r), obj.split(r[:-len(keys)]), Nuisance(keys, factors_of(res.x)).factors(),
               n_th, obj.evaluations, 0.0, location=prop.label, message=f"refined {prop.label}: {res.message}",
-              J_data=float(r[:-len(keys)] @ r[:-len(keys)]))
+              J_data=float(r[:-len(keys)] @ r[:-len(keys)]), per_cell=obj.cells(r[:-len(keys)]))
     fit.intervals, fit.pinned = fit_intervals(obj, res.jac, r, prop, res.x, lo, hi, n_th, [keys[i] for i in top])
     fit.parameters.pop("kind", None)
     fit.wall_time_s = time.perf_counter() - t0
@@ -455,16 +458,17 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
 def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     """Errors, evidence, significance and the channels each fit explains; ranked best first.
 
-    Significant: the evidence (misfit removed per channel in units of the channel's
-    discrepancy level, less PENALTY_PER_PARAMETER per effect parameter; compare/evidence.py)
-    reaches MIN_EVIDENCE, and in at least one channel the fit removes MIN_CHANNEL_SHARE of the
-    misfit above that channel's discrepancy level: an effect must explain something, not
-    shave a little off every channel's model-form error.
+    Significant: the evidence (misfit removed per channel, over its whole record or in its best
+    time window, in units of the discrepancy level there, less PENALTY_PER_PARAMETER per
+    effect parameter; compare/evidence.py) reaches MIN_EVIDENCE, and in at least one channel
+    the fit removes MIN_CHANNEL_SHARE of the misfit above that channel's discrepancy level: an
+    effect must explain something, not shave a little off every channel's model-form error.
     """
     levels = ev.discrepancy_levels(baseline.per_channel, fits)
+    windows = ev.cell_levels(baseline, fits)
     for f in fits:
         f.error = math.sqrt(f.J_data / n_channels) if np.isfinite(f.J) else float("inf")
-        f.evidence = ev.evidence(baseline, f, levels)
+        f.evidence = ev.evidence(baseline, f, levels, windows)
         shares = {c: (j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
                   if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR}
         f.best_share = max(shares.items(), key=lambda cs: cs[1], default=("", 0.0))
@@ -563,22 +567,33 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
         fits = fit_kinds(kinds, site, bundle, nuis, jac, fidelity, client)
         for f in fits:
             log(f"diagnose: {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
-        ranked = judge(base, fits, obj.n_channels)
-        accepted = [f for f in ranked[:1] if f.significant]
-        # refitted with the accepted effects: the kinds that showed evidence on their own
-        groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
-        promising = promising_kinds(base, ranked, accepted, groups)
-        later: list[Fit] = []
-        while accepted and len(accepted) < MAX_EFFECTS and (promising or get(accepted[-1].kind).repeatable):
-            nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
-            if nxt is None:
-                break
-            accepted.append(nxt)
+        diag = forward_selection(site, bundle, obj, base, fits, jac, fidelity, client)
+    what_remains(site, bundle, diag)
+    diag.wall_time_s = time.perf_counter() - t0
+    return diag
+
+
+def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fits: list[Fit], jac: np.ndarray,
+                      fidelity: Fidelity, client=None) -> Diagnosis:
+    """Judge the first round's ``fits`` against the baseline, then add effects one at a time
+    (docs/diagnosis.md, step 5): the best significant one, then the best significant fit made
+    with those before it in the model, at most MAX_EFFECTS. The first round's fits do not
+    depend on the judgement, so a record's first round can be judged again by this alone
+    (acceptance.rejudge_case)."""
+    ranked = judge(base, fits, obj.n_channels)
+    accepted = [f for f in ranked[:1] if f.significant]
+    # refitted with the accepted effects: the kinds that showed evidence on their own
+    groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
+    promising = promising_kinds(base, ranked, accepted, groups)
+    later: list[Fit] = []
+    while accepted and len(accepted) < MAX_EFFECTS and (promising or get(accepted[-1].kind).repeatable):
+        nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
+        if nxt is None:
+            break
+        accepted.append(nxt)
     rest = [f for f in ranked if all(f is not a for a in accepted)]
     diag = Diagnosis(base, accepted + rest, obj.n_channels, 0.0, fidelity)
     diag.later_rounds = later
-    what_remains(site, bundle, diag)
-    diag.wall_time_s = time.perf_counter() - t0
     return diag
 
 

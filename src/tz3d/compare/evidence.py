@@ -2,18 +2,29 @@
 
 Field data differ from any model in form (discretisation, damping, boundaries, parameters
 nobody fits), so after the best fit every channel keeps a misfit of its own: its
-**discrepancy level** D_c (mean squared residual in noise variances, at least 1). An effect is
-judged by the misfit it removes in each channel in units of that channel's D_c:
+**discrepancy level** D_c (mean squared residual in noise variances, at least 1), the lowest
+misfit that the baseline or any fitted candidate reaches in the channel: what stays
+unexplained by every explanation tried is taken as model-form discrepancy (or physics outside
+the catalogue, reported by :func:`unexplained`). An effect is judged by the misfit it removes
+in each channel in units of that level, each channel counted as one observation:
 
-    E = sum_c (J_c,baseline - J_c,effect) / D_c  +  (prior_baseline - prior_effect)
-        - PENALTY_PER_PARAMETER * n_parameters
+    E = sum_c e_c  +  (prior_baseline - prior_effect)  -  PENALTY_PER_PARAMETER * n_parameters
+    e_c = (J_c,baseline - J_c,effect) / D_c                          (the whole record), or
+    e_c = max_w g_c,w + sum_(v != w) min(0, g_c,v)    (its best time window), if larger,
 
-A channel that no catalogue effect improves (D_c ~ J_c,baseline) adds almost nothing, so it
-cannot dilute the evidence of the channels an effect does explain, and a channel an effect
-brings down to its discrepancy adds its whole excess. D_c is the lowest misfit that the
-baseline or any fitted candidate reaches in the channel: what stays unexplained by every
-explanation tried is taken as model-form discrepancy (or physics outside the catalogue,
-reported by :func:`unexplained`).
+with g_c,w = (J_c,w,baseline - J_c,w,effect) / D_c,w the gain in time window w of a time
+history (EVIDENCE_WINDOWS equal windows, each with its own level, found like D_c). A channel
+that no catalogue effect improves (D_c ~ J_c,baseline) adds almost nothing, so it cannot
+dilute the evidence of the channels an effect does explain.
+
+Why a window: a local defect (a void next to a sensor) changes a time history only while the
+wheels are near it. Counted over the whole record its gain is weighed against the model-form
+misfit of the whole record, most of it far from the defect: the second void of voids-5+12
+took one window of disp-s11 from 6.1 to 1.7 noise variances, 0.5 in units of the whole
+channel's level (docs/diagnosis.md). The channel is still one observation (its best window,
+charged with what the fit loses in its other windows), so an effect that shaves a little off
+the form error everywhere is counted once, not once per window; the look-elsewhere of
+choosing the best of eight windows is in the no-effect bundles that calibrate the threshold.
 
 Uncertainty: the Gauss-Newton covariance of a fit, each channel counted as one observation at
 its discrepancy level (a model-form residual is smooth, far from white).
@@ -27,16 +38,45 @@ import numpy as np
 
 NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
 PENALTY_PER_PARAMETER = 0.25  # evidence charged per fitted effect parameter
+EVIDENCE_WINDOWS = 8  # cells per time history (equal time windows)
 Z95 = 1.96
 
 
-def discrepancy_levels(baseline_per_channel: dict[str, float], fits) -> dict[str, float]:
-    """D_c: the lowest misfit of each channel over the baseline and every finite fit (>= 1)."""
+def discrepancy_levels(baseline_per_channel: dict[str, float], fits, attr: str = "per_channel") -> dict[str, float]:
+    """D: the lowest misfit of each channel (or cell, ``attr="per_cell"``) over the baseline and
+    every finite fit (>= 1)."""
     out = {}
     for c, j0 in baseline_per_channel.items():
-        js = [f.per_channel[c] for f in fits if np.isfinite(f.J) and c in f.per_channel]
+        js = [getattr(f, attr)[c] for f in fits if np.isfinite(f.J) and c in getattr(f, attr)]
         out[c] = max(NOISE_FLOOR, min([j0, *js]))
     return out
+
+
+def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS) -> dict[str, float]:
+    """Misfit per cell of a data residual ``r`` (entries of ``channels`` in order, ``size(c)``
+    each, normalised so that a channel's entries sum to its J): a receptance is one cell (its
+    id), a time history ``windows`` cells ("id|w", each the mean over its window, so that the
+    channel's J is the mean of its cells)."""
+    out, k = {}, 0
+    for c in channels:
+        n = size(c)
+        rc = r[k:k + n]
+        k += n
+        if c.kind == "time_history" and n >= windows:
+            for w, part in enumerate(np.array_split(rc * rc, windows)):
+                out[f"{c.id}|{w}"] = float(np.sum(part)) * windows
+        else:
+            out[c.id] = float(rc @ rc)
+    return out
+
+
+def cell_levels(baseline, fits) -> dict[str, float] | None:
+    """The time windows' discrepancy levels, or None when the baseline or a finite fit has no
+    window misfits (a record made before windows existed: the evidence is then per channel)."""
+    finite = [f for f in fits if np.isfinite(f.J)]
+    if not baseline.per_cell or not all(f.per_cell for f in finite):
+        return None
+    return discrepancy_levels(baseline.per_cell, finite, "per_cell")
 
 
 def channel_gains(baseline_per_channel: dict[str, float], per_channel: dict[str, float],
@@ -45,13 +85,33 @@ def channel_gains(baseline_per_channel: dict[str, float], per_channel: dict[str,
     return {c: (j0 - per_channel.get(c, j0)) / levels[c] for c, j0 in baseline_per_channel.items()}
 
 
-def evidence(baseline, fit, levels: dict[str, float]) -> float:
+def channel_evidence(baseline, fit, levels: dict[str, float], windows: dict[str, float] | None = None
+                     ) -> dict[str, float]:
+    """e_c of the module docstring for every channel: the gain over the whole record or, for a
+    time history with window levels ``windows``, in its best window less its losses in the
+    others, whichever is larger."""
+    out = channel_gains(baseline.per_channel, fit.per_channel, levels)
+    if windows is None:
+        return out
+    by_channel: dict[str, list[float]] = {}
+    for k, level in windows.items():
+        c, sep, _ = k.partition("|")
+        if sep:
+            by_channel.setdefault(c, []).append((baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k]))
+                                                / level)
+    for c, g in by_channel.items():
+        best = max(g)
+        out[c] = max(out[c], best + sum(min(0.0, x) for x in g) - min(0.0, best))
+    return out
+
+
+def evidence(baseline, fit, levels: dict[str, float], windows: dict[str, float] | None = None) -> float:
     """E of the module docstring (baseline and fit are diagnose.Fit)."""
     if not np.isfinite(fit.J):
         return -math.inf
-    gains = channel_gains(baseline.per_channel, fit.per_channel, levels)
     prior_gain = (baseline.J - baseline.J_data) - (fit.J - fit.J_data)
-    return float(sum(gains.values()) + prior_gain - PENALTY_PER_PARAMETER * fit.n_parameters)
+    return float(sum(channel_evidence(baseline, fit, levels, windows).values()) + prior_gain
+                 - PENALTY_PER_PARAMETER * fit.n_parameters)
 
 
 def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[np.ndarray]) -> np.ndarray:

@@ -121,6 +121,13 @@ class Objective:
             k += n
         return out
 
+    def cells(self, r: np.ndarray) -> dict[str, float]:
+        """Misfit per evidence cell of a data residual (compare/evidence.py: a receptance, or one
+        time window of a time history)."""
+        from tz3d.compare.evidence import cell_misfits
+
+        return cell_misfits(self.channels, r, self._size)
+
     def _size(self, c) -> int:
         from tz3d.compare.predict import receptance_frequencies
 

@@ -116,9 +116,10 @@ channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {d
 <h2>Verdict</h2>{words}
 {section_3d(d3)}
 <h2>Unexplained</h2>{unexplained_section(diag)}
-<h2>Ranking</h2><p>Evidence: the misfit an effect removes in each channel, in units of that channel's
-discrepancy level (the misfit no explanation removes), summed; significant from {min_evidence:g} when it
-also removes half of one channel's misfit above its discrepancy level.</p>
+<h2>Ranking</h2><p>Evidence: the misfit an effect removes in each channel (over the whole record, or in
+the time window of a time history where it gains most, less what it loses in the others), in units of the
+discrepancy level there (the misfit no explanation removes), summed; significant from {min_evidence:g} when
+it also removes half of one channel's misfit above its discrepancy level.</p>
 <table><tr><th>#</th><th>effect</th><th>fitted</th><th>95 % intervals</th><th>error [x noise]</th>
 <th>evidence</th><th>significant</th><th>explains</th><th>model runs</th></tr>{rows}</table>
 <h2>Nuisance factors of the baseline fit</h2><table><tr><th>parameter</th><th>factor</th></tr>{nuis}</table>

@@ -76,19 +76,21 @@ THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rou
 def first_round(record: dict):
     """The baseline and the first-round fits of a record's diagnosis, re-judged by today's rule
     (diagnose.judge: evidence, channel shares, significance), best first."""
-    from tz3d.compare.diagnose import Fit, judge
+    from tz3d.compare.diagnose import judge
 
     d = record["diagnosis"]
-    fields = set(Fit.__dataclass_fields__)
-
-    def fit(x: dict) -> Fit:
-        f = Fit(**{k: v for k, v in x.items() if k in fields})
-        f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
-        return f
-
-    base = fit(d["baseline"])
-    fits = [fit(x) for x in d["fits"] if not x.get("given")]
+    base = restored_fit(d["baseline"])
+    fits = [restored_fit(x) for x in d["fits"] if not x.get("given")]
     return base, judge(base, fits, d["n_channels"])
+
+
+def restored_fit(x: dict):
+    """A diagnose.Fit from its record (asdict), fields unknown to today's Fit left out."""
+    from tz3d.compare.diagnose import Fit
+
+    f = Fit(**{k: v for k, v in x.items() if k in Fit.__dataclass_fields__})
+    f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
+    return f
 
 
 def null_statistic(record: dict) -> float:
@@ -182,7 +184,6 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     round as recorded plus today's judgement."""
     from tz3d.compare.diagnose import (
         DIAGNOSIS_FIDELITY,
-        Fit,
         _typed,
         fit_baseline,
         forward_selection,
@@ -201,11 +202,9 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     site = site_for_bundle(site0, bundle)
     obj = Objective(bundle, DIAGNOSIS_FIDELITY)
     d = record["diagnosis"]
-    fields = set(Fit.__dataclass_fields__)
 
-    def restored(x: dict) -> Fit:
-        f = Fit(**{k: v for k, v in x.items() if k in fields})
-        f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
+    def restored(x: dict):
+        f = restored_fit(x)
         if np.isfinite(f.J) and not f.per_cell:
             model = with_factors(site, f.nuisance)
             if f.kind != "baseline":
@@ -279,8 +278,12 @@ def judge_case(record: dict) -> dict:
     return out
 
 
-def run_suite(folder: Path, cases=CASES, log=print) -> list[dict]:
-    """Every case (records cached as ``folder/records/<case>.json``)."""
+def run_suite(folder: Path, cases=CASES, log=print, rejudge_from: Path | None = None) -> list[dict]:
+    """Every case (records cached as ``folder/records/<case>.json``: an interrupted suite
+    resumes). With ``rejudge_from`` (a folder of earlier records), a case recorded there is
+    judged again (rejudge_case) rather than diagnosed from scratch."""
+    from tz3d.results import atomic_write_json
+
     folder = Path(folder)
     (folder / "records").mkdir(parents=True, exist_ok=True)
     out = []
@@ -289,9 +292,8 @@ def run_suite(folder: Path, cases=CASES, log=print) -> list[dict]:
         if rec_path.exists():
             out.append(json.loads(rec_path.read_text()))
             continue
-        rec = run_case(case, folder)
-        from tz3d.results import atomic_write_json
-
+        old = Path(rejudge_from) / f"{case.name}.json" if rejudge_from else None
+        rec = rejudge_case(case, json.loads(old.read_text()), folder) if old and old.exists() else run_case(case, folder)
         atomic_write_json(rec_path, rec)
         log(f"{case.name}: selected {[s['kind'] for s in rec['selected']]}, "
             f"{rec['error_before']:.2f} -> {rec['error_after']:.2f}, {rec['wall_time_s']:.0f} s")
@@ -331,24 +333,3 @@ def table(records: list[dict]) -> str:
 def _location(p: dict, kind: str) -> str:
     return get(kind).location(p)
 
-
-def rejudge_suite(old: Path, folder: Path, cases=CASES, log=print) -> list[dict]:
-    """Every case's record in ``old`` judged again (rejudge_case), cached as
-    ``folder/records/<case>.json`` (resumes); a case without a record in ``old`` is run."""
-    from tz3d.results import atomic_write_json
-
-    folder = Path(folder)
-    (folder / "records").mkdir(parents=True, exist_ok=True)
-    out = []
-    for case in cases:
-        rec_path = folder / "records" / f"{case.name}.json"
-        if rec_path.exists():
-            out.append(json.loads(rec_path.read_text()))
-            continue
-        src = Path(old) / f"{case.name}.json"
-        rec = rejudge_case(case, json.loads(src.read_text()), folder) if src.exists() else run_case(case, folder)
-        atomic_write_json(rec_path, rec)
-        log(f"{case.name}: selected {[s['kind'] for s in rec['selected']]}, "
-            f"{rec['error_before']:.2f} -> {rec['error_after']:.2f}, {rec['wall_time_s']:.0f} s")
-        out.append(rec)
-    return out

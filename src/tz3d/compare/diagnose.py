@@ -79,7 +79,7 @@ class Fit:
     pinned: dict = field(default_factory=dict)  # per key: False when the interval spans the bounds
     best_share: tuple[str, float] = ("", 0.0)  # the channel whose excess misfit it removes most, and the share
     hint: bool = False  # below significance, but the best candidate removes half of one channel's excess
-    per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window ("id|w") and receptance
+    per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window of a time history ("id|w")
 
 
 class _NuisanceResidual:

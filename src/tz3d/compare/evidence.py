@@ -38,7 +38,7 @@ import numpy as np
 
 NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
 PENALTY_PER_PARAMETER = 0.25  # evidence charged per fitted effect parameter
-EVIDENCE_WINDOWS = 8  # cells per time history (equal time windows)
+EVIDENCE_WINDOWS = 8  # equal time windows per time history
 Z95 = 1.96
 
 
@@ -53,10 +53,10 @@ def discrepancy_levels(baseline_per_channel: dict[str, float], fits, attr: str =
 
 
 def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS) -> dict[str, float]:
-    """Misfit per cell of a data residual ``r`` (entries of ``channels`` in order, ``size(c)``
-    each, normalised so that a channel's entries sum to its J): a receptance is one cell (its
-    id), a time history ``windows`` cells ("id|w", each the mean over its window, so that the
-    channel's J is the mean of its cells)."""
+    """Misfit per time window of a data residual ``r`` (entries of ``channels`` in order,
+    ``size(c)`` each, normalised so that a channel's entries sum to its J): each time history
+    gives ``windows`` cells "id|w", each the mean over its window, so that the channel's J is the
+    mean of its cells. Receptances have none (they count by the whole channel)."""
     out, k = {}, 0
     for c in channels:
         n = size(c)
@@ -65,8 +65,6 @@ def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS)
         if c.kind == "time_history" and n >= windows:
             for w, part in enumerate(np.array_split(rc * rc, windows)):
                 out[f"{c.id}|{w}"] = float(np.sum(part)) * windows
-        else:
-            out[c.id] = float(rc @ rc)
     return out
 
 
@@ -76,7 +74,8 @@ def cell_levels(baseline, fits) -> dict[str, float] | None:
     finite = [f for f in fits if np.isfinite(f.J)]
     if not baseline.per_cell or not all(f.per_cell for f in finite):
         return None
-    return discrepancy_levels(baseline.per_cell, finite, "per_cell")
+    windows = {k: v for k, v in baseline.per_cell.items() if "|" in k}  # records of 2026-12-17 also hold receptances
+    return discrepancy_levels(windows, finite, "per_cell")
 
 
 def channel_gains(baseline_per_channel: dict[str, float], per_channel: dict[str, float],
@@ -95,10 +94,8 @@ def channel_evidence(baseline, fit, levels: dict[str, float], windows: dict[str,
         return out
     by_channel: dict[str, list[float]] = {}
     for k, level in windows.items():
-        c, sep, _ = k.partition("|")
-        if sep:
-            by_channel.setdefault(c, []).append((baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k]))
-                                                / level)
+        c = k.partition("|")[0]
+        by_channel.setdefault(c, []).append((baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k])) / level)
     for c, g in by_channel.items():
         best = max(g)
         out[c] = max(out[c], best + sum(min(0.0, x) for x in g) - min(0.0, best))

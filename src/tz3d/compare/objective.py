@@ -122,8 +122,7 @@ class Objective:
         return out
 
     def cells(self, r: np.ndarray) -> dict[str, float]:
-        """Misfit per evidence cell of a data residual (compare/evidence.py: a receptance, or one
-        time window of a time history)."""
+        """Misfit per time window of the time histories of a data residual (compare/evidence.py)."""
         from tz3d.compare.evidence import cell_misfits
 
         return cell_misfits(self.channels, r, self._size)

@@ -18,6 +18,7 @@ $(STAMP): pyproject.toml scripts/system-deps.sh scripts/apt-missing.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e ".[dev,fe3d]"
+	$(BIN)/python -c "import tz3d.simulate as s; s.compile_kernels()"  # the 2D step kernel, compiled once (cached)
 	touch $(STAMP)
 
 # PETSc (Debian's) and petsc4py built for the venv: the 3D model under MPI (solid3d.linear_solver = "petsc")

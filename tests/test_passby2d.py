@@ -84,3 +84,36 @@ def test_linearised_contact_law_option(site):
     for q in ("wheel_rail_force", "sleeper_ballast_force"):
         a, b = float(hertz[q].max()), float(linear[q].max())
         assert b == pytest.approx(a, rel=0.05)
+
+
+@pytest.mark.parametrize("changes, effects", [
+    ({}, (("voided_sleepers", {"sleepers": (5, 6), "gaps_m": (0.0015, 0.0004)}),
+          ("rail_irregularity", {"center_x_m": 8.0, "length_m": 0.8, "depth_m": 0.002}))),
+    ({"vehicle": {"contact_law": "linear"}},
+     (("wheel_out_of_roundness", {"wheel": 3, "wavelength_m": 0.4, "amplitude_m": 0.0004, "phase_rad": 1.0}),)),
+])
+def test_compiled_steps_match_the_interpreted_loop(site, changes, effects):
+    """The 2D pass-by's compiled step loop (newmark_kernel) gives the interpreted loop's
+    histories: voids opening and closing, a rail dip, a wheel flat-free out-of-roundness, both
+    contact laws. The same Newton iteration count says the same contact states were taken."""
+    import scipy.sparse as sp
+
+    from tz3d.params import Effect
+    from tz3d.simulate import assemble, build_irregularity, build_vehicle
+    from tz3d.solvers.newmark import simulate_passby_system
+
+    s = (site.replace(**changes) if changes else site).with_effects(*[Effect(k, p) for k, p in effects])
+    system = assemble(s, "2d")
+    obs = sp.random(6, system.n_dof, density=0.05, random_state=1, format="csr")
+    runs = {loop: simulate_passby_system(system, build_vehicle(s), build_irregularity(s), x_lead_start=16.0,
+                                         x_lead_end=-2.0, dt=1e-3, observe=obs, observe_acc=obs, loop=loop)
+            for loop in ("python", "compiled")}
+    a, b = runs["python"], runs["compiled"]
+    assert a.newton_iterations == b.newton_iterations
+    assert (a.unilateral_d < 0).any()  # the gaps open somewhere: the contact-state sweeps are exercised
+    for f in ("observed", "accel_observed", "unilateral_d", "unilateral_v", "wheel_rail_force", "vehicle"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert np.abs(x - y).max() <= 1e-9 * np.abs(x).max(), f
+    with pytest.raises(ValueError, match="loop"):
+        simulate_passby_system(system, build_vehicle(s), build_irregularity(s), x_lead_start=16.0, x_lead_end=15.0,
+                               dt=1e-3, loop="numba")

@@ -270,3 +270,12 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
                                  kind="receptance", at_sleeper=int(at), excitation=excitation,
                                  excitation_x_m=x_exc, site_name=site.name, **rom_attrs))
     return annotate(ds)
+
+
+def compile_kernels() -> None:
+    """Compile the 2D time-step kernel (solvers/newmark_kernel.py) and write its cache, with a
+    few steps of the default site's pass-by; ``make`` runs it once at install."""
+    from tz3d.params import default_site
+
+    site = default_site()
+    simulate_passby(site, dt=2e-3, x_lead_end=passby_span(site)[0] - 0.05)

@@ -29,6 +29,20 @@ class SuperLUFactor:
         return self._lu.solve(b)
 
 
+def spd_lu_arrays(A: sp.spmatrix) -> tuple[np.ndarray, ...]:
+    """SuperLU's factors Pr A Pc = L U of an SPD matrix as arrays for a compiled triangular
+    solve (``newmark_kernel.lu_solve``): L's and U's CSC indptr, indices and data (int64,
+    float64, rows sorted), then perm_r and perm_c. Minimum degree on A^T + A, no pivoting."""
+    f = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options={"SymmetricMode": True})
+    out = []
+    for T in (f.L, f.U):
+        T = sp.csc_matrix(T)
+        T.sort_indices()
+        out += [T.indptr.astype(np.int64), T.indices.astype(np.int64), np.ascontiguousarray(T.data, dtype=np.float64)]
+    return (*out, f.perm_r.astype(np.int64), f.perm_c.astype(np.int64))
+
+
 class BandedCholeskyFactor:
     """SPD matrix with a narrow band after reverse Cuthill-McKee: LAPACK dpbtrf / dpbtrs.
 

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 from scipy.linalg.blas import daxpy
 
-from tz3d.solvers.linear import blas_beside, factorize
+from tz3d.solvers.linear import blas_beside, factorize, spd_lu_arrays
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
@@ -189,30 +189,40 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                            gamma: float = 0.5, observe=None, observe_acc=None,
                            progress: Callable[[int, int], None] | None = None,
                            backend: str | None = None,
-                           on_step: Callable[[int, np.ndarray], None] | None = None) -> PassbyHistory:
+                           on_step: Callable[[int, np.ndarray], None] | None = None,
+                           loop: str = "auto") -> PassbyHistory:
     """Integrate the coupled vehicle-track system while the vehicle moves at constant speed.
 
     ``on_step(k, u)`` is called after every step with the track displacement (read-only; e.g.
-    the 3D model's running maxima of the element stresses).
+    the 3D model's running maxima of the element stresses). ``loop``: "compiled" runs the steps
+    in the compiled kernel (``newmark_kernel``: a banded system, every contact column computed
+    at once, no ``on_step``), "python" in the interpreted loop, "auto" compiled where it applies
+    (the 2D model).
     """
     if backend is None:  # a beam model's matrices are narrow-banded after reordering; 3D: the system's solver
         backend = system.step_backend
+    if loop not in LOOPS:
+        raise ValueError(f"loop: {loop!r} is not one of {', '.join(LOOPS)}")
     with blas_beside(backend):
         return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end, dt=dt, beta=beta,
                           gamma=gamma, observe=observe, observe_acc=observe_acc, progress=progress,
-                          backend=backend, on_step=on_step)
+                          backend=backend, on_step=on_step, loop=loop)
+
+
+LOOPS = ("auto", "compiled", "python")
 
 
 def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *, x_lead_start: float,
                x_lead_end: float, dt: float, beta: float, gamma: float, observe, observe_acc,
                progress: Callable[[int, int], None] | None, backend: str,
-               on_step: Callable[[int, np.ndarray], None] | None) -> PassbyHistory:
+               on_step: Callable[[int, np.ndarray], None] | None, loop: str = "auto") -> PassbyHistory:
     t0 = _time.perf_counter()
     n = system.n_dof
     nc = NewmarkConstants(dt, beta, gamma)
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M, C = system.K, system.M, system.C
-    lu = factorize(K + a0 * M + a1 * C, backend, **(system.solver_options if backend == system.backend else {}))
+    K_eff = K + a0 * M + a1 * C
+    lu = factorize(K_eff, backend, **(system.solver_options if backend == system.backend else {}))
 
     # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
     # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
@@ -220,13 +230,23 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     rail_dofs = rail_dofs[rail_dofs >= 0]
     col_of = -np.ones(n, dtype=int)
     col_of[rail_dofs] = np.arange(rail_dofs.size)
-    GR_T = rail_columns(lu, n, rail_dofs)  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
-    GRR = GR_T[:, rail_dofs]  # rail-rail block
     uni = system.unilateral
+    # the 2D model's steps run compiled (newmark_kernel), on SuperLU's triangular factors
+    compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
+    if loop == "compiled" and not compilable:
+        raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
+    compiled = compilable and loop != "python"
+    if compiled:
+        from tz3d.solvers.newmark_kernel import newmark_steps, unit_responses
+
+        factors = spd_lu_arrays(K_eff)
+        GR_T = unit_responses(*factors, rail_dofs.astype(np.int64))  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
+    else:
+        GR_T = rail_columns(lu, n, rail_dofs)
+    GRR = GR_T[:, rail_dofs]  # rail-rail block
     B = uni.selector(n)
     top, bot = uni.dof_top, uni.dof_bottom
     GBR_T = GR_T[:, top] - np.where(bot >= 0, GR_T[:, np.maximum(bot, 0)], 0.0)  # (n_rail, nb) = E^T K^-1 B
-    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper)
     kb, cb, gap = uni.stiffness, uni.damping, uni.gap
 
     # vehicle
@@ -246,7 +266,9 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     z = np.zeros(3 * n)  # track state [u; v; a], one array so the predictor is one matvec
     z[:n] = u0
     u, v, acc = z[:n], z[n:2 * n], z[2 * n:]
-    H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() if n <= SPLIT_INERTIA_DOFS else None
+    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper)
+    H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
+        if n <= SPLIT_INERTIA_DOFS and not compiled else None
     Mr, Cr = (M.tocsr(), C.tocsr()) if H is None else (None, None)
 
     def inertia() -> np.ndarray:
@@ -318,7 +340,35 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     dgesv = lapack.dgesv
     F_prev = F.copy()
     progress_every = 200 if system.banded else 5
-    for k in range(1, n_steps + 1):
+    first = 1  # the interpreted loop's first step: past the end when the kernel ran them all
+    if compiled:
+        F_prev, F, q = F_prev.astype(np.float64), F.astype(np.float64), q.astype(np.float64)  # copies, updated in place
+        open_ = ~closed0
+        counters = np.zeros(1, dtype=np.int64)
+        # one dtype and layout per argument, so that the kernel is compiled (and cached) once
+        def f64(a):
+            return np.ascontiguousarray(a, dtype=np.float64)
+
+        def i64(a):
+            return np.ascontiguousarray(a, dtype=np.int64)
+        fixed = (*factors, f64(Mr.data), i64(Mr.indices), i64(Mr.indptr), f64(Cr.data), i64(Cr.indices),
+                 i64(Cr.indptr), f64(f_ext), f64(GR_T), f64(GRR), f64(GBR_T), f64(cc.S_cols), f64(cc.cols.T),
+                 f64(kb), f64(cb), f64(gap), i64(top), i64(bot),
+                 f64(Dv), f64(Hv), f64(qv_const), f64(Kv_inv_w), float(c_h), float(k_lin or 0.0),
+                 f64(vals_all), i64(dofs_all), i64(np.maximum(cols_all, 0)),
+                 np.zeros((n_steps + 1, 4)) if offsets is None else f64(offsets),
+                 a0, a1, a2, a3, a4, a5, dt, gamma, tol2, MAX_STATE_SWEEPS,
+                 i64(obs_cols), i64(acc_cols), u_rec, a_rec, d_hist, v_hist, F_hist, q_hist)
+        for k0 in range(0, n_steps, progress_every):
+            k1 = min(k0 + progress_every, n_steps)
+            failed = newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_, counters, *fixed)
+            if failed:
+                raise RuntimeError(f"Newton did not converge at step {failed} (t = {times[failed]:.4f} s)")
+            if progress is not None:
+                progress(k1, n_steps)
+        total_iter = int(counters[0])
+        first = n_steps + 1
+    for k in range(first, n_steps + 1):
         u_lin = lu.solve(f_ext + inertia())
         qz[:8], qz[8:16], qz[16:] = q, qd, qdd
         q_lin = qv_const + Hv @ qz

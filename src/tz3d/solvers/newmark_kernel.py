@@ -1,0 +1,247 @@
+"""The 2D pass-by's time steps compiled (Numba): the same algorithm as ``newmark._integrate``.
+
+A 2D step is a sparse back-substitution (n ~ 1 300), a sparse predictor and a few 4 x 4 and
+|open| x |open| solves: some 40 000 flops, on which the interpreted loop spent ~0.5 ms of NumPy
+call overhead. Here the step loop runs in one compiled call per block of steps. K_eff is
+factorised by SuperLU (minimum degree on A^T + A, no pivoting: K_eff is SPD), whose triangular
+factors hold 2.2 times fewer entries than the banded Cholesky factor after reverse
+Cuthill-McKee (15 000 against 33 000 at the default site: 32 us against 62 us per solve). The
+contact columns K_eff^-1 B are computed by ``newmark`` as for the interpreted loop.
+``tests/test_passby2d.py`` checks that both loops give the same histories; docs/solvers.md
+explains the algorithm. ``unit_responses`` computes the columns K_eff^-1 e_j at the rail dofs
+with the same factors.
+
+The state and the histories are arrays that the kernel updates in place, so that the caller can
+report progress between blocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
+    """out = A^-1 b from SuperLU's factors Pr A Pc = L U (``LUArrays``: CSC arrays, rows sorted;
+    L with its unit diagonal first in each column, U with its diagonal last)."""
+    n = b.size
+    for i in range(n):
+        work[perm_r[i]] = b[i]
+    for j in range(n):  # L y = Pr b, by columns
+        yj = work[j]
+        for p in range(Lp[j] + 1, Lp[j + 1]):
+            work[Li[p]] -= Lx[p] * yj
+    for j in range(n - 1, -1, -1):  # U z = y, by columns
+        zj = work[j] / Ux[Up[j + 1] - 1]
+        work[j] = zj
+        for p in range(Up[j], Up[j + 1] - 1):
+            work[Ui[p]] -= Ux[p] * zj
+    for j in range(n):  # x = Pc z
+        out[j] = work[perm_c[j]]
+
+
+@njit(cache=True)
+def unit_responses(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, dofs):
+    """Rows A^-1 e_j for j in ``dofs`` (A symmetric: the columns), (len(dofs), n)."""
+    n = perm_r.size
+    out = np.empty((dofs.size, n))
+    e = np.zeros(n)
+    work = np.empty(n)
+    for k in range(dofs.size):
+        e[dofs[k]] = 1.0
+        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, e, work, out[k])
+        e[dofs[k]] = 0.0
+    return out
+
+
+@njit(cache=True)
+def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_, counters,
+                  Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
+                  GR_T, GRR, GBR_T, S_all, G_T, kb, cbd, gap, top, bot,
+                  Dv, Hv, qv_const, Kv_inv_w, c_h, k_lin,
+                  vals_all, dofs_all, cols_all, offsets,
+                  a0, a1, a2, a3, a4, a5, dt, gamma, tol2, max_sweeps,
+                  obs_cols, acc_cols, u_rec, a_rec, d_hist, v_hist, F_hist, q_hist):
+    """Steps k0..k1-1 of ``newmark._integrate`` (each step k + 1 from the state of step k).
+
+    M and C are CSR arrays. State (updated): z = [u; v; a] of the track, q, qd, qdd of the vehicle, the wheel forces F
+    and the previous step's F_prev, the unilateral elements' d, d', d'' and their open set
+    ``open_`` (bool); ``counters[0]`` counts Newton iterations. Returns 0, or the step at which
+    Newton did not converge.
+    """
+    n = f_ext.size
+    nb = kb.size
+    u = z[:n]
+    v = z[n:2 * n]
+    acc = z[2 * n:]
+    rhs = np.empty(n)
+    zm = np.empty(n)
+    zc = np.empty(n)
+    u_lin = np.empty(n)
+    work = np.empty(n)
+    u_new = np.empty(n)
+    qz = np.empty(24)
+    q_lin = np.empty(8)
+    W = np.empty((4, 4))
+    V = np.empty((4, nb))
+    delta_lin = np.empty(4)
+    d_lin = np.empty(nb)
+    vel_const = np.empty(nb)
+    d_all = np.empty(nb)
+    closed = np.zeros(nb, dtype=np.bool_)
+    eye4 = np.eye(4)
+    for k in range(k0 + 1, k1 + 1):
+        # linear predictor: K_eff u_lin = f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)
+        for i in range(n):
+            zm[i] = a0 * u[i] + a2 * v[i] + a3 * acc[i]
+            zc[i] = a1 * u[i] + a4 * v[i] + a5 * acc[i]
+        for i in range(n):
+            s = f_ext[i]
+            for p in range(M_indptr[i], M_indptr[i + 1]):
+                s += M_data[p] * zm[M_indices[p]]
+            for p in range(C_indptr[i], C_indptr[i + 1]):
+                s += C_data[p] * zc[C_indices[p]]
+            rhs[i] = s
+        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, rhs, work, u_lin)
+        qz[:8] = q
+        qz[8:16] = qd
+        qz[16:] = qdd
+        q_lin[:] = qv_const + Hv @ qz
+        vals = vals_all[k]
+        dofs = dofs_all[k]
+        cols = cols_all[k]
+        # the wheels' rail displacement per unit wheel force (W) and per unit correction (V)
+        for a in range(4):
+            for b in range(4):
+                s = 0.0
+                for j in range(4):
+                    for m in range(4):
+                        s += vals[a, j] * GRR[cols[a, j], cols[b, m]] * vals[b, m]
+                W[a, b] = s
+            for e in range(nb):
+                s = 0.0
+                for j in range(4):
+                    s += vals[a, j] * GBR_T[cols[a, j], e]
+                V[a, e] = s
+            w = 0.0
+            for j in range(4):
+                w += vals[a, j] * u_lin[dofs[a, j]]
+            delta_lin[a] = q_lin[a] - w + offsets[k, a]
+        for a in range(4):
+            f = F[a]
+            F[a] = 2.0 * f - F_prev[a]  # linear extrapolation as the Newton start
+            F_prev[a] = f
+        for e in range(nb):
+            d_lin[e] = u_lin[top[e]] - (u_lin[bot[e]] if bot[e] >= 0 else 0.0)
+            vel_const[e] = -a1 * d_cur[e] - a4 * dv_cur[e] - a5 * da_cur[e]
+        A_DW = Dv + W
+
+        active = np.flatnonzero(open_)
+        r_act = np.zeros(0)
+        for outer in range(max_sweeps):
+            na = active.size
+            if na:
+                Va = np.empty((4, na))
+                Mx = np.empty((na, na))
+                rhs_r = np.empty((na, 5))
+                for i in range(na):
+                    ei = active[i]
+                    Dg = -(kb[ei] + cbd[ei] * a1)
+                    for a in range(4):
+                        Va[a, i] = V[a, ei]
+                    for j in range(na):
+                        Mx[i, j] = Dg * S_all[ei, active[j]]
+                    Mx[i, i] += 1.0
+                    rhs_r[i, 0] = Dg * d_lin[ei] + kb[ei] * gap[ei] - cbd[ei] * vel_const[ei]
+                    for a in range(4):
+                        rhs_r[i, 1 + a] = Dg * V[a, ei]
+                sol = np.linalg.solve(Mx, rhs_r)
+                r0 = sol[:, 0].copy()
+                R1 = sol[:, 1:].copy()
+                dl = delta_lin + Va @ r0
+                A_eff = A_DW - Va @ R1
+            else:
+                r0 = np.zeros(0)
+                R1 = np.zeros((0, 4))
+                dl = delta_lin.copy()
+                A_eff = A_DW.copy()
+            converged = False
+            for _it in range(50):  # Newton on the four Hertz (or linearised) contact forces
+                counters[0] += 1
+                delta = np.maximum(dl - A_eff @ F, 0.0)
+                slope = np.empty(4)
+                force = np.empty(4)
+                for a in range(4):
+                    if k_lin > 0.0:
+                        slope[a] = k_lin if delta[a] > 0.0 else 0.0
+                        force[a] = k_lin * delta[a]
+                    else:
+                        root = np.sqrt(delta[a])
+                        slope[a] = 1.5 * c_h * root
+                        force[a] = c_h * delta[a] * root
+                Jn = eye4 + slope.reshape(4, 1) * A_eff
+                step = np.linalg.solve(Jn, F - force)
+                F -= step
+                if step @ step < tol2:
+                    converged = True
+                    break
+            if not converged:
+                return k
+            if na:
+                r_act = r0 + R1 @ F
+            state_ok = True
+            for e in range(nb):
+                s = d_lin[e]
+                for a in range(4):
+                    s += V[a, e] * F[a]
+                for i in range(na):
+                    s -= S_all[e, active[i]] * r_act[i]
+                d_all[e] = s
+                vel = a1 * s + vel_const[e]
+                closed[e] = (s > gap[e]) and (kb[e] * (s - gap[e]) + cbd[e] * vel > 0.0)
+                if closed[e] == open_[e]:
+                    state_ok = False
+            if state_ok or outer == max_sweeps - 1:
+                break  # after max_sweeps the state is kept (see newmark._integrate)
+            for e in range(nb):
+                open_[e] = not closed[e]
+            active = np.flatnonzero(open_)
+        # the new state
+        u_new[:] = u_lin
+        for a in range(4):
+            for j in range(4):
+                c = vals[a, j] * F[a]
+                row = cols[a, j]
+                for i in range(n):
+                    u_new[i] += c * GR_T[row, i]
+        for i in range(active.size):
+            c = r_act[i]
+            e = active[i]
+            for j in range(n):
+                u_new[j] -= c * G_T[e, j]
+        for i in range(n):
+            acc_new = a0 * (u_new[i] - u[i]) - a2 * v[i] - a3 * acc[i]
+            v[i] += dt * ((1.0 - gamma) * acc[i] + gamma * acc_new)
+            u[i] = u_new[i]
+            acc[i] = acc_new
+        q_new = q_lin - Kv_inv_w @ F
+        qdd_new = a0 * (q_new - q) - a2 * qd - a3 * qdd
+        qd[:] = qd + dt * ((1.0 - gamma) * qdd + gamma * qdd_new)
+        q[:] = q_new
+        qdd[:] = qdd_new
+        for e in range(nb):
+            da_new = a0 * (d_all[e] - d_cur[e]) - a2 * dv_cur[e] - a3 * da_cur[e]
+            dv_cur[e] += dt * ((1.0 - gamma) * da_cur[e] + gamma * da_new)
+            d_cur[e] = d_all[e]
+            da_cur[e] = da_new
+        for i in range(obs_cols.size):
+            u_rec[k, i] = u[obs_cols[i]]
+        for i in range(acc_cols.size):
+            a_rec[k, i] = acc[acc_cols[i]]
+        d_hist[k] = d_cur
+        v_hist[k] = dv_cur
+        F_hist[k] = F
+        q_hist[k] = q
+    return 0
+

@@ -338,7 +338,7 @@ CALIBRATION_BENCH_BAND_HZ = (2.0, 500.0)  # the 2D model's receptances exist bel
 
 def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
     """``tz3d calibrate --model 3d`` at the default mesh (coarse to fine) against the default
-    2D site's receptances (ballasted point and cross at sleeper 25, slab point at -16;
+    2D site's receptances (ballasted point and cross at sleeper 25, transfer from 25 to 28, slab point at -16;
     noise-free, so the remaining error is the models' difference in form) over 2-500 Hz: the
     model's data go below a hammer test's 20 Hz, where the quasi-static stiffness under a
     passing bogie shows. Then the like-with-like pass-by peaks of the calibrated 3D model
@@ -352,12 +352,16 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
 
     from tz3d.compare.calibrate3d import calibrate_3d
     from tz3d.measurements import read_bundle
-    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.measurements.synth import ChannelSpec, default_channels, synthesize
     from tz3d.simulate import simulate_passby, train_induced
 
     site = default_site()
     channels = [c for c in default_channels() if c.id in ("rec-ballasted-point", "rec-ballasted-cross",
                                                          "rec-slab-point")]
+    # a transfer receptance 3 sleepers from the hammer (as a track-decay-rate test measures):
+    # how far a wheel load spreads, which the soil moduli set and the point receptances do not pin
+    channels.append(ChannelSpec("rec-ballasted-transfer", "receptance", excitation={"sleeper": 25, "at": "midspan"},
+                                response={"sleeper": 28, "at": "railseat"}))
     with tempfile.TemporaryDirectory() as tmp:
         path = synthesize(site, [], Path(tmp) / "bundle", noise=0.0, parameter_spread=0.0, channels=channels)
         bundle = read_bundle(path)

@@ -31,3 +31,27 @@ def test_receptance_is_reciprocal(site):
     # b's 'midspan' response (index 2) with railseat excitation equals a's cross response
     np.testing.assert_allclose(a.receptance_magnitude.sel(response="cross_railseat"),
                                b.receptance_magnitude.sel(response="midspan"), rtol=1e-8)
+
+
+def test_transfer_receptance_in_a_bundle_is_the_models(site, tmp_path):
+    """A hammer test's transfer receptance (response three sleepers away) written by synth is
+    what predict computes for that channel, and it decays with distance from the hammer."""
+    from tz3d.compare.predict import predict
+    from tz3d.measurements import read_bundle
+    from tz3d.measurements.synth import ChannelSpec, synthesize
+
+    hammer = {"sleeper": 25, "at": "midspan"}
+    channels = [ChannelSpec("point", "receptance", excitation=hammer, response=hammer),
+                ChannelSpec("far", "receptance", excitation=hammer, response={"sleeper": 28, "at": "railseat"}),
+                ChannelSpec("near", "receptance", excitation=hammer, response={"sleeper": 25, "at": "railseat"})]
+    bundle = read_bundle(synthesize(site, [], tmp_path / "b", noise=0.0, parameter_spread=0.0, channels=channels))
+    pred = predict(site, bundle)
+    for c in bundle.channels:
+        data = np.interp(pred.x[c.id], c.x, c.y)
+        np.testing.assert_allclose(pred.y[c.id], data, rtol=1e-6, err_msg=c.id)
+    low = pred.x["far"] < 10.0
+    assert (pred.y["far"][low] < 0.5 * pred.y["near"][low]).all()
+    ds = compute_receptance(site, 25, transfer=((28, "railseat"),))
+    assert "railseat_s28" in ds.response.values
+    np.testing.assert_allclose(ds.receptance_magnitude.sel(response="cross_railseat"),
+                               compute_receptance(site, 25).receptance_magnitude.sel(response="cross_railseat"))

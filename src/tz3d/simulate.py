@@ -219,9 +219,12 @@ def frequencies(site: Site, model: str = "2d") -> np.ndarray:
 
 def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackSystem | None = None,
                        freqs: np.ndarray | None = None, excitation: str = "midspan",
-                       progress: Callable[[int, int], None] | None = None, method: str = "auto") -> xr.Dataset:
+                       progress: Callable[[int, int], None] | None = None, method: str = "auto",
+                       transfer: tuple[tuple[int, str], ...] = ()) -> xr.Dataset:
     """Point receptance at the midspan next to sleeper ``at`` (or its rail seat), cross
     receptance at the rail seat, and force transmissibility to every sleeper-ballast spring.
+    ``transfer``: more responses on the rail, (sleeper, "railseat" | "midspan") each, named
+    "<at>_s<sleeper>" (a track-decay-rate test's transfer receptances).
 
     ``method``: "direct" (one factorisation per frequency), "reduced" (a reduced-order model
     from a few factorisations, checked against direct solves: solvers/harmonic.py), or "auto":
@@ -238,14 +241,16 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     force = np.asarray(rail.shape_matrix([x_exc], n).todense()).ravel()
     uni = system.unilateral
     B = uni.selector(n)
-    observe = sp.vstack([rail.shape_matrix([x_exc, x_seat, x_mid], n), B.T]).tocsr()
+    x_transfer = [lay.sleeper_position(k) if where == "railseat" else lay.midspan_position(k) for k, where in transfer]
+    rail_x = [x_exc, x_seat, x_mid, *x_transfer]
+    observe = sp.vstack([rail.shape_matrix(rail_x, n), B.T]).tocsr()
     state = solve_static(system)
     if method not in ("auto", "direct", "reduced"):
         raise ValueError(f"method = {method!r}; allowed: auto, direct, reduced")
     reduced = method == "reduced" or (method == "auto" and model == "3d" and freqs.size > REDUCED_FROM)
     rom_attrs = {}
     if reduced:
-        H, info = reduced_harmonic_response(system, freqs, force, observe, state, check_rows=slice(0, 3),
+        H, info = reduced_harmonic_response(system, freqs, force, observe, state, check_rows=slice(0, len(rail_x)),
                                             progress=progress)
         rom_attrs = {"sweep": "reduced-order model", "rom_expansion_hz": info.expansion_hz,
                      "rom_check_hz": info.check_hz, "rom_check_error": info.check_error,
@@ -256,15 +261,16 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     w = 2 * np.pi * freqs
     kc = np.where(state.closed, 1.0, 0.0)[:, None]
     numbers, S = uni.per_sleeper()
-    trans = S @ (kc * (uni.stiffness[:, None] + 1j * w[None, :] * uni.damping[:, None]) * H[3:])  # Eq. 19
-    names = ["point", "cross_railseat", "midspan"]
+    nr = len(rail_x)
+    trans = S @ (kc * (uni.stiffness[:, None] + 1j * w[None, :] * uni.damping[:, None]) * H[nr:])  # Eq. 19
+    names = ["point", "cross_railseat", "midspan", *[f"{where}_s{k}" for k, where in transfer]]
     ds = xr.Dataset(
-        {"receptance_magnitude": (("response", "frequency"), np.abs(H[:3])),
-         "receptance_phase": (("response", "frequency"), np.angle(H[:3])),
+        {"receptance_magnitude": (("response", "frequency"), np.abs(H[:nr])),
+         "receptance_phase": (("response", "frequency"), np.angle(H[:nr])),
          "force_transmissibility": (("sleeper", "frequency"), np.abs(trans))},
         coords={"frequency": freqs, "response": names,
                 "sleeper": numbers,
-                "response_x": ("response", [x_exc, x_seat, x_mid])},
+                "response_x": ("response", rail_x)},
     )
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, freqs.size,
                                  kind="receptance", at_sleeper=int(at), excitation=excitation,

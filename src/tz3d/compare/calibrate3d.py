@@ -34,6 +34,12 @@ from tz3d.params import Site
 CALIBRATION_3D = (
     ("materials3d", "ballast_youngs_modulus_pa", 10e6, 500e6),
     ("materials3d", "sub_ballast_youngs_modulus_pa", 20e6, 1000e6),
+    # the soil sets how far a wheel load spreads along the track (the influence line that the
+    # loads of a bogie add up on): Table 2's 472.5 / 800 MPa give a line 3 to 4 times shorter
+    # than the 2D model's subgrade (docs/model3d.md, calibration); a transfer receptance a few
+    # sleepers from the hammer informs it
+    ("materials3d", "soil_1_youngs_modulus_pa", 20e6, 2000e6),
+    ("materials3d", "soil_2_youngs_modulus_pa", 30e6, 3000e6),
     ("solid3d", "under_sleeper_pad_stiffness_n_per_m", 10e6, 2000e6),
     ("ballasted", "rail_pad_stiffness_n_per_m", 10e6, 1000e6),  # source Table 4
     ("ballasted", "rail_pad_damping_ns_per_m", 5e3, 1000e3),  # source Table 4

@@ -204,14 +204,20 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     rec = [c for c in channels if c.kind == "receptance"]
     recs: dict[tuple, object] = {}
     LOGGER.info(f"synth: {len(channels)} channels, {form} form; receptances ...")
+    def transfer_of(c) -> tuple[int, str] | None:  # a response at another sleeper than the hammer's
+        return None if c.response["sleeper"] == c.excitation["sleeper"] else (c.response["sleeper"], c.response["at"])
+
     for c in rec:
         key = (c.excitation["sleeper"], c.excitation["at"])
         if key not in recs:
+            transfer = tuple(sorted({t for r in rec if (r.excitation["sleeper"], r.excitation["at"]) == key
+                                     and (t := transfer_of(r)) is not None}))
             recs[key] = compute_receptance(truth_site, c.excitation["sleeper"], model, excitation=c.excitation["at"],
-                                           system=system)
+                                           system=system, transfer=transfer)
         ds = recs[key]
+        far = transfer_of(c)
         resp = "point" if c.response == c.excitation else (
-            "cross_railseat" if c.response["at"] == "railseat" else "midspan")
+            f"{far[1]}_s{far[0]}" if far else "cross_railseat" if c.response["at"] == "railseat" else "midspan")
         f = ds.frequency.values
         coh = np.clip(1 - 0.5 * np.exp(-f / 10.0), 0, 1)
         error = field_like_receptance_factor(rng, f, coh, noise) if independent else \

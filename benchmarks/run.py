@@ -350,7 +350,7 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
 
     import numpy as np
 
-    from tz3d.compare.calibrate3d import calibrate_3d
+    from tz3d.compare.calibrate3d import SOIL, calibrate_3d, parameters_for
     from tz3d.measurements import read_bundle
     from tz3d.measurements.synth import ChannelSpec, default_channels, synthesize
     from tz3d.simulate import simulate_passby, train_induced
@@ -367,8 +367,10 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
         bundle = read_bundle(path)
         bundle = dataclasses.replace(bundle, channels=tuple(dataclasses.replace(c, valid_hz=CALIBRATION_BENCH_BAND_HZ)
                                                             for c in bundle.channels))
-        t, summary = timed(lambda: calibrate_3d(site, bundle, progress=print, band=CALIBRATION_BENCH_BAND_HZ),
-                           repeat=1)
+        # the default parameters and the soil's two moduli (docs/model3d.md: they stay where they are)
+        names = tuple(p.name for p in parameters_for(bundle)) + tuple(f"{sec}.{key}" for sec, key in sorted(SOIL))
+        t, summary = timed(lambda: calibrate_3d(site, bundle, names=names, progress=print,
+                                                band=CALIBRATION_BENCH_BAND_HZ), repeat=1)
         calibrated = summary.pop("site")
         (Path(__file__).parent / "out").mkdir(exist_ok=True)
         from tz3d.params import save_site

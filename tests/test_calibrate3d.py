@@ -123,3 +123,13 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
     calls.clear()
     C.calibrate_3d(default_site(), None, mesh_size=0.6)  # not finer than the coarse mesh: one stage
     assert calls == [(0.6, 12, None)]
+
+
+def test_the_soil_moduli_are_fitted_only_when_named(bundle):
+    from tz3d.compare.calibrate3d import SOIL, parameters_for
+
+    soil = {f"{sec}.{key}" for sec, key in SOIL}
+    default = {p.name for p in parameters_for(bundle)}
+    assert default and not default & soil
+    named = parameters_for(bundle, (*sorted(default), *sorted(soil)))
+    assert {p.name for p in named} == default | soil

@@ -34,10 +34,10 @@ from tz3d.params import Site
 CALIBRATION_3D = (
     ("materials3d", "ballast_youngs_modulus_pa", 10e6, 500e6),
     ("materials3d", "sub_ballast_youngs_modulus_pa", 20e6, 1000e6),
-    # the soil sets how far a wheel load spreads along the track (the influence line that the
-    # loads of a bogie add up on): Table 2's 472.5 / 800 MPa give a line 3 to 4 times shorter
-    # than the 2D model's subgrade (docs/model3d.md, calibration); a transfer receptance a few
-    # sleepers from the hammer informs it
+    # fitted only when named (SOIL): the soil sets how far a wheel load spreads along the track
+    # (the influence line that a bogie's loads add up on), but on receptances a softer soil brings
+    # its layer's resonance over the fixed bottom into the band, and a fit with them left them
+    # where they were (docs/model3d.md, calibration)
     ("materials3d", "soil_1_youngs_modulus_pa", 20e6, 2000e6),
     ("materials3d", "soil_2_youngs_modulus_pa", 30e6, 3000e6),
     ("solid3d", "under_sleeper_pad_stiffness_n_per_m", 10e6, 2000e6),
@@ -49,6 +49,7 @@ CALIBRATION_3D = (
 )
 SLAB_ONLY = {("slab", "rail_pad_stiffness_n_per_m"), ("slab", "rail_pad_damping_ns_per_m"),
              ("solid3d", "slab_support_modulus_factor")}
+SOIL = {("materials3d", "soil_1_youngs_modulus_pa"), ("materials3d", "soil_2_youngs_modulus_pa")}
 BALLASTED_ONLY = {("ballasted", "rail_pad_stiffness_n_per_m"), ("ballasted", "rail_pad_damping_ns_per_m"),
                   ("solid3d", "under_sleeper_pad_stiffness_n_per_m")}
 CALIBRATION_BAND_HZ = (20.0, 500.0)
@@ -73,7 +74,8 @@ class Parameter:
 
 def parameters_for(bundle: Bundle, names: tuple[str, ...] | None = None) -> list[Parameter]:
     """The parameters the bundle's receptances can inform (slab ones only with a slab-side
-    channel, ballasted ones only with a ballasted one), or exactly ``names``."""
+    channel, ballasted ones only with a ballasted one; the soil's only when named), or exactly
+    ``names``."""
     all_ = [Parameter(*p) for p in CALIBRATION_3D]
     if names is not None:
         known = {p.name: p for p in all_}
@@ -85,6 +87,8 @@ def parameters_for(bundle: Bundle, names: tuple[str, ...] | None = None) -> list
              for c in bundle.of_kind("receptance") if "sleeper" in (c.excitation or {})}
     out = []
     for p in all_:
+        if (p.section, p.key) in SOIL:
+            continue
         if (p.section, p.key) in SLAB_ONLY and "slab" not in sides:
             continue
         if (p.section, p.key) in BALLASTED_ONLY and "ballasted" not in sides:

@@ -110,7 +110,7 @@ def test_compiled_steps_match_the_interpreted_loop(site, changes, effects):
             for loop in ("python", "compiled")}
     a, b = runs["python"], runs["compiled"]
     assert a.newton_iterations == b.newton_iterations
-    assert (a.unilateral_d < 0).any()  # the gaps open somewhere: the contact-state sweeps are exercised
+    assert (a.unilateral_d <= system.unilateral.gap).any()  # elements open: the contact-state sweeps are exercised
     for f in ("observed", "accel_observed", "unilateral_d", "unilateral_v", "wheel_rail_force", "vehicle"):
         x, y = getattr(a, f), getattr(b, f)
         assert np.abs(x - y).max() <= 1e-9 * np.abs(x).max(), f

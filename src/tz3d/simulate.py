@@ -241,8 +241,7 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     force = np.asarray(rail.shape_matrix([x_exc], n).todense()).ravel()
     uni = system.unilateral
     B = uni.selector(n)
-    x_transfer = [lay.sleeper_position(k) if where == "railseat" else lay.midspan_position(k) for k, where in transfer]
-    rail_x = [x_exc, x_seat, x_mid, *x_transfer]
+    rail_x = [x_exc, x_seat, x_mid, *[lay.point_x({"sleeper": k, "at": where}) for k, where in transfer]]
     observe = sp.vstack([rail.shape_matrix(rail_x, n), B.T]).tocsr()
     state = solve_static(system)
     if method not in ("auto", "direct", "reduced"):

@@ -21,7 +21,7 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 from scipy.linalg.blas import daxpy
 
-from tz3d.solvers.linear import blas_beside, factorize, spd_lu_arrays
+from tz3d.solvers.linear import blas_beside, factorize
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
@@ -222,7 +222,18 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M, C = system.K, system.M, system.C
     K_eff = K + a0 * M + a1 * C
-    lu = factorize(K_eff, backend, **(system.solver_options if backend == system.backend else {}))
+    uni = system.unilateral
+    # the 2D model's steps run compiled (newmark_kernel), on one SuperLU factor for columns and steps
+    compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
+    if loop == "compiled" and not compilable:
+        raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
+    compiled = compilable and loop != "python"
+    if compiled:
+        from tz3d.solvers.newmark_kernel import CompiledFactor, newmark_steps
+
+        lu = CompiledFactor(K_eff)
+    else:
+        lu = factorize(K_eff, backend, **(system.solver_options if backend == system.backend else {}))
 
     # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
     # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
@@ -230,19 +241,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     rail_dofs = rail_dofs[rail_dofs >= 0]
     col_of = -np.ones(n, dtype=int)
     col_of[rail_dofs] = np.arange(rail_dofs.size)
-    uni = system.unilateral
-    # the 2D model's steps run compiled (newmark_kernel), on SuperLU's triangular factors
-    compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
-    if loop == "compiled" and not compilable:
-        raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
-    compiled = compilable and loop != "python"
-    if compiled:
-        from tz3d.solvers.newmark_kernel import newmark_steps, unit_responses
-
-        factors = spd_lu_arrays(K_eff)
-        GR_T = unit_responses(*factors, rail_dofs.astype(np.int64))  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
-    else:
-        GR_T = rail_columns(lu, n, rail_dofs)
+    GR_T = rail_columns(lu, n, rail_dofs)  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
     GRR = GR_T[:, rail_dofs]  # rail-rail block
     B = uni.selector(n)
     top, bot = uni.dof_top, uni.dof_bottom
@@ -351,7 +350,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
 
         def i64(a):
             return np.ascontiguousarray(a, dtype=np.int64)
-        fixed = (*factors, f64(Mr.data), i64(Mr.indices), i64(Mr.indptr), f64(Cr.data), i64(Cr.indices),
+        fixed = (*lu.arrays, f64(Mr.data), i64(Mr.indices), i64(Mr.indptr), f64(Cr.data), i64(Cr.indices),
                  i64(Cr.indptr), f64(f_ext), f64(GR_T), f64(GRR), f64(GBR_T), f64(cc.S_cols), f64(cc.cols.T),
                  f64(kb), f64(cb), f64(gap), i64(top), i64(bot),
                  f64(Dv), f64(Hv), f64(qv_const), f64(Kv_inv_w), float(c_h), float(k_lin or 0.0),

@@ -4,12 +4,12 @@ A 2D step is a sparse back-substitution (n ~ 1 300), a sparse predictor and a fe
 |open| x |open| solves: some 40 000 flops, on which the interpreted loop spent ~0.5 ms of NumPy
 call overhead. Here the step loop runs in one compiled call per block of steps. K_eff is
 factorised by SuperLU (minimum degree on A^T + A, no pivoting: K_eff is SPD), whose triangular
-factors hold 2.2 times fewer entries than the banded Cholesky factor after reverse
-Cuthill-McKee (15 000 against 33 000 at the default site: 32 us against 62 us per solve). The
-contact columns K_eff^-1 B are computed by ``newmark`` as for the interpreted loop.
+factors hold 15 000 entries at the default site, which the two sweeps read once each; the
+banded Cholesky factor after reverse Cuthill-McKee holds 18 000, read twice: 32 us against 62
+us per solve, both compiled.
 ``tests/test_passby2d.py`` checks that both loops give the same histories; docs/solvers.md
-explains the algorithm. ``unit_responses`` computes the columns K_eff^-1 e_j at the rail dofs
-with the same factors.
+explains the algorithm. ``CompiledFactor`` holds the factors; the columns of K_eff^-1 at the
+rail dofs and the contact elements come from them too.
 
 The state and the histories are arrays that the kernel updates in place, so that the caller can
 report progress between blocks.
@@ -20,10 +20,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from tz3d.solvers.linear import spd_lu_arrays
+
 
 @njit(cache=True)
 def lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
-    """out = A^-1 b from SuperLU's factors Pr A Pc = L U (``LUArrays``: CSC arrays, rows sorted;
+    """out = A^-1 b from SuperLU's factors Pr A Pc = L U (``linear.spd_lu_arrays``: CSC arrays, rows sorted;
     L with its unit diagonal first in each column, U with its diagonal last)."""
     n = b.size
     for i in range(n):
@@ -42,17 +44,31 @@ def lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
 
 
 @njit(cache=True)
-def unit_responses(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, dofs):
-    """Rows A^-1 e_j for j in ``dofs`` (A symmetric: the columns), (len(dofs), n)."""
-    n = perm_r.size
-    out = np.empty((dofs.size, n))
-    e = np.zeros(n)
+def lu_solve_columns(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, B):
+    """A^-1 B for a matrix B (n, k) of right-hand sides, column by column."""
+    n, k = B.shape
+    out = np.empty((n, k))
+    b = np.empty(n)
+    x = np.empty(n)
     work = np.empty(n)
-    for k in range(dofs.size):
-        e[dofs[k]] = 1.0
-        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, e, work, out[k])
-        e[dofs[k]] = 0.0
+    for j in range(k):
+        b[:] = B[:, j]
+        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, x)
+        out[:, j] = x
     return out
+
+
+class CompiledFactor:
+    """K_eff factorised once by SuperLU (``linear.spd_lu_arrays``) and solved by the compiled
+    sweeps: the one factor of a compiled pass-by, for its columns (``solve``) and its steps
+    (``arrays``, passed to ``newmark_steps``)."""
+
+    def __init__(self, A) -> None:
+        self.arrays = spd_lu_arrays(A)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=np.float64)
+        return lu_solve_columns(*self.arrays, b.reshape(b.shape[0], -1)).reshape(b.shape)
 
 
 @njit(cache=True)

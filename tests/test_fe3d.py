@@ -76,6 +76,33 @@ def test_oedometric_column_matches_confined_modulus():
     assert top == pytest.approx(np.full(top.size, expected), rel=0.01)
 
 
+def test_viscous_spring_bottom_adds_the_half_space_compliance():
+    """The same column on the viscous-spring bottom (no fixed dofs below): its top settles by
+    q H / E_oed plus q / k_n, k_n = 4/3 G / R the half-space's spring at distance R."""
+    from tz3d.fe3d.assemble import viscous_spring_coefficients
+
+    H, q, R = 4.0, 50e3, 7.0
+    tm, mats = block_model([0, 0.5], [0, 0.5], np.linspace(0, H, 17), material="sub_ballast")
+    nodal, K, *_ = solid_matrices(tm, mats, absorbing=(), spring_boundary=("bottom", R))
+    fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]])
+    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
+
+    @LinearForm
+    def pressure(v, w):
+        return q * v[2]
+
+    f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=tm.boundaries["top"]))
+    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(fixed))
+    u = np.zeros(K.shape[0])
+    u[free] = factorize(K.tocsr()[free][:, free], "superlu").solve(f[free])
+    E, nu = mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio
+    lam, mu = lame(E, nu)
+    k_n, k_t = viscous_spring_coefficients(E, nu, R)
+    assert (k_n, k_t) == pytest.approx((4 / 3 * mu / R, 2 / 3 * mu / R))
+    top = u[nodal[2, facet_nodes(tm, "top")]]
+    assert top == pytest.approx(np.full(top.size, q * H / (lam + 2 * mu) + q / k_n), rel=0.01)
+
+
 def test_square_load_on_half_space_matches_boussinesq():
     """Centre settlement of a flexible square (side B) on a deep half-space: 1.122 q B (1 - nu^2) / E."""
     a, R, q = 0.5, 25.0, 100e3  # half side, domain size (quarter model), pressure
@@ -106,13 +133,14 @@ def test_square_load_on_half_space_matches_boussinesq():
     assert u[nodal[2, centre]] == pytest.approx(expected, rel=0.05)
 
 
-def _pulse_energy_ratio(absorbing: bool) -> float:
+def _pulse_energy_ratio(absorbing: bool, spring: bool = False) -> float:
     """Energy left in a soil column after a vertical pulse has had time to cross it twice."""
     H = 40.0
     site = default_site()
     mats = dataclasses.replace(site.materials3d, soil_1_rayleigh_alpha_per_s=0.0, soil_1_rayleigh_beta_s=0.0)
     tm, mats = block_model([0, 1], [0, 1], np.linspace(0, H, 161), mats=mats)
-    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("bottom",) if absorbing else ())
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("bottom",) if absorbing else (),
+                                        spring_boundary=("bottom", H) if spring else None)
     fixed = [nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]]
     if not absorbing:
         fixed.append(nodal[2, facet_nodes(tm, "bottom")])
@@ -149,6 +177,8 @@ def test_lysmer_boundary_absorbs_a_vertical_pulse():
     lysmer = _pulse_energy_ratio(absorbing=True)
     assert fixed > 0.9  # a fixed bottom sends (nearly) all of it back
     assert lysmer < 0.10
+    # the viscous-spring bottom (dashpots and the half-space's springs) lets it out too
+    assert _pulse_energy_ratio(absorbing=True, spring=True) < 0.10
 
 
 @pytest.fixture(scope="module")
@@ -335,3 +365,37 @@ def test_soft_spots_and_pads_in_3d_change_the_track_where_they_are(small_3d):
     with pytest.raises(ValueError, match="shear stiffness"):
         assemble(site.with_effects(Effect("ballast_shear_coupling", {"k_w_n_per_m": 1e8, "c_w_ns_per_m": 1e5})),
                  "3d", mesh_size=0.3)
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "superlu"])
+def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend):
+    """A frequency sweep on one analysed pattern (PARDISO refactorises numerically) gives the
+    direct solution of K + i w C - w^2 M at every frequency; a factor replaced by a later one
+    of the same sweep refuses to solve, one made with keep=True does not."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from tz3d.solvers.linear import DynamicStiffness, pardiso_available
+
+    if backend == "pardiso" and not pardiso_available():
+        pytest.skip("PARDISO (pypardiso) is not installed")
+    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
+    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
+    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    b = np.random.default_rng(0).standard_normal((K.shape[0], 2))
+    sweep = DynamicStiffness(K, C, M, backend)
+    kept = sweep.factor(2 * np.pi * 35.0, keep=True)
+    first = sweep.factor(2 * np.pi * 5.0)
+    for f in (5.0, 80.0, 400.0):
+        w = 2 * np.pi * f
+        fac = first if f == 5.0 else sweep.factor(w)
+        x = fac.solve(b)
+        ref = spla.spsolve(sp.csc_matrix(K + 1j * w * C - w * w * M), b.astype(complex))
+        assert np.linalg.norm(x - ref) < 1e-9 * np.linalg.norm(ref)
+    w = 2 * np.pi * 35.0
+    ref = spla.spsolve(sp.csc_matrix(K + 1j * w * C - w * w * M), b.astype(complex))
+    assert np.linalg.norm(kept.solve(b) - ref) < 1e-9 * np.linalg.norm(ref)
+    if backend == "pardiso":
+        with pytest.raises(RuntimeError, match="replaced by a later one"):
+            first.solve(b)

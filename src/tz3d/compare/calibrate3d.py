@@ -175,7 +175,7 @@ class Calibration3D:
     def solve(self, x: np.ndarray) -> tuple[np.ndarray, list, tuple]:
         """Complex H (response, frequency, excitation), per frequency the solutions u (n, n_exc)
         and adjoints lam (n, n_resp), and the matrices (K, C)."""
-        from tz3d.solvers.linear import complex_backend, factorize
+        from tz3d.solvers.linear import DynamicStiffness
 
         system = self.system(x)
         K, C, M = self._matrices(system)
@@ -185,10 +185,9 @@ class Calibration3D:
         rhs = np.hstack([F, obs.T.toarray()]).astype(complex)
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
         sols = []
-        Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+        sweep = DynamicStiffness(K, C, M, system.backend)
         for k, f in enumerate(self.data.freqs):
-            w = 2 * math.pi * f
-            sol = factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend)).solve(rhs)
+            sol = sweep.factor(2 * math.pi * f).solve(rhs)
             self.factorisations += 1
             u, lam = sol[:, :F.shape[1]], sol[:, F.shape[1]:]
             H[:, k, :] = obs @ u

@@ -92,13 +92,7 @@ def _forms():
     def mass(u, v, w):
         return w["rho"] * dot(u, v)
 
-    @BilinearForm
-    def lysmer(u, v, w):
-        n = w.n
-        un, vn = dot(u, n), dot(v, n)
-        return w["rho"] * (w["cp"] * un * vn + w["cs"] * (dot(u, v) - un * vn))
-
-    return stiffness, mass, lysmer
+    return stiffness, mass
 
 
 def _box_corners(mesh, elems: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -177,19 +171,35 @@ def _box_assembly(mesh, nodal, elems, lam, mu, rho, n, k_scale: np.ndarray | Non
     return K, M
 
 
+# the viscous-spring boundary's spring factors alpha_N, alpha_T (Deeks & Randolph 1994; Liu et al.
+# 2006): k_n = alpha_N G / R, k_t = alpha_T G / R per unit area, R the distance from the load
+VISCOUS_SPRING_ALPHA = (4.0 / 3.0, 2.0 / 3.0)
+
+
+def viscous_spring_coefficients(E: float, nu: float, distance: float) -> tuple[float, float]:
+    """Springs per unit area (normal, tangential) of the viscous-spring boundary at ``distance``
+    from the load, standing for the half-space beyond it: alpha G / R."""
+    _, mu = lame(E, nu)
+    return VISCOUS_SPRING_ALPHA[0] * mu / distance, VISCOUS_SPRING_ALPHA[1] * mu / distance
+
+
 def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "end_slab", "end_ballasted"),
-                   modulus_factor: np.ndarray | None = None):
+                   modulus_factor: np.ndarray | None = None, spring_boundary: tuple[str, float] | None = None):
     """K, M, C (Rayleigh + Lysmer), gravity load over the full solid dofs, and the material properties.
+
+    ``spring_boundary`` = (boundary name, R): that boundary also gets the viscous-spring
+    boundary's springs for the half-space beyond it at distance R (its dashpots come with
+    ``absorbing``).
 
     The transition mesh is made of axis-aligned boxes: their element matrices are scikit-fem's
     for one reference element per distinct box size and material, scattered to every element
     (10x faster than integrating each element; the same matrices). Other meshes (e.g. distorted
     test meshes) are integrated element by element.
     """
-    from skfem import ElementHex1, ElementVector, FacetBasis, asm
+    from skfem import asm
 
     mesh = tmesh.mesh
-    stiffness, mass, lysmer = _forms()
+    stiffness, mass = _forms()
     n = 3 * mesh.p.shape[1]
     nodal = np.arange(n).reshape(-1, 3).T  # scikit-fem's vector numbering: 3 node + component
     K = sp.csr_matrix((n, n))
@@ -221,18 +231,55 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         K = K + Km
         M = M + Mm
         C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km
-    facets = np.concatenate([tmesh.boundaries[b] for b in absorbing]) if absorbing else np.zeros(0, dtype=int)
-    if facets.size:
-        owner = tmesh.material_of_element[mesh.f2t[0, facets]]
-        for k, name in enumerate(MATERIALS):
-            sel = facets[owner == k]
-            if sel.size == 0:
-                continue
-            p = props[name]
-            cp, cs = wave_speeds(p["youngs_modulus_pa"], p["poisson_ratio"], p["density_kg_per_m3"])
-            fb = FacetBasis(mesh, ElementVector(ElementHex1()), facets=sel, intorder=3)
-            C = C + asm(lysmer, fb, rho=p["density_kg_per_m3"], cp=cp, cs=cs)
+    for name, (Bn, Bt) in _boundary_forms(tmesh, tuple(absorbing)).items():  # Lysmer's dashpots
+        p = props[name]
+        cp, cs = wave_speeds(p["youngs_modulus_pa"], p["poisson_ratio"], p["density_kg_per_m3"])
+        C = C + p["density_kg_per_m3"] * (cp * Bn + cs * Bt)
+    if spring_boundary is not None:
+        where, distance = spring_boundary
+        for name, (Bn, Bt) in _boundary_forms(tmesh, (where,)).items():
+            k_n, k_t = viscous_spring_coefficients(props[name]["youngs_modulus_pa"], props[name]["poisson_ratio"],
+                                                   distance)
+            K = K + k_n * Bn + k_t * Bt
     return nodal, K.tocsr(), M.tocsr(), C.tocsr(), f, props
+
+
+_BOUNDARY_FORMS: dict = {}
+
+
+def _boundary_forms(tmesh: TransitionMesh, boundaries: tuple[str, ...]) -> dict:
+    """Per material owning facets of ``boundaries``: (B_n, B_t), the integrals of u_n v_n and
+    u_t . v_t over them, so that a_n B_n + a_t B_t is a dashpot or spring boundary of any
+    coefficients (remembered per mesh: the facet bases cost more than the sums)."""
+    from skfem import BilinearForm, ElementHex1, ElementVector, FacetBasis, asm
+    from skfem.helpers import dot
+
+    key = (id(tmesh), boundaries)
+    hit = _BOUNDARY_FORMS.get(key)
+    if hit is not None and hit[0] is tmesh:
+        return hit[1]
+
+    @BilinearForm
+    def normal(u, v, w):
+        return dot(u, w.n) * dot(v, w.n)
+
+    @BilinearForm
+    def tangential(u, v, w):
+        return dot(u, v) - dot(u, w.n) * dot(v, w.n)
+
+    mesh = tmesh.mesh
+    facets = np.concatenate([tmesh.boundaries[b] for b in boundaries]) if boundaries else np.zeros(0, dtype=int)
+    owner = tmesh.material_of_element[mesh.f2t[0, facets]]
+    out = {}
+    for k, name in enumerate(MATERIALS):
+        sel = facets[owner == k]
+        if sel.size:
+            fb = FacetBasis(mesh, ElementVector(ElementHex1()), facets=sel, intorder=3)
+            out[name] = (asm(normal, fb).tocsr(), asm(tangential, fb).tocsr())
+    if len(_BOUNDARY_FORMS) > 8:
+        _BOUNDARY_FORMS.clear()
+    _BOUNDARY_FORMS[key] = (tmesh, out)
+    return out
 
 
 def nodal_areas(mesh, facets: np.ndarray) -> np.ndarray:
@@ -303,6 +350,25 @@ def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
     return out
 
 
+_SOLID_CACHE: dict = {}
+
+
+def _solid_matrices_cached(tmesh, mats, absorbing, factors, spring):
+    """solid_matrices, remembered for the last mesh, materials and modulus factors: a
+    calibration's Jacobian assembles the site once per parameter, and half of them (the pads,
+    the contact) leave the solid as it was (1.4 of 1.8 s per assembly at the 0.6 m mesh)."""
+    import hashlib
+
+    key = (id(tmesh), mats, absorbing, spring, hashlib.sha1(np.ascontiguousarray(factors).tobytes()).hexdigest())
+    hit = _SOLID_CACHE.get(key)
+    if hit is not None and hit[0] is tmesh:
+        return hit[1]
+    out = solid_matrices(tmesh, mats, absorbing, modulus_factor=factors, spring_boundary=spring)
+    _SOLID_CACHE.clear()
+    _SOLID_CACHE[key] = (tmesh, out)
+    return out
+
+
 def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,
                       progress=None, geostatic: bool = True) -> TrackSystem:
     """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh).
@@ -317,7 +383,12 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     if progress:
         progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
     factors = element_modulus_factors(site, tmesh)
-    nodal, Ks, Ms, Cs, fs, props = solid_matrices(tmesh, site.materials3d, modulus_factor=factors)
+    absorbing = ("lateral", "end_slab", "end_ballasted")
+    spring = None
+    if site.solid3d.bottom_boundary == "viscous_spring":  # the half-space below the model's bottom
+        absorbing += ("bottom",)
+        spring = ("bottom", float(geom.layer_depths[-1]))
+    nodal, Ks, Ms, Cs, fs, props = _solid_matrices_cached(tmesh, site.materials3d, absorbing, factors, spring)
     n_solid = Ks.shape[0]
     p = mesh.p
     t = Triplets()
@@ -371,8 +442,10 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
         nodes, weights = _pad_patch(p, xc, geom.rail_offset, zt, geom.sleeper_half_width)
         t.spring(np.full(nodes.size, rail_at_seat[k]), nodal[2, nodes], k_rp[k] * weights, c_rp[k] * weights)
 
-    # constraints: fixed bottom, u_y = 0 on the symmetry plane, rail-end slopes (as in 2D)
-    fixed = [nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel(),
+    # constraints: the bottom fixed (or on its viscous-spring boundary), u_y = 0 on the symmetry
+    # plane, rail-end slopes (as in 2D)
+    bottom = nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel()
+    fixed = [bottom if site.solid3d.bottom_boundary == "fixed" else np.zeros(0, dtype=int),
              nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])],
              rail_end_constraints(rw, rth, site.layout.rail_end_condition)]
     n_full = t.n

@@ -41,6 +41,11 @@ class Solid3D:
     sub_ballast_thickness_m: float = quantity(0.5, "m", "sub-ballast layer", low=0.05, high=5.0)
     soil_1_thickness_m: float = quantity(2.0, "m", "soil layer 1", low=0.1, high=50.0)
     soil_2_thickness_m: float = quantity(4.0, "m", "soil layer 2, down to the fixed bottom", low=0.1, high=100.0)
+    bottom_boundary: str = field(default="fixed", metadata={
+        "unit": "-", "doc": "the model's bottom: fixed (as in the source) or viscous_spring (Lysmer's dashpots and "
+        "springs alpha G / R, alpha = 4/3 normal and 2/3 tangential, R the bottom's depth below the sleeper: the "
+        "half-space of the last soil layer below the model, which carries load statically and lets waves out)",
+        "choices": ("fixed", "viscous_spring")})
     sleeper_length_m: float = quantity(2.6, "m", "whole sleeper length (the half model holds half of it)",
                                        low=0.5, high=4.0)
     sleeper_width_m: float = quantity(0.25, "m", "sleeper width along the track", low=0.05, high=0.59)

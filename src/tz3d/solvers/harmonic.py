@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.solvers.linear import complex_backend, factorize
+from tz3d.solvers.linear import DynamicStiffness
 from tz3d.solvers.static import StaticState, solve_static
 from tz3d.system import TrackSystem
 
@@ -112,10 +112,10 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
             band = BandedSweep(K, C, M)
             solve = band.solve
         else:
-            Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
+            sweep = DynamicStiffness(K, C, M, system.backend)
 
             def solve(w, b):
-                return factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend)).solve(b)
+                return sweep.factor(w).solve(b)
         for k, fr in enumerate(frequencies):
             u = solve(2 * np.pi * fr, f2)
             out[:, k, :] = observe @ u
@@ -237,8 +237,11 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
     info = ReducedSweep()
     Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
 
-    def direct(w: float) -> tuple[np.ndarray, object]:
-        fac = factorize(Kc + 1j * w * Cc - w * w * Mc, complex_backend(system.backend))
+    sweep = DynamicStiffness(K, C, M, system.backend)
+
+    def direct(w: float, keep: bool = False) -> tuple[np.ndarray, object]:
+        """The response at w and its factor (``keep``: one that outlives the next factorisation)."""
+        fac = sweep.factor(w, keep=keep)
         info.factorisations += 1
         return fac.solve(F.astype(complex)), fac
 
@@ -274,7 +277,7 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
         # check where the last enrichment still moved the model most, and at the widest gap
         gaps = np.array([min(abs(math.log(fr / e)) for e in info.expansion_hz) for fr in freqs])
         checks = list(dict.fromkeys(int(i) for i in (np.argmax(change), np.argmax(gaps))))
-        solved = {i: direct(omega[i]) for i in checks}
+        solved = {i: direct(omega[i], keep=True) for i in checks}  # both may become expansion points
         errors = [float(_relative_change(H[rows][:, i:i + 1], np.asarray(observe @ solved[i][0])[rows][:, None])[0])
                   for i in checks]
         info.check_hz, info.check_error = [float(freqs[i]) for i in checks], max(errors)

@@ -82,14 +82,18 @@ class PardisoFactor:
     accepts real matrices only; this class factorises once and calls PARDISO's phases directly.
     """
 
-    def __init__(self, A: sp.spmatrix, indefinite: bool = False) -> None:
+    def __init__(self, A: sp.spmatrix, indefinite: bool = False, upper: bool = False) -> None:
+        """``upper``: A is already its upper triangle, CSR with sorted indices."""
         try:
             from pypardiso import PyPardisoSolver
         except ImportError:
             raise RuntimeError("the 'pardiso' backend needs pypardiso (pip install 'tz3d[fe3d]')") from None
         self.dtype = complex if np.iscomplexobj(A.data if sp.issparse(A) else A) else float
-        self._A = sp.triu(A, format="csr").astype(self.dtype)
-        self._A.sort_indices()
+        if upper:
+            self._A = A if A.dtype == self.dtype else A.astype(self.dtype)
+        else:
+            self._A = sp.triu(A, format="csr").astype(self.dtype)
+            self._A.sort_indices()
         mtype = 6 if self.dtype is complex else (-2 if indefinite else 2)
         self._ps = PyPardisoSolver(mtype=mtype)
         # pypardiso searches the whole environment for libmkl_rt on every solver it creates (0.1-0.2 s);
@@ -97,6 +101,15 @@ class PardisoFactor:
         os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
         self._ps.set_iparm(12, 0)
         self._ps.set_phase(12)
+        self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+
+    def refactor(self, A: sp.csr_matrix) -> None:
+        """Numerical refactorisation (phase 22) of a matrix on the same pattern: the upper
+        triangle, CSR, sorted indices, as the first one."""
+        if A.nnz != self._A.nnz or not np.array_equal(A.indices, self._A.indices):
+            raise ValueError("refactor needs the pattern of the first factorisation")
+        self._A = A if A.dtype == self.dtype else A.astype(self.dtype)
+        self._ps.set_phase(22)
         self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
@@ -112,6 +125,69 @@ class PardisoFactor:
                 ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
             except Exception:  # noqa: BLE001 - interpreter shutdown
                 pass
+
+
+class _SweepFactor:
+    """A's factor at one frequency inside a :class:`DynamicStiffness` sweep: valid until the
+    sweep's next factorisation (PARDISO holds one numerical factor per analysed pattern)."""
+
+    def __init__(self, sweep: DynamicStiffness, generation: int) -> None:
+        self._sweep, self._generation = sweep, generation
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        if self._generation != self._sweep.generation:
+            raise RuntimeError("this frequency's factor was replaced by a later one of the same sweep "
+                               "(factor(..., keep=True) makes one that stays)")
+        return self._sweep._pardiso.solve(b)
+
+
+class DynamicStiffness:
+    """A(w) = K + i w C - w^2 M for a sweep over frequencies on one sparsity pattern.
+
+    The upper triangle of the pattern of K + C + M is built once, with each matrix's entries
+    on it, so a frequency's matrix is one vectorised combination of three arrays. With PARDISO
+    the ordering and symbolic factorisation (its phase 11: a fifth to a quarter of a complex
+    factorisation at 56 000-123 000 dofs) are also made once, and each frequency is a
+    numerical refactorisation (phase 22). ``factor(w)`` is then valid until the next one;
+    ``keep=True`` makes a factor of its own. Other backends factorise each frequency anew.
+    """
+
+    def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, backend: str) -> None:
+        self.backend = complex_backend(backend)
+        self.generation = 0
+        self._pardiso: PardisoFactor | None = None
+        pattern = sp.triu(abs(sp.csr_matrix(K)) + abs(sp.csr_matrix(C)) + abs(sp.csr_matrix(M)), format="csr")
+        pattern.sort_indices()
+        n = pattern.shape[0]
+        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
+        keys = rows * n + pattern.indices
+        self._pattern = sp.csr_matrix((np.ones(keys.size, dtype=complex), pattern.indices, pattern.indptr),
+                                      shape=pattern.shape)
+        self._data = []
+        for A in (K, C, M):
+            T = sp.triu(A, format="coo")
+            d = np.zeros(keys.size)
+            np.add.at(d, np.searchsorted(keys, T.row.astype(np.int64) * n + T.col), T.data)
+            self._data.append(d)
+
+    def matrix(self, w: float) -> sp.csr_matrix:
+        """The upper triangle of A(w) (complex, CSR, sorted indices)."""
+        Kd, Cd, Md = self._data
+        A = self._pattern.copy()
+        A.data = (Kd - w * w * Md) + 1j * w * Cd
+        return A
+
+    def factor(self, w: float, keep: bool = False) -> Factor:
+        A = self.matrix(w)
+        if self.backend != "pardiso" or keep:
+            full = A + sp.triu(A, k=1, format="csr").T
+            return factorize(full.tocsc(), self.backend)
+        if self._pardiso is None:
+            self._pardiso = PardisoFactor(A, upper=True)
+        else:
+            self._pardiso.refactor(A)
+        self.generation += 1
+        return _SweepFactor(self, self.generation)
 
 
 class AMGSolver:

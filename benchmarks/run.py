@@ -367,9 +367,11 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
         bundle = read_bundle(path)
         bundle = dataclasses.replace(bundle, channels=tuple(dataclasses.replace(c, valid_hz=CALIBRATION_BENCH_BAND_HZ)
                                                             for c in bundle.channels))
-        # the default parameters and the soil's two moduli (docs/model3d.md: they stay where they are)
+        # the default parameters and the soil's two moduli (docs/model3d.md)
         names = tuple(p.name for p in parameters_for(bundle)) + tuple(f"{sec}.{key}" for sec, key in sorted(SOIL))
-        t, summary = timed(lambda: calibrate_3d(site, bundle, names=names, progress=print,
+        # on the viscous-spring bottom: over a fixed bottom a softer soil rings near 10 Hz
+        start = site.replace(solid3d={"bottom_boundary": "viscous_spring"})
+        t, summary = timed(lambda: calibrate_3d(start, bundle, names=names, progress=print,
                                                 band=CALIBRATION_BENCH_BAND_HZ), repeat=1)
         calibrated = summary.pop("site")
         (Path(__file__).parent / "out").mkdir(exist_ok=True)

@@ -193,3 +193,49 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
     print(f"3D error {before:.3f} -> {after:.3f};", [(r["kind"], r["parameters"], round(r["error_after"], 3))
                                                       for r in doc["refits_3d"]])
     assert after <= 0.5 * before, (before, after, doc["refits_3d"])
+
+
+def test_the_3d_refit_by_space_mapping_lands_near_the_3d_optimum(monkeypatch):
+    """``refit_in_3d`` on stand-in models: the "3D" one responds 1.4 times as strongly as the
+    "2D" one and differs in form (a drift), and its data were made at 1.7 times the 2D
+    magnitude, off the mapping's grid. Two mapped steps land within 10 % of it (the first
+    overshoots, to 2.0: the 2D model's sensitivity is the smaller), in at most three 3D runs."""
+    from types import SimpleNamespace
+
+    import tz3d.compare.diagnose3d as d3
+    from tz3d.compare.predict import Prediction
+
+    t = np.linspace(0.0, 1.0, 80)
+    freq = np.geomspace(20.0, 500.0, 30)
+    base = {"sleepers": [6, 7], "factor": 0.5}
+
+    def response(model: str, scale: float) -> Prediction:
+        g = np.sin(3 * t) * scale**0.8
+        p = Prediction()
+        p.t["th"], p.y["th"] = t, (1.4 * g + 0.2 * t) if model == "3d" else g
+        p.x["rec"], p.y["rec"] = freq, 1e-9 * (1.3 if model == "3d" else 1.0) * freq**-0.2 * scale**(0.45 if model == "3d" else 0.3)
+        return p
+
+    data = response("3d", 1.7)
+    calls = []
+
+    def fake_predict(site, bundle, fidelity, model):
+        scale = site.effects[-1].parameters["factor"] / base["factor"]
+        calls.append(model)
+        return response(model, scale)
+
+    def fake_compare(bundle, p):
+        th = np.interp(data.t["th"], p.t["th"], p.y["th"]) - data.y["th"]
+        rec = np.log10(np.interp(data.x["rec"], p.x["rec"], p.y["rec"]) / data.y["rec"])
+        return SimpleNamespace(total=float(th @ th / 0.01 + rec @ rec / 1e-4))
+
+    monkeypatch.setattr(d3, "predict", fake_predict)
+    monkeypatch.setattr(d3, "compare_prediction", fake_compare)
+    site = default_site()
+    e0 = fake_compare(None, response("3d", 1.0)).total
+    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0)
+    print(r.runs, r.mapped)
+    assert calls.count("3d") == len(r.runs) <= 3
+    assert abs(np.log(r.scale / 1.7)) < 0.1, r.runs
+    assert r.error_after < 0.05 * e0
+    assert r.parameters["factor"] == pytest.approx(base["factor"] * r.scale)

@@ -2,12 +2,18 @@
 
 The 2D diagnosis ranks the candidates (hundreds of runs: only the 2D model can afford them).
 The best ones are then refitted in the 3D model, one at a time on the site as given: their
-magnitude (the kind's ``magnitude_key``, every entry scaled alike) by a few 3D runs (the 2D
-value, half and twice it, and the minimum of a parabola through the three in log scale), the
-location kept from 2D. The 3D model's total error (``tz3d compare --model 3d``'s score) is
-reported before and after each. The 2D nuisance factors are not carried over: they are
-factors on 2D springs, which the 3D model does not have (its materials are calibrated on their
-own: ``tz3d calibrate --model 3d``).
+magnitude (the kind's ``magnitude_key``, every entry scaled alike), the location kept from 2D.
+The refit is an output space mapping (Bandler et al. 2004; the 2D model as the coarse model):
+one 3D run at the 2D magnitude, then the 3D prediction at any other scale is taken as that run
+plus the 2D model's change between the two scales (times its ratio for receptances). The
+scale that minimises this mapped error over a grid is run in 3D; with two runs the 3D-minus-2D
+correction is interpolated in ln(scale) between them and the mapping made once more. So a
+candidate costs two or three 3D runs (three or four with the parabola
+through three scales of the first version), and the 2D model's form difference
+enters only through a difference of its own responses. The 3D model's total error (``tz3d
+compare --model 3d``'s score) is reported before and after each. The 2D nuisance factors are
+not carried over: they are factors on 2D springs, which the 3D model does not have (its
+materials are calibrated on their own: ``tz3d calibrate --model 3d``).
 """
 
 from __future__ import annotations
@@ -19,15 +25,18 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from tz3d.compare.diagnose import Diagnosis, _typed, log
+from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import full_comparison
-from tz3d.compare.predict import Fidelity
+from tz3d.compare.predict import Fidelity, Prediction, predict
 from tz3d.effects.registry import get
 from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 
 N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D
-SCALES = (1.0, 0.5, 2.0)  # the magnitude's first 3D runs, times the 2D value
-SCALE_BOUNDS = (0.25, 4.0)  # the parabola's minimum is kept within these
+SCALE_BOUNDS = (0.25, 4.0)  # the refitted magnitude, times the 2D value, stays within these
+MAPPED_GRID = np.geomspace(*SCALE_BOUNDS, 25)  # scales the mapped error is evaluated at (2D runs)
+MAPPING_STEPS = 2  # 3D runs after the first, at most; fewer when the mapping lands on a scale already run
+SAME_SCALE = 0.1  # |ln(s / s_run)| below this: a scale already run in 3D
 FIDELITY_3D = Fidelity(settlement=False)
 
 
@@ -39,6 +48,7 @@ class Refit3D:
     error_before: float  # the 3D model's total error without it (noise units)
     error_after: float
     runs: list[tuple[float, float]] = field(default_factory=list)  # (scale of the 2D magnitude, 3D error)
+    mapped: list[tuple[float, float]] = field(default_factory=list)  # (scale, its mapped error) before each 3D run
     wall_time_s: float = 0.0
 
     @property
@@ -78,33 +88,67 @@ def scaled_effect(kind: str, parameters: dict, scale: float) -> Effect:
     return Effect(kind, _typed(kind, p))
 
 
-def parabola_minimum(runs: list[tuple[float, float]]) -> float | None:
-    """The minimum in log scale of the parabola through three (scale, error) runs, within
-    SCALE_BOUNDS; None when the three do not curve upward."""
-    x = np.log([r[0] for r in runs[:3]])
-    y = np.array([r[1] for r in runs[:3]])
-    a, b, _ = np.polyfit(x, y, 2)
-    if a <= 0:
-        return None
-    return float(np.clip(math.exp(-b / (2 * a)), *SCALE_BOUNDS))
+def _on_axis(p: Prediction, ref: Prediction, cid: str) -> np.ndarray:
+    """Channel ``cid`` of ``p`` on the axis (model time or frequency) of ``ref``."""
+    if cid in ref.t:
+        return np.interp(ref.t[cid], p.t[cid], p.y[cid])
+    return np.interp(ref.x[cid], p.x[cid], p.y[cid])
+
+
+def mapped_prediction(anchors: list[tuple[float, Prediction, Prediction]], scale: float, p2: Prediction) -> Prediction:
+    """The 3D prediction at ``scale`` from the 2D one there (``p2``) and the 3D runs made so far,
+    ``anchors`` = [(scale, 3D prediction, 2D prediction)]: the 2D prediction plus the 3D-minus-2D
+    correction, constant with one anchor, linear in ln(scale) through the two nearest with more
+    (output space mapping). Receptances are corrected by their ratio (in log), other channels by
+    their difference; everything on the first 3D run's axis."""
+    near = sorted(anchors, key=lambda a: abs(math.log(scale / a[0])))[:2]
+    first = anchors[0][1]
+    out = Prediction()
+    for cid in first.y:
+        ratio = cid not in first.t and all(np.all(a[1].y[cid] > 0) and np.all(a[2].y[cid] > 0) for a in near) \
+            and np.all(p2.y[cid] > 0)
+        fwd, inv = (np.log, np.exp) if ratio else ((lambda v: v), (lambda v: v))
+        corr = [fwd(_on_axis(a[1], first, cid)) - fwd(_on_axis(a[2], first, cid)) for a in near]
+        c = corr[0]
+        if len(near) == 2:
+            w = math.log(scale / near[0][0]) / math.log(near[1][0] / near[0][0])
+            c = corr[0] + w * (corr[1] - corr[0])
+        if cid in first.t:
+            out.t[cid] = first.t[cid]
+        else:
+            out.x[cid] = first.x[cid]
+        out.y[cid] = inv(fwd(_on_axis(p2, first, cid)) + c)
+    return out
 
 
 def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float) -> Refit3D:
-    """The kind's magnitude refitted by 3D runs (SCALES, then the parabola's minimum)."""
+    """The kind's magnitude refitted by two or three 3D runs, by output space mapping on the
+    2D model (module docstring)."""
     t0 = time.perf_counter()
 
-    def error(scale: float) -> float:
-        e = full_comparison(site.with_effects(scaled_effect(kind, parameters, scale)), bundle, FIDELITY_3D, "3d").total
-        log(f"diagnose --model 3d: {kind} x {scale:.3g}: 3D error {e:.3f}")
-        return e
+    def run(scale: float, model: str) -> Prediction:
+        return predict(site.with_effects(scaled_effect(kind, parameters, scale)), bundle, FIDELITY_3D, model)
 
-    runs = [(s, error(s)) for s in SCALES]
-    s_min = parabola_minimum(runs)
-    if s_min is not None and all(abs(math.log(s_min / s)) > 0.05 for s, _ in runs):
-        runs.append((s_min, error(s_min)))
+    grid = sorted({1.0, *(float(s) for s in MAPPED_GRID)})
+    p2 = {s: run(s, "2d") for s in grid}
+    runs, anchors, mapped_log = [], [], []
+    scale = 1.0
+    for step in range(1 + MAPPING_STEPS):
+        p3 = run(scale, "3d")
+        e = compare_prediction(bundle, p3).total
+        log(f"diagnose --model 3d: {kind} x {scale:.3g}: 3D error {e:.3f}")
+        runs.append((scale, e))
+        anchors.append((scale, p3, p2[scale]))
+        if step == MAPPING_STEPS:
+            break
+        mapped = {s: compare_prediction(bundle, mapped_prediction(anchors, s, p2[s])).total for s in grid}
+        scale = min(mapped, key=mapped.get)
+        if any(abs(math.log(scale / s)) < SAME_SCALE for s, _ in runs):
+            break
+        mapped_log.append((scale, mapped[scale]))
     s_best, e_best = min(runs, key=lambda r: r[1])
     eff = scaled_effect(kind, parameters, s_best)
-    return Refit3D(kind, dict(parameters), eff.to_dict(), error_before, e_best, runs,
+    return Refit3D(kind, dict(parameters), eff.to_dict(), error_before, e_best, runs, mapped_log,
                    time.perf_counter() - t0)
 
 

@@ -73,7 +73,8 @@ def section_3d(d3) -> str:
                "<code>--apply</code> writes the site with it.</p>" if best is not None else
                f"<p>No refitted candidate lowers the 3D model's error ({d3.baseline_error:.3f}).</p>")
     return (f"<h2>3D model (mesh {d3.mesh_size_m:g} m)</h2>{verdict}<p>Each candidate's magnitude refitted by 3D "
-            "runs (the 2D value, half and twice it, and the parabola's minimum), its location kept from 2D; the "
+            "runs (one at the 2D value, then where the 2D model's change from there, added to that run, puts the "
+            "least error: output space mapping), its location kept from 2D; the "
             "2D nuisance factors are not carried over. Error: <code>tz3d compare --model 3d</code>'s total.</p>"
             "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>3D error without</th><th>with</th>"
             f"<th>3D runs</th><th>time</th></tr>{rows}</table>")

@@ -76,6 +76,41 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
              f"{runs} model runs; selected: {', '.join(f.kind for f in diag.selected) or 'none'}")]
 
 
+def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
+    """``tz3d diagnose --model 3d --apply`` at the default mesh (issue 14, item 3): a bundle made
+    by the 3D model (default site and mesh, a soft spot under sleepers 10-11 at factor 0.5, the
+    default channels, the independent form's noise; making it is not timed), the whole
+    catalogue ranked in 2D, the best two refitted in 3D by output space mapping, and the applied
+    site scored by ``compare --model 3d``. Target 30 min."""
+    import tempfile
+    from pathlib import Path
+
+    from tz3d.compare.objective import full_comparison
+    from tz3d.compare.predict import Fidelity
+    from tz3d.measurements import read_bundle
+    from tz3d.measurements.synth import synthesize
+    from tz3d.params import Effect, load_site
+    from tz3d.workflows.diagnose import run_diagnose
+
+    site = default_site()
+    spot = Effect("support_stiffness_variation", {"sleepers": [10, 11], "factor": 0.5})
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        path = synthesize(site, [spot], Path(tmp) / "bundle", seed=7, form="3d", noise=0.03, parameter_spread=0.0)
+        t_make = time.perf_counter() - t0
+        t, res = timed(lambda: run_diagnose(site, path, Path(tmp) / "out", model="3d", apply=True), repeat=1)
+        d3 = res.diagnosis_3d
+        fid = Fidelity(settlement=False)
+        after = full_comparison(load_site(res.site_path), read_bundle(path), fid, "3d").total
+    refits = "; ".join(f"{r.kind} x {r.scale:.2f}: {r.error_before:.2f} -> {r.error_after:.2f} in {len(r.runs)} "
+                       f"3D runs, {r.wall_time_s:.0f} s" for r in d3.refits)
+    return [("diagnose --model 3d --apply, default mesh, 3D-made bundle (soft spot s10-11 x 0.5)", t, "< 1800 s",
+             f"2D stage {d3.diagnosis.wall_time_s:.0f} s, selected {', '.join(f.kind for f in d3.diagnosis.selected)}; "
+             f"3D stage {d3.wall_time_s:.0f} s: baseline {d3.baseline_error:.2f}; {refits}; best "
+             f"{d3.best.kind if d3.best else 'none'}; compare --model 3d of the applied site {after:.2f}; "
+             f"bundle made in {t_make:.0f} s (not timed)")]
+
+
 def bench_startup() -> list[tuple[str, float, str, str]]:
     """``tz3d run --model 2d`` as a whole process (import to exit, files written) per metre of
     travel, against the straightforward reference of benchmarks/reference2d.py (its time loop
@@ -341,8 +376,11 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
     2D site's receptances (ballasted point and cross at sleeper 25, transfer from 25 to 28, slab point at -16;
     noise-free, so the remaining error is the models' difference in form) over 2-500 Hz: the
     model's data go below a hammer test's 20 Hz, where the quasi-static stiffness under a
-    passing bogie shows. Then the like-with-like pass-by peaks of the calibrated 3D model
-    against the 2D model's at sleepers 5 and 11 (issue 12, items 3 and 4): targets 30 min, 20 %."""
+    passing bogie shows. It starts from the source's 3D model (SOURCE_3D) on the viscous-spring
+    bottom and fits the ballasted trackbed and the soil; the default site's 3D section holds its
+    result (params/solid.py). Then the like-with-like pass-by peaks of the source's and the
+    calibrated 3D model against the 2D model's at sleepers 5 and 11 (issue 12, items 3 and 4):
+    targets 30 min, 20 %."""
     import dataclasses
     import json
     import tempfile
@@ -353,6 +391,7 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
     from tz3d.compare.calibrate3d import SOIL, calibrate_3d, parameters_for
     from tz3d.measurements import read_bundle
     from tz3d.measurements.synth import ChannelSpec, default_channels, synthesize
+    from tz3d.params.solid import SOURCE_3D
     from tz3d.simulate import simulate_passby, train_induced
 
     site = default_site()
@@ -367,10 +406,16 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
         bundle = read_bundle(path)
         bundle = dataclasses.replace(bundle, channels=tuple(dataclasses.replace(c, valid_hz=CALIBRATION_BENCH_BAND_HZ)
                                                             for c in bundle.channels))
-        # the default parameters and the soil's two moduli (docs/model3d.md)
-        names = tuple(p.name for p in parameters_for(bundle)) + tuple(f"{sec}.{key}" for sec, key in sorted(SOIL))
-        # on the viscous-spring bottom: over a fixed bottom a softer soil rings near 10 Hz
-        start = site.replace(solid3d={"bottom_boundary": "viscous_spring"})
+        # the ballasted trackbed (the 3D model's own inputs: the superstructure is the 2D model's, as
+        # in the source), soil included, so that the result can be the default site's 3D section;
+        # not the slab support: it chases the 2D slab's 20 Hz resonance, which the 3D slab does
+        # not have, down to a factor 0.19, where the pass-by diverges (docs/model3d.md)
+        names = tuple(p.name for p in parameters_for(bundle) if p.section in ("materials3d", "solid3d")
+                      and p.key != "slab_support_modulus_factor") + tuple(f"{sec}.{key}" for sec, key in sorted(SOIL))
+        # from the source's 3D model on the viscous-spring bottom (over a fixed bottom a softer
+        # soil rings near 10 Hz)
+        source = site.replace(**SOURCE_3D)
+        start = source.replace(solid3d={"bottom_boundary": "viscous_spring"})
         t, summary = timed(lambda: calibrate_3d(start, bundle, names=names, progress=print,
                                                 band=CALIBRATION_BENCH_BAND_HZ), repeat=1)
         calibrated = summary.pop("site")
@@ -381,13 +426,13 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
     print(json.dumps({k: summary[k] for k in ("parameters_before", "parameters", "objective_before",
                                               "objective_after", "iterations", "factorisations")}), file=sys.stderr)
     pb2 = simulate_passby(site, "2d")
-    pb3 = {name: simulate_passby(s, "3d") for name, s in (("nominal", site), ("calibrated", calibrated))}
+    pb3 = {name: simulate_passby(s, "3d") for name, s in (("source", source), ("calibrated", calibrated))}
     agree = []
     for q in ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"):
         for sl in (5, 11):
             a = float(np.nanmax(np.abs(train_induced(pb2, q).sel(sleeper=sl).values)))
             b = {n: float(np.nanmax(np.abs(train_induced(d, q).sel(sleeper=sl).values))) for n, d in pb3.items()}
-            agree.append(f"{q} s{sl}: 3D/2D - 1 = {(b['nominal'] / a - 1) * 100:+.0f} % -> "
+            agree.append(f"{q} s{sl}: 3D/2D - 1 = {(b['source'] / a - 1) * 100:+.0f} % -> "
                          f"{(b['calibrated'] / a - 1) * 100:+.0f} %")
     params = ", ".join(f"{k.split('.')[-1]} {summary['parameters_before'][k]:.3g} -> {v:.3g}"
                        for k, v in summary["parameters"].items())
@@ -561,7 +606,8 @@ def bench_settlement3d() -> list[tuple[str, float, str, str]]:
 
 CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
-         "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "fe3d": bench_fe3d,
+         "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True),
+         "diagnosis3d": bench_diagnosis3d, "fe3d": bench_fe3d,
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
          "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d}
 

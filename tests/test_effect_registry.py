@@ -213,7 +213,8 @@ def test_the_3d_refit_by_space_mapping_lands_near_the_3d_optimum(monkeypatch):
         g = np.sin(3 * t) * scale**0.8
         p = Prediction()
         p.t["th"], p.y["th"] = t, (1.4 * g + 0.2 * t) if model == "3d" else g
-        p.x["rec"], p.y["rec"] = freq, 1e-9 * (1.3 if model == "3d" else 1.0) * freq**-0.2 * scale**(0.45 if model == "3d" else 0.3)
+        gain, power = (1.3, 0.45) if model == "3d" else (1.0, 0.3)
+        p.x["rec"], p.y["rec"] = freq, 1e-9 * gain * freq**-0.2 * scale**power
         return p
 
     data = response("3d", 1.7)

@@ -11,7 +11,7 @@ pytest.importorskip("skfem")
 from tz3d.fe3d.assemble import lame, solid_matrices, wave_speeds  # noqa: E402
 from tz3d.fe3d.geometry import graded_fractions  # noqa: E402
 from tz3d.params import default_site  # noqa: E402
-from tz3d.params.solid import MATERIALS  # noqa: E402
+from tz3d.params.solid import MATERIALS, SOURCE_3D  # noqa: E402
 from tz3d.solvers.linear import factorize  # noqa: E402
 
 
@@ -53,54 +53,50 @@ def test_patch_test_uniform_strain_is_exact():
     assert np.max(np.abs(ui - u[idofs])) < 1e-12 * np.max(np.abs(u))
 
 
-def test_oedometric_column_matches_confined_modulus():
+def _column_top_settlement(spring_bottom: float | None = None) -> tuple[np.ndarray, float, float]:
+    """A 4 m sub-ballast column on rollers under 50 kPa on its top: the top's settlement (per
+    top node), its confined modulus lambda + 2 mu and the pressure. The bottom is fixed, or with
+    ``spring_bottom`` = R on the viscous-spring boundary (no fixed dofs below)."""
+    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
+
     H, q = 4.0, 50e3
     tm, mats = block_model([0, 0.5], [0, 0.5], np.linspace(0, H, 17), material="sub_ballast")
-    nodal, K, *_ = solid_matrices(tm, mats, absorbing=())
-    fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")],
-                            nodal[2, facet_nodes(tm, "bottom")]])
-    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
+    spring = None if spring_bottom is None else ("bottom", spring_bottom)
+    nodal, K, *_ = solid_matrices(tm, mats, absorbing=(), spring_boundary=spring)
+    fixed = [nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]]
+    if spring_bottom is None:
+        fixed.append(nodal[2, facet_nodes(tm, "bottom")])
 
     @LinearForm
     def pressure(v, w):
         return q * v[2]  # downward (+z) pressure on the top face
 
     f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=tm.boundaries["top"]))
-    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(fixed))
+    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(np.concatenate(fixed)))
     u = np.zeros(K.shape[0])
     u[free] = factorize(K.tocsr()[free][:, free], "superlu").solve(f[free])
-    E, nu = mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio
-    lam, mu = lame(E, nu)
-    expected = q * H / (lam + 2 * mu)
-    top = u[nodal[2, facet_nodes(tm, "top")]]
-    assert top == pytest.approx(np.full(top.size, expected), rel=0.01)
+    lam, mu = lame(mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio)
+    return u[nodal[2, facet_nodes(tm, "top")]], lam + 2 * mu, q
+
+
+def test_oedometric_column_matches_confined_modulus():
+    top, e_oed, q = _column_top_settlement()
+    assert top == pytest.approx(np.full(top.size, q * 4.0 / e_oed), rel=0.01)
 
 
 def test_viscous_spring_bottom_adds_the_half_space_compliance():
-    """The same column on the viscous-spring bottom (no fixed dofs below): its top settles by
-    q H / E_oed plus q / k_n, k_n = 4/3 G / R the half-space's spring at distance R."""
+    """The same column on the viscous-spring bottom: its top settles by q H / E_oed plus q / k_n,
+    k_n = 4/3 G / R the half-space's spring at distance R."""
     from tz3d.fe3d.assemble import viscous_spring_coefficients
 
-    H, q, R = 4.0, 50e3, 7.0
-    tm, mats = block_model([0, 0.5], [0, 0.5], np.linspace(0, H, 17), material="sub_ballast")
-    nodal, K, *_ = solid_matrices(tm, mats, absorbing=(), spring_boundary=("bottom", R))
-    fixed = np.concatenate([nodal[0, facet_nodes(tm, "x0", "x1")], nodal[1, facet_nodes(tm, "y0", "y1")]])
-    from skfem import ElementHex1, ElementVector, FacetBasis, LinearForm, asm
-
-    @LinearForm
-    def pressure(v, w):
-        return q * v[2]
-
-    f = asm(pressure, FacetBasis(tm.mesh, ElementVector(ElementHex1()), facets=tm.boundaries["top"]))
-    free = np.setdiff1d(np.arange(K.shape[0]), np.unique(fixed))
-    u = np.zeros(K.shape[0])
-    u[free] = factorize(K.tocsr()[free][:, free], "superlu").solve(f[free])
+    R = 7.0
+    top, e_oed, q = _column_top_settlement(spring_bottom=R)
+    mats = default_site().materials3d
     E, nu = mats.sub_ballast_youngs_modulus_pa, mats.sub_ballast_poisson_ratio
-    lam, mu = lame(E, nu)
+    mu = lame(E, nu)[1]
     k_n, k_t = viscous_spring_coefficients(E, nu, R)
     assert (k_n, k_t) == pytest.approx((4 / 3 * mu / R, 2 / 3 * mu / R))
-    top = u[nodal[2, facet_nodes(tm, "top")]]
-    assert top == pytest.approx(np.full(top.size, q * H / (lam + 2 * mu) + q / k_n), rel=0.01)
+    assert top == pytest.approx(np.full(top.size, q * 4.0 / e_oed + q / k_n), rel=0.01)
 
 
 def test_square_load_on_half_space_matches_boussinesq():
@@ -190,7 +186,8 @@ def small_3d(tmp_path_factory):
 
     site = default_site().replace(
         layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
-        solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 1.5})
+        solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 1.5, **SOURCE_3D["solid3d"]},
+        materials3d=SOURCE_3D["materials3d"])  # the source's trackbed, on which these checks were measured
     return site, assemble(site, "3d", mesh_size=0.3)
 
 

@@ -8,13 +8,17 @@ import pytest
 pytest.importorskip("skfem")
 
 from tz3d.params import Effect, default_site  # noqa: E402
+from tz3d.params.solid import SOURCE_3D  # noqa: E402
 from tz3d.simulate import assemble, simulate_passby  # noqa: E402
 from tz3d.solvers import rail_point_load, solve_static  # noqa: E402
 from tz3d.solvers.newmark import free_vibration_energy, simulate_passby_system  # noqa: E402
 from tz3d.vehicle import build_irregularity, build_vehicle  # noqa: E402
 
+# the source's 3D trackbed (Table 2, fixed bottom: SOURCE_3D), on which these mechanism checks were
+# measured; the calibrated default is checked by the slow agreement test below
 SMALL = dict(layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
-             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.5})
+             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.5,
+                      **SOURCE_3D["solid3d"]}, materials3d=SOURCE_3D["materials3d"])
 
 
 @pytest.fixture(scope="module")
@@ -132,23 +136,18 @@ def default_passbys(cache: str):
     return simulate_passby(default_site(), "2d"), simulate_passby(default_site(), "3d")
 
 
-# like with like: train-induced peaks (each model's own gravity state removed); the totals agreed
-# within 30 % only because they include each model's gravity state (2D 0.16 mm, 3D 0.64 mm)
-@pytest.mark.parametrize("q", [
-    "sleeper_ballast_force",
-    pytest.param("sleeper_displacement", marks=pytest.mark.xfail(
-        reason="issue 12: the 3D foundation (Table 2 moduli) is stiffer than the calibrated 2D springs: "
-               "train-induced 1.5 vs 2.5 mm (-40 %); calibrated on the 2D receptances -27 % over 20-500 Hz, "
-               "-19 / -29 % over 2-500 Hz (docs/model3d.md)", strict=False)),
-])
+# like with like: train-induced peaks (each model's own gravity state removed). The default
+# site's 3D section is calibrated on the 2D site's receptances (issue 12, item 4: within 20 %;
+# measured +11 / +13 % displacement, -1 % force, +3 / +2 % moment at sleepers 5 / 11)
+@pytest.mark.parametrize("q", ["sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"])
 @pytest.mark.slow
 def test_default_site_3d_and_2d_agree_at_sleepers_5_and_11(q, tmp_path_factory):
-    """Train-induced peaks, 3D vs 2D, within 30 % at sleepers 5 and 11 (default mesh)."""
+    """Train-induced peaks, 3D vs 2D, within 20 % at sleepers 5 and 11 (default mesh)."""
     from tz3d.simulate import train_induced
 
     pb2, pb3 = default_passbys(str(tmp_path_factory.getbasetemp() / "meshes-default"))
     for s in (5, 11):
-        a = float(train_induced(pb2, q).sel(sleeper=s).max())
-        b = float(train_induced(pb3, q).sel(sleeper=s).max())
+        a = float(np.abs(train_induced(pb2, q).sel(sleeper=s)).max())
+        b = float(np.abs(train_induced(pb3, q).sel(sleeper=s)).max())
         print(f"{q} sleeper {s}: 2D {a:.4g}, 3D {b:.4g} ({(b / a - 1) * 100:+.1f} %)")
-        assert b == pytest.approx(a, rel=0.30)
+        assert b == pytest.approx(a, rel=0.20)

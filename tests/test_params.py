@@ -50,3 +50,20 @@ def test_effects_parse(tmp_path):
     s = load_site(p)
     assert s.effects[0].parameters["sleepers"] == (5, 6)
     assert default_site().digest() != s.digest()
+
+
+def test_the_source_3d_site_file_gives_back_table_2_and_a_fixed_bottom():
+    """The default 3D trackbed is calibrated; examples/sites/source_3d.toml (and SOURCE_3D) is
+    the source's as printed: Table 2's moduli, a fixed bottom, the 2D site's 157 MN/m pads."""
+    from pathlib import Path
+
+    from tz3d.params import load_site
+    from tz3d.params.solid import CALIBRATED_MODULI, SOURCE_3D
+
+    src = load_site(Path(__file__).parent.parent / "examples" / "sites" / "source_3d.toml")
+    assert src.materials3d == default_site().replace(**SOURCE_3D).materials3d
+    assert src.solid3d.bottom_boundary == "fixed" and src.solid3d.under_sleeper_pad_stiffness_n_per_m == 157e6
+    assert src.materials3d.soil_1_youngs_modulus_pa == 472.5e6 and src.materials3d.sub_ballast_youngs_modulus_pa == 120e6
+    d = default_site()
+    assert d.solid3d.bottom_boundary == "viscous_spring"
+    assert all(getattr(d.materials3d, f"{m}_youngs_modulus_pa") == v for m, v in CALIBRATED_MODULI.items())

@@ -7,11 +7,13 @@ import pytest
 pytest.importorskip("skfem")
 
 from tz3d.params import Effect, default_site  # noqa: E402
+from tz3d.params.solid import SOURCE_3D  # noqa: E402
 from tz3d.settlement.loop3d import settle_3d_loop, step_length, strain_step  # noqa: E402
 from tz3d.settlement.stress_based import permanent_strain  # noqa: E402
 
 TINY = dict(layout={"ballasted_length_m": 6.0, "slab_length_m": 1.8}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
-            solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0},
+            solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0,
+                     **SOURCE_3D["solid3d"]}, materials3d=SOURCE_3D["materials3d"],
             vehicle={"speed_m_per_s": 30.0}, settlement3d={"max_increment_m": 1.5e-3})
 VOID = 3  # the sleeper with a prescribed void
 

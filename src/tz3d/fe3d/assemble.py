@@ -2,7 +2,8 @@
 
 Trilinear hexahedra with per-material Lame parameters, consistent mass, Rayleigh damping per
 material (C = alpha M + beta K, Table 2), Lysmer viscous dashpots on the lateral and end
-boundaries, the bottom fixed, u_y = 0 on the symmetry plane (track centre). The rail is the 2D
+boundaries, the bottom on a viscous-spring boundary (or fixed, as in the source), u_y = 0 on the
+symmetry plane (track centre). The rail is the 2D
 model's Euler-Bernoulli beam on the same rail pads, tied to the sleeper-top or top-block node
 under each rail seat. Sleepers rest on the ballast through node-to-node penalty contact:
 unilateral normal springs (the TrackSystem's unilateral elements, gap = void) and permanent

@@ -26,6 +26,15 @@ _TABLE_2 = {
     "block_pad": (0.25e6, 0.40, 2000.0, 3.06, 7.76e-5),
     "top_block": (30e9, 0.20, 2500.0, 0.61, 1.55e-5),
 }
+# The default site's 3D trackbed: calibrated on the default 2D site's receptances (ballasted point,
+# cross and transfer receptance, slab point receptance, 2-500 Hz; `python benchmarks/run.py
+# calibrate3d`, 2026-12-17, docs/model3d.md) on the viscous-spring bottom. Table 2 otherwise.
+CALIBRATED_MODULI = {"ballast": 50.9e6, "sub_ballast": 78.7e6, "soil_1": 255e6, "soil_2": 213e6}
+CALIBRATED_USP_N_PER_M = 79.6e6
+#: the source's 3D model as printed (Table 2's moduli, a fixed bottom, the 2D site's pads under the
+#: sleepers): the changes to the default site that give it back (``site.replace(**SOURCE_3D)``)
+SOURCE_3D = {"materials3d": {f"{m}_youngs_modulus_pa": v[0] for m, v in _TABLE_2.items() if m in CALIBRATED_MODULI},
+             "solid3d": {"bottom_boundary": "fixed", "under_sleeper_pad_stiffness_n_per_m": 157e6}}
 MATERIAL_PROPERTIES = ("youngs_modulus_pa", "poisson_ratio", "density_kg_per_m3", "rayleigh_alpha_per_s",
                        "rayleigh_beta_s")
 
@@ -40,9 +49,9 @@ class Solid3D:
                                           low=0.05, high=2.0)
     sub_ballast_thickness_m: float = quantity(0.5, "m", "sub-ballast layer", low=0.05, high=5.0)
     soil_1_thickness_m: float = quantity(2.0, "m", "soil layer 1", low=0.1, high=50.0)
-    soil_2_thickness_m: float = quantity(4.0, "m", "soil layer 2, down to the fixed bottom", low=0.1, high=100.0)
-    bottom_boundary: str = field(default="fixed", metadata={
-        "unit": "-", "doc": "the model's bottom: fixed (as in the source) or viscous_spring (Lysmer's dashpots and "
+    soil_2_thickness_m: float = quantity(4.0, "m", "soil layer 2, down to the model's bottom", low=0.1, high=100.0)
+    bottom_boundary: str = field(default="viscous_spring", metadata={
+        "unit": "-", "doc": "the model's bottom: fixed (as in the source) or viscous_spring (the default: Lysmer's dashpots and "
         "springs alpha G / R, alpha = 4/3 normal and 2/3 tangential, R the bottom's depth below the sleeper: the "
         "half-space of the last soil layer below the model, which carries load statically and lets waves out)",
         "choices": ("fixed", "viscous_spring")})
@@ -64,8 +73,8 @@ class Solid3D:
                                   low=1.0, high=3.0)
     mesh_max_size_m: float = quantity(1.5, "m", "largest element edge in the graded far field", low=0.05, high=10.0)
     under_sleeper_pad_stiffness_n_per_m: float = quantity(
-        157e6, "N/m", "USP under each half sleeper, in series with the contact penalty and spread by area (the "
-        "site's pads, as in the 2D k_b = 50 MN/m); 0 = no pads", low=0)
+        CALIBRATED_USP_N_PER_M, "N/m", "USP under each half sleeper, in series with the contact penalty and spread "
+        "by area (calibrated; the 2D site's pads, the reason its k_b is 50 MN/m, are 157 MN/m); 0 = no pads", low=0)
     contact_penalty_factor: float = quantity(
         10.0, "-", "sleeper-ballast normal penalty: k = factor * E_ballast * A_node / h_element", low=0, low_open=True)
     slab_support: str = field(default="contact", metadata={
@@ -105,6 +114,8 @@ def _material_fields() -> list[tuple[str, type, object]]:
               "rayleigh_beta_s": (0, None, False)}
     out = []
     for mat, values in _TABLE_2.items():
+        if mat in CALIBRATED_MODULI:
+            values = (CALIBRATED_MODULI[mat], *values[1:])
         for prop, value in zip(MATERIAL_PROPERTIES, values, strict=True):
             low, high, open_ = limits[prop]
             out.append((f"{mat}_{prop}", float, quantity(value, units[prop], f"{mat.replace('_', ' ')}: {prop}",
@@ -113,7 +124,8 @@ def _material_fields() -> list[tuple[str, type, object]]:
 
 
 Materials3D = make_dataclass("Materials3D", _material_fields(), frozen=True)
-Materials3D.__doc__ = "3D model materials (Table 2): linear elastic, Rayleigh damping C = alpha M + beta K."
+Materials3D.__doc__ = ("3D model materials (Table 2; the geomaterials' moduli calibrated, docs/model3d.md): linear "
+                        "elastic, Rayleigh damping C = alpha M + beta K.")
 Materials3D.__module__ = __name__
 
 # Table 5 per geomaterial: m, s, eps1p0, B, a

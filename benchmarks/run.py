@@ -78,8 +78,9 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
 
 def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
     """``tz3d diagnose --model 3d --apply`` at the default mesh (issue 14, item 3): a bundle made
-    by the 3D model (default site and mesh, a soft spot under sleepers 10-11 at factor 0.5, the
-    default channels, the independent form's noise; making it is not timed), the whole
+    by the 3D model in another form than the one that fits it (a fixed bottom, the 2D nuisance
+    parameters spread by 10 %, which the 3D refit does not fit; a soft spot under sleepers 10-11
+    at factor 0.5, the default channels, the independent form's noise; not timed), the whole
     catalogue ranked in 2D, the best two refitted in 3D by output space mapping, and the applied
     site scored by ``compare --model 3d``. Target 30 min."""
     import tempfile
@@ -96,7 +97,8 @@ def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
     spot = Effect("support_stiffness_variation", {"sleepers": [10, 11], "factor": 0.5})
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        path = synthesize(site, [spot], Path(tmp) / "bundle", seed=7, form="3d", noise=0.03, parameter_spread=0.0)
+        truth = site.replace(solid3d={"bottom_boundary": "fixed"})
+        path = synthesize(truth, [spot], Path(tmp) / "bundle", seed=7, form="3d", noise=0.03, parameter_spread=0.1)
         t_make = time.perf_counter() - t0
         t, res = timed(lambda: run_diagnose(site, path, Path(tmp) / "out", model="3d", apply=True), repeat=1)
         d3 = res.diagnosis_3d

@@ -173,8 +173,8 @@ def test_lysmer_boundary_absorbs_a_vertical_pulse():
     lysmer = _pulse_energy_ratio(absorbing=True)
     assert fixed > 0.9  # a fixed bottom sends (nearly) all of it back
     assert lysmer < 0.10
-    # the viscous-spring bottom (dashpots and the half-space's springs) lets it out too
-    assert _pulse_energy_ratio(absorbing=True, spring=True) < 0.10
+    # the viscous-spring bottom (dashpots and the half-space's springs) lets it out too (measured 0.014)
+    assert _pulse_energy_ratio(absorbing=True, spring=True) < 0.05
 
 
 @pytest.fixture(scope="module")

@@ -35,9 +35,9 @@ CALIBRATION_3D = (
     ("materials3d", "ballast_youngs_modulus_pa", 10e6, 500e6),
     ("materials3d", "sub_ballast_youngs_modulus_pa", 20e6, 1000e6),
     # fitted only when named (SOIL): the soil sets how far a wheel load spreads along the track
-    # (the influence line that a bogie's loads add up on), but on receptances a softer soil brings
-    # its layer's resonance over the fixed bottom into the band, and a fit with them left them
-    # where they were (docs/model3d.md, calibration)
+    # (the influence line that a bogie's loads add up on), but the receptances pin it weakly (two
+    # bench runs on the viscous-spring bottom: 255 / 213 and 370 / 709 MPa for nearly the same
+    # fit; over a fixed bottom a softer soil rings and the fit left it stiff; docs/model3d.md)
     ("materials3d", "soil_1_youngs_modulus_pa", 20e6, 2000e6),
     ("materials3d", "soil_2_youngs_modulus_pa", 30e6, 3000e6),
     ("solid3d", "under_sleeper_pad_stiffness_n_per_m", 10e6, 2000e6),

@@ -245,6 +245,20 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
     return nodal, K.tocsr(), M.tocsr(), C.tocsr(), f, props
 
 
+def _mesh_memo(store: dict, tmesh, key: tuple, make, size: int):
+    """``make()`` remembered in ``store`` under (the mesh, ``key``): the mesh by identity (an id
+    alone could be reused by a later mesh), at most ``size`` entries."""
+    full = (id(tmesh), *key)
+    hit = store.get(full)
+    if hit is not None and hit[0] is tmesh:
+        return hit[1]
+    out = make()
+    if len(store) >= size:
+        store.clear()
+    store[full] = (tmesh, out)
+    return out
+
+
 _BOUNDARY_FORMS: dict = {}
 
 
@@ -252,13 +266,12 @@ def _boundary_forms(tmesh: TransitionMesh, boundaries: tuple[str, ...]) -> dict:
     """Per material owning facets of ``boundaries``: (B_n, B_t), the integrals of u_n v_n and
     u_t . v_t over them, so that a_n B_n + a_t B_t is a dashpot or spring boundary of any
     coefficients (remembered per mesh: the facet bases cost more than the sums)."""
+    return _mesh_memo(_BOUNDARY_FORMS, tmesh, boundaries, lambda: _integrate_boundary_forms(tmesh, boundaries), 8)
+
+
+def _integrate_boundary_forms(tmesh: TransitionMesh, boundaries: tuple[str, ...]) -> dict:
     from skfem import BilinearForm, ElementHex1, ElementVector, FacetBasis, asm
     from skfem.helpers import dot
-
-    key = (id(tmesh), boundaries)
-    hit = _BOUNDARY_FORMS.get(key)
-    if hit is not None and hit[0] is tmesh:
-        return hit[1]
 
     @BilinearForm
     def normal(u, v, w):
@@ -277,9 +290,6 @@ def _boundary_forms(tmesh: TransitionMesh, boundaries: tuple[str, ...]) -> dict:
         if sel.size:
             fb = FacetBasis(mesh, ElementVector(ElementHex1()), facets=sel, intorder=3)
             out[name] = (asm(normal, fb).tocsr(), asm(tangential, fb).tocsr())
-    if len(_BOUNDARY_FORMS) > 8:
-        _BOUNDARY_FORMS.clear()
-    _BOUNDARY_FORMS[key] = (tmesh, out)
     return out
 
 
@@ -360,14 +370,9 @@ def _solid_matrices_cached(tmesh, mats, absorbing, factors, spring):
     the contact) leave the solid as it was (1.4 of 1.8 s per assembly at the 0.6 m mesh)."""
     import hashlib
 
-    key = (id(tmesh), mats, absorbing, spring, hashlib.sha1(np.ascontiguousarray(factors).tobytes()).hexdigest())
-    hit = _SOLID_CACHE.get(key)
-    if hit is not None and hit[0] is tmesh:
-        return hit[1]
-    out = solid_matrices(tmesh, mats, absorbing, modulus_factor=factors, spring_boundary=spring)
-    _SOLID_CACHE.clear()
-    _SOLID_CACHE[key] = (tmesh, out)
-    return out
+    key = (mats, absorbing, spring, hashlib.sha1(np.ascontiguousarray(factors).tobytes()).hexdigest())
+    return _mesh_memo(_SOLID_CACHE, tmesh, key, lambda: solid_matrices(tmesh, mats, absorbing, modulus_factor=factors,
+                                                                        spring_boundary=spring), 1)
 
 
 def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,

@@ -8,6 +8,7 @@ distributed backends (CHOLMOD, PARDISO, PETSc) register here as one class each.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 from collections.abc import Callable
 from typing import Protocol
@@ -94,14 +95,41 @@ class PardisoFactor:
         else:
             self._A = sp.triu(A, format="csr").astype(self.dtype)
             self._A.sort_indices()
+        # PARDISO's 1-based index arrays, made once (pypardiso's call makes them anew every time:
+        # 5 ms per back-substitution at the default 3D mesh)
+        self._ia = (self._A.indptr + 1).astype(np.int32)
+        self._ja = (self._A.indices + 1).astype(np.int32)
         mtype = 6 if self.dtype is complex else (-2 if indefinite else 2)
         self._ps = PyPardisoSolver(mtype=mtype)
         # pypardiso searches the whole environment for libmkl_rt on every solver it creates (0.1-0.2 s);
         # its documented PYPARDISO_MKL_RT variable, set to the library it found, makes that once per process
         os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
         self._ps.set_iparm(12, 0)
-        self._ps.set_phase(12)
-        self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+        self._call(12, np.zeros(self._A.shape[0], dtype=self.dtype))
+        # The defaults PARDISO filled in (iparm(1) = 0 before the first call) make every
+        # solve run two steps of iterative refinement, each a back-substitution and a product
+        # with A: 300 ms against 121 ms per solve at the default 3D mesh, same residual (2e-14).
+        # 0 refines only when the factorisation perturbed pivots (indefinite or complex systems).
+        self._ps.set_iparm(8, 0)
+
+    def _call(self, phase: int, b: np.ndarray) -> np.ndarray:
+        """One call of PARDISO's phase on the stored matrix; b (n,) or (n, k) in Fortran order."""
+        ps = self._ps
+        x = np.zeros_like(b)
+        err = ctypes.c_int32(0)
+        i32 = ctypes.POINTER(ctypes.c_int32)
+        f64 = ctypes.POINTER(ctypes.c_double)
+        ps._mkl_pardiso(ps.pt.ctypes.data_as(ctypes.POINTER(ps._pt_type[0])), ctypes.byref(ctypes.c_int32(1)),
+                        ctypes.byref(ctypes.c_int32(1)), ctypes.byref(ctypes.c_int32(ps.mtype)),
+                        ctypes.byref(ctypes.c_int32(phase)), ctypes.byref(ctypes.c_int32(self._A.shape[0])),
+                        self._A.data.ctypes.data_as(f64), self._ia.ctypes.data_as(i32), self._ja.ctypes.data_as(i32),
+                        ps.perm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(1 if b.ndim == 1 else b.shape[1])),
+                        ps.iparm.ctypes.data_as(i32), ctypes.byref(ctypes.c_int32(0)), b.ctypes.data_as(f64),
+                        x.ctypes.data_as(f64), ctypes.byref(err))
+        if err.value != 0:
+            raise RuntimeError(f"PARDISO phase {phase} failed with error {err.value} (-4: zero pivot, "
+                               "the matrix is singular: a part of the model without support?)")
+        return np.ascontiguousarray(x)
 
     def refactor(self, A: sp.csr_matrix) -> None:
         """Numerical refactorisation (phase 22) of a matrix on the same pattern: the upper
@@ -109,20 +137,16 @@ class PardisoFactor:
         if A.nnz != self._A.nnz or not np.array_equal(A.indices, self._A.indices):
             raise ValueError("refactor needs the pattern of the first factorisation")
         self._A = A if A.dtype == self.dtype else A.astype(self.dtype)
-        self._ps.set_phase(22)
-        self._ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+        self._call(22, np.zeros(self._A.shape[0], dtype=self.dtype))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.asfortranarray(np.asarray(b, dtype=self.dtype))
-        self._ps.set_phase(33)
-        return self._ps._call_pardiso(self._A, b)
+        return self._call(33, np.asfortranarray(np.asarray(b, dtype=self.dtype)))
 
     def __del__(self) -> None:
         ps = getattr(self, "_ps", None)
         if ps is not None:
             try:
-                ps.set_phase(-1)
-                ps._call_pardiso(self._A, np.zeros((self._A.shape[0], 1), dtype=self.dtype))
+                self._call(-1, np.zeros(self._A.shape[0], dtype=self.dtype))
             except Exception:  # noqa: BLE001 - interpreter shutdown
                 pass
 

@@ -274,6 +274,7 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     bare = bare_back_substitution(system, dt)
     return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "dt_s": dt,
             "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d, "bare_solve_s": bare,
+            "step_s": ds.attrs["step_loop_wall_time_s"] / ds.attrs["steps"],
             "peak_s5_force_3d": float(ds.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_s5_force_2d": float(ds2.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
@@ -461,9 +462,10 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
             continue
         d = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 900 s at 0.15 m",
-                     f"{d['steps']} steps, {d['passby_s'] / d['steps']:.3f} s/step (set-up included), bare "
-                     f"back-substitution {d['bare_solve_s']:.3f} s: {d['passby_s'] / d['steps'] / d['bare_solve_s']:.2f}x "
-                     f"(target 1.3x); assembly {d['assembly_s']:.0f} s; "
+                     f"{d['steps']} steps: a step {d['step_s']:.3f} s, {d['passby_s'] / d['steps']:.3f} s with the "
+                     f"set-up; bare back-substitution {d['bare_solve_s']:.3f} s: a step "
+                     f"{d['step_s'] / d['bare_solve_s']:.2f}x, with the set-up "
+                     f"{d['passby_s'] / d['steps'] / d['bare_solve_s']:.2f}x (target 1.3x); assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
                      f"peak {d['peak_memory_gb']:.1f} GB"))
     return rows

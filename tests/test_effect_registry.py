@@ -153,10 +153,12 @@ def test_the_2d_diagnosis_finds_a_transition_wedge_in_data_it_did_not_make(tmp_p
 
 @pytest.mark.slow
 def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(tmp_path, mesh_cache):
-    """A bundle made by the 3D model (small site, 0.6 m mesh, a soft spot under sleepers 6-7 at
-    x 0.45, the independent form's noise): ``tz3d diagnose --model 3d --apply`` refits the 2D
-    ranking's best two in 3D, picks the spot there (near sleepers 6-7), and the applied site's 3D
-    error (``compare --model 3d``) is at most half of the site's without it."""
+    """A bundle made by the 3D model in another form than the one that refits it (small site,
+    0.6 m mesh; the data on the viscous-spring bottom and with the 2D nuisance parameters spread
+    by 10 %, the refit on the fixed bottom; a soft spot under sleepers 6-7 at x 0.45, the
+    independent form's noise): ``tz3d diagnose --model 3d --apply`` refits the 2D ranking's
+    best in 3D, picks the spot there (near sleepers 6-7), and the applied site's 3D error
+    (``compare --model 3d``) is at most half of the site's without it."""
     import json
     import subprocess
     import sys
@@ -172,8 +174,9 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
     cfg = save_site(site, tmp_path / "site.toml")
     channels = default_channels(sensor_sleepers=(3, 6, 9), settlement_sleepers=(), ballasted_hammer=12, slab_hammer=-3)
     spot = Effect("support_stiffness_variation", {"sleepers": (6, 7), "factor": 0.45})
-    path = synthesize(site, [spot], tmp_path / "b", seed=5, channels=channels, form="3d", noise=0.03,
-                      parameter_spread=0.0)
+    truth = site.replace(solid3d={"bottom_boundary": "viscous_spring"})
+    path = synthesize(truth, [spot], tmp_path / "b", seed=5, channels=channels, form="3d", noise=0.03,
+                      parameter_spread=0.1)
     out = tmp_path / "d"
     r = subprocess.run([str(Path(sys.executable).parent / "tz3d"), "diagnose", "--config", str(cfg), "--data", str(path),
                         "--out", str(out), "--model", "3d", "--apply", "--json", "--quiet",
@@ -181,8 +184,8 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads(r.stdout.strip().splitlines()[-1])
-    # the 3D stage picks the spot (on this bundle the 2D ranking put a void at sleeper 1 first, a
-    # 2D-versus-3D form difference at the transition, and the spot second: both are refitted in 3D)
+    # the 3D stage picks the spot (on same-form data the 2D ranking once put a void at sleeper 1
+    # first, a 2D-versus-3D form difference at the transition, and the spot second)
     assert doc["best_3d"] == "support_stiffness_variation", doc["refits_3d"]
     spot_3d = next(r for r in doc["refits_3d"] if r["kind"] == "support_stiffness_variation")
     assert set(spot_3d["parameters"]["sleepers"]) <= {5, 6, 7, 8}, spot_3d
@@ -240,3 +243,31 @@ def test_the_3d_refit_by_space_mapping_lands_near_the_3d_optimum(monkeypatch):
     assert abs(np.log(r.scale / 1.7)) < 0.1, r.runs
     assert r.error_after < 0.05 * e0
     assert r.parameters["factor"] == pytest.approx(base["factor"] * r.scale)
+
+
+def test_the_3d_stage_refits_a_runner_up_only_when_the_2d_ranking_is_close():
+    """``candidates_3d``: the 2D selection is always refitted; the next kind only when it removes
+    at least half the 2D error the best one removes; a kind the 3D model refuses never."""
+    from tz3d.compare.diagnose import Diagnosis, Fit
+    from tz3d.compare.diagnose3d import candidates_3d
+    from tz3d.compare.predict import Fidelity
+
+    def fit(kind, error, significant=False):
+        f = Fit(kind, {"sleepers": [5]}, J=error**2, per_channel={}, nuisance={}, n_parameters=2, evaluations=1,
+                wall_time_s=0.0, error=error, significant=significant)
+        return f
+
+    base = fit("", 10.0)
+
+    def kinds(*fits):
+        return [f.kind for f in candidates_3d(Diagnosis(base, list(fits), 4, 0.0, Fidelity()))]
+
+    clear = kinds(fit("voided_sleepers", 2.0, True), fit("support_stiffness_variation", 8.0),
+                  fit("under_sleeper_pads", 9.0))
+    assert clear == ["voided_sleepers"]  # removes 8; the runner-up 2 < 0.5 x 8
+    close = kinds(fit("voided_sleepers", 2.0, True), fit("support_stiffness_variation", 5.0),
+                  fit("under_sleeper_pads", 6.0))
+    assert close == ["voided_sleepers", "support_stiffness_variation"]  # 5 >= 4; at most two
+    refused = kinds(fit("ballast_shear_coupling", 1.0, True), fit("voided_sleepers", 3.0))
+    assert refused == ["voided_sleepers"]  # shear coupling is refused in 3D; the next kind leads
+    assert kinds() == []

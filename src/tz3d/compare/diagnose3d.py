@@ -32,7 +32,8 @@ from tz3d.effects.registry import get
 from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 
-N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D
+N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D, at most
+RUNNER_UP_SHARE = 0.5  # a kind the 2D stage did not select is refitted if it removes this share of the best's 2D error
 SCALE_BOUNDS = (0.25, 4.0)  # the refitted magnitude, times the 2D value, stays within these
 MAPPED_GRID = np.geomspace(*SCALE_BOUNDS, 25)  # scales the mapped error is evaluated at (2D runs)
 MAPPING_STEPS = 2  # 3D runs after the first, at most; fewer when the mapping lands on a scale already run
@@ -152,19 +153,35 @@ def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_b
                    time.perf_counter() - t0)
 
 
+def candidates_3d(diag: Diagnosis, n_candidates: int = N_CANDIDATES_3D) -> list:
+    """The 2D fits worth 3D runs: the 2D selection's kinds first, then the ranking's next ones
+    while they remove at least RUNNER_UP_SHARE of the 2D error the best one removes (a 2D
+    ranking that is close may be reversed by the 3D model's form; one that is clear is not worth
+    three 3D runs), at most ``n_candidates``, kinds the 3D model refuses left out."""
+    usable = [f for f in [*diag.selected, *diag.fits]
+              if f.parameters and np.isfinite(f.J) and not get(f.kind).refused_in_3d]
+    if not usable:
+        return []
+    selected = {f.kind for f in diag.selected}
+    best_gain = max(diag.baseline.error - f.error for f in usable)
+    chosen, seen = [], set()
+    for f in usable:
+        close = diag.baseline.error - f.error >= RUNNER_UP_SHARE * best_gain
+        if f.kind not in seen and (f.kind in selected or close or not chosen):
+            chosen.append(f)
+            seen.add(f.kind)
+        if len(chosen) >= n_candidates:
+            break
+    return chosen
+
+
 def diagnose_3d(site: Site, bundle: Bundle, diag: Diagnosis, *, n_candidates: int = N_CANDIDATES_3D) -> Diagnosis3D:
     """Refit the 2D diagnosis's best candidates (its selection, then the ranking) in the 3D
     model of ``site`` (mesh: ``solid3d.mesh_size_m``)."""
     t0 = time.perf_counter()
     base = full_comparison(site, bundle, FIDELITY_3D, "3d").total
     log(f"diagnose --model 3d: 3D error of the site as given {base:.3f}")
-    chosen, seen = [], set()
-    for f in [*diag.selected, *diag.fits]:
-        if f.parameters and np.isfinite(f.J) and f.kind not in seen and not get(f.kind).refused_in_3d:
-            chosen.append(f)
-            seen.add(f.kind)
-        if len(chosen) >= n_candidates:
-            break
+    chosen = candidates_3d(diag, n_candidates)
     refits = []
     for f in chosen:
         r = refit_in_3d(site, bundle, f.kind, f.parameters, base)

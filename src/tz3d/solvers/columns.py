@@ -1,0 +1,114 @@
+"""Columns of a factorised matrix's inverse at a few dofs, by blocks of multi-right-hand-side
+solves: the rail dofs and the unilateral (contact) elements, whose columns turn a contact
+problem on the whole track into a dense one of their size (Newmark steps, static contact)."""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.linalg.blas import daxpy
+
+RHS_BLOCK = 64  # right-hand sides per multi-RHS solve when the columns are computed
+PREFETCH_SLEEPERS = 1  # a sleeper's first open contact element brings this many neighbours' columns
+
+
+def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
+    """Rows K_eff^-1 e_j for the given dofs, (len(dofs), n), by blocks of multi-RHS solves."""
+    out = np.empty((dofs.size, n))
+    for a in range(0, dofs.size, RHS_BLOCK):
+        blk = dofs[a:a + RHS_BLOCK]
+        E = np.zeros((n, blk.size))
+        E[blk, np.arange(blk.size)] = 1.0
+        out[a:a + blk.size] = lu.solve(E).T
+    return out
+
+
+class ContactColumns:
+    """Columns K_eff^-1 B_j of the unilateral elements and their block S = B^T K_eff^-1 B.
+
+    The 2D model has a few dozen elements: all columns are computed at once. The 3D model has a
+    contact element per sleeper-bottom node (about a thousand): a column is computed the first
+    time its element opens or carries a gap, and kept. With ``groups`` (each element's sleeper,
+    0 for none) the first element of a sleeper to open brings the columns of every element of
+    that sleeper and its PREFETCH_SLEEPERS neighbours on either side in one multi-RHS solve: a
+    passing bogie opens every sleeper's elements, a few at a time, and at the default mesh a
+    block of 54 columns costs 37 ms per column against 145 ms for a single one (docs/benchmarks.md).
+    """
+
+    def __init__(self, lu, B: sp.csc_matrix, eager: bool, groups: np.ndarray | None = None) -> None:
+        self.lu, self.B, self.BT = lu, B.tocsc(), B.T.tocsr()
+        n, nb = B.shape
+        self.eager = eager
+        self.groups = None if groups is None else np.asarray(groups)
+        self.have = np.zeros(nb, dtype=bool)
+        self.cols = np.zeros((n, nb)) if eager else {}
+        self.S_cols = np.zeros((nb, nb)) if eager else np.zeros((nb, 0), order="F")  # lazy: one slot per column
+        self.slot = -np.ones(nb, dtype=np.int64)  # lazy: element -> its column of S_cols
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last S(active) and its active set
+        if eager:
+            self._compute(np.arange(nb))
+
+    def _compute(self, idx: np.ndarray) -> None:
+        for a in range(0, idx.size, RHS_BLOCK):
+            blk = idx[a:a + RHS_BLOCK]
+            G = self.lu.solve(self.B[:, blk].toarray()).reshape(self.B.shape[0], -1)
+            S = self.BT @ G
+            if self.eager:
+                self.cols[:, blk] = G
+                self.S_cols[:, blk] = S
+            else:
+                G = np.asfortranarray(G)  # one contiguous column per element: a strided view of
+                for k, j in enumerate(blk):  # a row-major block cost 35x per axpy in G_dot (0.6 m mesh)
+                    self.cols[j] = G[:, k]
+                used = int(self.have.sum())
+                if used + blk.size > self.S_cols.shape[1]:  # grow the slots by doubling
+                    grown = np.zeros((self.S_cols.shape[0], max(2 * self.S_cols.shape[1], used + blk.size)), order="F")
+                    grown[:, :used] = self.S_cols[:, :used]
+                    self.S_cols = grown
+                self.S_cols[:, used:used + blk.size] = S
+                self.slot[blk] = np.arange(used, used + blk.size)
+            self.have[blk] = True
+        self._last = None
+
+    def _ensure(self, active: np.ndarray) -> None:
+        missing = active[~self.have[active]]
+        if missing.size and self.groups is not None:
+            g = np.unique(self.groups[missing])
+            g = g[g > 0]
+            near = np.unique((g[:, None] + np.arange(-PREFETCH_SLEEPERS, PREFETCH_SLEEPERS + 1)).ravel())
+            missing = np.union1d(missing, np.flatnonzero(np.isin(self.groups, near[near > 0]) & ~self.have))
+        if missing.size:
+            self._compute(missing)
+
+    def G_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """K_eff^-1 B_active r without gathering the (n, |active|) columns: in 3D the strided
+        copy of the open elements' columns cost half a back-substitution per default-mesh step
+        (113 ms, against 49 ms for one axpy per column, which reads each column once)."""
+        self._ensure(active)
+        if self.eager:
+            return self.cols[:, active] @ r
+        out = np.zeros(self.B.shape[0])
+        for j, rj in zip(active.tolist(), r.tolist(), strict=True):
+            daxpy(self.cols[j], out, a=rj)  # out += rj col_j, in place
+        return out
+
+    def S_block(self, active: np.ndarray) -> np.ndarray:
+        """The (|active|, |active|) block of S = B^T K_eff^-1 B (read-only). The set of open
+        elements is mostly the same from one step to the next, so the last block is kept:
+        gathering the (nb, |active|) columns anew took 37 ms per call at the default mesh."""
+        if self._last is not None and np.array_equal(self._last[0], active):
+            return self._last[1]
+        self._ensure(active)
+        out = self.S_cols[np.ix_(active, active if self.eager else self.slot[active])]
+        self._last = (active.copy(), out)
+        return out
+
+    def S_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
+        """S[:, active] r, (nb,), as one product over the computed columns (no gather)."""
+        self._ensure(active)
+        if self.eager:
+            return self.S_cols[:, active] @ r
+        used = int(self.have.sum())
+        full = np.zeros(used)
+        full[self.slot[active]] = r
+        return self.S_cols[:, :used] @ full

@@ -86,8 +86,8 @@ def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
     import tempfile
     from pathlib import Path
 
+    from tz3d.compare.diagnose3d import FIDELITY_3D
     from tz3d.compare.objective import full_comparison
-    from tz3d.compare.predict import Fidelity
     from tz3d.measurements import read_bundle
     from tz3d.measurements.synth import synthesize
     from tz3d.params import Effect, load_site
@@ -102,14 +102,13 @@ def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
         t_make = time.perf_counter() - t0
         t, res = timed(lambda: run_diagnose(site, path, Path(tmp) / "out", model="3d", apply=True), repeat=1)
         d3 = res.diagnosis_3d
-        fid = Fidelity(settlement=False)
-        after = full_comparison(load_site(res.site_path), read_bundle(path), fid, "3d").total
+        after = full_comparison(load_site(res.site_path), read_bundle(path), FIDELITY_3D, "3d").total
     refits = "; ".join(f"{r.kind} x {r.scale:.2f}: {r.error_before:.2f} -> {r.error_after:.2f} in {len(r.runs)} "
                        f"3D runs, {r.wall_time_s:.0f} s" for r in d3.refits)
     return [("diagnose --model 3d --apply, default mesh, 3D-made bundle (soft spot s10-11 x 0.5)", t, "< 1800 s",
              f"2D stage {d3.diagnosis.wall_time_s:.0f} s, selected {', '.join(f.kind for f in d3.diagnosis.selected)}; "
              f"3D stage {d3.wall_time_s:.0f} s: baseline {d3.baseline_error:.2f}; {refits}; best "
-             f"{d3.best.kind if d3.best else 'none'}; compare --model 3d of the applied site {after:.2f}; "
+             f"{d3.best.kind if d3.best else 'none'}; the applied site's 3D error, scored anew (not timed) {after:.2f}; "
              f"bundle made in {t_make:.0f} s (not timed)")]
 
 

@@ -11,7 +11,8 @@ correction is interpolated in ln(scale) between them and the mapping made once m
 candidate costs two or three 3D runs (three or four with the parabola
 through three scales of the first version), and the 2D model's form difference
 enters only through a difference of its own responses. The 3D model's total error (``tz3d
-compare --model 3d``'s score) is reported before and after each. The 2D nuisance factors are
+compare --model 3d``'s score, at 16 receptance frequencies per channel: FIDELITY_3D) is
+reported before and after each. The 2D nuisance factors are
 not carried over: they are factors on 2D springs, which the 3D model does not have (its
 materials are calibrated on their own: ``tz3d calibrate --model 3d``).
 """
@@ -38,7 +39,10 @@ SCALE_BOUNDS = (0.25, 4.0)  # the refitted magnitude, times the 2D value, stays 
 MAPPED_GRID = np.geomspace(*SCALE_BOUNDS, 25)  # scales the mapped error is evaluated at (2D runs)
 MAPPING_STEPS = 2  # 3D runs after the first, at most; fewer when the mapping lands on a scale already run
 SAME_SCALE = 0.1  # |ln(s / s_run)| below this: a scale already run in 3D
-FIDELITY_3D = Fidelity(settlement=False)
+# the 3D stage's receptances at 16 log-spaced frequencies per channel: each frequency is a complex
+# factorisation (9.4 s at the default mesh), so the 80 of a comparison cost about 700 s per 3D run
+# against 190 s for the pass-by (20 frequencies: 188 s); ``compare --model 3d`` scores at 80
+FIDELITY_3D = Fidelity(settlement=False, max_frequencies=16)
 
 
 @dataclass

@@ -13,7 +13,8 @@ PREFETCH_SLEEPERS = 1  # a sleeper's first open contact element brings this many
 
 
 def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
-    """Rows K_eff^-1 e_j for the given dofs, (len(dofs), n), by blocks of multi-RHS solves."""
+    """Rows A^-1 e_j for the given dofs, (len(dofs), n), by blocks of multi-RHS solves (A
+    symmetric)."""
     out = np.empty((dofs.size, n))
     for a in range(0, dofs.size, RHS_BLOCK):
         blk = dofs[a:a + RHS_BLOCK]
@@ -24,7 +25,8 @@ def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
 
 
 class ContactColumns:
-    """Columns K_eff^-1 B_j of the unilateral elements and their block S = B^T K_eff^-1 B.
+    """Columns A^-1 B_j of the unilateral elements and their block S = B^T A^-1 B, for a
+    factorised A (K_eff in the time steps, K in the static contact state).
 
     The 2D model has a few dozen elements: all columns are computed at once. The 3D model has a
     contact element per sleeper-bottom node (about a thousand): a column is computed the first
@@ -32,7 +34,8 @@ class ContactColumns:
     0 for none) the first element of a sleeper to open brings the columns of every element of
     that sleeper and its PREFETCH_SLEEPERS neighbours on either side in one multi-RHS solve: a
     passing bogie opens every sleeper's elements, a few at a time, and at the default mesh a
-    block of 54 columns costs 37 ms per column against 145 ms for a single one (docs/benchmarks.md).
+    block of 54 columns cost 37 ms per column against 145 ms for a single one (docs/benchmarks.md,
+    before PARDISO's refinement was turned off; about 20 ms per column in blocks since).
     """
 
     def __init__(self, lu, B: sp.csc_matrix, eager: bool, groups: np.ndarray | None = None) -> None:

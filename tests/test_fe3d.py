@@ -396,3 +396,24 @@ def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend):
     if backend == "pardiso":
         with pytest.raises(RuntimeError, match="replaced by a later one"):
             first.solve(b)
+
+
+def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():
+    """PARDISO's defaults refined every solve twice (two more back-substitutions,
+    docs/solvers.md); with iparm(8) = 0 it makes no refinement step on an SPD matrix and the
+    residual stays that of a direct solve, for one right-hand side and a block of them."""
+    import scipy.sparse as sp
+
+    from tz3d.solvers.linear import PardisoFactor
+
+    n = 14
+    lap = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+    eye = sp.identity(n)
+    A = (sp.kron(sp.kron(lap, eye), eye) + sp.kron(sp.kron(eye, lap), eye) + sp.kron(sp.kron(eye, eye), lap)
+         + 1e-3 * sp.identity(n**3)).tocsr()
+    f = PardisoFactor(A)
+    rng = np.random.default_rng(3)
+    for b in (rng.standard_normal(n**3), rng.standard_normal((n**3, 3))):
+        x = f.solve(b)
+        assert np.linalg.norm(A @ x - b) / np.linalg.norm(b) < 1e-12
+        assert f._ps.get_iparm(7) == 0  # iterative refinement steps performed by that solve

@@ -47,6 +47,7 @@ class ContactColumns:
         self.cols = np.zeros((n, nb)) if eager else {}
         self.S_cols = np.zeros((nb, nb)) if eager else np.zeros((nb, 0), order="F")  # lazy: one slot per column
         self.slot = -np.ones(nb, dtype=np.int64)  # lazy: element -> its column of S_cols
+        self.used = 0  # lazy: columns of S_cols filled
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last S(active) and its active set
         if eager:
             self._compute(np.arange(nb))
@@ -63,13 +64,14 @@ class ContactColumns:
                 G = np.asfortranarray(G)  # one contiguous column per element: a strided view of
                 for k, j in enumerate(blk):  # a row-major block cost 35x per axpy in G_dot (0.6 m mesh)
                     self.cols[j] = G[:, k]
-                used = int(self.have.sum())
+                used = self.used
                 if used + blk.size > self.S_cols.shape[1]:  # grow the slots by doubling
                     grown = np.zeros((self.S_cols.shape[0], max(2 * self.S_cols.shape[1], used + blk.size)), order="F")
                     grown[:, :used] = self.S_cols[:, :used]
                     self.S_cols = grown
                 self.S_cols[:, used:used + blk.size] = S
                 self.slot[blk] = np.arange(used, used + blk.size)
+                self.used += blk.size
             self.have[blk] = True
         self._last = None
 
@@ -84,7 +86,7 @@ class ContactColumns:
             self._compute(missing)
 
     def G_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """K_eff^-1 B_active r without gathering the (n, |active|) columns: in 3D the strided
+        """A^-1 B_active r without gathering the (n, |active|) columns: in 3D the strided
         copy of the open elements' columns cost half a back-substitution per default-mesh step
         (113 ms, against 49 ms for one axpy per column, which reads each column once)."""
         self._ensure(active)
@@ -96,7 +98,7 @@ class ContactColumns:
         return out
 
     def S_block(self, active: np.ndarray) -> np.ndarray:
-        """The (|active|, |active|) block of S = B^T K_eff^-1 B (read-only). The set of open
+        """The (|active|, |active|) block of S = B^T A^-1 B (read-only). The set of open
         elements is mostly the same from one step to the next, so the last block is kept:
         gathering the (nb, |active|) columns anew took 37 ms per call at the default mesh."""
         if self._last is not None and np.array_equal(self._last[0], active):
@@ -111,7 +113,6 @@ class ContactColumns:
         self._ensure(active)
         if self.eager:
             return self.S_cols[:, active] @ r
-        used = int(self.have.sum())
-        full = np.zeros(used)
+        full = np.zeros(self.used)
         full[self.slot[active]] = r
-        return self.S_cols[:, :used] @ full
+        return self.S_cols[:, :self.used] @ full

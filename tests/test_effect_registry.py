@@ -244,6 +244,72 @@ def test_the_3d_refit_by_space_mapping_lands_near_the_3d_optimum(monkeypatch):
     assert r.parameters["factor"] == pytest.approx(base["factor"] * r.scale)
 
 
+def test_the_3d_refit_moves_a_confounded_nuisance_factor_with_the_magnitude(monkeypatch):
+    """``refit_in_3d`` with a nuisance key on stand-in models: the rail pad stiffness (a key both
+    models have) lowers the receptance and changes the time history's shape, in the "3D" model
+    more strongly than in the "2D" one (x 1.5), and the "3D" data were made at 1.7 times the 2D
+    magnitude and pads 1.25 times as stiff (both off the mapping's grid). In at most three 3D
+    runs (the first mapped step moves the magnitude alone, the second both) the refit lands
+    within 10 % of the magnitude, moves the pads towards 1.25 (the 2D model's weaker pad
+    sensitivity makes it overshoot, to 1.39 when written) and ends below the magnitude refit's
+    error alone; the applied site carries the pads' factor."""
+    from types import SimpleNamespace
+
+    import tz3d.compare.diagnose3d as d3
+    from tz3d.compare.diagnose import Diagnosis, Fit
+    from tz3d.compare.predict import Fidelity, Prediction
+
+    t = np.linspace(0.0, 1.0, 80)
+    freq = np.geomspace(20.0, 500.0, 30)
+    base = {"sleepers": [6, 7], "factor": 0.5}
+    key = "ballasted.rail_pad_stiffness_n_per_m"
+    k0 = default_site().ballasted.rail_pad_stiffness_n_per_m
+
+    def response(model: str, scale: float, pad: float) -> Prediction:
+        strength = 1.5 if model == "3d" else 1.0
+        g = np.sin(3 * t) * scale**0.8 + strength * 0.6 * np.log(pad) * np.cos(5 * t)
+        p = Prediction()
+        p.t["th"], p.y["th"] = t, (1.4 * g + 0.2 * t) if model == "3d" else g
+        gain, power = (1.3, 0.45) if model == "3d" else (1.0, 0.3)
+        p.x["rec"], p.y["rec"] = freq, 1e-9 * gain * freq**-0.2 * scale**power * pad ** (-0.5 * strength)
+        return p
+
+    data = response("3d", 1.7, 1.25)
+    calls = []
+
+    def fake_predict(site, bundle, fidelity, model):
+        calls.append(model)
+        return response(model, site.effects[-1].parameters["factor"] / base["factor"],
+                        site.ballasted.rail_pad_stiffness_n_per_m / k0)
+
+    def fake_compare(bundle, p):
+        th = np.interp(data.t["th"], p.t["th"], p.y["th"]) - data.y["th"]
+        rec = np.log10(np.interp(data.x["rec"], p.x["rec"], p.y["rec"]) / data.y["rec"])
+        return SimpleNamespace(total=float(np.sqrt(th @ th / 0.01 + rec @ rec / 1e-4)))
+
+    monkeypatch.setattr(d3, "predict", fake_predict)
+    monkeypatch.setattr(d3, "compare_prediction", fake_compare)
+    site = default_site()
+    e0 = fake_compare(None, response("3d", 1.0, 1.0)).total
+    alone = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0)
+    calls.clear()
+    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0, (key,))
+    print(alone.runs, r.runs, r.mapped)
+    assert calls.count("3d") == len(r.runs) <= 3
+    assert abs(np.log(r.scale / 1.7)) < 0.1, r.runs
+    assert 1.1 < r.nuisance[key] < 1.5, r.runs
+    assert r.error_after < 0.95 * alone.error_after, (alone.runs, r.runs)
+    # the 2D fit's refitted nuisance keys with a 3D counterpart, the most moved first
+    fit = Fit("support_stiffness_variation", base, J=1.0, per_channel={}, nuisance={key: 1.3, "x.y": 0.7},
+              n_parameters=2, evaluations=1, wall_time_s=0.0,
+              intervals={f"factor {key}": (1, 2), "factor x.y": (0, 1), "factor": (0, 1)})
+    baseline = Fit("", {}, J=2.0, per_channel={}, nuisance={key: 1.1}, n_parameters=0, evaluations=1, wall_time_s=0.0)
+    assert d3.confounded_3d(fit, baseline) == [key]
+    applied = d3.apply_diagnosis_3d(site, d3.Diagnosis3D(Diagnosis(baseline, [fit], 2, 0.0, Fidelity()), 0.6, e0, [r], 0.0))
+    assert applied.ballasted.rail_pad_stiffness_n_per_m == pytest.approx(k0 * r.nuisance[key])
+    assert applied.effects[-1].parameters["factor"] == pytest.approx(base["factor"] * r.scale)
+
+
 def test_the_3d_stage_refits_a_runner_up_only_when_the_2d_ranking_is_close():
     """``candidates_3d``: the 2D selection is always refitted; the next kind only when it removes
     at least half the 2D error the best one removes; a kind the 3D model refuses never."""

@@ -417,3 +417,27 @@ def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():
         x = f.solve(b)
         assert np.linalg.norm(A @ x - b) / np.linalg.norm(b) < 1e-12
         assert f._ps.get_iparm(7) == 0  # iterative refinement steps performed by that solve
+
+
+def test_the_compiled_stress_maxima_equal_their_numpy_form():
+    """solvers/fused.py: the running maxima of p, q of S u - s0 over three steps, against
+    voigt_p_q on SciPy's product."""
+    import scipy.sparse as sp
+
+    from tz3d.fe3d.stress import voigt_p_q
+    from tz3d.solvers.fused import StressMaxima
+
+    rng = np.random.default_rng(3)
+    n, ne = 600, 90
+    S = sp.random(6 * ne, n, 0.02, random_state=4, format="csr")
+    s0 = rng.normal(size=(ne, 6))
+    tracker = StressMaxima(S, s0)
+    p_am, q_am = np.zeros(ne), np.zeros(ne)
+    p_ref, q_ref = np.zeros(ne), np.zeros(ne)
+    for _ in range(3):
+        u = rng.normal(size=n)
+        tracker.update(u, p_am, q_am)
+        p, q = voigt_p_q((S @ u).reshape(-1, 6) - s0)
+        p_ref, q_ref = np.maximum(p_ref, p), np.maximum(q_ref, q)
+    assert np.allclose(p_am, p_ref, rtol=1e-12, atol=1e-12) and np.allclose(q_am, q_ref, rtol=1e-12, atol=1e-12)
+    assert (p_am > 0).any() and (q_am > 0).all()

@@ -40,6 +40,7 @@ from tz3d.params import Effect, Site
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to
+NUISANCE_INTERVAL_PREFIX = "factor "  # a refitted nuisance factor's name in Fit.intervals and Fit.pinned
 MIN_EVIDENCE = 1.0  # evidence (compare/evidence.py) a significant effect must reach (from the calibration nulls) ...
 MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's misfit above its discrepancy level
 HINT_EVIDENCE = 0.5 * MIN_EVIDENCE  # a candidate below significance with this evidence (and the share) is a hint
@@ -450,8 +451,8 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
     for j, key in enumerate(free_keys):
         i = n_th + j
         a, b = max(lo[i], x[i] - ev.Z95 * sigma[i]), min(hi[i], x[i] + ev.Z95 * sigma[i])
-        intervals[f"factor {key}"] = [math.exp(a), math.exp(b)]
-        pinned[f"factor {key}"] = bool((b - a) / (hi[i] - lo[i]) < ev.UNPINNED_SHARE)
+        intervals[NUISANCE_INTERVAL_PREFIX + key] = [math.exp(a), math.exp(b)]
+        pinned[NUISANCE_INTERVAL_PREFIX + key] = bool((b - a) / (hi[i] - lo[i]) < ev.UNPINNED_SHARE)
     return intervals, pinned
 
 

@@ -2,19 +2,23 @@
 
 The 2D diagnosis ranks the candidates (hundreds of runs: only the 2D model can afford them).
 The best ones are then refitted in the 3D model, one at a time on the site as given: their
-magnitude (the kind's ``magnitude_key``, every entry scaled alike), the location kept from 2D.
+magnitude (the kind's ``magnitude_key``, every entry scaled alike) and the nuisance factors their
+2D fit is confounded with (the ones its refinement refitted that have a 3D counterpart, at most
+N_NUISANCE_3D: the rail pads themselves, the layer moduli for the 2D ballast and subgrade
+springs, the slab's support for its bed), the location kept from 2D.
 The refit is an output space mapping (Bandler et al. 2004; the 2D model as the coarse model):
-one 3D run at the 2D magnitude, then the 3D prediction at any other scale is taken as that run
-plus the 2D model's change between the two scales (times its ratio for receptances). The
-scale that minimises this mapped error over a grid is run in 3D; with two runs the 3D-minus-2D
-correction is interpolated in ln(scale) between them and the mapping made once more. So a
-candidate costs two or three 3D runs (three or four with the parabola
-through three scales of the first version), and the 2D model's form difference
-enters only through a difference of its own responses. The 3D model's total error (``tz3d
-compare --model 3d``'s score, at 16 receptance frequencies per channel: FIDELITY_3D) is
-reported before and after each. The 2D nuisance factors are
-not carried over: they are factors on 2D springs, which the 3D model does not have (its
-materials are calibrated on their own: ``tz3d calibrate --model 3d``).
+one 3D run at the 2D magnitude and the nominal nuisance, then the 3D prediction at any other
+point (scale, factors) is taken as that run plus the 2D model's change between the two points
+(times its ratio for receptances; the 2D change from its runs on a grid of scales and its
+nuisance sensitivities). The point that minimises this mapped error (the scale grid, then a
+bounded search over scale and factors with the nuisance prior) is run in 3D; with two runs the
+3D-minus-2D correction is interpolated along the line through them and the mapping made once
+more. So a candidate costs two or three 3D runs, and the 2D model's form difference enters only
+through a difference of its own responses. The 3D model's total error (``tz3d compare --model
+3d``'s score, at 16 receptance frequencies per channel: FIDELITY_3D) is reported before and
+after each. The 2D nuisance values themselves are not carried over (they compensate the 2D
+model's form; the refit starts from the site as given, whose 3D materials ``tz3d calibrate
+--model 3d`` calibrates).
 """
 
 from __future__ import annotations
@@ -25,9 +29,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from tz3d.compare.diagnose import Diagnosis, _typed, log
+from tz3d.compare.diagnose import NUISANCE_INTERVAL_PREFIX, Diagnosis, _typed, log
 from tz3d.compare.metrics import compare_prediction
-from tz3d.compare.objective import full_comparison
+from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, full_comparison
 from tz3d.compare.predict import Fidelity, Prediction, predict
 from tz3d.effects.registry import get
 from tz3d.measurements import Bundle
@@ -43,6 +47,23 @@ SAME_SCALE = 0.1  # |ln(s / s_run)| below this: a scale already run in 3D
 # factorisation (9.4 s at the default mesh), so the 80 of a comparison cost about 700 s per 3D run
 # against 190 s for the pass-by (20 frequencies: 188 s); ``compare --model 3d`` scores at 80
 FIDELITY_3D = Fidelity(settlement=False, max_frequencies=16)
+# the 2D nuisance factors a 3D run can refit: the same parameter where both models have it (the
+# rail pads), else the 3D parameters that play the 2D spring's part (the moduli of the layers it
+# stands for, the slab's support); the 2D damping, ballast mass and shear springs have none (the
+# 3D model's damping is Rayleigh per material, its shear stiffness is the continuum's)
+COUNTERPARTS_3D = {
+    "ballasted.rail_pad_stiffness_n_per_m": ("ballasted.rail_pad_stiffness_n_per_m",),
+    "ballasted.rail_pad_damping_ns_per_m": ("ballasted.rail_pad_damping_ns_per_m",),
+    "slab.rail_pad_stiffness_n_per_m": ("slab.rail_pad_stiffness_n_per_m",),
+    "slab.rail_pad_damping_ns_per_m": ("slab.rail_pad_damping_ns_per_m",),
+    "ballasted.ballast_stiffness_n_per_m": ("materials3d.ballast_youngs_modulus_pa",),
+    "ballasted.subgrade_stiffness_n_per_m": ("materials3d.sub_ballast_youngs_modulus_pa",
+                                             "materials3d.soil_1_youngs_modulus_pa",
+                                             "materials3d.soil_2_youngs_modulus_pa"),
+    "slab.foundation_bed_modulus_n_per_m3": ("solid3d.slab_support_modulus_factor",),
+}
+N_NUISANCE_3D = 2  # nuisance factors refitted with a candidate in 3D, at most: the ones its 2D fit moved most
+NUISANCE_STEP = math.log(1.1)  # the 2D model's nuisance sensitivities: forward differences in ln(factor)
 
 
 @dataclass
@@ -52,9 +73,11 @@ class Refit3D:
     parameters: dict  # after the 3D refit of its magnitude
     error_before: float  # the 3D model's total error without it (noise units)
     error_after: float
-    runs: list[tuple[float, float]] = field(default_factory=list)  # (scale of the 2D magnitude, 3D error)
+    # (scale of the 2D magnitude, 3D error, nuisance factors {2D key: factor}) of each 3D run
+    runs: list[tuple[float, float, dict]] = field(default_factory=list)
     mapped: list[tuple[float, float]] = field(default_factory=list)  # (scale, its mapped error) before each 3D run
     wall_time_s: float = 0.0
+    nuisance: dict = field(default_factory=dict)  # the best run's nuisance factors (2D keys; COUNTERPARTS_3D in 3D)
 
     @property
     def scale(self) -> float:
@@ -93,6 +116,27 @@ def scaled_effect(kind: str, parameters: dict, scale: float) -> Effect:
     return Effect(kind, _typed(kind, p))
 
 
+def with_nuisance(site: Site, factors: dict[str, float], model: str) -> Site:
+    """``site`` with nuisance factors ({"section.key": factor}, 2D keys) applied: in the 2D model
+    to the keys themselves, in the 3D model to their counterparts (COUNTERPARTS_3D)."""
+    changes: dict[str, dict] = {}
+    for key, f in factors.items():
+        for target in (COUNTERPARTS_3D[key] if model == "3d" else (key,)):
+            section, name = target.split(".")
+            changes.setdefault(section, {})[name] = getattr(getattr(site, section), name) * f
+    return site.replace(**changes) if changes else site
+
+
+def confounded_3d(fit, baseline) -> list[str]:
+    """The nuisance factors the 2D refinement refitted with ``fit`` (those it is confounded with)
+    that have a 3D counterpart, the ones it moved most from ``baseline``'s first, N_NUISANCE_3D at
+    most."""
+    refitted = [k.removeprefix(NUISANCE_INTERVAL_PREFIX) for k in fit.intervals if k.startswith(NUISANCE_INTERVAL_PREFIX)]
+    keys = [k for k in refitted if k in fit.nuisance and k in COUNTERPARTS_3D]
+    moved = {k: abs(math.log(fit.nuisance[k] / baseline.nuisance.get(k, 1.0))) for k in keys}
+    return sorted(keys, key=lambda k: -moved[k])[:N_NUISANCE_3D]
+
+
 def _on_axis(p: Prediction, ref: Prediction, cid: str) -> np.ndarray:
     """Channel ``cid`` of ``p`` on the axis (model time or frequency) of ``ref``."""
     if cid in ref.t:
@@ -100,61 +144,139 @@ def _on_axis(p: Prediction, ref: Prediction, cid: str) -> np.ndarray:
     return np.interp(ref.x[cid], p.x[cid], p.y[cid])
 
 
-def mapped_prediction(anchors: list[tuple[float, Prediction, Prediction]], scale: float, p2: Prediction) -> Prediction:
-    """The 3D prediction at ``scale`` from the 2D one there (``p2``) and the 3D runs made so far,
-    ``anchors`` = [(scale, 3D prediction, 2D prediction)]: the 2D prediction plus the 3D-minus-2D
-    correction, constant with one anchor, linear in ln(scale) through the two nearest with more
-    (output space mapping). Receptances are corrected by their ratio (in log), other channels by
-    their difference; everything on the first 3D run's axis."""
-    near = sorted(anchors, key=lambda a: abs(math.log(scale / a[0])))[:2]
-    first = anchors[0][1]
-    out = Prediction()
-    for cid in first.y:
-        ratio = cid not in first.t and all(np.all(a[1].y[cid] > 0) and np.all(a[2].y[cid] > 0) for a in near) \
-            and np.all(p2.y[cid] > 0)
-        fwd, inv = (np.log, np.exp) if ratio else ((lambda v: v), (lambda v: v))
-        corr = [fwd(_on_axis(a[1], first, cid)) - fwd(_on_axis(a[2], first, cid)) for a in near]
-        c = corr[0]
+class Mapping:
+    """Output space mapping (Bandler et al. 2004) of the 3D model on the 2D one, over the point
+    x = (ln scale, ln factor of each refitted nuisance key).
+
+    The coarse (2D) model at x: its runs on the scale grid (at the nominal nuisance), linear in
+    ln(scale) between them, plus its nuisance sensitivities (forward differences at the 2D
+    magnitude) times the log factors. The mapped 3D prediction: the coarse one plus the
+    3D-minus-coarse correction of the 3D runs made so far (``anchors``), constant with one,
+    linear along the line through the two nearest with more. Receptances are mapped in log (so
+    corrected by their ratio), time histories as they are; everything on the first 3D run's
+    axis."""
+
+    def __init__(self, ref: Prediction, grid: list[float], p2_grid: list[Prediction],
+                 sensitivities: list[Prediction], p2_nominal: Prediction) -> None:
+        self.ref = ref
+        self.logs = {cid for cid in ref.y if cid not in ref.t}
+        self.ln_grid = np.log(grid)
+        self.grid = np.array([self._vector(p) for p in p2_grid])  # (n_grid, n_out)
+        nominal = self._vector(p2_nominal)
+        self.sens = [(self._vector(p) - nominal) / NUISANCE_STEP for p in sensitivities]
+        self.anchors: list[tuple[np.ndarray, np.ndarray]] = []  # (x, 3D minus coarse)
+
+    def _vector(self, p: Prediction) -> np.ndarray:
+        parts = [_on_axis(p, self.ref, cid) for cid in self.ref.y]
+        return np.concatenate([np.log(np.maximum(v, 1e-300)) if cid in self.logs else v
+                               for cid, v in zip(self.ref.y, parts, strict=True)])
+
+    def _prediction(self, v: np.ndarray) -> Prediction:
+        out, i = Prediction(), 0
+        for cid, y in self.ref.y.items():
+            part = v[i:i + y.size]
+            i += y.size
+            if cid in self.ref.t:
+                out.t[cid] = self.ref.t[cid]
+            else:
+                out.x[cid] = self.ref.x[cid]
+            out.y[cid] = np.exp(part) if cid in self.logs else part
+        return out
+
+    def coarse(self, x: np.ndarray) -> np.ndarray:
+        j = int(np.clip(np.searchsorted(self.ln_grid, x[0]) - 1, 0, self.ln_grid.size - 2))
+        w = (x[0] - self.ln_grid[j]) / (self.ln_grid[j + 1] - self.ln_grid[j])
+        v = (1 - w) * self.grid[j] + w * self.grid[j + 1]
+        return v + sum((s * xi for s, xi in zip(self.sens, x[1:], strict=True)), np.zeros_like(v))
+
+    def add(self, x: np.ndarray, p3: Prediction) -> None:
+        self.anchors.append((np.array(x, float), self._vector(p3) - self.coarse(x)))
+
+    def __call__(self, x: np.ndarray) -> Prediction:
+        near = sorted(self.anchors, key=lambda a: float(np.linalg.norm(x - a[0])))[:2]
+        c = near[0][1]
         if len(near) == 2:
-            w = math.log(scale / near[0][0]) / math.log(near[1][0] / near[0][0])
-            c = corr[0] + w * (corr[1] - corr[0])
-        if cid in first.t:
-            out.t[cid] = first.t[cid]
-        else:
-            out.x[cid] = first.x[cid]
-        out.y[cid] = inv(fwd(_on_axis(p2, first, cid)) + c)
-    return out
+            d = near[1][0] - near[0][0]
+            w = float((x - near[0][0]) @ d / (d @ d))
+            c = near[0][1] + w * (near[1][1] - near[0][1])
+        return self._prediction(self.coarse(x) + c)
 
 
-def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float) -> Refit3D:
-    """The kind's magnitude refitted by two or three 3D runs, by output space mapping on the
-    2D model (module docstring)."""
+def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float,
+                nuisance_keys: tuple[str, ...] = ()) -> Refit3D:
+    """The kind's magnitude and the nuisance factors it is confounded with (``nuisance_keys``,
+    2D keys with COUNTERPARTS_3D) refitted by two or three 3D runs, by output space mapping on
+    the 2D model (module docstring)."""
     t0 = time.perf_counter()
+    keys = tuple(nuisance_keys)
 
-    def run(scale: float, model: str) -> Prediction:
-        return predict(site.with_effects(scaled_effect(kind, parameters, scale)), bundle, FIDELITY_3D, model)
+    def run(x: np.ndarray, model: str) -> Prediction:
+        factors = {k: float(math.exp(v)) for k, v in zip(keys, x[1:], strict=True)}
+        model_site = with_nuisance(site, factors, model).with_effects(scaled_effect(kind, parameters, math.exp(x[0])))
+        return predict(model_site, bundle, FIDELITY_3D, model)
+
+    def point(scale: float, lnf=None) -> np.ndarray:
+        return np.array([math.log(scale), *(np.zeros(len(keys)) if lnf is None else lnf)])
 
     grid = sorted({1.0, *(float(s) for s in MAPPED_GRID)})
-    p2 = {s: run(s, "2d") for s in grid}
-    runs, anchors, mapped_log = [], [], []
-    scale = 1.0
+    p2_grid = [run(point(s), "2d") for s in grid]
+    p2_nominal = p2_grid[grid.index(1.0)]
+    sens = [run(point(1.0, NUISANCE_STEP * np.eye(len(keys))[i]), "2d") for i in range(len(keys))]
+    lo = np.array([math.log(SCALE_BOUNDS[0]), *[math.log(NUISANCE_BOUNDS[0])] * len(keys)])
+    hi = np.array([math.log(SCALE_BOUNDS[1]), *[math.log(NUISANCE_BOUNDS[1])] * len(keys)])
+    runs, mapped_log, mapping = [], [], None
+    x = point(1.0)
     for step in range(1 + MAPPING_STEPS):
-        p3 = run(scale, "3d")
+        p3 = run(x, "3d")
         e = compare_prediction(bundle, p3).total
-        log(f"diagnose --model 3d: {kind} x {scale:.3g}: 3D error {e:.3f}")
-        runs.append((scale, e))
-        anchors.append((scale, p3, p2[scale]))
+        factors = {k: float(math.exp(v)) for k, v in zip(keys, x[1:], strict=True)}
+        log(f"diagnose --model 3d: {kind} x {math.exp(x[0]):.3g}"
+            + "".join(f", {k} x {f:.3g}" for k, f in factors.items()) + f": 3D error {e:.3f}")
+        runs.append((float(math.exp(x[0])), e, factors))
+        if mapping is None:
+            mapping = Mapping(p3, grid, p2_grid, sens, p2_nominal)
+        mapping.add(x, p3)
         if step == MAPPING_STEPS:
             break
-        mapped = {s: compare_prediction(bundle, mapped_prediction(anchors, s, p2[s])).total for s in grid}
-        scale = min(mapped, key=mapped.get)
-        if any(abs(math.log(scale / s)) < SAME_SCALE for s, _ in runs):
+        # the first mapped step moves the magnitude alone (the 2D model's nuisance sensitivities
+        # need not be the 3D one's: a joint step is tried after it, and the best run is kept)
+        proposals = [_mapped_optimum(mapping, bundle, grid, lo, hi, joint) for joint in
+                     ((False, True) if step == 0 and keys else (bool(keys),))]
+        fresh = [(x, value) for x, value in proposals
+                 if all(np.linalg.norm(x - point(s, np.log(list(f.values())) if f else None)) >= SAME_SCALE
+                        for s, _, f in runs)]
+        if not fresh:
             break
-        mapped_log.append((scale, mapped[scale]))
-    s_best, e_best = min(runs, key=lambda r: r[1])
+        x, value = fresh[0]
+        mapped_log.append((float(math.exp(x[0])), value))
+    s_best, e_best, f_best = min(runs, key=lambda r: r[1])
     eff = scaled_effect(kind, parameters, s_best)
     return Refit3D(kind, dict(parameters), eff.to_dict(), error_before, e_best, runs, mapped_log,
-                   time.perf_counter() - t0)
+                   time.perf_counter() - t0, nuisance=f_best)
+
+
+def _mapped_optimum(mapping: Mapping, bundle: Bundle, grid: list[float], lo: np.ndarray,
+                    hi: np.ndarray, joint: bool = True) -> tuple[np.ndarray, float]:
+    """The point of least mapped error: the scale grid at the nominal nuisance, then (``joint``,
+    with nuisance keys) a bounded Powell search over scale and factors from the grid's best. The
+    factors carry the 2D diagnosis's prior (NUISANCE_PRIOR_SIGMA in ln factor, weighted as one
+    channel's squared error per factor)."""
+    from scipy.optimize import minimize
+
+    def objective(x: np.ndarray) -> float:
+        prior = float(np.sum((x[1:] / NUISANCE_PRIOR_SIGMA) ** 2)) / len(mapping.ref.y)
+        return compare_prediction(bundle, mapping(x)).total ** 2 + prior
+
+    n = lo.size
+    on_grid = {s: objective(np.array([math.log(s), *np.zeros(n - 1)])) for s in grid}
+    s0 = min(on_grid, key=on_grid.get)
+    x0 = np.array([math.log(s0), *np.zeros(n - 1)])
+    if n == 1 or not joint:
+        return x0, float(math.sqrt(on_grid[s0]))
+    res = minimize(objective, x0, method="Powell", bounds=list(zip(lo, hi, strict=True)),
+                   options={"xtol": 0.01, "ftol": 1e-4, "maxfev": 40 * n})
+    x = res.x if res.fun < on_grid[s0] else x0
+    return np.asarray(x, float), float(math.sqrt(min(res.fun, on_grid[s0])))
 
 
 def candidates_3d(diag: Diagnosis, n_candidates: int = N_CANDIDATES_3D) -> list:
@@ -188,7 +310,7 @@ def diagnose_3d(site: Site, bundle: Bundle, diag: Diagnosis, *, n_candidates: in
     chosen = candidates_3d(diag, n_candidates)
     refits = []
     for f in chosen:
-        r = refit_in_3d(site, bundle, f.kind, f.parameters, base)
+        r = refit_in_3d(site, bundle, f.kind, f.parameters, base, tuple(confounded_3d(f, diag.baseline)))
         r.parameters.pop("kind", None)
         refits.append(r)
     return Diagnosis3D(diag, site.solid3d.mesh_size_m, base, refits, time.perf_counter() - t0)
@@ -201,5 +323,6 @@ def apply_diagnosis_3d(site: Site, d3: Diagnosis3D) -> Site:
     best = d3.best
     if best is None:
         return site
-    return dataclasses.replace(site.with_effects(Effect(best.kind, _typed(best.kind, best.parameters))),
+    with_best = with_nuisance(site, best.nuisance, "3d").with_effects(Effect(best.kind, _typed(best.kind, best.parameters)))
+    return dataclasses.replace(with_best,
                                name=f"{site.name} + {best.kind} (3D)")

@@ -105,11 +105,14 @@ class StressTracker:
         self.u_gravity = u_gravity
         self.frame_steps = set(int(k) for k in frame_steps)
         self.frames: dict[int, np.ndarray] = {}
+        self._maxima = None
 
     def __call__(self, k: int, u: np.ndarray) -> None:
-        p, q = voigt_p_q((self.S @ u).reshape(-1, 6) - self.s0)
-        np.maximum(self.p_am, p, out=self.p_am)
-        np.maximum(self.q_am, q, out=self.q_am)
+        if self._maxima is None:  # compiled on first use (solvers/fused.py: voigt_p_q and the maxima in one pass)
+            from tz3d.solvers.fused import StressMaxima
+
+            self._maxima = StressMaxima(self.S, self.s0)
+        self._maxima.update(u, self.p_am, self.q_am)
         if k in self.frame_steps:
             self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)
 

@@ -58,6 +58,13 @@ def unexplained_section(diag) -> str:
             f"removes; the physics that could lie behind each:</p><ul>{items}</ul>")
 
 
+def describe_nuisance_3d(factors: dict) -> str:
+    """The 3D refit's nuisance factors on the 3D parameters they scale."""
+    from tz3d.compare.diagnose3d import COUNTERPARTS_3D
+
+    return "; ".join(f"{', '.join(COUNTERPARTS_3D[k])} x {f:.2f}" for k, f in factors.items()) or "none"
+
+
 def section_3d(d3) -> str:
     """The 3D stage of ``diagnose --model 3d``: the 3D model's error before and after each refit."""
     if d3 is None:
@@ -65,7 +72,8 @@ def section_3d(d3) -> str:
     rows = "".join(
         f"<tr><td>{html.escape(r.kind)}</td><td>{html.escape(describe_parameters(r.kind, r.parameters_2d))}</td>"
         f"<td>{html.escape(describe_parameters(r.kind, r.parameters))} (x {r.scale:.2f})</td>"
-        f"<td>{r.error_before:.3f}</td><td>{r.error_after:.3f}</td><td>{len(r.runs)}</td><td>{r.wall_time_s:.0f} s</td></tr>"
+        f"<td>{html.escape(describe_nuisance_3d(r.nuisance))}</td><td>{r.error_before:.3f}</td>"
+        f"<td>{r.error_after:.3f}</td><td>{len(r.runs)}</td><td>{r.wall_time_s:.0f} s</td></tr>"
         for r in d3.refits)
     best = d3.best
     verdict = (f"<p>In the 3D model <b>{html.escape(best.kind)}</b> lowers the total error from "
@@ -74,9 +82,11 @@ def section_3d(d3) -> str:
                f"<p>No refitted candidate lowers the 3D model's error ({d3.baseline_error:.3f}).</p>")
     return (f"<h2>3D model (mesh {d3.mesh_size_m:g} m)</h2>{verdict}<p>Each candidate's magnitude refitted by 3D "
             "runs (one at the 2D value, then where the 2D model's change from there, added to that run, puts the "
-            "least error: output space mapping), its location kept from 2D; the "
-            "2D nuisance factors are not carried over. Error: <code>tz3d compare --model 3d</code>'s total.</p>"
-            "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>3D error without</th><th>with</th>"
+            "least error: output space mapping), with the nuisance factors its 2D fit is confounded with (on their "
+            "3D counterparts, from the site as given), its location kept from 2D. Error: "
+            "<code>tz3d compare --model 3d</code>'s total.</p>"
+            "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>nuisance refitted in 3D</th>"
+            "<th>3D error without</th><th>with</th>"
             f"<th>3D runs</th><th>time</th></tr>{rows}</table>")
 
 

@@ -103,8 +103,12 @@ def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
         t, res = timed(lambda: run_diagnose(site, path, Path(tmp) / "out", model="3d", apply=True), repeat=1)
         d3 = res.diagnosis_3d
         after = full_comparison(load_site(res.site_path), read_bundle(path), FIDELITY_3D, "3d").total
-    refits = "; ".join(f"{r.kind} x {r.scale:.2f}: {r.error_before:.2f} -> {r.error_after:.2f} in {len(r.runs)} "
-                       f"3D runs, {r.wall_time_s:.0f} s" for r in d3.refits)
+    def nuisance(r) -> str:
+        return ", ".join(f"{k} x {f:.2f}" for k, f in r.nuisance.items()) or "no nuisance"
+
+    refits = "; ".join(f"{r.kind} x {r.scale:.2f}: {r.error_before:.2f} -> {r.error_nominal:.2f} (magnitude alone) -> "
+                       f"{r.error_after:.2f} (with {nuisance(r)}) in {len(r.runs)} 3D runs, {r.wall_time_s:.0f} s"
+                       for r in d3.refits)
     return [("diagnose --model 3d --apply, default mesh, 3D-made bundle (soft spot s10-11 x 0.5)", t, "< 1800 s",
              f"2D stage {d3.diagnosis.wall_time_s:.0f} s, selected {', '.join(f.kind for f in d3.diagnosis.selected)}; "
              f"3D stage {d3.wall_time_s:.0f} s: baseline {d3.baseline_error:.2f}; {refits}; best "

@@ -305,6 +305,15 @@ def test_the_3d_refit_moves_a_confounded_nuisance_factor_with_the_magnitude(monk
               intervals={f"factor {key}": (1, 2), "factor x.y": (0, 1), "factor": (0, 1)})
     baseline = Fit("", {}, J=2.0, per_channel={}, nuisance={key: 1.1}, n_parameters=0, evaluations=1, wall_time_s=0.0)
     assert d3.confounded_3d(fit, baseline) == [key]
+    # kinds are ranked by their error at the nominal nuisance: a kind whose nuisance refit
+    # gains more (the 1.76 of a void on the default-mesh bench) does not pass one that is
+    # better with its magnitude alone
+    wrong = d3.Refit3D("voided_sleepers", {}, {}, 2.24, 1.76, [(1.0, 2.24, {key: 1.0}), (0.9, 2.20, {key: 1.0}),
+                                                              (0.86, 1.76, {key: 0.7})])
+    right = d3.Refit3D("support_stiffness_variation", {}, {}, 2.24, 1.87, [(1.0, 2.24, {key: 1.0}),
+                                                                          (1.3, 2.10, {key: 1.0}), (1.0, 1.87, {key: 1.2})])
+    assert (wrong.error_nominal, right.error_nominal) == (2.20, 2.10)
+    assert d3.Diagnosis3D(None, 0.3, 2.24, [wrong, right], 0.0).best is right
     applied = d3.apply_diagnosis_3d(site, d3.Diagnosis3D(Diagnosis(baseline, [fit], 2, 0.0, Fidelity()), 0.6, e0, [r], 0.0))
     assert applied.ballasted.rail_pad_stiffness_n_per_m == pytest.approx(k0 * r.nuisance[key])
     assert applied.effects[-1].parameters["factor"] == pytest.approx(base["factor"] * r.scale)

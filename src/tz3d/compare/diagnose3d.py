@@ -83,6 +83,12 @@ class Refit3D:
     def scale(self) -> float:
         return min(self.runs, key=lambda r: r[1])[0] if self.runs else 1.0
 
+    @property
+    def error_nominal(self) -> float:
+        """The least 3D error of its runs at the site's own nuisance values (the magnitude alone)."""
+        nominal = [e for _, e, f in self.runs if all(abs(v - 1.0) < 1e-12 for v in f.values())]
+        return min(nominal) if nominal else self.error_after
+
 
 @dataclass
 class Diagnosis3D:
@@ -94,13 +100,16 @@ class Diagnosis3D:
 
     @property
     def best(self) -> Refit3D | None:
-        """The refit that lowers the 3D error most, if any does."""
+        """Of the refits that lower the 3D error, the kind that lowers it most with the site's
+        own nuisance values (``error_nominal``): every kind is ranked on the same footing,
+        while the nuisance factors refitted with a kind (which differ from kind to kind, and
+        can absorb the model's form error for a wrong one) only improve the applied site."""
         gains = [r for r in self.refits if r.error_after < self.baseline_error]
-        return min(gains, key=lambda r: r.error_after) if gains else None
+        return min(gains, key=lambda r: (r.error_nominal, r.error_after)) if gains else None
 
     def to_json(self) -> dict:
         return {"model": "3d", "mesh_size_m": self.mesh_size_m, "baseline_error_3d": self.baseline_error,
-                "refits_3d": [asdict(r) | {"scale": r.scale} for r in self.refits],
+                "refits_3d": [asdict(r) | {"scale": r.scale, "error_nominal": r.error_nominal} for r in self.refits],
                 "best_3d": None if self.best is None else self.best.kind, "wall_time_s": self.wall_time_s,
                 "diagnosis_2d": self.diagnosis.to_json()}
 

@@ -73,7 +73,8 @@ def section_3d(d3) -> str:
         f"<tr><td>{html.escape(r.kind)}</td><td>{html.escape(describe_parameters(r.kind, r.parameters_2d))}</td>"
         f"<td>{html.escape(describe_parameters(r.kind, r.parameters))} (x {r.scale:.2f})</td>"
         f"<td>{html.escape(describe_nuisance_3d(r.nuisance))}</td><td>{r.error_before:.3f}</td>"
-        f"<td>{r.error_after:.3f}</td><td>{len(r.runs)}</td><td>{r.wall_time_s:.0f} s</td></tr>"
+        f"<td>{r.error_nominal:.3f}</td><td>{r.error_after:.3f}</td><td>{len(r.runs)}</td>"
+        f"<td>{r.wall_time_s:.0f} s</td></tr>"
         for r in d3.refits)
     best = d3.best
     verdict = (f"<p>In the 3D model <b>{html.escape(best.kind)}</b> lowers the total error from "
@@ -83,10 +84,11 @@ def section_3d(d3) -> str:
     return (f"<h2>3D model (mesh {d3.mesh_size_m:g} m)</h2>{verdict}<p>Each candidate's magnitude refitted by 3D "
             "runs (one at the 2D value, then where the 2D model's change from there, added to that run, puts the "
             "least error: output space mapping), with the nuisance factors its 2D fit is confounded with (on their "
-            "3D counterparts, from the site as given), its location kept from 2D. Error: "
+            "3D counterparts, from the site as given), its location kept from 2D. The kinds are ranked by their "
+            "error with the magnitude alone (the same nuisance for every kind). Error: "
             "<code>tz3d compare --model 3d</code>'s total.</p>"
             "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>nuisance refitted in 3D</th>"
-            "<th>3D error without</th><th>with</th>"
+            "<th>3D error without</th><th>with (magnitude alone)</th><th>with (and nuisance)</th>"
             f"<th>3D runs</th><th>time</th></tr>{rows}</table>")
 
 

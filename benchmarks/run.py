@@ -572,6 +572,66 @@ def bench_petsc3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def static_child(argv: list[str]) -> dict:
+    """One `tz3d` command in this process (bench_static1m): its wall time and peak memory."""
+    import resource
+
+    from tz3d.cli import main as tz3d_main
+
+    t0 = time.perf_counter()
+    rc = tz3d_main(argv)
+    return {"rc": rc, "wall_s": time.perf_counter() - t0,
+            "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
+
+
+def bench_static1m() -> list[tuple[str, float, str, str]]:
+    """A static solve of over a million free dofs (issue 16, item 3): the default site at a
+    0.105 m mesh (1 016 422 dofs), PARDISO (the baseline, same run) and PETSc MUMPS on one rank
+    with its factors out of core (solid3d.petsc_out_of_core), each a whole `tz3d static` process
+    from the mesh cache, which the first, timed apart, fills. Target 10 min."""
+    import json
+    import subprocess
+    import tempfile
+    from pathlib import Path
+
+    import xarray as xr
+
+    from tz3d.params import save_site
+
+    h = 0.105
+    rows = []
+    env = {**os.environ, "OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1"}
+    with tempfile.TemporaryDirectory() as tmp:
+        env["MUMPS_OOC_TMPDIR"] = tmp
+        site = Path(tmp) / "ooc.toml"
+        save_site(default_site().replace(solid3d={"linear_solver": "petsc", "petsc_out_of_core": True}), site)
+        runs = {"mesh": ["mesh", "--mesh-size", str(h), "--out", f"{tmp}/mesh"],
+                "pardiso": ["static", "--model", "3d", "--mesh-size", str(h), "--solver", "pardiso", "--no-renders",
+                            "--quiet", "--out", f"{tmp}/pardiso"],
+                "petsc": ["static", "--model", "3d", "--mesh-size", str(h), "--config", str(site), "--no-renders",
+                          "--quiet", "--out", f"{tmp}/petsc"]}
+        res = {}
+        for name, argv in runs.items():
+            r = subprocess.run([sys.executable, __file__, "--static-child", json.dumps(argv)], capture_output=True,
+                               text=True, env=env)
+            if r.returncode != 0:
+                rows.append((f"static, h={h:g} m: {name}", float("nan"), "< 600 s", "failed: " + r.stderr.strip()[-300:]))
+                return rows
+            res[name] = json.loads(r.stdout.strip().splitlines()[-1])
+        a, b = (xr.open_dataset(f"{tmp}/{n}/result.nc")["displacement"].values for n in ("pardiso", "petsc"))
+        diff = float(np.linalg.norm(a - b) / np.linalg.norm(a))
+        dofs = json.loads(Path(f"{tmp}/petsc/summary.json").read_text())["dofs"]
+        solve = {n: json.loads(Path(f"{tmp}/{n}/summary.json").read_text())["wall_time_s"] for n in ("pardiso", "petsc")}
+    rows.append((f"mesh, h={h:g} m (fills the cache; not part of the target)", res["mesh"]["wall_s"], "-",
+                 f"peak {res['mesh']['peak_memory_gb']:.1f} GB"))
+    for name, label in (("pardiso", "PARDISO, one process (baseline)"), ("petsc", "PETSc MUMPS out of core, one rank")):
+        rows.append((f"`tz3d static --model 3d`, {dofs} dofs: {label}", res[name]["wall_s"], "< 600 s",
+                     f"static solve {solve[name]:.0f} s (the rest assembly and the geostatic tractions' solve); peak "
+                     f"{res[name]['peak_memory_gb']:.1f} GB"
+                     + (f"; difference from PARDISO {diff:.1e}" if name == "petsc" else "")))
+    return rows
+
+
 def bench_settlement3d() -> list[tuple[str, float, str, str]]:
     """The iterative 3D settlement loop (issue 15, items 2-4) to 12 MGT at the default mesh beside the
     2D loop: steps, time per step, the settlement at sleepers 5 and 11 at 2, 8 and 12 MGT and the
@@ -616,7 +676,7 @@ CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_r
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True),
          "diagnosis3d": bench_diagnosis3d, "fe3d": bench_fe3d,
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
-         "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d}
+         "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d, "static1m": bench_static1m}
 
 
 def main() -> int:
@@ -626,6 +686,7 @@ def main() -> int:
     parser.add_argument("--passby3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--convergence-child", help=argparse.SUPPRESS)
     parser.add_argument("--petsc-child", help=argparse.SUPPRESS)
+    parser.add_argument("--static-child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.petsc_child:
         import json
@@ -636,6 +697,11 @@ def main() -> int:
         d = petsc_child(float(h), methods.split(","), float(passby))
         if mpi.is_root():
             print(json.dumps(d))
+        return 0
+    if args.static_child:
+        import json
+
+        print(json.dumps(static_child(json.loads(args.static_child))))
         return 0
     if args.fe3d_child:
         import json

@@ -17,8 +17,9 @@ pytest.importorskip("petsc4py", reason="petsc4py is not installed: scripts/petsc
 
 from tz3d.cli import main  # noqa: E402
 from tz3d.params import default_site, save_site  # noqa: E402
+from tz3d.params.site import SiteError, site_from_dict  # noqa: E402
 from tz3d.simulate import assemble  # noqa: E402
-from tz3d.solvers.linear import PETSC_METHODS, factorize  # noqa: E402
+from tz3d.solvers.linear import PETSC_METHODS, factorize, looks_symmetric  # noqa: E402
 from tz3d.solvers.static import solve_static  # noqa: E402
 
 SMALL = dict(layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
@@ -46,6 +47,38 @@ def test_petsc_static_contact_state_equals_the_direct_solvers(cache, method):
     st = solve_static(system)
     assert _rel(st.u, ref.u) < 1e-6
     assert np.array_equal(st.closed, ref.closed)
+
+
+def test_petsc_out_of_core_mumps_gives_the_same_state(cache, tmp_path, monkeypatch):
+    """solid3d.petsc_out_of_core: MUMPS's factors on disk (the million-dof static solve fits 24 GB so),
+    the same contact state and displacements as in memory."""
+    monkeypatch.setenv("MUMPS_OOC_TMPDIR", str(tmp_path))
+    site = default_site().replace(**SMALL)
+    ref = solve_static(assemble(site, "3d", mesh_size=0.5))
+    site_p = site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc", "petsc_out_of_core": True})
+    system = assemble(site_p, "3d", mesh_size=0.5)
+    assert system.solver_options["out_of_core"] is True
+    solver = factorize(system.K, "petsc", **system.solver_options)
+    assert solver._ksp.getPC().getFactorMatrix().getMumpsIcntl(22) == 1
+    st = solve_static(system)
+    assert _rel(st.u, ref.u) < 1e-6 and np.array_equal(st.closed, ref.closed)
+    with pytest.raises(SiteError, match="solid3d.petsc_out_of_core must be true or false"):
+        site_from_dict({**site.to_dict(), "solid3d": {"petsc_out_of_core": "yes"}})
+
+
+def test_mumps_factorises_a_symmetric_matrix_by_ldlt_and_another_by_lu():
+    import scipy.sparse as sp
+
+    n = 400
+    rng = np.random.default_rng(3)
+    lap = sp.diags([-np.ones(n - 1), 2.5 * np.ones(n), -np.ones(n - 1)], [-1, 0, 1], format="csr")
+    skew = sp.random(n, n, density=0.01, random_state=4, format="csr") * 0.3
+    b = rng.standard_normal(n)
+    for A, kind in ((lap, "cholesky"), (lap + skew, "lu")):
+        assert looks_symmetric(A) == (kind == "cholesky")
+        solver = factorize(A, "petsc", method="mumps")
+        assert solver._ksp.getPC().getType() == kind
+        assert np.linalg.norm(A @ solver.solve(b) - b) < 1e-10 * np.linalg.norm(b)
 
 
 def test_petsc_solver_counts_iterations_and_starts_from_the_last_solution(cache):

@@ -480,6 +480,7 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend in ("amg", "petsc") else {}
     if backend == "petsc":
         options["method"] = site.solid3d.petsc_method
+        options["out_of_core"] = site.solid3d.petsc_out_of_core
     f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options) if geostatic else f[free]
     # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
     uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,

@@ -7,6 +7,8 @@ from tz3d.params.site import SECTIONS
 
 
 def _fmt(v: object) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"  # as TOML writes it
     if isinstance(v, float):
         return f"{v:.6g}"
     if isinstance(v, tuple):

@@ -38,6 +38,8 @@ def choice(default: str, choices: tuple[str, ...], doc: str) -> Any:
 
 
 def describe_range(meta: dict) -> str:
+    if meta.get("boolean"):
+        return "{true, false}"
     if "choices" in meta:
         return "{" + ", ".join(meta["choices"]) + "}"
     low, high = meta.get("low"), meta.get("high")
@@ -77,7 +79,10 @@ def build_section(cls: type, table: dict, where: str) -> Any:
     kwargs = {}
     for name, value in table.items():
         f = known[name]
-        if isinstance(f.default, float | int) and not isinstance(f.default, bool):
+        if isinstance(f.default, bool):
+            if not isinstance(value, bool):
+                raise SiteError(f"{where}.{name} must be true or false, got {value!r}")
+        elif isinstance(f.default, float | int):
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise SiteError(f"{where}.{name} must be a number, got {value!r}")
             value = float(value) if isinstance(f.default, float) else value

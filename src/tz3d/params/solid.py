@@ -104,6 +104,10 @@ class Solid3D:
         "the AMG options need 230-320 CG iterations), gamg (CG with smoothed aggregation and the rigid-body "
         "near-nullspace) or hypre (CG with BoomerAMG, nodal coarsening)",
         "choices": ("mumps", "gamg", "hypre")})
+    petsc_out_of_core: bool = field(default=False, metadata={
+        "unit": "-", "boolean": True, "doc": "petsc mumps only: keep the factors on disk (MUMPS out-of-core, in "
+        "$MUMPS_OOC_TMPDIR, else /tmp) rather than in memory; a million-dof static solve then fits one 24 GB machine (peak "
+        "6.5 against 9.8 GB at 434 390 dofs, the solve 13 % slower)"})
 
 
 def _material_fields() -> list[tuple[str, type, object]]:

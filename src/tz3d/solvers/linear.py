@@ -244,8 +244,17 @@ PETSC_METHODS = {  # name: (KSP type, PC type, PETSc options)
     "gamg": ("cg", "gamg", {"pc_gamg_threshold": 0.01, "mg_levels_ksp_max_it": 2}),
     "hypre": ("cg", "hypre", {"pc_hypre_type": "boomeramg", "pc_hypre_boomeramg_nodal_coarsen": 6,
                               "pc_hypre_boomeramg_vec_interp_variant": 3, "pc_hypre_boomeramg_strong_threshold": 0.5}),
-    "mumps": ("preonly", "lu", {"pc_factor_mat_solver_type": "mumps"}),
+    "mumps": ("preonly", "cholesky", {"pc_factor_mat_solver_type": "mumps"}),
 }
+
+
+def looks_symmetric(A: sp.spmatrix, rtol: float = 1e-10, seed: int = 0) -> bool:
+    """x^T A y = y^T A x for random x, y: a symmetry test in two products, without A^T's copy
+    (1 GB at a million dofs)."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.standard_normal(A.shape[0]), rng.standard_normal(A.shape[0])
+    ay, ax = A @ y, A @ x
+    return bool(abs(x @ ay - y @ ax) <= rtol * np.linalg.norm(x) * np.linalg.norm(ay))
 
 
 class PETScSolver:
@@ -265,7 +274,7 @@ class PETScSolver:
     """
 
     def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-9,
-                 method: str = "mumps", max_iterations: int = 2000) -> None:
+                 method: str = "mumps", max_iterations: int = 2000, out_of_core: bool = False) -> None:
         from tz3d.mpi import petsc
 
         PETSc = petsc()
@@ -288,6 +297,15 @@ class PETScSolver:
                                              local.data), comm=comm)
         self._M.assemble()
         ksp_type, pc_type, opts = PETSC_METHODS[method]
+        if out_of_core and method == "mumps":
+            opts = {**opts, "mat_mumps_icntl_22": 1}  # MUMPS's factors on disk
+        if pc_type == "cholesky":
+            # MUMPS's LDL^T of the symmetric systems of the 3D model: half the memory and flops of its LU
+            # (a 1 016 422-dof K: LU did not fit in 24 GB on one rank); LU for a matrix that is not symmetric
+            if looks_symmetric(A):
+                self._M.setOption(PETSc.Mat.Option.SYMMETRIC, True)
+            else:
+                pc_type = "lu"
         if near_nullspace is not None and method == "gamg":
             q, _ = np.linalg.qr(np.asarray(near_nullspace, dtype=float))  # NullSpace wants orthonormal vectors
             vecs = []

@@ -614,7 +614,8 @@ def bench_static1m() -> list[tuple[str, float, str, str]]:
         for name, argv in runs.items():
             r = subprocess.run([sys.executable, __file__, "--static-child", json.dumps(argv)], capture_output=True,
                                text=True, env=env)
-            if r.returncode != 0:
+            # a crash, or an error tz3d reported (its message on stderr) with no result written
+            if r.returncode != 0 or json.loads(r.stdout.strip().splitlines()[-1])["rc"] != 0:
                 rows.append((f"static, h={h:g} m: {name}", float("nan"), "< 600 s", "failed: " + r.stderr.strip()[-300:]))
                 return rows
             res[name] = json.loads(r.stdout.strip().splitlines()[-1])

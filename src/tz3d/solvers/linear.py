@@ -300,8 +300,8 @@ class PETScSolver:
         if out_of_core and method == "mumps":
             opts = {**opts, "mat_mumps_icntl_22": 1}  # MUMPS's factors on disk
         if pc_type == "cholesky":
-            # MUMPS's LDL^T of the symmetric systems of the 3D model: half the memory and flops of its LU
-            # (a 1 016 422-dof K: LU did not fit in 24 GB on one rank); LU for a matrix that is not symmetric
+            # MUMPS's LDL^T of the 3D model's symmetric systems: one triangle stored (a 434 390-dof static
+            # run peaked at 9.8 GB against 12.9 GB with LU, docs/benchmarks.md); LU for one not symmetric
             if looks_symmetric(A):
                 self._M.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             else:

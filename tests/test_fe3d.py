@@ -441,3 +441,31 @@ def test_the_compiled_stress_maxima_equal_their_numpy_form():
         p_ref, q_ref = np.maximum(p_ref, p), np.maximum(q_ref, q)
     assert np.allclose(p_am, p_ref, rtol=1e-12, atol=1e-12) and np.allclose(q_am, q_ref, rtol=1e-12, atol=1e-12)
     assert (p_am > 0).any() and (q_am > 0).all()
+
+
+def test_the_compiled_newmark_advance_and_predictor_vectors_equal_their_numpy_form():
+    """solvers/fused.py: the step's update (u_lin plus rows of two column sets, over more than one
+    tile, then Newmark's v and a) and the predictor's vectors, against NumPy expressions."""
+    from tz3d.solvers.fused import TILE, newmark_advance, predictor_vectors
+    from tz3d.solvers.newmark import NewmarkConstants
+
+    rng = np.random.default_rng(5)
+    n = 2 * TILE + 37
+    u, v, acc, u_lin = (rng.normal(size=n) for _ in range(4))
+    ra, rb = rng.normal(size=(20, n)), rng.normal(size=(9, n))
+    wa, wb = np.array([3, 3, 17, 0]), np.array([8, 1])  # a repeated row adds twice
+    ca, cb = rng.normal(size=4), rng.normal(size=2)
+    nc = NewmarkConstants(2e-3, 0.3, 0.6)
+    a0, a1, a2, a3, a4, a5 = nc.a
+    x, yd, y = predictor_vectors(u, v, acc, nc.a, 0.7, 0.9)
+    y_ref = a1 * u + a4 * v + a5 * acc
+    assert np.allclose(y, y_ref, rtol=1e-14) and np.allclose(yd, 0.9 * y_ref, rtol=1e-14)
+    assert np.allclose(x, a0 * u + a2 * v + a3 * acc + 0.7 * y_ref, rtol=1e-13)
+    u_new = u_lin + ca @ ra[wa] + cb @ rb[wb]
+    acc_new = a0 * (u_new - u) - a2 * v - a3 * acc
+    v_new = v + nc.dt * ((1 - nc.gamma) * acc + nc.gamma * acc_new)
+    newmark_advance(u, v, acc, u_lin, (ra, wa, ca), (rb, wb, cb), a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)
+    assert np.allclose(u, u_new, rtol=1e-13, atol=1e-13)
+    assert np.allclose(acc, acc_new, rtol=1e-10, atol=1e-6) and np.allclose(v, v_new, rtol=1e-10, atol=1e-9)
+    newmark_advance(u, v, acc, u_new, a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)  # no rows: u stays
+    assert np.allclose(u, u_new, rtol=1e-13, atol=1e-13) and np.allclose(acc, -a2 * v_new - a3 * acc_new)

@@ -47,19 +47,46 @@ def test_slow_moving_load_gives_the_static_deflection(small):
 
 def test_the_split_inertia_predictor_gives_the_same_histories(small, monkeypatch):
     """Above SPLIT_INERTIA_DOFS the predictor multiplies M and C on combined vectors instead of
-    the block matrix over [u; v; a]: the same pass-by to rounding."""
+    the block matrix over [u; v; a], and with the model's dominant Rayleigh pair it multiplies
+    M and the sparse rest D of C only (C = alpha M + beta K + D, the beta K part through K_eff);
+    the contact columns of the sleepers along the wheels' path are computed before the steps
+    or, without prefetching, when their elements open: the same pass-by to rounding each way."""
+    import dataclasses
+
     from tz3d.solvers import newmark
 
     site, system = small
+    assert system.rayleigh == (1.84, 4.66e-5)  # the geomaterials' Table 2 pair, the largest share of the mesh
     veh, irr = build_vehicle(site), build_irregularity(site)
     obs = system.rail.shape_matrix(np.array([3.0, 4.2]), system.n_dof)
     runs = []
-    for limit in (10**9, 0):
+    for limit, rayleigh, reach in ((10**9, None, 1.5), (0, None, 1.5), (0, system.rayleigh, 1.5),
+                                   (0, system.rayleigh, -100.0)):
         monkeypatch.setattr(newmark, "SPLIT_INERTIA_DOFS", limit)
-        runs.append(simulate_passby_system(system, veh, irr, x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=obs))
-    a, b = runs
-    assert np.max(np.abs(a.observed - b.observed)) <= 1e-9 * np.max(np.abs(a.observed))
-    assert np.max(np.abs(a.wheel_rail_force - b.wheel_rail_force)) <= 1e-9 * np.max(a.wheel_rail_force)
+        monkeypatch.setattr(newmark, "PREFETCH_REACH_M", reach)
+        sys_k = dataclasses.replace(system, rayleigh=rayleigh)
+        runs.append(simulate_passby_system(sys_k, veh, irr, x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=obs))
+    a = runs[0]
+    assert np.abs(a.unilateral_d[-1] - a.unilateral_d[0]).max() > 0  # the contacts move: columns are used
+    for b in runs[1:]:
+        assert np.max(np.abs(a.observed - b.observed)) <= 1e-9 * np.max(np.abs(a.observed))
+        assert np.max(np.abs(a.wheel_rail_force - b.wheel_rail_force)) <= 1e-9 * np.max(a.wheel_rail_force)
+        assert np.max(np.abs(a.unilateral_d - b.unilateral_d)) <= 1e-9 * np.max(np.abs(a.unilateral_d))
+
+
+def test_the_rayleigh_rest_is_c_less_its_rayleigh_part(small):
+    """D = C - alpha M - beta K keeps only the entries that are not round-off: sparser than C,
+    and equal to the difference to 1e-9 of the entries' scale."""
+    from tz3d.solvers.newmark import rayleigh_rest
+
+    _, system = small
+    K, M, C = system.K, system.M, system.C
+    D = rayleigh_rest(K, M, C, *system.rayleigh)
+    assert D is not None and D.nnz < 0.5 * C.nnz
+    diff = (D - (C - system.rayleigh[0] * M - system.rayleigh[1] * K)).tocoo()
+    scale = (abs(C) + system.rayleigh[0] * abs(M) + system.rayleigh[1] * abs(K)).tocsr()
+    assert np.all(np.abs(diff.data) <= 1e-9 * np.asarray(scale[diff.row, diff.col]).ravel())
+    assert rayleigh_rest(K, M, C, 0.0, 0.0) is None  # D = C: no gain, no split
 
 
 @pytest.mark.slow

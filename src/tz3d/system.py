@@ -166,6 +166,9 @@ class TrackSystem:
     time_step_s: float = 1e-3  # the model's pass-by time step unless a run asks for another
     # (system, u_gravity, n_steps, frames) -> PassbyObserver: the model's extra pass-by outputs
     passby_observer: Callable[..., PassbyObserver] | None = None
+    # (alpha, beta) of the Rayleigh damping most of the model shares (3D: the largest material's),
+    # so that the pass-by's predictor writes C = alpha M + beta K + D with D sparse (newmark.rayleigh_rest)
+    rayleigh: tuple[float, float] | None = None
 
     def factorize(self, A: sp.spmatrix):
         """Factorise (or precondition) a matrix of this system with its backend."""

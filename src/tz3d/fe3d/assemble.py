@@ -493,9 +493,11 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                        seat_nodes, centre_nodes, modulus_factor=factors)
     from tz3d.fe3d.stress import SolidPassbyObserver
 
+    largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
                        solver_options=options, time_step_s=site.solid3d.time_step_s,
-                       passby_observer=SolidPassbyObserver)
+                       passby_observer=SolidPassbyObserver,
+                       rayleigh=(largest["rayleigh_alpha_per_s"], largest["rayleigh_beta_s"]))
 
 
 def pads_in_series(k: np.ndarray, c: np.ndarray, k_pad: float, c_pad: float, area: np.ndarray,

@@ -36,9 +36,12 @@ class ContactColumns:
     passing bogie opens every sleeper's elements, a few at a time, and at the default mesh a
     block of 54 columns cost 37 ms per column against 145 ms for a single one (docs/benchmarks.md,
     before PARDISO's refinement was turned off; about 20 ms per column in blocks since).
+    ``prefetch``: elements whose columns are computed at once, in full blocks (the pass-by's:
+    every sleeper along the wheels' path).
     """
 
-    def __init__(self, lu, B: sp.csc_matrix, eager: bool, groups: np.ndarray | None = None) -> None:
+    def __init__(self, lu, B: sp.csc_matrix, eager: bool, groups: np.ndarray | None = None,
+                 prefetch: np.ndarray | None = None) -> None:
         self.lu, self.B, self.BT = lu, B.tocsc(), B.T.tocsr()
         n, nb = B.shape
         self.eager = eager
@@ -49,8 +52,17 @@ class ContactColumns:
         self.slot = -np.ones(nb, dtype=np.int64)  # lazy: element -> its column of S_cols
         self.used = 0  # lazy: columns of S_cols filled
         self._last: tuple[np.ndarray, np.ndarray] | None = None  # the last S(active) and its active set
+        # prefetched columns as the rows of one array (``block``, ``block_row``: element -> row,
+        # -1 outside), so that a step can add them in one compiled pass (fused.newmark_advance)
+        self.block = np.zeros((0, n))
+        self.block_row = -np.ones(nb, dtype=np.int64)
         if eager:
             self._compute(np.arange(nb))
+        elif prefetch is not None and prefetch.size:  # the elements the caller knows it will need
+            prefetch = np.unique(prefetch)
+            self.block = np.empty((prefetch.size, n))
+            self.block_row[prefetch] = np.arange(prefetch.size)
+            self._compute(prefetch)
 
     def _compute(self, idx: np.ndarray) -> None:
         for a in range(0, idx.size, RHS_BLOCK):
@@ -61,9 +73,15 @@ class ContactColumns:
                 self.cols[:, blk] = G
                 self.S_cols[:, blk] = S
             else:
-                G = np.asfortranarray(G)  # one contiguous column per element: a strided view of
-                for k, j in enumerate(blk):  # a row-major block cost 35x per axpy in G_dot (0.6 m mesh)
-                    self.cols[j] = G[:, k]
+                rows = self.block_row[blk]
+                if (rows >= 0).all():  # prefetched: rows of the block, contiguous
+                    self.block[rows] = G.T
+                    for j, row in zip(blk.tolist(), rows.tolist(), strict=True):
+                        self.cols[j] = self.block[row]
+                else:
+                    G = np.asfortranarray(G)  # one contiguous column per element: a strided view of
+                    for k, j in enumerate(blk):  # a row-major block cost 35x per axpy in G_dot (0.6 m mesh)
+                        self.cols[j] = G[:, k]
                 used = self.used
                 if used + blk.size > self.S_cols.shape[1]:  # grow the slots by doubling
                     grown = np.zeros((self.S_cols.shape[0], max(2 * self.S_cols.shape[1], used + blk.size)), order="F")
@@ -96,6 +114,21 @@ class ContactColumns:
         for j, rj in zip(active.tolist(), r.tolist(), strict=True):
             daxpy(self.cols[j], out, a=rj)  # out += rj col_j, in place
         return out
+
+    def split_block(self, active: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(rows of ``block``, their r; the other elements, their r) of the active elements."""
+        rows = self.block_row[active]
+        inside = rows >= 0
+        return rows[inside], r[inside], active[~inside], r[~inside]
+
+    def subtract_into(self, active: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
+        """out -= A^-1 B_active r, in place (one axpy per column, as G_dot)."""
+        self._ensure(active)
+        if self.eager:
+            out -= self.cols[:, active] @ r
+            return
+        for j, rj in zip(active.tolist(), r.tolist(), strict=True):
+            daxpy(self.cols[j], out, a=-rj)
 
     def S_block(self, active: np.ndarray) -> np.ndarray:
         """The (|active|, |active|) block of S = B^T A^-1 B (read-only). The set of open

@@ -7,6 +7,10 @@ of the (n_elements, 6) stresses: 6.1 ms per step on the default mesh (35 064 ele
 entries in S), 3.2 ms here. The same numbers up to the order of the sums
 (``tests/test_fe3d.py``).
 
+The Newmark update of a 3D step (``newmark_advance``): the new displacement, the rail columns
+of the four wheels added, and the new velocity and acceleration in one pass over the track's
+state instead of a gather of 16 rows and half a dozen vector expressions.
+
 Measured and not kept: M x + C y in one parallel pass over their union pattern took 9.0 ms
 against SciPy's 9.4 ms for the two products (memory-bound; docs/solvers.md).
 """
@@ -44,6 +48,66 @@ def _stress_maxima(indptr, indices, data, u, s0, p_am, q_am):  # pragma: no cove
             p_am[e] = p
         if q > q_am[e]:
             q_am[e] = q
+
+
+TILE = 2048  # entries of the state per inner pass: each row is then read in runs of 16 KB
+
+
+@njit(parallel=True, cache=True)
+def _advance(u, v, acc, u_lin, rows_a, which_a, coef_a, rows_b, which_b, coef_b, a0, a2, a3, dt,
+             gamma):  # pragma: no cover - compiled
+    n = u.size
+    for t in prange((n + TILE - 1) // TILE):
+        lo = t * TILE
+        hi = min(lo + TILE, n)
+        s = np.empty(hi - lo)
+        for i in range(lo, hi):
+            s[i - lo] = u_lin[i]
+        for j in range(which_a.size):  # row by row within the tile: streams the prefetchers follow
+            c, r = coef_a[j], which_a[j]
+            for i in range(lo, hi):
+                s[i - lo] += c * rows_a[r, i]
+        for j in range(which_b.size):
+            c, r = coef_b[j], which_b[j]
+            for i in range(lo, hi):
+                s[i - lo] += c * rows_b[r, i]
+        for i in range(lo, hi):
+            a_new = a0 * (s[i - lo] - u[i]) - a2 * v[i] - a3 * acc[i]
+            v[i] += dt * ((1.0 - gamma) * acc[i] + gamma * a_new)
+            u[i] = s[i - lo]
+            acc[i] = a_new
+
+
+def newmark_advance(u: np.ndarray, v: np.ndarray, acc: np.ndarray, u_lin: np.ndarray,
+                    *row_sets: tuple[np.ndarray, np.ndarray, np.ndarray], a0: float, a2: float, a3: float,
+                    dt: float, gamma: float) -> None:
+    """In place: u_new = u_lin + sum over the (rows, which, coef) sets (at most two) of
+    sum_j coef_j rows[which_j]; a = a0 (u_new - u) - a2 v - a3 a; v += dt ((1 - gamma) a_old +
+    gamma a); u = u_new."""
+    sets = [(rows, np.ascontiguousarray(which, dtype=np.int64), np.ascontiguousarray(coef, dtype=float))
+            for rows, which, coef in row_sets]
+    while len(sets) < 2:
+        sets.append((u_lin.reshape(1, -1), np.zeros(0, dtype=np.int64), np.zeros(0)))
+    (ra, wa, ca), (rb, wb, cb) = sets
+    _advance(u, v, acc, u_lin, ra, wa, ca, rb, wb, cb, a0, a2, a3, dt, gamma)
+
+
+@njit(parallel=True, cache=True)
+def _predictor_vectors(u, v, acc, a0, a1, a2, a3, a4, a5, c_m, c_d, x, yd, y):  # pragma: no cover - compiled
+    for i in prange(u.size):
+        yi = a1 * u[i] + a4 * v[i] + a5 * acc[i]
+        x[i] = a0 * u[i] + a2 * v[i] + a3 * acc[i] + c_m * yi
+        yd[i] = c_d * yi
+        y[i] = yi
+
+
+def predictor_vectors(u: np.ndarray, v: np.ndarray, acc: np.ndarray, a: tuple[float, ...], c_m: float,
+                      c_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Newmark's predictor vectors in one pass: y = a1 u + a4 v + a5 a, x = a0 u + a2 v + a3 a + c_m y
+    and c_d y (``newmark._integrate``, the split Rayleigh damping)."""
+    x, yd, y = np.empty_like(u), np.empty_like(u), np.empty_like(u)
+    _predictor_vectors(u, v, acc, *a, c_m, c_d, x, yd, y)
+    return x, yd, y
 
 
 class StressMaxima:

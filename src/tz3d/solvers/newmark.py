@@ -21,6 +21,7 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 
 from tz3d.solvers.columns import ContactColumns, rail_columns
+from tz3d.solvers.fused import newmark_advance, predictor_vectors
 from tz3d.solvers.linear import blas_beside, factorize
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
@@ -28,6 +29,11 @@ from tz3d.vehicle import Irregularity, VehicleModel
 
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
+# above it, the columns of the sleepers within this distance of the wheels' path are computed
+# before the steps, in full blocks: a 3D pass-by opens elements of every sleeper it passes
+# (all 864 sleepers' elements at the default mesh), and a block of 64 costs 14.5 ms per column
+# alone against 18.7 ms for the same columns computed when they open, inside the loop
+PREFETCH_REACH_M = 1.5
 @dataclass(frozen=True)
 class NewmarkConstants:
     dt: float
@@ -82,6 +88,32 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     return out
 
 
+def rayleigh_rest(K: sp.spmatrix, M: sp.spmatrix, C: sp.spmatrix, alpha: float, beta: float,
+                  rtol: float = 1e-9) -> sp.csr_matrix | None:
+    """D = C - alpha M - beta K without the round-off left where C is alpha M + beta K (entries
+    below rtol (|C| + alpha |M| + beta |K|)), or None when D is not sparser than C (no gain)."""
+    mats = [sp.coo_matrix(A) for A in (C, M, K)]
+    rows = np.concatenate([A.row for A in mats])
+    cols = np.concatenate([A.col for A in mats])
+    coef = np.repeat([1.0, -alpha, -beta], [A.nnz for A in mats])
+    vals = np.concatenate([A.data for A in mats]) * coef
+    D = sp.csr_matrix((vals, (rows, cols)), shape=K.shape)  # one pattern for the values and their scale
+    scale = sp.csr_matrix((np.abs(vals), (rows, cols)), shape=K.shape)
+    D.sum_duplicates()
+    scale.sum_duplicates()
+    D.data[np.abs(D.data) <= rtol * scale.data] = 0.0
+    D.eliminate_zeros()
+    return D if D.nnz < C.nnz else None
+
+
+def elements_along(system: TrackSystem, x_lo: float, x_hi: float) -> np.ndarray:
+    """The unilateral elements under the sleepers whose centre lies in [x_lo, x_hi]."""
+    uni, pr = system.unilateral, system.probes
+    on = np.flatnonzero(uni.sleeper > 0)
+    x = pr.sleeper_x[np.searchsorted(pr.sleeper, uni.sleeper[on])]
+    return on[(x >= x_lo) & (x <= x_hi)]
+
+
 def unilateral_dynamic_force(d, v, k, c, gap):
     """Sleeper-ballast force: k (d - gap) + c d' while closed and compressive, else 0."""
     s = k * (d - gap) + c * v
@@ -99,7 +131,7 @@ def initial_state(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity,
     return st.u, vehicle.static_state(z_w), P
 
 
-SPLIT_INERTIA_DOFS = 20_000  # above this many dofs the predictor multiplies M and C separately (inertia())
+SPLIT_INERTIA_DOFS = 20_000  # above this many dofs the predictor multiplies M and C separately (predictor())
 
 
 def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
@@ -183,18 +215,33 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     z = np.zeros(3 * n)  # track state [u; v; a], one array so the predictor is one matvec
     z[:n] = u0
     u, v, acc = z[:n], z[n:2 * n], z[2 * n:]
-    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper)
     H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
         if n <= SPLIT_INERTIA_DOFS and not compiled else None
     Mr, Cr = (M.tocsr(), C.tocsr()) if H is None else (None, None)
+    D = rayleigh_rest(K, M, C, *system.rayleigh) if H is None and not compiled and system.rayleigh else None
+    if D is not None:  # C = alpha M + beta K + D: the predictor's C product through K_eff (predictor())
+        alpha, beta = system.rayleigh
+        c_k = 1.0 + a1 * beta
+        c_y, c_m, c_d = beta / c_k, alpha - beta * (a0 + a1 * alpha) / c_k, 1.0 / c_k
 
-    def inertia() -> np.ndarray:
-        """The Newmark predictor's (a0 M + a1 C) u + (a2 M + a4 C) v + (a3 M + a5 C) a: one matvec
-        over [u; v; a] for small systems; for large ones M and C once each on combined vectors
-        (two matrices of K's pattern instead of three blocks of it: a third fewer operations)."""
+    def predictor() -> np.ndarray:
+        """u_lin = K_eff^-1 (f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)): one matvec over
+        [u; v; a] for small systems; for large ones M and C once each on combined vectors (two
+        matrices of K's pattern instead of three blocks of it); with a dominant Rayleigh pair,
+        C = alpha M + beta K + D and beta K y = beta / c_k (K_eff y - (a0 + a1 alpha) M y - a1 D y),
+        c_k = 1 + a1 beta, so that the solve returns the K_eff y part exactly and the step
+        multiplies M and the sparse rest D only (default mesh: 12.8 -> 5.0 ms)."""
         if H is not None:
-            return H @ z
-        return Mr @ (a0 * u + a2 * v + a3 * acc) + Cr @ (a1 * u + a4 * v + a5 * acc)
+            return lu.solve(f_ext + H @ z)
+        if D is None:
+            return lu.solve(f_ext + Mr @ (a0 * u + a2 * v + a3 * acc) + Cr @ (a1 * u + a4 * v + a5 * acc))
+        x, yd, y = predictor_vectors(u, v, acc, nc.a, c_m, c_d)
+        rhs = Mr @ x
+        rhs += f_ext
+        rhs += D @ yd
+        out = lu.solve(rhs)
+        out += c_y * y
+        return out
     qd = np.zeros(8)
     qdd = np.zeros(8)
     # an element closed over a gap pushes k gap more than the closed element of K: that part is a
@@ -213,6 +260,8 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     F_hist = np.empty((n_steps + 1, 4))
     q_hist = np.empty((n_steps + 1, 8))
     wx = vehicle.positions(x_lead)
+    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper,
+                        prefetch=elements_along(system, wx.min() - PREFETCH_REACH_M, wx.max() + PREFETCH_REACH_M))
 
     # record only the dofs the observations read; observe once at the end
     obs_cols = np.unique(observe.indices) if n_obs else np.zeros(0, dtype=int)
@@ -287,7 +336,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
         total_iter = int(counters[0])
         first = n_steps + 1
     for k in range(first, n_steps + 1):
-        u_lin = lu.solve(f_ext + inertia())
+        u_lin = predictor()
         qz[:8], qz[8:16], qz[16:] = q, qd, qdd
         q_lin = qv_const + Hv @ qz
         vals = vals_all[k]
@@ -357,15 +406,15 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
                 break
             active = np.flatnonzero(~closed_all)
         # the new state
-        u_new = u_lin + (vals * F[:, None]).ravel() @ GR_T[cflat]
-        if active.size:
-            u_new -= cc.G_dot(active, r_act)
-        else:
+        if not active.size:
             r_act = np.zeros(0)
-        acc_new = a0 * (u_new - u) - a2 * v - a3 * acc
-        v += dt * ((1 - gamma) * acc + gamma * acc_new)
-        u[:] = u_new
-        acc[:] = acc_new
+        rows_b, r_b, rest, r_rest = cc.split_block(active, r_act)
+        if rest.size:
+            cc.subtract_into(rest, r_rest, u_lin)  # u_lin is not needed past this step
+        # u = u_lin + the wheels' rail columns - the prefetched contact columns, and Newmark's v,
+        # a: one pass over the state (fused.newmark_advance)
+        newmark_advance(u, v, acc, u_lin, (GR_T, cflat, (vals * F[:, None]).ravel()), (cc.block, rows_b, -r_b),
+                        a0=a0, a2=a2, a3=a3, dt=dt, gamma=gamma)
         q_new = q_lin - Kv_inv_w @ F
         qdd_new = a0 * (q_new - q) - a2 * qd - a3 * qdd
         qd = qd + dt * ((1 - gamma) * qdd + gamma * qdd_new)

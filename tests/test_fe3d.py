@@ -469,3 +469,36 @@ def test_the_compiled_newmark_advance_and_predictor_vectors_equal_their_numpy_fo
     assert np.allclose(acc, acc_new, rtol=1e-10, atol=1e-6) and np.allclose(v, v_new, rtol=1e-10, atol=1e-9)
     newmark_advance(u, v, acc, u_new, a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)  # no rows: u stays
     assert np.allclose(u, u_new, rtol=1e-13, atol=1e-13) and np.allclose(acc, -a2 * v_new - a3 * acc_new)
+
+
+def test_prefetched_contact_columns_equal_the_lazy_ones_and_respect_the_memory_share(monkeypatch):
+    """solvers/columns.py: columns prefetched into one block of rows give the same products as
+    columns computed when asked for; a block that would exceed PREFETCH_MEMORY_SHARE of the
+    available memory is not made (the columns come lazily)."""
+    import scipy.sparse as sp
+
+    from tz3d.solvers import columns
+    from tz3d.solvers.linear import factorize
+
+    rng = np.random.default_rng(7)
+    n, nb = 400, 30
+    A = sp.random(n, n, 0.02, random_state=8)
+    A = (A @ A.T + 5 * sp.eye(n)).tocsc()
+    top, bot = rng.choice(n, nb, replace=False), rng.choice(n, nb, replace=False)
+    B = sp.csc_matrix((np.r_[np.ones(nb), -np.ones(nb)], (np.r_[top, bot], np.r_[np.arange(nb), np.arange(nb)])),
+                      shape=(n, nb))
+    lu = factorize(A, "superlu")
+    active, r = np.array([2, 5, 11, 29]), rng.normal(size=4)
+    lazy = columns.ContactColumns(lu, B, eager=False)
+    pre = columns.ContactColumns(lu, B, eager=False, prefetch=np.arange(12))
+    assert pre.block.shape == (12, n) and lazy.block.shape == (0, n)
+    rows, r_in, rest, r_rest = pre.split_block(active, r)
+    assert list(rows) == [2, 5, 11] and list(rest) == [29]
+    out = np.zeros(n)
+    pre.subtract_into(rest, r_rest, out)
+    out -= r_in @ pre.block[rows]
+    ref = -lazy.G_dot(active, r)
+    assert np.allclose(out, ref, rtol=1e-12, atol=1e-14) and np.allclose(ref, -lu.solve(B[:, active] @ r))
+    assert np.allclose(pre.S_block(active), lazy.S_block(active), rtol=1e-12)
+    monkeypatch.setattr(columns, "PREFETCH_MEMORY_SHARE", 1e-12)
+    assert columns.ContactColumns(lu, B, eager=False, prefetch=np.arange(12)).block.shape == (0, n)

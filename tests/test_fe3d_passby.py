@@ -128,6 +128,36 @@ def test_contact_opens_over_a_void_and_closes_without_tension(small):
     assert float(static.sel(sleeper=2)) < float(static.sel(sleeper=3)) + 0.5e-3
 
 
+def test_the_initial_state_holds_each_layer_at_rest_with_jakys_k0(small):
+    """Eq. 14's initial state: the gravity analysis with the horizontal stresses at K0 = 1 - sin phi
+    (phi from m), so that q_ini / p_ini = 3 (1 - K0) / (1 + 2 K0) in the confined soil far from the
+    track; the elastic state instead has nu / (1 - nu). The pass-by checkpoint follows the choice."""
+    import dataclasses
+
+    from tz3d.params.solid import MATERIALS
+    from tz3d.settlement.stress_based import jaky_k0, passby_digest
+    from tz3d.simulate import compute_static
+
+    assert jaky_k0(6 * 0.5 / 2.5) == pytest.approx(0.5)  # phi = 30 deg: m = 1.2, K0 = 1 - 1/2
+    site, system = small
+    m = site.settlement3d.soil_2_m
+    ratios = {}
+    for name, sys_k in (("jaky_k0", system),
+                        ("elastic", dataclasses.replace(system, solid=dataclasses.replace(system.solid, initial_k0=None)))):
+        st = compute_static(site, "3d", system=sys_k)
+        far = (st.material.values == MATERIALS.index("soil_2")) & (st.element_y.values > 2.0)
+        ratios[name] = float(np.median(st.q_ini.values[far] / st.p_ini.values[far]))
+    k0, k_el = jaky_k0(m), 0.25 / 0.75  # soil 2: nu = 0.25
+    assert ratios["jaky_k0"] == pytest.approx(3 * (1 - k0) / (1 + 2 * k0), rel=0.03)
+    assert ratios["elastic"] == pytest.approx(3 * (1 - k_el) / (1 + 2 * k_el), rel=0.03)
+    assert ratios["jaky_k0"] < 0.8 * ratios["elastic"]  # soil 2's K0 0.46 against 1/3: off the limit line
+    elastic = site.replace(settlement3d={"initial_stress_state": "elastic"})
+    assert passby_digest(elastic) != passby_digest(site)
+    assert passby_digest(site.replace(settlement3d={"soil_2_m": 1.4})) != passby_digest(site)
+    assert passby_digest(site.replace(settlement3d={"soil_2_eps1p0": 0.002})) == passby_digest(site)
+    assert passby_digest(elastic.replace(settlement3d={"soil_2_m": 1.4})) == passby_digest(elastic)
+
+
 def test_stress_based_settlement(small):
     from tz3d.settlement.stress_based import permanent_strain, settle_3d
 

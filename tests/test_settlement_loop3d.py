@@ -121,3 +121,23 @@ def test_interrupted_loop_resumes_to_the_same_result(tiny, reference, tmp_path):
     with pytest.raises(SiteError, match="another configuration"):
         settle_3d_loop(site.replace(settlement3d={"max_increment_m": 1e-3}), 0.4, tmp_path, system=system, dt=8e-3,
                        log=lambda m: None)
+
+
+# slow (13 min): the 12 MGT loop at the default site and mesh (issue 15, item 2); make test-slow
+@pytest.mark.slow
+def test_default_site_3d_loop_shakes_down_and_agrees_with_the_2d_loop(tmp_path):
+    """At sleepers 5 and 11 the 3D loop reaches half its 12 MGT settlement by 2 MGT, and its 8 and
+    12 MGT values lie within 30 % of the 2D loop's; the per-layer shares are reported."""
+    from tz3d.settlement import accumulate_settlement
+
+    site = default_site()
+    ds3 = settle_3d_loop(site, 12.0, tmp_path, log=lambda m: None)
+    ds2 = accumulate_settlement(site, 12.0)
+    assert ds3.attrs["steps"] >= 6
+    for s in (5, 11):
+        a3 = ds3.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values
+        a2 = ds2.settlement.sel(sleeper=s).interp(traffic_mgt=[8.0, 12.0]).values
+        assert a3[0] >= 0.5 * a3[2]
+        assert np.all(np.abs(a3[1:] / a2 - 1) <= 0.3)
+    assert float(ds3.layer_share.sum()) == pytest.approx(1.0)
+    assert np.all((ds3.capped_share >= 0) & (ds3.capped_share <= 1))

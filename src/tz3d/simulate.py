@@ -181,16 +181,17 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
     coords = {"sleeper": pr.sleeper, "x": ("sleeper", pr.sleeper_x)}
     extra = {}
     if system.solid is not None:
-        from tz3d.fe3d.stress import element_centres, element_stress, p_q
+        from tz3d.fe3d.stress import element_centres, initial_voigt, stress_operator, voigt_p_q
         from tz3d.params.solid import MATERIALS
 
         solid = system.solid
-        p, q = p_q(element_stress(system, st.u))
+        s6 = (stress_operator(system) @ st.u).reshape(-1, 6)
+        p, q = voigt_p_q(initial_voigt(system, np.arange(s6.shape[0]), s6))
         centres = element_centres(system)
         mesh = solid.mesh
         data.update({"displacement": (("node", "component"), solid.nodal_field(st.u)),
                      "p_ini": (("element",), p), "q_ini": (("element",), q),
-                     "von_mises_stress": (("element",), q),
+                     "von_mises_stress": (("element",), voigt_p_q(s6)[1]),
                      "material": (("element",), solid.tmesh.material_of_element.astype(np.int32))})
         coords.update({"component": ["x", "y", "z"], "node_x": ("node", mesh.p[0]), "node_y": ("node", mesh.p[1]),
                        "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),

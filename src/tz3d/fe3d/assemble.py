@@ -57,6 +57,8 @@ class SolidModel:
     seat_nodes: np.ndarray  # solid node under each rail seat, per probe support
     sleeper_centre_nodes: np.ndarray  # sleeper-top node at the track centre, per ballasted sleeper
     modulus_factor: np.ndarray | None = None  # per element: the Young's modulus factor of a soft or hard spot
+    # per material (MATERIALS order): K0 of Eq. 14's initial state (NaN: elastic); None: the elastic state
+    initial_k0: np.ndarray | None = None
 
     @property
     def mesh(self):
@@ -489,8 +491,10 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
+    from tz3d.settlement.stress_based import at_rest_ratios
+
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
-                       seat_nodes, centre_nodes, modulus_factor=factors)
+                       seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site))
     from tz3d.fe3d.stress import SolidPassbyObserver
 
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]

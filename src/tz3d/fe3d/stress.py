@@ -60,6 +60,24 @@ def voigt_p_q(s6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return -mean, np.sqrt(1.5 * ss)
 
 
+def initial_voigt(system, elements: np.ndarray, s0: np.ndarray) -> np.ndarray:
+    """The initial stresses of Eq. 14 from the static gravity stresses ``s0`` (n, 6) of
+    ``elements``: as they are, or (``SolidModel.initial_k0``) with each geomaterial's
+    horizontal stresses at rest, sigma_h += (K0 - nu / (1 - nu)) sigma_v: a confined elastic
+    layer's nu / (1 - nu) becomes K0, the concentrations under the track are kept."""
+    k0 = system.solid.initial_k0
+    if k0 is None:
+        return s0
+    mat = system.solid.tmesh.material_of_element[elements]
+    nu = np.array([system.solid.material_properties[name]["poisson_ratio"] if name in system.solid.material_properties
+                   else 0.0 for name in MATERIALS])
+    raise_by = np.nan_to_num(k0 - nu / (1.0 - nu))[mat]  # 0 where the elastic state stays
+    out = s0.copy()
+    out[:, 0] += raise_by * s0[:, 2]
+    out[:, 1] += raise_by * s0[:, 2]
+    return out
+
+
 def element_stress(system, u_free: np.ndarray) -> np.ndarray:
     """(n_elements, 3, 3) Cauchy stress (tension positive) at each element centre."""
     s6 = (stress_operator(system) @ u_free).reshape(-1, 6)
@@ -87,7 +105,7 @@ class StressTracker:
 
     p_am, q_am are the largest p and q of the stress increment sigma(t) - sigma_ini (the usual
     reading of Eq. 14's 'stresses induced by the passing train'); p_ini, q_ini are those of the
-    gravity state. ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
+    initial state (``initial_voigt``: the gravity state, by default with the layers' K0). ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
     """
 
     def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:
@@ -99,7 +117,7 @@ class StressTracker:
         self.elements = np.flatnonzero(np.isin(solid.tmesh.material_of_element, geo))
         self.S = stress_operator(system, self.elements)
         self.s0 = (self.S @ u_gravity).reshape(-1, 6)
-        self.p_ini, self.q_ini = voigt_p_q(self.s0)
+        self.p_ini, self.q_ini = voigt_p_q(initial_voigt(system, self.elements, self.s0))
         self.p_am = np.zeros(self.elements.size)
         self.q_am = np.zeros(self.elements.size)
         self.u_gravity = u_gravity

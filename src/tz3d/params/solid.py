@@ -154,6 +154,11 @@ def _settlement_fields() -> list[tuple[str, type, object]]:
                                                                  "reference pressure (printed as 100 Pa)", low=0, low_open=True)))
     out.append(("cycles_scale", float, quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
                                                 "(see docs/assumptions.md)", low=0, low_open=True)))
+    out.append(("initial_stress_state", str, field(default="jaky_k0", metadata={
+        "unit": "-", "doc": "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static gravity "
+        "analysis with each geomaterial's horizontal stresses at rest, K0 = 1 - sin phi (Jaky), phi from its m "
+        "(sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
+        "confined layer, the source's); see docs/assumptions.md", "choices": ("jaky_k0", "elastic")})))
     out.append(("max_increment_m", float, quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement "
                                                    "in one step (sets how many MGT a step covers)", low=0, high=0.05,
                                                    low_open=True)))

@@ -49,6 +49,24 @@ def permanent_strain(p_am, q_am, p_ini, q_ini, *, m, s, eps1p0, b, a, cycles, p_
     return np.where(p_am > 0, eps, 0.0), denom
 
 
+def jaky_k0(m):
+    """At-rest lateral stress ratio K0 = 1 - sin phi (Jaky), with the friction angle from the
+    slope m of Eq. 14's limit line q = s + m p: m = 6 sin phi / (3 - sin phi) (Mohr-Coulomb in
+    triaxial compression), so sin phi = 3 m / (6 + m)."""
+    return 1.0 - 3.0 * np.asarray(m, dtype=float) / (6.0 + np.asarray(m, dtype=float))
+
+
+def at_rest_ratios(site: Site) -> np.ndarray | None:
+    """Per material (MATERIALS order) the K0 of the initial state, NaN where the elastic state
+    stays (not a geomaterial); None with ``settlement3d.initial_stress_state = "elastic"``."""
+    if site.settlement3d.initial_stress_state == "elastic":
+        return None
+    out = np.full(len(MATERIALS), np.nan)
+    for name in GEOMATERIALS:
+        out[MATERIALS.index(name)] = jaky_k0(getattr(site.settlement3d, f"{name}_m"))
+    return out
+
+
 def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
     """Table 5 parameters per element (material indices), s converted to Pa."""
     p = site.settlement3d
@@ -137,12 +155,17 @@ def layer_shares(eps: np.ndarray, W: np.ndarray, material: np.ndarray, capped: n
 
 
 def passby_digest(site: Site) -> str:
-    """Digest of what the pass-by depends on (not the settlement laws' parameters)."""
+    """Digest of what the pass-by depends on: not the settlement laws' parameters, except what
+    sets its initial stresses p_ini, q_ini (the initial state and the m that give the K0)."""
     import dataclasses
 
     from tz3d.params.site import Settlement, Settlement3D
 
-    return dataclasses.replace(site, settlement=Settlement(), settlement3d=Settlement3D()).digest()
+    p3 = site.settlement3d
+    initial = {"initial_stress_state": p3.initial_stress_state}
+    if p3.initial_stress_state != "elastic":
+        initial.update({f"{name}_m": getattr(p3, f"{name}_m") for name in GEOMATERIALS})
+    return dataclasses.replace(site, settlement=Settlement(), settlement3d=Settlement3D(**initial)).digest()
 
 
 def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: float | None = None, dt: float | None = None,

@@ -4,12 +4,29 @@ problem on the whole track into a dense one of their size (Newmark steps, static
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.linalg.blas import daxpy
 
 RHS_BLOCK = 64  # right-hand sides per multi-RHS solve when the columns are computed
+# prefetched columns may take at most this share of the memory available when they are made;
+# beyond it they are computed as their elements open (as without prefetching)
+PREFETCH_MEMORY_SHARE = 0.5
 PREFETCH_SLEEPERS = 1  # a sleeper's first open contact element brings this many neighbours' columns
+
+
+def available_memory_bytes() -> float:
+    """The memory the system can give without swapping (Linux MemAvailable; elsewhere the free pages)."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return float(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_AVPHYS_PAGES"))
 
 
 def rail_columns(lu, n: int, dofs: np.ndarray) -> np.ndarray:
@@ -58,8 +75,9 @@ class ContactColumns:
         self.block_row = -np.ones(nb, dtype=np.int64)
         if eager:
             self._compute(np.arange(nb))
-        elif prefetch is not None and prefetch.size:  # the elements the caller knows it will need
-            prefetch = np.unique(prefetch)
+        elif prefetch is not None and prefetch.size and \
+                np.unique(prefetch).size * n * 8 <= PREFETCH_MEMORY_SHARE * available_memory_bytes():
+            prefetch = np.unique(prefetch)  # the elements the caller knows it will need
             self.block = np.empty((prefetch.size, n))
             self.block_row[prefetch] = np.arange(prefetch.size)
             self._compute(prefetch)

@@ -268,15 +268,19 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     t0 = time.perf_counter()
     system = assemble(site, "3d", mesh_size=mesh_size)
     t_asm = time.perf_counter() - t0
+    # the floor, before and after the pass-by (this machine's speed drifts within minutes): the
+    # smaller of the two, so that the ratio is not flattered by a slow moment
+    bare_before = bare_back_substitution(system, dt)
     t0 = time.perf_counter()
     ds = simulate_passby(site, "3d", system=system, dt=dt)
     t_run = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds2 = simulate_passby(site, "2d", dt=dt)
     t_2d = time.perf_counter() - t0
-    bare = bare_back_substitution(system, dt)
+    bare_after = bare_back_substitution(system, dt)
     return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "dt_s": dt,
-            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d, "bare_solve_s": bare,
+            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d, "bare_solve_s": min(bare_before, bare_after),
+            "bare_before_s": bare_before, "bare_after_s": bare_after,
             "step_s": ds.attrs["step_loop_wall_time_s"] / ds.attrs["steps"],
             "peak_s5_force_3d": float(ds.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_s5_force_2d": float(ds2.sleeper_ballast_force.sel(sleeper=5).max()),
@@ -466,7 +470,8 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
         d = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 900 s at 0.15 m",
                      f"{d['steps']} steps: a step {d['step_s']:.3f} s, {d['passby_s'] / d['steps']:.3f} s with the "
-                     f"set-up; bare back-substitution {d['bare_solve_s']:.3f} s: a step "
+                     f"set-up; bare back-substitution {d['bare_solve_s']:.3f} s (before the pass-by "
+                     f"{d['bare_before_s']:.3f}, after {d['bare_after_s']:.3f}): a step "
                      f"{d['step_s'] / d['bare_solve_s']:.2f}x, with the set-up "
                      f"{d['passby_s'] / d['steps'] / d['bare_solve_s']:.2f}x (target 1.3x); assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "

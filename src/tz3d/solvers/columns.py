@@ -125,12 +125,8 @@ class ContactColumns:
         """A^-1 B_active r without gathering the (n, |active|) columns: in 3D the strided
         copy of the open elements' columns cost half a back-substitution per default-mesh step
         (113 ms, against 49 ms for one axpy per column, which reads each column once)."""
-        self._ensure(active)
-        if self.eager:
-            return self.cols[:, active] @ r
         out = np.zeros(self.B.shape[0])
-        for j, rj in zip(active.tolist(), r.tolist(), strict=True):
-            daxpy(self.cols[j], out, a=rj)  # out += rj col_j, in place
+        self.subtract_into(active, -np.asarray(r, dtype=float), out)
         return out
 
     def split_block(self, active: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -140,7 +136,7 @@ class ContactColumns:
         return rows[inside], r[inside], active[~inside], r[~inside]
 
     def subtract_into(self, active: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
-        """out -= A^-1 B_active r, in place (one axpy per column, as G_dot)."""
+        """out -= A^-1 B_active r, in place (one axpy per column)."""
         self._ensure(active)
         if self.eager:
             out -= self.cols[:, active] @ r

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, make_dataclass
 
-from tz3d.params.fields import quantity
+from tz3d.params.fields import choice, quantity
 
 #: materials of the 3D model, in the order of their physical groups
 MATERIALS = ("ballast", "sub_ballast", "soil_1", "soil_2", "sleeper", "base_slab", "block_pad", "top_block")
@@ -142,23 +142,24 @@ _TABLE_5 = {
 
 
 def _settlement_fields() -> list[tuple[str, type, object]]:
-    docs = {"m": ("-", "m, slope of the critical state line"), "s": ("-", "s, in units of p_am (see assumptions)"),
+    docs = {"m": ("-", "m, slope of the critical state line (Mohr-Coulomb: 6 sin phi / (3 - sin phi), at most 3)"), "s": ("-", "s, in units of p_am (see assumptions)"),
             "eps1p0": ("-", "eps1p0, permanent strain amplitude"), "b": ("-", "B, in exp(-B N)"),
             "a": ("-", "a, stress exponent")}
     out = []
     for mat, values in _TABLE_5.items():
         for key, value in zip(("m", "s", "eps1p0", "b", "a"), values, strict=True):
             unit, doc = docs[key]
-            out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0)))
+            out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0,
+                                                        high=3.0 if key == "m" else None)))
     out.append(("reference_pressure_pa", float, quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric "
                                                                  "reference pressure (printed as 100 Pa)", low=0, low_open=True)))
     out.append(("cycles_scale", float, quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
                                                 "(see docs/assumptions.md)", low=0, low_open=True)))
-    out.append(("initial_stress_state", str, field(default="jaky_k0", metadata={
-        "unit": "-", "doc": "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static gravity "
-        "analysis with each geomaterial's horizontal stresses at rest, K0 = 1 - sin phi (Jaky), phi from its m "
-        "(sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
-        "confined layer, the source's); see docs/assumptions.md", "choices": ("jaky_k0", "elastic")})))
+    out.append(("initial_stress_state", str, choice(
+        "jaky_k0", ("jaky_k0", "elastic"), "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static "
+        "gravity analysis with each geomaterial's horizontal stresses at rest, K0 = 1 - sin phi (Jaky), phi from its "
+        "m (sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
+        "confined layer, the source's); see docs/assumptions.md")))
     out.append(("max_increment_m", float, quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement "
                                                    "in one step (sets how many MGT a step covers)", low=0, high=0.05,
                                                    low_open=True)))

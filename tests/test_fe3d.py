@@ -212,7 +212,7 @@ def test_total_mass_equals_sum_of_volume_times_density(small_3d):
 
 
 def test_geostatic_state_and_contact(small_3d):
-    from tz3d.fe3d.stress import element_centres, element_stress, p_q
+    from tz3d.fe3d.stress import element_centres, stress_operator, voigt_p_q
     from tz3d.solvers import solve_static
 
     site, system = small_3d
@@ -224,7 +224,7 @@ def test_geostatic_state_and_contact(small_3d):
     w = (so.sleeper_length_m / 2 * so.sleeper_width_m * so.sleeper_height_m * 2500 + 60 * 0.6) * 9.81
     assert np.median(S @ st.force) == pytest.approx(w, rel=0.05)
     # far from the track the soil is in the K0 state: sigma_v = sum rho g h, p = sigma_v (1 + 2 K0) / 3
-    p, q = p_q(element_stress(system, st.u))
+    p, q = voigt_p_q((stress_operator(system) @ st.u).reshape(-1, 6))  # the elastic state, no K0 raise
     c = element_centres(system)
     pick = np.flatnonzero((np.abs(c[:, 0] - 6.0) < 0.3) & (c[:, 1] > 3.0) & (c[:, 2] > 1.5))
     e = pick[np.argmin(np.abs(c[pick, 2] - 2.5))]
@@ -467,7 +467,8 @@ def test_the_compiled_newmark_advance_and_predictor_vectors_equal_their_numpy_fo
     newmark_advance(u, v, acc, u_lin, (ra, wa, ca), (rb, wb, cb), a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)
     assert np.allclose(u, u_new, rtol=1e-13, atol=1e-13)
     assert np.allclose(acc, acc_new, rtol=1e-10, atol=1e-6) and np.allclose(v, v_new, rtol=1e-10, atol=1e-9)
-    newmark_advance(u, v, acc, u_new, a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)  # no rows: u stays
+    none = (ra, np.zeros(0, dtype=np.int64), np.zeros(0))
+    newmark_advance(u, v, acc, u_new, none, none, a0=a0, a2=a2, a3=a3, dt=nc.dt, gamma=nc.gamma)  # no rows: u stays
     assert np.allclose(u, u_new, rtol=1e-13, atol=1e-13) and np.allclose(acc, -a2 * v_new - a3 * acc_new)
 
 

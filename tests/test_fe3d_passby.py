@@ -59,15 +59,33 @@ def test_the_split_inertia_predictor_gives_the_same_histories(small, monkeypatch
     assert system.rayleigh == (1.84, 4.66e-5)  # the geomaterials' Table 2 pair, the largest share of the mesh
     veh, irr = build_vehicle(site), build_irregularity(site)
     obs = system.rail.shape_matrix(np.array([3.0, 4.2]), system.n_dof)
+    made = []  # each run's contact columns, and how many prefetched rows its steps added
+
+    class Recording(newmark.ContactColumns):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self.rows_used = 0
+            made.append(self)
+
+        def split_block(self, active, r):
+            out = super().split_block(active, r)
+            self.rows_used += out[0].size
+            return out
+
+    monkeypatch.setattr(newmark, "ContactColumns", Recording)
     runs = []
-    for limit, rayleigh, reach in ((10**9, None, 1.5), (0, None, 1.5), (0, system.rayleigh, 1.5),
-                                   (0, system.rayleigh, -100.0)):
+    # the first run computes every contact column at once (this mesh has fewer than
+    # EAGER_CONTACT_COLUMNS elements); the others as a fine mesh does: prefetched or lazily
+    for limit, rayleigh, reach, eager in ((10**9, None, 1.5, 400), (0, None, 1.5, 0), (0, system.rayleigh, 1.5, 0),
+                                          (0, system.rayleigh, -100.0, 0)):
         monkeypatch.setattr(newmark, "SPLIT_INERTIA_DOFS", limit)
         monkeypatch.setattr(newmark, "PREFETCH_REACH_M", reach)
+        monkeypatch.setattr(newmark, "EAGER_CONTACT_COLUMNS", eager)
         sys_k = dataclasses.replace(system, rayleigh=rayleigh)
         runs.append(simulate_passby_system(sys_k, veh, irr, x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=obs))
     a = runs[0]
-    assert np.abs(a.unilateral_d[-1] - a.unilateral_d[0]).max() > 0  # the contacts move: columns are used
+    assert made[0].eager and all(c.block.shape[0] > 0 and c.rows_used > 0 for c in made[1:3])  # prefetched, added
+    assert made[3].block.shape[0] == 0 and made[3].used > 0  # no prefetch: the columns came lazily
     for b in runs[1:]:
         assert np.max(np.abs(a.observed - b.observed)) <= 1e-9 * np.max(np.abs(a.observed))
         assert np.max(np.abs(a.wheel_rail_force - b.wheel_rail_force)) <= 1e-9 * np.max(a.wheel_rail_force)

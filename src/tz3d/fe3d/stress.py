@@ -78,23 +78,6 @@ def initial_voigt(system, elements: np.ndarray, s0: np.ndarray) -> np.ndarray:
     return out
 
 
-def element_stress(system, u_free: np.ndarray) -> np.ndarray:
-    """(n_elements, 3, 3) Cauchy stress (tension positive) at each element centre."""
-    s6 = (stress_operator(system) @ u_free).reshape(-1, 6)
-    sig = np.empty((s6.shape[0], 3, 3))
-    for c, (i, j) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))):
-        sig[:, i, j] = sig[:, j, i] = s6[:, c]
-    return sig
-
-
-def p_q(sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Mean stress p (compression positive) and deviatoric stress q of stress tensors (..., 3, 3)."""
-    mean = np.trace(sigma, axis1=-2, axis2=-1) / 3
-    s = sigma - mean[..., None, None] * np.eye(3)
-    q = np.sqrt(1.5 * np.einsum("...ij,...ij->...", s, s))
-    return -mean, q
-
-
 def element_centres(system) -> np.ndarray:
     mesh = system.solid.mesh
     return mesh.p[:, mesh.t].mean(axis=1).T

@@ -73,12 +73,11 @@ class ContactColumns:
         # -1 outside), so that a step can add them in one compiled pass (fused.newmark_advance)
         self.block = np.zeros((0, n))
         self.block_row = -np.ones(nb, dtype=np.int64)
+        prefetch = np.zeros(0, dtype=np.int64) if prefetch is None else np.unique(prefetch)
         if eager:
             self._compute(np.arange(nb))
-        elif prefetch is not None and prefetch.size and \
-                np.unique(prefetch).size * n * 8 <= PREFETCH_MEMORY_SHARE * available_memory_bytes():
-            prefetch = np.unique(prefetch)  # the elements the caller knows it will need
-            self.block = np.empty((prefetch.size, n))
+        elif prefetch.size and prefetch.size * n * 8 <= PREFETCH_MEMORY_SHARE * available_memory_bytes():
+            self.block = np.empty((prefetch.size, n))  # the elements the caller knows it will need
             self.block_row[prefetch] = np.arange(prefetch.size)
             self._compute(prefetch)
 

@@ -79,16 +79,13 @@ def _advance(u, v, acc, u_lin, rows_a, which_a, coef_a, rows_b, which_b, coef_b,
 
 
 def newmark_advance(u: np.ndarray, v: np.ndarray, acc: np.ndarray, u_lin: np.ndarray,
-                    *row_sets: tuple[np.ndarray, np.ndarray, np.ndarray], a0: float, a2: float, a3: float,
-                    dt: float, gamma: float) -> None:
-    """In place: u_new = u_lin + sum over the (rows, which, coef) sets (at most two) of
-    sum_j coef_j rows[which_j]; a = a0 (u_new - u) - a2 v - a3 a; v += dt ((1 - gamma) a_old +
-    gamma a); u = u_new."""
-    sets = [(rows, np.ascontiguousarray(which, dtype=np.int64), np.ascontiguousarray(coef, dtype=float))
-            for rows, which, coef in row_sets]
-    while len(sets) < 2:
-        sets.append((u_lin.reshape(1, -1), np.zeros(0, dtype=np.int64), np.zeros(0)))
-    (ra, wa, ca), (rb, wb, cb) = sets
+                    rail: tuple[np.ndarray, np.ndarray, np.ndarray], contact: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    *, a0: float, a2: float, a3: float, dt: float, gamma: float) -> None:
+    """In place: u_new = u_lin + sum over the two (rows, which, coef) sets (the wheels' rail
+    columns, the open elements' prefetched columns) of sum_j coef_j rows[which_j];
+    a = a0 (u_new - u) - a2 v - a3 a; v += dt ((1 - gamma) a_old + gamma a); u = u_new."""
+    (ra, wa, ca), (rb, wb, cb) = [(rows, np.ascontiguousarray(which, dtype=np.int64), np.ascontiguousarray(coef, dtype=float))
+                                  for rows, which, coef in (rail, contact)]
     _advance(u, v, acc, u_lin, ra, wa, ca, rb, wb, cb, a0, a2, a3, dt, gamma)
 
 

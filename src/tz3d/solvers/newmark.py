@@ -31,7 +31,7 @@ MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
 # above it, the columns of the sleepers within this distance of the wheels' path are computed
 # before the steps, in full blocks: a 3D pass-by opens elements of every sleeper it passes
-# (all 864 sleepers' elements at the default mesh), and a block of 64 costs 14.5 ms per column
+# (1 020 of 1 438 columns needed at the default mesh), and a block of 64 costs 14.5 ms per column
 # alone against 18.7 ms for the same columns computed when they open, inside the loop
 PREFETCH_REACH_M = 1.5
 @dataclass(frozen=True)

@@ -583,17 +583,20 @@ def static_child(argv: list[str]) -> dict:
 
     from tz3d.cli import main as tz3d_main
 
+    from tz3d import mpi
+
     t0 = time.perf_counter()
     rc = tz3d_main(argv)
-    return {"rc": rc, "wall_s": time.perf_counter() - t0,
+    return {"rc": rc, "wall_s": time.perf_counter() - t0, "rank": mpi.rank(),
             "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
 
 
 def bench_static1m() -> list[tuple[str, float, str, str]]:
     """A static solve of over a million free dofs (issue 16, item 3): the default site at a
-    0.105 m mesh (1 016 422 dofs), PARDISO (the baseline, same run) and PETSc MUMPS on one rank
-    with its factors out of core (solid3d.petsc_out_of_core), each a whole `tz3d static` process
-    from the mesh cache, which the first, timed apart, fills. Target 10 min."""
+    0.105 m mesh (1 016 422 dofs), PARDISO (the baseline, same run) and PETSc MUMPS with its
+    factors out of core (solid3d.petsc_out_of_core) on one rank and under `mpiexec -n 2`, each
+    a whole `tz3d static` run from the mesh cache, which the first, timed apart, fills. Target
+    10 min. Peak memory per rank; under mpiexec rank 0 holds the assembly, rank 1 its rows."""
     import json
     import subprocess
     import tempfile
@@ -614,27 +617,38 @@ def bench_static1m() -> list[tuple[str, float, str, str]]:
                 "pardiso": ["static", "--model", "3d", "--mesh-size", str(h), "--solver", "pardiso", "--no-renders",
                             "--quiet", "--out", f"{tmp}/pardiso"],
                 "petsc": ["static", "--model", "3d", "--mesh-size", str(h), "--config", str(site), "--no-renders",
-                          "--quiet", "--out", f"{tmp}/petsc"]}
+                          "--quiet", "--out", f"{tmp}/petsc"],
+                "petsc2": ["static", "--model", "3d", "--mesh-size", str(h), "--config", str(site), "--no-renders",
+                           "--quiet", "--out", f"{tmp}/petsc2"]}
+        ranks = {"petsc2": 2}
         res = {}
         for name, argv in runs.items():
-            r = subprocess.run([sys.executable, __file__, "--static-child", json.dumps(argv)], capture_output=True,
-                               text=True, env=env)
+            launch = [sys.executable]
+            if name in ranks:  # one BLAS thread per rank: the ranks fill the cores
+                launch = ["mpiexec", "-n", str(ranks[name]), "-x", "OMP_NUM_THREADS=1", "-x", "OPENBLAS_NUM_THREADS=1",
+                          sys.executable]
+            r = subprocess.run([*launch, __file__, "--static-child", json.dumps(argv)], capture_output=True, text=True,
+                               env=env)
+            lines = [json.loads(line) for line in r.stdout.splitlines() if line.startswith("{")]
             # a crash, or an error tz3d reported (its message on stderr) with no result written
-            if r.returncode != 0 or json.loads(r.stdout.strip().splitlines()[-1])["rc"] != 0:
+            if r.returncode != 0 or not lines or any(d["rc"] != 0 for d in lines):
                 rows.append((f"static, h={h:g} m: {name}", float("nan"), "< 600 s", "failed: " + r.stderr.strip()[-300:]))
                 return rows
-            res[name] = json.loads(r.stdout.strip().splitlines()[-1])
-        a, b = (xr.open_dataset(f"{tmp}/{n}/result.nc")["displacement"].values for n in ("pardiso", "petsc"))
-        diff = float(np.linalg.norm(a - b) / np.linalg.norm(a))
+            res[name] = {**next(d for d in lines if d["rank"] == 0),
+                         "rank_memory_gb": [d["peak_memory_gb"] for d in sorted(lines, key=lambda d: d["rank"])]}
+        ref = xr.open_dataset(f"{tmp}/pardiso/result.nc")["displacement"].values
+        diff = {n: float(np.linalg.norm(xr.open_dataset(f"{tmp}/{n}/result.nc")["displacement"].values - ref)
+                         / np.linalg.norm(ref)) for n in ranks.keys() | {"petsc"}}
         dofs = json.loads(Path(f"{tmp}/petsc/summary.json").read_text())["dofs"]
-        solve = {n: json.loads(Path(f"{tmp}/{n}/summary.json").read_text())["wall_time_s"] for n in ("pardiso", "petsc")}
+        solve = {n: json.loads(Path(f"{tmp}/{n}/summary.json").read_text())["wall_time_s"] for n in res if n != "mesh"}
     rows.append((f"mesh, h={h:g} m (fills the cache; not part of the target)", res["mesh"]["wall_s"], "-",
                  f"peak {res['mesh']['peak_memory_gb']:.1f} GB"))
-    for name, label in (("pardiso", "PARDISO, one process (baseline)"), ("petsc", "PETSc MUMPS out of core, one rank")):
+    for name, label in (("pardiso", "PARDISO, one process (baseline)"), ("petsc", "PETSc MUMPS out of core, one rank"),
+                        ("petsc2", "PETSc MUMPS out of core, `mpiexec -n 2`")):
+        memory = " + ".join(f"{m:.1f}" for m in res[name]["rank_memory_gb"])
         rows.append((f"`tz3d static --model 3d`, {dofs} dofs: {label}", res[name]["wall_s"], "< 600 s",
                      f"static solve {solve[name]:.0f} s (the rest assembly and the geostatic tractions' solve); peak "
-                     f"{res[name]['peak_memory_gb']:.1f} GB"
-                     + (f"; difference from PARDISO {diff:.1e}" if name == "petsc" else "")))
+                     f"{memory} GB" + (f"; difference from PARDISO {diff[name]:.1e}" if name in diff else "")))
     return rows
 
 
@@ -699,10 +713,10 @@ def main() -> int:
 
         from tz3d import mpi
 
+        if not mpi.lead():  # the other ranks serve rank 0's solves
+            return 0
         h, methods, passby = args.petsc_child.split(":")
-        d = petsc_child(float(h), methods.split(","), float(passby))
-        if mpi.is_root():
-            print(json.dumps(d))
+        print(json.dumps(petsc_child(float(h), methods.split(","), float(passby))))
         return 0
     if args.static_child:
         import json

@@ -18,7 +18,7 @@ pytest.importorskip("petsc4py", reason="petsc4py is not installed: scripts/petsc
 from tz3d.cli import main  # noqa: E402
 from tz3d.params import default_site, save_site  # noqa: E402
 from tz3d.params.site import SiteError, site_from_dict  # noqa: E402
-from tz3d.simulate import assemble  # noqa: E402
+from tz3d.simulate import assemble, passby_span, simulate_passby  # noqa: E402
 from tz3d.solvers.linear import PETSC_METHODS, factorize, looks_symmetric  # noqa: E402
 from tz3d.solvers.static import solve_static  # noqa: E402
 
@@ -136,3 +136,41 @@ def test_mumps_solves_several_right_hand_sides_at_once(cache):
     X = system.factorize(system.K).solve(B)
     ref = factorize(system.K, "superlu").solve(B)
     assert X.shape == B.shape and _rel(X, ref) < 1e-9
+
+
+PASSBY_SCRIPT = """
+import sys
+import numpy as np
+from tz3d import mpi
+if mpi.lead():  # rank 0 runs the pass-by; rank 1 serves its factorisations and solves, then gets False
+    from tz3d.params import load_site
+    from tz3d.simulate import assemble, passby_span, simulate_passby
+    site = load_site(sys.argv[1])
+    ds = simulate_passby(site, "3d", system=assemble(site, "3d", mesh_size=0.5), dt=2e-3,
+                         x_lead_end=passby_span(site)[0] - 0.6)
+    np.savez(sys.argv[2], ranks=mpi.size(), sleeper=ds.sleeper_displacement.values, p_am=ds.p_am.values,
+             force=ds.wheel_rail_force.values)
+"""
+
+
+def test_passby_under_mpiexec_matches_pardiso(tmp_path, cache):
+    """A 3D pass-by (0.6 m of travel) under `mpiexec -n 2` with MUMPS: rank 0 steps, rank 1 holds
+    half of each matrix's rows and serves the factorisations and the multi-column solves (rail
+    columns, contact columns): the histories of one process with PARDISO to 1e-9."""
+    site = default_site().replace(**SMALL)
+    ref = simulate_passby(site, "3d", system=assemble(site, "3d", mesh_size=0.5), dt=2e-3,
+                          x_lead_end=passby_span(site)[0] - 0.6)
+    cfg = tmp_path / "small.toml"
+    save_site(site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc"}), cfg)
+    script = tmp_path / "passby.py"
+    script.write_text(PASSBY_SCRIPT)
+    env = {**os.environ, "OMPI_ALLOW_RUN_AS_ROOT": "1", "OMPI_ALLOW_RUN_AS_ROOT_CONFIRM": "1",
+           "OMPI_MCA_rmaps_base_oversubscribe": "1", "OMP_NUM_THREADS": "1"}
+    run = subprocess.run([*_mpiexec(), sys.executable, str(script), str(cfg), str(tmp_path / "mpi.npz")], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    got = np.load(tmp_path / "mpi.npz")
+    assert int(got["ranks"]) == 2
+    assert _rel(got["sleeper"], ref.sleeper_displacement.values) < 1e-9
+    assert _rel(got["force"], ref.wheel_rail_force.values) < 1e-9
+    assert _rel(got["p_am"], ref.p_am.values) < 1e-9

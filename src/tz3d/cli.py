@@ -505,16 +505,6 @@ def output_folder(args: argparse.Namespace):
     import fcntl
     import os
 
-    from tz3d import mpi
-
-    if not mpi.is_root():  # under mpiexec only rank 0 writes: the others into a scratch folder, removed after
-        import tempfile
-
-        with tempfile.TemporaryDirectory(prefix=f"tz3d-rank{mpi.rank()}-") as scratch:
-            args.out, args.quiet = scratch, True
-            yield
-        return
-
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out}: is a file, not a folder")
@@ -541,13 +531,13 @@ def output_folder(args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tz3d import mpi
+
+    if not mpi.lead():  # under mpiexec the other ranks served rank 0's solves until it finished
+        return 0
     parser = build_parser()
     parser.add_argument("--version", action="version", version=f"tz3d {__version__}")
     args = parser.parse_args(argv)
-    from tz3d import mpi
-
-    if not mpi.is_root():  # rank 0 speaks for all ranks
-        args.quiet = True
     configure_logging(quiet=getattr(args, "quiet", False))
     try:
         with output_folder(args):

@@ -191,13 +191,9 @@ def transition_mesh(site: Site, mesh_size: float | None = None, *, cache: Path |
     digest = mesh_digest(geom)
     path = (mesh_cache_dir() if cache is None else Path(cache)) / f"transition-{digest}.msh"
     if not path.exists():
-        from tz3d import mpi
-
-        if mpi.is_root():  # under mpiexec one rank meshes, the others read its file
-            if progress:
-                progress(f"meshing with gmsh ({'x'.join(map(str, geom.n_cells))} cells in the layers) -> {path}")
-            build_gmsh_mesh(geom, path)
-        mpi.barrier()
+        if progress:
+            progress(f"meshing with gmsh ({'x'.join(map(str, geom.n_cells))} cells in the layers) -> {path}")
+        build_gmsh_mesh(geom, path)
     elif progress:
         progress(f"mesh from cache {path}")
     mesh = _tie_block_pads(read_mesh(path))

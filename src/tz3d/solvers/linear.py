@@ -246,6 +246,7 @@ PETSC_METHODS = {  # name: (KSP type, PC type, PETSc options)
                               "pc_hypre_boomeramg_vec_interp_variant": 3, "pc_hypre_boomeramg_strong_threshold": 0.5}),
     "mumps": ("preonly", "cholesky", {"pc_factor_mat_solver_type": "mumps"}),
 }
+PETSC_METHOD_NAMES = sorted(PETSC_METHODS)  # a method travels to the serving ranks as its index here
 
 
 def looks_symmetric(A: sp.spmatrix, rtol: float = 1e-10, seed: int = 0) -> bool:
@@ -257,63 +258,40 @@ def looks_symmetric(A: sp.spmatrix, rtol: float = 1e-10, seed: int = 0) -> bool:
     return bool(abs(x @ ay - y @ ax) <= rtol * np.linalg.norm(x) * np.linalg.norm(ay))
 
 
-class PETScSolver:
-    """A Krylov solver with a preconditioner, or MUMPS, through petsc4py; under ``mpiexec -n N``
-    the matrix is distributed by rows over the ranks (tz3d/mpi.py).
+class DistributedSystem:
+    """The collective half of the ``petsc`` backend: one matrix, its KSP and its vectors, built
+    and used by every rank together. Rank 0 holds the whole matrix and the right-hand sides and
+    gets the solutions; every rank keeps only its block of rows (PETSc's near-equal split).
+    The other ranks build and use it on rank 0's requests (tz3d/mpi.py)."""
 
-    Every rank holds the same global matrix (the assembly is replicated, deterministic) and
-    contributes its own block of rows; the solution is gathered to every rank, so that the
-    rest of the pipeline (contact Newton, time stepping) runs unchanged and in step on all
-    ranks. ``method``: ``mumps`` (distributed direct), ``gamg`` (smoothed aggregation with the
-    rigid-body near-nullspace, CG) or ``hypre`` (BoomerAMG with nodal coarsening, CG); on the
-    default mesh the AMG options need 323 (gamg) and 234 (hypre) iterations to 1e-9, 53 and
-    147 s, against MUMPS's 5.6 s factorisation (docs/benchmarks.md). Each
-    solve starts from the previous solution of the same shape (a time step's neighbour);
-    ``iterations`` records the Krylov iterations of every solve. Real matrices only (Debian's
-    petsc4py is the real build): complex harmonic systems go to another backend.
-    """
-
-    def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-9,
-                 method: str = "mumps", max_iterations: int = 2000, out_of_core: bool = False) -> None:
+    def __init__(self, A: sp.csr_matrix | None, n: int, method: str, tol: float, max_iterations: int,
+                 out_of_core: bool, symmetric: bool, nullspace: np.ndarray | None, n_null: int) -> None:
         from tz3d.mpi import petsc
 
         PETSc = petsc()
-        if np.iscomplexobj(A.data if sp.issparse(A) else A):
-            raise ValueError("the 'petsc' backend solves real systems only (this petsc4py is the real build); "
-                             "use solid3d.linear_solver = 'pardiso' or 'superlu' for receptances")
-        if method not in PETSC_METHODS:
-            raise ValueError(f"unknown PETSc method {method!r}; allowed: {', '.join(PETSC_METHODS)}")
         self._PETSc = PETSc
         comm = PETSc.COMM_WORLD
-        A = sp.csr_matrix(A, dtype=float)
-        n = A.shape[0]
         self.n = n
-        lo, hi = _row_block(n, comm.getSize(), comm.getRank())
-        self._lo, self._hi = lo, hi
-        local = A[lo:hi]
-        local.sort_indices()
-        self._M = PETSc.Mat().createAIJ(size=((hi - lo, n), (hi - lo, n)),
-                                        csr=(local.indptr.astype(PETSc.IntType), local.indices.astype(PETSc.IntType),
-                                             local.data), comm=comm)
-        self._M.assemble()
+        self._M = _distributed_matrix(PETSc, A, n)
         ksp_type, pc_type, opts = PETSC_METHODS[method]
         if out_of_core and method == "mumps":
             opts = {**opts, "mat_mumps_icntl_22": 1}  # MUMPS's factors on disk
         if pc_type == "cholesky":
             # MUMPS's LDL^T of the 3D model's symmetric systems: one triangle stored (a 434 390-dof static
             # run peaked at 9.8 GB against 12.9 GB with LU, docs/benchmarks.md); LU for one not symmetric
-            if looks_symmetric(A):
+            if symmetric:
                 self._M.setOption(PETSc.Mat.Option.SYMMETRIC, True)
             else:
                 pc_type = "lu"
-        if near_nullspace is not None and method == "gamg":
-            q, _ = np.linalg.qr(np.asarray(near_nullspace, dtype=float))  # NullSpace wants orthonormal vectors
-            vecs = []
-            for j in range(q.shape[1]):
-                v = self._M.createVecRight()
-                v.setArray(q[lo:hi, j])
-                vecs.append(v)
-            self._M.setNearNullSpace(PETSc.NullSpace().create(vectors=vecs, comm=comm))
+        self._x, self._b = self._M.createVecs()
+        self._scatter, self._zero = PETSc.Scatter().toZero(self._x)  # the whole vector, on rank 0
+        self._null = []
+        for j in range(n_null):
+            v = self._M.createVecRight()
+            self._put(v, None if nullspace is None else nullspace[:, j])
+            self._null.append(v)
+        if self._null:
+            self._M.setNearNullSpace(PETSc.NullSpace().create(vectors=self._null, comm=comm))
         options = PETSc.Options()
         prefix = "tz3d_"  # PETSC_OPTIONS="-tz3d_ksp_monitor -tz3d_pc_gamg_threshold 0.05" reaches this solver
         ours = [key for key in opts if not options.hasName(prefix + key)]  # the user's options win
@@ -330,69 +308,228 @@ class PETScSolver:
         for key in ours:
             options.delValue(prefix + key)
         self.method = method
-        self.iterations: list[int] = []
-        self._x, self._b = self._M.createVecs()
-        self._scatter, self._full = PETSc.Scatter().toAll(self._x)
-        self._last: dict[tuple, np.ndarray] = {}
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.asarray(b, dtype=float)
-        cols = b.reshape(b.shape[0], -1)
-        if self.method == "mumps" and cols.shape[1] > 1:
-            return self._solve_block(cols).reshape(b.shape)
-        out = np.empty_like(cols)
-        guess = self._last.get(cols.shape)
-        self._ksp.setInitialGuessNonzero(guess is not None and self.method != "mumps")
-        PETSc = self._PETSc
-        for j in range(cols.shape[1]):
-            self._b.setArray(cols[self._lo:self._hi, j])
-            if guess is not None:
-                self._x.setArray(guess[self._lo:self._hi, j])
+    def _put(self, v, full: np.ndarray | None) -> None:
+        """Rank 0's whole vector ``full`` into the distributed ``v``."""
+        if full is not None:
+            self._zero.setArray(full)
+        self._scatter.scatter(self._zero, v, addv=self._PETSc.InsertMode.INSERT,
+                              mode=self._PETSc.ScatterMode.REVERSE)
+
+    def _get(self, v) -> np.ndarray | None:
+        """The distributed ``v`` whole on rank 0 (None elsewhere)."""
+        self._scatter.scatter(v, self._zero, addv=self._PETSc.InsertMode.INSERT,
+                              mode=self._PETSc.ScatterMode.FORWARD)
+        return np.array(self._zero.getArray(), copy=True) if self._zero.getSize() else None
+
+    def solve(self, cols: np.ndarray | None, k: int, guess: np.ndarray | None, has_guess: bool):
+        """Solve for ``k`` columns (rank 0's ``cols``, n x k); returns (solutions on rank 0, the
+        Krylov iterations of each)."""
+        if self.method == "mumps" and k > 1:
+            return self._solve_block(cols, k), [1] * k
+        out = None if cols is None else np.empty_like(cols)
+        iterations = []
+        self._ksp.setInitialGuessNonzero(has_guess and self.method != "mumps")
+        for j in range(k):
+            self._put(self._b, None if cols is None else cols[:, j])
+            if has_guess:
+                self._put(self._x, None if guess is None else guess[:, j])
             self._ksp.solve(self._b, self._x)
             reason = self._ksp.getConvergedReason()
-            if reason < 0:
+            if reason < 0:  # the same on every rank: each raises (a serving rank goes on serving)
                 raise RuntimeError(f"PETSc {self.method} did not converge (KSP reason {reason}, "
                                    f"{self._ksp.getIterationNumber()} iterations)")
-            self.iterations.append(self._ksp.getIterationNumber())
-            self._scatter.scatter(self._x, self._full, addv=PETSc.InsertMode.INSERT,
-                                  mode=PETSc.ScatterMode.FORWARD)
-            out[:, j] = self._full.getArray()
-        self._last[cols.shape] = out.copy()
-        return out.reshape(b.shape)
+            iterations.append(self._ksp.getIterationNumber())
+            x = self._get(self._x)
+            if out is not None:
+                out[:, j] = x
+        return out, iterations
 
-    def _solve_block(self, cols: np.ndarray) -> np.ndarray:
+    def _solve_block(self, cols: np.ndarray | None, k: int) -> np.ndarray | None:
         """Several right-hand sides in one MUMPS solve (MatMatSolve with the factor at hand: the
-        pass-by's rail and contact columns), each column then gathered to every rank."""
+        pass-by's rail and contact columns)."""
         PETSc = self._PETSc
         comm = PETSc.COMM_WORLD
-        m, k = self._hi - self._lo, cols.shape[1]
+        lo, hi = self._x.getOwnershipRange()
+        local = np.empty((hi - lo, k), order="F")
+        for j in range(k):
+            self._put(self._b, None if cols is None else cols[:, j])
+            local[:, j] = self._b.getArray()
         factor = self._ksp.getPC().getFactorMatrix()
-        B = PETSc.Mat().createDense(((m, self.n), (None, k)), array=np.asfortranarray(cols[self._lo:self._hi]),
-                                    comm=comm)
-        X = PETSc.Mat().createDense(((m, self.n), (None, k)), comm=comm)
+        B = PETSc.Mat().createDense(((hi - lo, self.n), (None, k)), array=local, comm=comm)
+        X = PETSc.Mat().createDense(((hi - lo, self.n), (None, k)), comm=comm)
         X.setUp()
         B.assemble()
         X.assemble()
         factor.matSolve(B, X)
-        local = np.array(X.getDenseArray(), copy=True)
-        out = np.empty_like(cols)
-        for j in range(k):
-            self._x.setArray(local[:, j])
-            self._scatter.scatter(self._x, self._full, addv=PETSc.InsertMode.INSERT, mode=PETSc.ScatterMode.FORWARD)
-            out[:, j] = self._full.getArray()
-        self.iterations += [1] * k
+        solved = np.array(X.getDenseArray(), copy=True)
         B.destroy()
         X.destroy()
+        out = None if cols is None else np.empty_like(cols)
+        for j in range(k):
+            self._x.setArray(solved[:, j])
+            x = self._get(self._x)
+            if out is not None:
+                out[:, j] = x
         return out
 
-    def __del__(self) -> None:
-        for name in ("_ksp", "_M", "_x", "_b", "_full", "_scatter"):
+    def destroy(self) -> None:
+        """Collective (MUMPS's clean-up is): every rank at the same request."""
+        for name in ("_ksp", "_M", "_x", "_b", "_zero", "_scatter"):
             obj = getattr(self, name, None)
             if obj is not None:
-                try:
-                    obj.destroy()
-                except Exception:  # noqa: BLE001 - interpreter shutdown
-                    pass
+                obj.destroy()
+        for v in self._null:
+            v.destroy()
+
+
+def _distributed_matrix(PETSc, A: sp.csr_matrix | None, n: int):
+    """The AIJ matrix of rank 0's ``A`` with each rank's block of rows: in one process A itself;
+    under mpiexec first held by rank 0 alone, then moved into the row blocks by PETSc
+    (MatCreateSubMatrix), so that no rank but 0 ever holds the whole matrix."""
+    comm = PETSc.COMM_WORLD
+
+    def aij(B, rows):
+        return PETSc.Mat().createAIJ(size=((rows, n), (rows, n)), comm=comm, csr=(
+            B.indptr.astype(PETSc.IntType), B.indices.astype(PETSc.IntType), B.data))
+
+    if comm.getSize() == 1:
+        M = aij(A, n)
+        M.assemble()
+        return M
+    held = A if A is not None else sp.csr_matrix((0, n))
+    M0 = aij(held, held.shape[0])
+    M0.assemble()
+    lo, hi = _row_block(n, comm.getSize(), comm.getRank())
+    rows = PETSc.IS().createStride(hi - lo, first=lo, step=1, comm=comm)
+    M = M0.createSubMatrix(rows, rows)
+    M0.destroy()
+    rows.destroy()
+    return M
+
+
+# requests of rank 0 to the serving ranks (tz3d/mpi.py); arguments as numbers
+_OPEN, _SOLVE, _FREE = 1, 2, 3
+_systems: dict[int, DistributedSystem] = {}  # every rank: the live systems by number
+_retired: list[int] = []  # rank 0: systems whose solver is gone, to be freed together at the next request
+_next_id = [0]
+
+
+def _serve_open(args: np.ndarray) -> None:
+    sid, n, method, tol, max_it, ooc, sym, n_null = args[:8]
+    _systems[int(sid)] = DistributedSystem(None, int(n), PETSC_METHOD_NAMES[int(method)], float(tol), int(max_it),
+                                           bool(ooc), bool(sym), None, int(n_null))
+
+
+def _serve_solve(args: np.ndarray) -> None:
+    sid, k, has_guess = args[:3]
+    try:
+        _systems[int(sid)].solve(None, int(k), None, bool(has_guess))
+    except RuntimeError:  # did not converge: rank 0 raises it for all
+        pass
+
+
+def _serve_free(args: np.ndarray) -> None:
+    _systems.pop(int(args[0])).destroy()
+
+
+def _free_all() -> None:
+    for sid in sorted(_systems):
+        _systems.pop(sid).destroy()
+
+
+def _free_retired() -> None:
+    from tz3d import mpi
+
+    while _retired:
+        sid = _retired.pop(0)
+        mpi.request(_FREE, sid)
+        _systems.pop(sid).destroy()
+
+
+def _register_requests() -> None:
+    from tz3d import mpi
+
+    mpi.register(_OPEN, _serve_open)
+    mpi.register(_SOLVE, _serve_solve)
+    mpi.register(_FREE, _serve_free)
+    mpi.on_exit(_free_all)
+
+
+class PETScSolver:
+    """A Krylov solver with a preconditioner, or MUMPS, through petsc4py; under ``mpiexec -n N``
+    the matrix and its factor are distributed by rows over the ranks.
+
+    Rank 0 runs the command and holds the assembled matrix; the other ranks receive only their
+    rows and serve the factorisation and the solves (tz3d/mpi.py), so the contact Newton and
+    the time stepping run on rank 0 alone. ``method``: ``mumps`` (distributed direct), ``gamg``
+    (smoothed aggregation with the rigid-body near-nullspace, CG) or ``hypre`` (BoomerAMG with
+    nodal coarsening, CG); on the default mesh the AMG options need 323 (gamg) and 234 (hypre)
+    iterations to 1e-9, 53 and 147 s, against MUMPS's 5.6 s factorisation
+    (docs/benchmarks.md). Each solve starts from the previous solution of the same shape (a
+    time step's neighbour); ``iterations`` records the Krylov iterations of every solve. Real
+    matrices only (Debian's petsc4py is the real build): complex harmonic systems go to
+    another backend.
+    """
+
+    def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-9,
+                 method: str = "mumps", max_iterations: int = 2000, out_of_core: bool = False) -> None:
+        from tz3d import mpi
+
+        if np.iscomplexobj(A.data if sp.issparse(A) else A):
+            raise ValueError("the 'petsc' backend solves real systems only (this petsc4py is the real build); "
+                             "use solid3d.linear_solver = 'pardiso' or 'superlu' for receptances")
+        if method not in PETSC_METHODS:
+            raise ValueError(f"unknown PETSc method {method!r}; allowed: {', '.join(PETSC_METHOD_NAMES)}")
+        mpi.petsc()  # the PETSc hint before anything is asked of the other ranks
+        A = sp.csr_matrix(A, dtype=float)
+        A.sort_indices()
+        n = A.shape[0]
+        symmetric = PETSC_METHODS[method][1] == "cholesky" and looks_symmetric(A)
+        null = None
+        if near_nullspace is not None and method == "gamg":
+            null, _ = np.linalg.qr(np.asarray(near_nullspace, dtype=float))  # NullSpace wants orthonormal vectors
+        n_null = 0 if null is None else null.shape[1]
+        _free_retired()
+        self._id = _next_id[0]
+        _next_id[0] += 1
+        mpi.request(_OPEN, self._id, n, PETSC_METHOD_NAMES.index(method), tol, max_iterations, out_of_core,
+                    symmetric, n_null)
+        self._system = _systems[self._id] = DistributedSystem(A, n, method, tol, max_iterations, out_of_core,
+                                                              symmetric, null, n_null)
+        self._ksp = self._system._ksp
+        self.n, self.method = n, method
+        self.iterations: list[int] = []
+        self._last: dict[tuple, np.ndarray] = {}
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        from tz3d import mpi
+
+        b = np.asarray(b, dtype=float)
+        cols = b.reshape(b.shape[0], -1)
+        guess = self._last.get(cols.shape)
+        has_guess = guess is not None and not (self.method == "mumps")
+        _free_retired()
+        mpi.request(_SOLVE, self._id, cols.shape[1], has_guess)
+        out, iterations = self._system.solve(cols, cols.shape[1], guess, has_guess)
+        self.iterations += iterations
+        if self.method != "mumps":
+            self._last[cols.shape] = out.copy()
+        return out.reshape(b.shape)
+
+    def __del__(self) -> None:
+        sid = getattr(self, "_id", None)
+        try:
+            from tz3d import mpi
+
+            if sid not in _systems:
+                return
+            if mpi.size() == 1:
+                _systems.pop(sid).destroy()
+            else:  # collective: freed on every rank at rank 0's next request (or at exit)
+                _retired.append(sid)
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
 
 
 def _row_block(n: int, size: int, rank: int) -> tuple[int, int]:
@@ -454,3 +591,6 @@ def factorize(A: sp.spmatrix, backend: str = "superlu", **options) -> Factor:
     except KeyError:
         raise ValueError(f"unknown linear solver backend {backend!r}; available: {', '.join(BACKENDS)}") from None
     return cls(A, **options)
+
+
+_register_requests()

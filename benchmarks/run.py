@@ -581,9 +581,8 @@ def static_child(argv: list[str]) -> dict:
     """One `tz3d` command in this process (bench_static1m): its wall time and peak memory."""
     import resource
 
-    from tz3d.cli import main as tz3d_main
-
     from tz3d import mpi
+    from tz3d.cli import main as tz3d_main
 
     t0 = time.perf_counter()
     rc = tz3d_main(argv)

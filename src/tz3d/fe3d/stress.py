@@ -88,7 +88,8 @@ class StressTracker:
 
     p_am, q_am are the largest p and q of the stress increment sigma(t) - sigma_ini (the usual
     reading of Eq. 14's 'stresses induced by the passing train'); p_ini, q_ini are those of the
-    initial state (``initial_voigt``: the gravity state, by default with the layers' K0). ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
+    initial state (``initial_voigt``: the gravity state, by default with the layers' K0).
+    ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
     """
 
     def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:

@@ -142,7 +142,8 @@ _TABLE_5 = {
 
 
 def _settlement_fields() -> list[tuple[str, type, object]]:
-    docs = {"m": ("-", "m, slope of the critical state line (Mohr-Coulomb: 6 sin phi / (3 - sin phi), at most 3)"), "s": ("-", "s, in units of p_am (see assumptions)"),
+    docs = {"m": ("-", "m, slope of the critical state line (Mohr-Coulomb: 6 sin phi / (3 - sin phi), at most 3)"),
+            "s": ("-", "s, in units of p_am (see assumptions)"),
             "eps1p0": ("-", "eps1p0, permanent strain amplitude"), "b": ("-", "B, in exp(-B N)"),
             "a": ("-", "a, stress exponent")}
     out = []

@@ -419,27 +419,50 @@ def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():
         assert f._ps.get_iparm(7) == 0  # iterative refinement steps performed by that solve
 
 
-def test_the_compiled_stress_maxima_equal_their_numpy_form():
-    """solvers/fused.py: the running maxima of p, q of S u - s0 over three steps, against
-    voigt_p_q on SciPy's product."""
-    import scipy.sparse as sp
-
-    from tz3d.fe3d.stress import voigt_p_q
+def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d):
+    """fe3d/stress.py: a displacement field u = A x gives every element whose dofs are all free
+    Hooke's stress of sym(A) with its own Lame parameters (closed form); solvers/fused.py: the
+    running maxima of p, q over three random steps, from the elements' dofs and gradients,
+    equal voigt_p_q on the stress operator's product."""
+    from tz3d.fe3d.assemble import lame
+    from tz3d.fe3d.stress import centre_kinematics, stress_operator, voigt_p_q
+    from tz3d.params.solid import GEOMATERIALS, MATERIALS
     from tz3d.solvers.fused import StressMaxima
 
+    _, system = small_3d
+    solid = system.solid
+    A = np.array([[1.0, 0.3, -0.2], [0.1, -0.5, 0.4], [0.25, 0.0, 0.7]]) * 1e-4
+    full = np.zeros(solid.index.size)
+    full[solid.nodal_dofs] = A @ solid.mesh.p
+    u = full[solid.free]
+    dofs, grads, lam, mu = centre_kinematics(system)
+    inner = np.flatnonzero((dofs >= 0).all(axis=(1, 2)))
+    eps = 0.5 * (A + A.T)
+    voigt = [(0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0)]
+    mat = solid.tmesh.material_of_element[inner]
+    ref = np.zeros((inner.size, 6))
+    for k, name in enumerate(MATERIALS):
+        sel = mat == k
+        if sel.any():
+            lk, mk = lame(solid.material_properties[name]["youngs_modulus_pa"], solid.material_properties[name]["poisson_ratio"])
+            ref[sel] = [2 * mk * eps[i, j] + (lk * np.trace(eps) if i == j else 0.0) for i, j in voigt]
+    got = (stress_operator(system) @ u).reshape(-1, 6)[inner]
+    assert inner.size > 1000 and np.allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+    geo = np.flatnonzero(np.isin(solid.tmesh.material_of_element, [MATERIALS.index(m) for m in GEOMATERIALS]))
+    S = stress_operator(system, geo)
     rng = np.random.default_rng(3)
-    n, ne = 600, 90
-    S = sp.random(6 * ne, n, 0.02, random_state=4, format="csr")
-    s0 = rng.normal(size=(ne, 6))
-    tracker = StressMaxima(S, s0)
-    p_am, q_am = np.zeros(ne), np.zeros(ne)
-    p_ref, q_ref = np.zeros(ne), np.zeros(ne)
+    s0 = (S @ rng.normal(size=system.n_dof)).reshape(-1, 6)
+    tracker = StressMaxima(*centre_kinematics(system, geo), s0)
+    p_am, q_am = np.zeros(geo.size), np.zeros(geo.size)
+    p_ref, q_ref = np.zeros(geo.size), np.zeros(geo.size)
     for _ in range(3):
-        u = rng.normal(size=n)
+        u = rng.normal(size=system.n_dof)
         tracker.update(u, p_am, q_am)
         p, q = voigt_p_q((S @ u).reshape(-1, 6) - s0)
         p_ref, q_ref = np.maximum(p_ref, p), np.maximum(q_ref, q)
-    assert np.allclose(p_am, p_ref, rtol=1e-12, atol=1e-12) and np.allclose(q_am, q_ref, rtol=1e-12, atol=1e-12)
+    scale = np.abs(s0).max()
+    assert np.allclose(p_am, p_ref, rtol=1e-10, atol=1e-12 * scale) and np.allclose(q_am, q_ref, rtol=1e-10, atol=1e-12 * scale)
     assert (p_am > 0).any() and (q_am > 0).all()
 
 

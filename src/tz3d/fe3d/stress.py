@@ -14,15 +14,21 @@ from tz3d.fe3d.assemble import lame
 from tz3d.params.solid import MATERIALS
 
 
-def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix:
-    """Sparse S with (S @ u_free).reshape(-1, 6) the stresses (xx, yy, zz, xy, yz, zx; tension
-    positive) at the centres of ``elements`` (default: all)."""
-    from skfem import Basis, ElementHex1, ElementVector
+def centre_kinematics(system, elements: np.ndarray | None = None):
+    """What the stresses at the centres of ``elements`` (default: all) are made of: the free dof
+    of each node's x, y, z, (ne, 8, 3), -1 where constrained; the trilinear shape functions'
+    gradients there, (ne, 8, 3), d(phi_k)/dx_j; and each element's Lame parameters (ne,), a
+    soft or hard spot's modulus factor applied. sigma = lam tr(eps) I + 2 mu eps with
+    eps = sym(grad u), grad u_ij = sum_k u_(k,i) d(phi_k)/dx_j."""
+    from skfem import Basis, ElementHex1
 
     solid = system.solid
     mesh = solid.mesh
     elements = np.arange(mesh.t.shape[1]) if elements is None else np.asarray(elements)
-    b = Basis(mesh, ElementVector(ElementHex1()), intorder=1, elements=elements)
+    b = Basis(mesh, ElementHex1(), intorder=1, elements=elements)  # one point, the centre
+    grads = np.stack([b.basis[k][0].grad[:, :, 0].T for k in range(b.Nbfun)], axis=1)
+    nodes = mesh.t[:, elements].T  # (ne, 8), in the basis's local order
+    dofs = solid.index[solid.nodal_dofs[:, nodes]].transpose(1, 2, 0)  # (ne, 8, 3)
     lam = np.zeros(elements.size)
     mu = np.zeros(elements.size)
     mat = solid.tmesh.material_of_element[elements]
@@ -33,22 +39,28 @@ def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix
             lam[sel], mu[sel] = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
     if solid.modulus_factor is not None:  # soft or hard spots
         lam, mu = lam * solid.modulus_factor[elements], mu * solid.modulus_factor[elements]
-    n_loc = b.Nbfun
+    return np.ascontiguousarray(dofs, dtype=np.int64), np.ascontiguousarray(grads), lam, mu
+
+
+def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix:
+    """Sparse S with (S @ u_free).reshape(-1, 6) the stresses (xx, yy, zz, xy, yz, zx; tension
+    positive) at the centres of ``elements`` (default: all), from :func:`centre_kinematics`."""
+    dofs, grads, lam, mu = centre_kinematics(system, elements)
+    ne = lam.size
     rows, cols, vals = [], [], []
     comps = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))
-    ne = elements.size
-    for k in range(n_loc):
-        g = b.basis[k][0].grad[..., 0]  # (3, 3, ne): d(phi_k)_i / dx_j
-        eps = 0.5 * (g + g.transpose(1, 0, 2))
-        tr = eps[0, 0] + eps[1, 1] + eps[2, 2]
-        dof = solid.index[b.element_dofs[k]]
-        for c, (i, j) in enumerate(comps):
-            sig = 2 * mu * eps[i, j] + (lam * tr if i == j else 0.0)
-            rows.append(6 * np.arange(ne) + c)
-            cols.append(dof)
-            vals.append(sig)
+    for k in range(grads.shape[1]):
+        for c in range(3):  # the dof of node k's component c: grad u_cj = d(phi_k)/dx_j
+            g = np.zeros((3, 3, ne))
+            g[c] = grads[:, k].T
+            eps = 0.5 * (g + g.transpose(1, 0, 2))
+            tr = eps[0, 0] + eps[1, 1] + eps[2, 2]
+            for v, (i, j) in enumerate(comps):
+                rows.append(6 * np.arange(ne) + v)
+                cols.append(dofs[:, k, c])
+                vals.append(2 * mu * eps[i, j] + (lam * tr if i == j else 0.0))
     rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    keep = cols >= 0  # constrained dofs contribute nothing
+    keep = (cols >= 0) & (vals != 0)  # constrained dofs contribute nothing
     return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(6 * ne, system.n_dof))
 
 
@@ -113,7 +125,7 @@ class StressTracker:
         if self._maxima is None:  # compiled on first use (solvers/fused.py: voigt_p_q and the maxima in one pass)
             from tz3d.solvers.fused import StressMaxima
 
-            self._maxima = StressMaxima(self.S, self.s0)
+            self._maxima = StressMaxima(*centre_kinematics(self.system, self.elements), self.s0)
         self._maxima.update(u, self.p_am, self.q_am)
         if k in self.frame_steps:
             self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)

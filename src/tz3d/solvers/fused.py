@@ -4,8 +4,13 @@ Per step the tracker needs sigma = S u - sigma_0 at every geomaterial element, i
 (compression positive, q = sqrt(3/2 s:s)) and their running maxima. As NumPy expressions
 (``fe3d.stress.voigt_p_q``) that is a sparse product on one core and half a dozen temporaries
 of the (n_elements, 6) stresses: 6.1 ms per step on the default mesh (35 064 elements, 5.0 M
-entries in S), 3.2 ms here. The same numbers up to the order of the sums
-(``tests/test_fe3d.py``).
+entries in S); compiled over S's rows 3.2-4.5 ms, memory-bound; from each element's 24 dofs
+and 24 shape-function gradients (what S is made of, a sixth of its bytes) 0.94 ms. The same
+numbers up to the order of the sums (``tests/test_fe3d.py``).
+
+Measured and not kept: the mass product through the solids' scalar node mass (M_solid =
+M_scalar (x) I3): M stores only the three diagonal blocks of each node pair, so the scalar
+matrix has a third of its entries, and the gathers cost what they saved (4.6 against 4.4 ms).
 
 The Newmark update of a 3D step (``newmark_advance``): the new displacement, the rail columns
 of the four wheels added, and the new velocity and acceleration in one pass over the track's
@@ -18,28 +23,39 @@ against SciPy's 9.4 ms for the two products (memory-bound; docs/solvers.md).
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 from numba import njit, prange
 
 
-@njit(inline="always")
-def _row(indptr, indices, data, u, row):  # pragma: no cover - compiled
-    acc = 0.0
-    for k in range(indptr[row], indptr[row + 1]):
-        acc += data[k] * u[indices[k]]
-    return acc
-
-
 @njit(parallel=True, cache=True)
-def _stress_maxima(indptr, indices, data, u, s0, p_am, q_am):  # pragma: no cover - compiled
+def _stress_maxima(dofs, grads, lam, mu, u, s0, p_am, q_am):  # pragma: no cover - compiled
     for e in prange(p_am.size):
-        r = 6 * e
-        xx = _row(indptr, indices, data, u, r) - s0[e, 0]
-        yy = _row(indptr, indices, data, u, r + 1) - s0[e, 1]
-        zz = _row(indptr, indices, data, u, r + 2) - s0[e, 2]
-        xy = _row(indptr, indices, data, u, r + 3) - s0[e, 3]
-        yz = _row(indptr, indices, data, u, r + 4) - s0[e, 4]
-        zx = _row(indptr, indices, data, u, r + 5) - s0[e, 5]
+        # grad u at the centre, h_ij = sum_k u_(k,i) d(phi_k)/dx_j, in scalars (no array per element)
+        h00 = h01 = h02 = h10 = h11 = h12 = h20 = h21 = h22 = 0.0
+        for k in range(dofs.shape[1]):
+            g0, g1, g2 = grads[e, k, 0], grads[e, k, 1], grads[e, k, 2]
+            d = dofs[e, k, 0]
+            if d >= 0:
+                h00 += u[d] * g0
+                h01 += u[d] * g1
+                h02 += u[d] * g2
+            d = dofs[e, k, 1]
+            if d >= 0:
+                h10 += u[d] * g0
+                h11 += u[d] * g1
+                h12 += u[d] * g2
+            d = dofs[e, k, 2]
+            if d >= 0:
+                h20 += u[d] * g0
+                h21 += u[d] * g1
+                h22 += u[d] * g2
+        tr = h00 + h11 + h22
+        m2 = 2.0 * mu[e]
+        xx = lam[e] * tr + m2 * h00 - s0[e, 0]
+        yy = lam[e] * tr + m2 * h11 - s0[e, 1]
+        zz = lam[e] * tr + m2 * h22 - s0[e, 2]
+        xy = mu[e] * (h01 + h10) - s0[e, 3]
+        yz = mu[e] * (h12 + h21) - s0[e, 4]
+        zx = mu[e] * (h20 + h02) - s0[e, 5]
         mean = (xx + yy + zz) / 3.0
         dev = (xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * (xy**2 + yz**2 + zx**2)
         p = -mean
@@ -108,17 +124,19 @@ def predictor_vectors(u: np.ndarray, v: np.ndarray, acc: np.ndarray, a: tuple[fl
 
 
 class StressMaxima:
-    """Running maxima of p and q of ``(S @ u).reshape(-1, 6) - s0`` (``fe3d.stress.voigt_p_q``),
-    updated in place in ``p_am`` and ``q_am``."""
+    """Running maxima of p and q of the centre stresses less ``s0`` (``fe3d.stress.voigt_p_q``),
+    updated in place in ``p_am`` and ``q_am``; from each element's dofs, shape-function
+    gradients and Lame parameters (``fe3d.stress.centre_kinematics``), which the stress operator
+    S is made of: 35 064 elements read 9 MB a step against S's 60 MB (5.0 M entries)."""
 
-    def __init__(self, S: sp.csr_matrix, s0: np.ndarray) -> None:
-        S = sp.csr_matrix(S)
-        S.sort_indices()
-        self.indptr = S.indptr.astype(np.int64)
-        self.indices = S.indices
-        self.data = S.data
+    def __init__(self, dofs: np.ndarray, grads: np.ndarray, lam: np.ndarray, mu: np.ndarray, s0: np.ndarray) -> None:
+        self.dofs = np.ascontiguousarray(dofs, dtype=np.int32)
+        self.grads = np.ascontiguousarray(grads, dtype=float)
+        self.lam = np.ascontiguousarray(lam, dtype=float)
+        self.mu = np.ascontiguousarray(mu, dtype=float)
         self.s0 = np.ascontiguousarray(s0, dtype=float)
 
     def update(self, u: np.ndarray, p_am: np.ndarray, q_am: np.ndarray) -> None:
-        _stress_maxima(self.indptr, self.indices, self.data, np.ascontiguousarray(u, dtype=float), self.s0,
+        _stress_maxima(self.dofs, self.grads, self.lam, self.mu, np.ascontiguousarray(u, dtype=float), self.s0,
                        p_am, q_am)
+

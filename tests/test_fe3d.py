@@ -466,6 +466,21 @@ def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d)
     assert (p_am > 0).any() and (q_am > 0).all()
 
 
+def test_the_mass_product_through_the_scalar_node_mass_equals_m_x(small_3d):
+    """solvers/fused.py NodalMass: M x with the solids' mass as M_scalar (x) I3 and the rest of M
+    (the rail's) sparse equals SciPy's M x; the rest is a small part of M (else M itself)."""
+    from tz3d.solvers.newmark import mass_product
+
+    _, system = small_3d
+    M = system.M.tocsr()
+    product = mass_product(system, M)
+    assert product.__self__.rest.nnz < 0.01 * M.nnz
+    rng = np.random.default_rng(5)
+    for _ in range(2):
+        x = rng.normal(size=system.n_dof)
+        assert np.allclose(product(x), M @ x, rtol=0, atol=1e-13 * np.abs(M @ x).max())
+
+
 def test_the_compiled_newmark_advance_and_predictor_vectors_equal_their_numpy_form():
     """solvers/fused.py: the step's update (u_lin plus rows of two column sets, over more than one
     tile, then Newmark's v and a) and the predictor's vectors, against NumPy expressions."""

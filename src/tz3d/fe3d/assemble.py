@@ -57,6 +57,8 @@ class SolidModel:
     seat_nodes: np.ndarray  # solid node under each rail seat, per probe support
     sleeper_centre_nodes: np.ndarray  # sleeper-top node at the track centre, per ballasted sleeper
     modulus_factor: np.ndarray | None = None  # per element: the Young's modulus factor of a soft or hard spot
+    # (n_nodes, n_nodes) the solids' mass per node pair: their mass matrix is scalar_mass (x) I3
+    scalar_mass: sp.csr_matrix | None = None
     # per material (MATERIALS order): K0 of Eq. 14's initial state (NaN: elastic); None: the elastic state
     initial_k0: np.ndarray | None = None
 
@@ -494,7 +496,8 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     from tz3d.settlement.stress_based import at_rest_ratios
 
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
-                       seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site))
+                       seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site),
+                       scalar_mass=Ms[nodal[0]][:, nodal[0]].tocsr())  # the x-x block (each component's)
     from tz3d.fe3d.stress import SolidPassbyObserver
 
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]

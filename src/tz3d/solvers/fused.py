@@ -8,9 +8,11 @@ entries in S); compiled over S's rows 3.2-4.5 ms, memory-bound; from each elemen
 and 24 shape-function gradients (what S is made of, a sixth of its bytes) 0.94 ms. The same
 numbers up to the order of the sums (``tests/test_fe3d.py``).
 
-Measured and not kept: the mass product through the solids' scalar node mass (M_solid =
-M_scalar (x) I3): M stores only the three diagonal blocks of each node pair, so the scalar
-matrix has a third of its entries, and the gathers cost what they saved (4.6 against 4.4 ms).
+The predictor's M x (``NodalMass``): the solids' mass is M_scalar (x) I3, so x goes into a
+(node, component) array and M_scalar (a third of M's entries, 1.07 M at the default mesh) is
+read once for all three components: 1.1 ms against SciPy's 2.9 ms for M x (and 2.4 ms for a
+parallel product over M's rows), the rail's few entries added by SciPy. Reading M_scalar with
+each entry's three dofs looked up instead took as long as SciPy (4.6 against 4.4 ms).
 
 The Newmark update of a 3D step (``newmark_advance``): the new displacement, the rail columns
 of the four wheels added, and the new velocity and acceleration in one pass over the track's
@@ -23,6 +25,7 @@ against SciPy's 9.4 ms for the two products (memory-bound; docs/solvers.md).
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from numba import njit, prange
 
 
@@ -140,3 +143,67 @@ class StressMaxima:
         _stress_maxima(self.dofs, self.grads, self.lam, self.mu, np.ascontiguousarray(u, dtype=float), self.s0,
                        p_am, q_am)
 
+
+
+@njit(parallel=True, cache=True)
+def _nodal_mass(indptr, indices, data, node_dofs, x, X, y):  # pragma: no cover - compiled
+    n = node_dofs.shape[0]
+    for i in prange(n):  # x by node and component (0 where constrained)
+        for c in range(3):
+            d = node_dofs[i, c]
+            X[i, c] = x[d] if d >= 0 else 0.0
+    for i in prange(n):
+        a0 = a1 = a2 = 0.0
+        for k in range(indptr[i], indptr[i + 1]):
+            j, m = indices[k], data[k]
+            a0 += m * X[j, 0]
+            a1 += m * X[j, 1]
+            a2 += m * X[j, 2]
+        for c, a in ((0, a0), (1, a1), (2, a2)):
+            d = node_dofs[i, c]
+            if d >= 0:
+                y[d] += a
+
+
+class NodalMass:
+    """M x with the solids' mass as one scalar matrix over node pairs (each of x, y, z sees the
+    same mass, M_solid = M_scalar (x) I3); ``rest`` (sparse: the rail's and whatever else M
+    holds) is added by SciPy. Each free dof belongs to one node and component, so the parallel
+    rows never write the same entry."""
+
+    def __init__(self, scalar: sp.csr_matrix, node_dofs: np.ndarray, n: int) -> None:
+        scalar = sp.csr_matrix(scalar)
+        scalar.sort_indices()
+        self.indptr = scalar.indptr.astype(np.int64)
+        self.indices = scalar.indices.astype(np.int32)
+        self.data = np.ascontiguousarray(scalar.data, dtype=float)
+        self.node_dofs = np.ascontiguousarray(node_dofs, dtype=np.int64)
+        self.n = n
+        self.rest = sp.csr_matrix((n, n))
+        self._X = np.zeros((node_dofs.shape[0], 3))
+
+    def as_matrix(self) -> sp.csr_matrix:
+        """The solids' part as a matrix over the free dofs: P^T (M_scalar (x) I3) P."""
+        nodes = self.node_dofs.shape[0]
+        scalar = sp.csr_matrix((self.data, self.indices, self.indptr), shape=(nodes, nodes))
+        where = np.flatnonzero(self.node_dofs.ravel() >= 0)  # node-major: 3 node + component
+        P = sp.csr_matrix((np.ones(where.size), (where, self.node_dofs.ravel()[where])), shape=(3 * nodes, self.n))
+        return (P.T @ sp.kron(scalar, sp.identity(3), format="csr") @ P).tocsr()
+
+    @property
+    def rest(self) -> sp.csr_matrix:
+        return self._rest
+
+    @rest.setter
+    def rest(self, R: sp.spmatrix) -> None:
+        R = sp.csr_matrix(R)
+        self._rest = R
+        self._rest_rows = np.flatnonzero(np.diff(R.indptr))  # only these rows: the rail's few
+        self._rest_of_rows = R[self._rest_rows]
+
+    def product(self, x: np.ndarray) -> np.ndarray:
+        y = np.zeros(self.n)
+        y[self._rest_rows] = self._rest_of_rows @ x
+        _nodal_mass(self.indptr, self.indices, self.data, self.node_dofs, np.ascontiguousarray(x, dtype=float),
+                    self._X, y)
+        return y

@@ -88,22 +88,42 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     return out
 
 
-def rayleigh_rest(K: sp.spmatrix, M: sp.spmatrix, C: sp.spmatrix, alpha: float, beta: float,
-                  rtol: float = 1e-9) -> sp.csr_matrix | None:
-    """D = C - alpha M - beta K without the round-off left where C is alpha M + beta K (entries
-    below rtol (|C| + alpha |M| + beta |K|)), or None when D is not sparser than C (no gain)."""
-    mats = [sp.coo_matrix(A) for A in (C, M, K)]
+def sparse_rest(C: sp.spmatrix, terms: list[tuple[float, sp.spmatrix]], rtol: float = 1e-9) -> sp.csr_matrix:
+    """C - the sum of coef A over ``terms``, without the round-off left where they cancel
+    (entries below rtol times the sum of the magnitudes that made them)."""
+    mats = [sp.coo_matrix(A) for A in (C, *(A for _, A in terms))]
     rows = np.concatenate([A.row for A in mats])
     cols = np.concatenate([A.col for A in mats])
-    coef = np.repeat([1.0, -alpha, -beta], [A.nnz for A in mats])
+    coef = np.repeat([1.0, *(-c for c, _ in terms)], [A.nnz for A in mats])
     vals = np.concatenate([A.data for A in mats]) * coef
-    D = sp.csr_matrix((vals, (rows, cols)), shape=K.shape)  # one pattern for the values and their scale
-    scale = sp.csr_matrix((np.abs(vals), (rows, cols)), shape=K.shape)
+    D = sp.csr_matrix((vals, (rows, cols)), shape=C.shape)  # one pattern for the values and their scale
+    scale = sp.csr_matrix((np.abs(vals), (rows, cols)), shape=C.shape)
     D.sum_duplicates()
     scale.sum_duplicates()
     D.data[np.abs(D.data) <= rtol * scale.data] = 0.0
     D.eliminate_zeros()
+    return D
+
+
+def rayleigh_rest(K: sp.spmatrix, M: sp.spmatrix, C: sp.spmatrix, alpha: float, beta: float,
+                  rtol: float = 1e-9) -> sp.csr_matrix | None:
+    """D = C - alpha M - beta K (``sparse_rest``), or None when D is not sparser than C (no gain)."""
+    D = sparse_rest(C, [(alpha, M), (beta, K)], rtol)
     return D if D.nnz < C.nnz else None
+
+
+def mass_product(system: TrackSystem, M: sp.csr_matrix):
+    """x -> M x for the predictor: a solid model's solids through their scalar node mass
+    (M_solid = M_scalar (x) I3, ``fused.NodalMass``) and the rest of M (the rail's) as a sparse
+    matrix; any other system, or a rest not much sparser than M, through M itself."""
+    solid = system.solid
+    if solid is None or getattr(solid, "scalar_mass", None) is None:
+        return M.__matmul__
+    from tz3d.solvers.fused import NodalMass
+
+    mass = NodalMass(solid.scalar_mass, solid.index[solid.nodal_dofs].T, M.shape[0])
+    mass.rest = sparse_rest(M, [(1.0, mass.as_matrix())], rtol=1e-12)
+    return mass.product if mass.rest.nnz < M.nnz // 10 else M.__matmul__
 
 
 def elements_along(system: TrackSystem, x_lo: float, x_hi: float) -> np.ndarray:
@@ -223,6 +243,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
         alpha, beta = system.rayleigh
         c_k = 1.0 + a1 * beta
         c_y, c_m, c_d = beta / c_k, alpha - beta * (a0 + a1 * alpha) / c_k, 1.0 / c_k
+        mass = mass_product(system, Mr)
 
     def predictor() -> np.ndarray:
         """u_lin = K_eff^-1 (f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)): one matvec over
@@ -236,7 +257,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
         if D is None:
             return lu.solve(f_ext + Mr @ (a0 * u + a2 * v + a3 * acc) + Cr @ (a1 * u + a4 * v + a5 * acc))
         x, yd, y = predictor_vectors(u, v, acc, nc.a, c_m, c_d)
-        rhs = Mr @ x
+        rhs = mass(x)
         rhs += f_ext
         rhs += D @ yd
         out = lu.solve(rhs)

@@ -539,5 +539,13 @@ def test_prefetched_contact_columns_equal_the_lazy_ones_and_respect_the_memory_s
     ref = -lazy.G_dot(active, r)
     assert np.allclose(out, ref, rtol=1e-12, atol=1e-14) and np.allclose(ref, -lu.solve(B[:, active] @ r))
     assert np.allclose(pre.S_block(active), lazy.S_block(active), rtol=1e-12)
+    S = B.T @ lu.solve(B.toarray())  # S = B^T A^-1 B; S_dot: its active columns times r
+    every = columns.ContactColumns(lu, B, eager=False)
+    every.S_block(np.arange(nb)[::-1])  # all columns computed, in reverse: slot j holds element nb - 1 - j
+    assert every.used == nb and every.slot[0] == nb - 1 and 4 * active.size < nb  # a few of them: gathered
+    assert np.allclose(every.S_dot(active, r), S[:, active] @ r, rtol=1e-12, atol=1e-14)
+    many = np.arange(20)  # most of them: one product over all computed columns
+    r_many = rng.normal(size=many.size)
+    assert 4 * many.size >= nb and np.allclose(every.S_dot(many, r_many), S[:, many] @ r_many, rtol=1e-12, atol=1e-14)
     monkeypatch.setattr(columns, "PREFETCH_MEMORY_SHARE", 1e-12)
     assert columns.ContactColumns(lu, B, eager=False, prefetch=np.arange(12)).block.shape == (0, n)

@@ -155,10 +155,15 @@ class ContactColumns:
         return out
 
     def S_dot(self, active: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """S[:, active] r, (nb,), as one product over the computed columns (no gather)."""
+        """S[:, active] r, (nb,): the active columns gathered when they are a small part of the
+        computed ones (each a contiguous column; about 52 of 1 000 in a default-mesh pass-by,
+        where the product over all computed columns read 11 MB a call), else one product over
+        all of them (no gather)."""
         self._ensure(active)
         if self.eager:
             return self.S_cols[:, active] @ r
+        if 4 * active.size < self.used:
+            return self.S_cols[:, self.slot[active]] @ r
         full = np.zeros(self.used)
         full[self.slot[active]] = r
         return self.S_cols[:, :self.used] @ full

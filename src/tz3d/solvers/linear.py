@@ -508,7 +508,7 @@ class PETScSolver:
         b = np.asarray(b, dtype=float)
         cols = b.reshape(b.shape[0], -1)
         guess = self._last.get(cols.shape)
-        has_guess = guess is not None and not (self.method == "mumps")
+        has_guess = guess is not None and self.method != "mumps"
         _free_retired()
         mpi.request(_SOLVE, self._id, cols.shape[1], has_guess)
         out, iterations = self._system.solve(cols, cols.shape[1], guess, has_guess)

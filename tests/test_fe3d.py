@@ -212,7 +212,7 @@ def test_total_mass_equals_sum_of_volume_times_density(small_3d):
 
 
 def test_geostatic_state_and_contact(small_3d):
-    from tz3d.fe3d.stress import element_centres, stress_operator, voigt_p_q
+    from tz3d.fe3d.stress import centre_kinematics, centre_stresses, element_centres, voigt_p_q
     from tz3d.solvers import solve_static
 
     site, system = small_3d
@@ -224,7 +224,7 @@ def test_geostatic_state_and_contact(small_3d):
     w = (so.sleeper_length_m / 2 * so.sleeper_width_m * so.sleeper_height_m * 2500 + 60 * 0.6) * 9.81
     assert np.median(S @ st.force) == pytest.approx(w, rel=0.05)
     # far from the track the soil is in the K0 state: sigma_v = sum rho g h, p = sigma_v (1 + 2 K0) / 3
-    p, q = voigt_p_q((stress_operator(system) @ st.u).reshape(-1, 6))  # the elastic state, no K0 raise
+    p, q = voigt_p_q(centre_stresses(centre_kinematics(system), st.u))  # the elastic state, no K0 raise
     c = element_centres(system)
     pick = np.flatnonzero((np.abs(c[:, 0] - 6.0) < 0.3) & (c[:, 1] > 3.0) & (c[:, 2] > 1.5))
     e = pick[np.argmin(np.abs(c[pick, 2] - 2.5))]
@@ -422,10 +422,10 @@ def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():
 def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d):
     """fe3d/stress.py: a displacement field u = A x gives every element whose dofs are all free
     Hooke's stress of sym(A) with its own Lame parameters (closed form); solvers/fused.py: the
-    running maxima of p, q over three random steps, from the elements' dofs and gradients,
-    equal voigt_p_q on the stress operator's product."""
+    compiled running maxima of p, q over three random steps equal voigt_p_q of the NumPy centre
+    stresses."""
     from tz3d.fe3d.assemble import lame
-    from tz3d.fe3d.stress import centre_kinematics, stress_operator, voigt_p_q
+    from tz3d.fe3d.stress import centre_kinematics, centre_stresses, voigt_p_q
     from tz3d.params.solid import GEOMATERIALS, MATERIALS
     from tz3d.solvers.fused import StressMaxima
 
@@ -435,8 +435,8 @@ def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d)
     full = np.zeros(solid.index.size)
     full[solid.nodal_dofs] = A @ solid.mesh.p
     u = full[solid.free]
-    dofs, grads, lam, mu = centre_kinematics(system)
-    inner = np.flatnonzero((dofs >= 0).all(axis=(1, 2)))
+    kin = centre_kinematics(system)
+    inner = np.flatnonzero((kin[0] >= 0).all(axis=(1, 2)))
     eps = 0.5 * (A + A.T)
     voigt = [(0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0)]
     mat = solid.tmesh.material_of_element[inner]
@@ -446,20 +446,20 @@ def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d)
         if sel.any():
             lk, mk = lame(solid.material_properties[name]["youngs_modulus_pa"], solid.material_properties[name]["poisson_ratio"])
             ref[sel] = [2 * mk * eps[i, j] + (lk * np.trace(eps) if i == j else 0.0) for i, j in voigt]
-    got = (stress_operator(system) @ u).reshape(-1, 6)[inner]
+    got = centre_stresses(kin, u)[inner]
     assert inner.size > 1000 and np.allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
     geo = np.flatnonzero(np.isin(solid.tmesh.material_of_element, [MATERIALS.index(m) for m in GEOMATERIALS]))
-    S = stress_operator(system, geo)
+    kin = centre_kinematics(system, geo)
     rng = np.random.default_rng(3)
-    s0 = (S @ rng.normal(size=system.n_dof)).reshape(-1, 6)
-    tracker = StressMaxima(*centre_kinematics(system, geo), s0)
+    s0 = centre_stresses(kin, rng.normal(size=system.n_dof))
+    tracker = StressMaxima(*kin, s0)
     p_am, q_am = np.zeros(geo.size), np.zeros(geo.size)
     p_ref, q_ref = np.zeros(geo.size), np.zeros(geo.size)
     for _ in range(3):
         u = rng.normal(size=system.n_dof)
         tracker.update(u, p_am, q_am)
-        p, q = voigt_p_q((S @ u).reshape(-1, 6) - s0)
+        p, q = voigt_p_q(centre_stresses(kin, u) - s0)
         p_ref, q_ref = np.maximum(p_ref, p), np.maximum(q_ref, q)
     scale = np.abs(s0).max()
     assert np.allclose(p_am, p_ref, rtol=1e-10, atol=1e-12 * scale) and np.allclose(q_am, q_ref, rtol=1e-10, atol=1e-12 * scale)

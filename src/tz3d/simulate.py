@@ -181,11 +181,11 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
     coords = {"sleeper": pr.sleeper, "x": ("sleeper", pr.sleeper_x)}
     extra = {}
     if system.solid is not None:
-        from tz3d.fe3d.stress import element_centres, initial_voigt, stress_operator, voigt_p_q
+        from tz3d.fe3d.stress import centre_kinematics, centre_stresses, element_centres, initial_voigt, voigt_p_q
         from tz3d.params.solid import MATERIALS
 
         solid = system.solid
-        s6 = (stress_operator(system) @ st.u).reshape(-1, 6)
+        s6 = centre_stresses(centre_kinematics(system), st.u)
         p, q = voigt_p_q(initial_voigt(system, np.arange(s6.shape[0]), s6))
         centres = element_centres(system)
         mesh = solid.mesh

@@ -42,26 +42,16 @@ def centre_kinematics(system, elements: np.ndarray | None = None):
     return np.ascontiguousarray(dofs, dtype=np.int64), np.ascontiguousarray(grads), lam, mu
 
 
-def stress_operator(system, elements: np.ndarray | None = None) -> sp.csr_matrix:
-    """Sparse S with (S @ u_free).reshape(-1, 6) the stresses (xx, yy, zz, xy, yz, zx; tension
-    positive) at the centres of ``elements`` (default: all), from :func:`centre_kinematics`."""
-    dofs, grads, lam, mu = centre_kinematics(system, elements)
-    ne = lam.size
-    rows, cols, vals = [], [], []
-    comps = ((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0))
-    for k in range(grads.shape[1]):
-        for c in range(3):  # the dof of node k's component c: grad u_cj = d(phi_k)/dx_j
-            g = np.zeros((3, 3, ne))
-            g[c] = grads[:, k].T
-            eps = 0.5 * (g + g.transpose(1, 0, 2))
-            tr = eps[0, 0] + eps[1, 1] + eps[2, 2]
-            for v, (i, j) in enumerate(comps):
-                rows.append(6 * np.arange(ne) + v)
-                cols.append(dofs[:, k, c])
-                vals.append(2 * mu * eps[i, j] + (lam * tr if i == j else 0.0))
-    rows, cols, vals = np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
-    keep = (cols >= 0) & (vals != 0)  # constrained dofs contribute nothing
-    return sp.csr_matrix((vals[keep], (rows[keep], cols[keep])), shape=(6 * ne, system.n_dof))
+def centre_stresses(kinematics, u_free: np.ndarray) -> np.ndarray:
+    """(ne, 6) stresses (xx, yy, zz, xy, yz, zx; tension positive) at the element centres of
+    ``kinematics`` (:func:`centre_kinematics`) for the free-dof displacement ``u_free``."""
+    dofs, grads, lam, mu = kinematics
+    ue = np.where(dofs >= 0, u_free[np.maximum(dofs, 0)], 0.0)  # (ne, 8, 3), 0 where constrained
+    h = np.einsum("eki,ekj->eij", ue, grads)  # grad u
+    eps = 0.5 * (h + h.transpose(0, 2, 1))
+    tr = np.trace(eps, axis1=1, axis2=2)
+    i, j = np.array([0, 1, 2, 0, 1, 2]), np.array([0, 1, 2, 1, 2, 0])
+    return 2 * mu[:, None] * eps[:, i, j] + (lam * tr)[:, None] * (i == j)
 
 
 def voigt_p_q(s6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -111,8 +101,8 @@ class StressTracker:
         geo = [MATERIALS.index(m) for m in GEOMATERIALS]
         self.system = system
         self.elements = np.flatnonzero(np.isin(solid.tmesh.material_of_element, geo))
-        self.S = stress_operator(system, self.elements)
-        self.s0 = (self.S @ u_gravity).reshape(-1, 6)
+        self.kinematics = centre_kinematics(system, self.elements)
+        self.s0 = centre_stresses(self.kinematics, u_gravity)
         self.p_ini, self.q_ini = voigt_p_q(initial_voigt(system, self.elements, self.s0))
         self.p_am = np.zeros(self.elements.size)
         self.q_am = np.zeros(self.elements.size)
@@ -125,7 +115,7 @@ class StressTracker:
         if self._maxima is None:  # compiled on first use (solvers/fused.py: voigt_p_q and the maxima in one pass)
             from tz3d.solvers.fused import StressMaxima
 
-            self._maxima = StressMaxima(*centre_kinematics(self.system, self.elements), self.s0)
+            self._maxima = StressMaxima(*self.kinematics, self.s0)
         self._maxima.update(u, self.p_am, self.q_am)
         if k in self.frame_steps:
             self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)

@@ -1,17 +1,19 @@
 """The 3D pass-by's stress tracking in one compiled pass on every core (Numba).
 
-Per step the tracker needs sigma = S u - sigma_0 at every geomaterial element, its p and q
+Per step the tracker needs sigma(u) - sigma_0 at every geomaterial element, its p and q
 (compression positive, q = sqrt(3/2 s:s)) and their running maxima. As NumPy expressions
-(``fe3d.stress.voigt_p_q``) that is a sparse product on one core and half a dozen temporaries
-of the (n_elements, 6) stresses: 6.1 ms per step on the default mesh (35 064 elements, 5.0 M
-entries in S); compiled over S's rows 3.2-4.5 ms, memory-bound; from each element's 24 dofs
-and 24 shape-function gradients (what S is made of, a sixth of its bytes) 0.94 ms. The same
+(``fe3d.stress.voigt_p_q``) over a sparse stress operator S that was a product on one core and
+half a dozen temporaries of the (n_elements, 6) stresses: 6.1 ms per step on the default mesh
+(35 064 elements, 5.0 M entries in S); compiled over S's rows 3.2-4.5 ms, memory-bound; from
+each element's 24 dofs and 24 shape-function gradients (what S was made of; 13 MB a step
+against 60 MB) 0.94 ms. The same
 numbers up to the order of the sums (``tests/test_fe3d.py``).
 
 The predictor's M x (``NodalMass``): the solids' mass is M_scalar (x) I3, so x goes into a
 (node, component) array and M_scalar (a third of M's entries, 1.07 M at the default mesh) is
-read once for all three components: 1.1 ms against SciPy's 2.9 ms for M x (and 2.4 ms for a
-parallel product over M's rows), the rail's few entries added by SciPy. Reading M_scalar with
+read once for all three components: 1.3 ms against SciPy's 3.4 ms for M x in the same run (a
+parallel product over M's rows: 2.4 against SciPy's 2.9 ms in another), the rail's few
+entries added by SciPy. Reading M_scalar with
 each entry's three dofs looked up instead took as long as SciPy (4.6 against 4.4 ms).
 
 The Newmark update of a 3D step (``newmark_advance``): the new displacement, the rail columns
@@ -129,8 +131,8 @@ def predictor_vectors(u: np.ndarray, v: np.ndarray, acc: np.ndarray, a: tuple[fl
 class StressMaxima:
     """Running maxima of p and q of the centre stresses less ``s0`` (``fe3d.stress.voigt_p_q``),
     updated in place in ``p_am`` and ``q_am``; from each element's dofs, shape-function
-    gradients and Lame parameters (``fe3d.stress.centre_kinematics``), which the stress operator
-    S is made of: 35 064 elements read 9 MB a step against S's 60 MB (5.0 M entries)."""
+    gradients and Lame parameters (``fe3d.stress.centre_kinematics``): 35 064 elements read
+    13 MB a step, against the 60 MB of a stress operator's 5.0 M entries."""
 
     def __init__(self, dofs: np.ndarray, grads: np.ndarray, lam: np.ndarray, mu: np.ndarray, s0: np.ndarray) -> None:
         self.dofs = np.ascontiguousarray(dofs, dtype=np.int32)
@@ -165,44 +167,34 @@ def _nodal_mass(indptr, indices, data, node_dofs, x, X, y):  # pragma: no cover 
                 y[d] += a
 
 
+def expanded_scalar_mass(scalar: sp.csr_matrix, node_dofs: np.ndarray, n: int) -> sp.csr_matrix:
+    """The solids' mass over the free dofs from their scalar node mass: P^T (M_scalar (x) I3) P."""
+    flat = np.asarray(node_dofs).ravel()  # node-major: 3 node + component
+    where = np.flatnonzero(flat >= 0)
+    P = sp.csr_matrix((np.ones(where.size), (where, flat[where])), shape=(flat.size, n))
+    return (P.T @ sp.kron(scalar, sp.identity(3), format="csr") @ P).tocsr()
+
+
 class NodalMass:
     """M x with the solids' mass as one scalar matrix over node pairs (each of x, y, z sees the
-    same mass, M_solid = M_scalar (x) I3); ``rest`` (sparse: the rail's and whatever else M
-    holds) is added by SciPy. Each free dof belongs to one node and component, so the parallel
+    same mass, M_solid = M_scalar (x) I3) plus ``rest``, the sparse remainder of M (the rail's),
+    by SciPy over its few rows. Each free dof belongs to one node and component, so the parallel
     rows never write the same entry."""
 
-    def __init__(self, scalar: sp.csr_matrix, node_dofs: np.ndarray, n: int) -> None:
+    def __init__(self, scalar: sp.csr_matrix, node_dofs: np.ndarray, rest: sp.csr_matrix) -> None:
         scalar = sp.csr_matrix(scalar)
         scalar.sort_indices()
         self.indptr = scalar.indptr.astype(np.int64)
         self.indices = scalar.indices.astype(np.int32)
         self.data = np.ascontiguousarray(scalar.data, dtype=float)
         self.node_dofs = np.ascontiguousarray(node_dofs, dtype=np.int64)
-        self.n = n
-        self.rest = sp.csr_matrix((n, n))
-        self._X = np.zeros((node_dofs.shape[0], 3))
-
-    def as_matrix(self) -> sp.csr_matrix:
-        """The solids' part as a matrix over the free dofs: P^T (M_scalar (x) I3) P."""
-        nodes = self.node_dofs.shape[0]
-        scalar = sp.csr_matrix((self.data, self.indices, self.indptr), shape=(nodes, nodes))
-        where = np.flatnonzero(self.node_dofs.ravel() >= 0)  # node-major: 3 node + component
-        P = sp.csr_matrix((np.ones(where.size), (where, self.node_dofs.ravel()[where])), shape=(3 * nodes, self.n))
-        return (P.T @ sp.kron(scalar, sp.identity(3), format="csr") @ P).tocsr()
-
-    @property
-    def rest(self) -> sp.csr_matrix:
-        return self._rest
-
-    @rest.setter
-    def rest(self, R: sp.spmatrix) -> None:
-        R = sp.csr_matrix(R)
-        self._rest = R
-        self._rest_rows = np.flatnonzero(np.diff(R.indptr))  # only these rows: the rail's few
-        self._rest_of_rows = R[self._rest_rows]
+        self.rest = sp.csr_matrix(rest)
+        self._rest_rows = np.flatnonzero(np.diff(self.rest.indptr))
+        self._rest_of_rows = self.rest[self._rest_rows]
+        self._X = np.zeros((self.node_dofs.shape[0], 3))
 
     def product(self, x: np.ndarray) -> np.ndarray:
-        y = np.zeros(self.n)
+        y = np.zeros(self.rest.shape[0])
         y[self._rest_rows] = self._rest_of_rows @ x
         _nodal_mass(self.indptr, self.indices, self.data, self.node_dofs, np.ascontiguousarray(x, dtype=float),
                     self._X, y)

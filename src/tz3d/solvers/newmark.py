@@ -119,11 +119,11 @@ def mass_product(system: TrackSystem, M: sp.csr_matrix):
     solid = system.solid
     if solid is None or getattr(solid, "scalar_mass", None) is None:
         return M.__matmul__
-    from tz3d.solvers.fused import NodalMass
+    from tz3d.solvers.fused import NodalMass, expanded_scalar_mass
 
-    mass = NodalMass(solid.scalar_mass, solid.index[solid.nodal_dofs].T, M.shape[0])
-    mass.rest = sparse_rest(M, [(1.0, mass.as_matrix())], rtol=1e-12)
-    return mass.product if mass.rest.nnz < M.nnz // 10 else M.__matmul__
+    node_dofs = solid.index[solid.nodal_dofs].T  # (n_nodes, 3) free dof, -1 where constrained
+    rest = sparse_rest(M, [(1.0, expanded_scalar_mass(solid.scalar_mass, node_dofs, M.shape[0]))], rtol=1e-12)
+    return NodalMass(solid.scalar_mass, node_dofs, rest).product if rest.nnz < M.nnz // 10 else M.__matmul__
 
 
 def elements_along(system: TrackSystem, x_lo: float, x_hi: float) -> np.ndarray:

@@ -259,6 +259,63 @@ def bare_back_substitution(system, dt: float, repeat: int = 10) -> float:
     return best
 
 
+FLOOR_EVERY = 10  # steps between the bare back-substitutions timed inside a pass-by
+
+
+class InterleavedFloor:
+    """The floor of a step at the step's own moments. The pass-by's Newmark factor is wrapped:
+    every FLOOR_EVERY-th step, just before its predictor solve, two more back-substitutions of
+    the same factor are timed on a fixed right-hand side (the track's gravity load). The first
+    follows the step's other work, as the predictor's own solve does ("after work"); the second
+    follows the first, as in a loop of bare solves ("alone"), and is the floor of the ratio. The
+    predictor solves are timed too. This machine's back-substitution drifts by 20-30 % within
+    minutes (37-49 ms in one hour of the fifteenth session), so a floor measured only before or
+    after the pass-by is not the one its steps ran against. The step time is the loop's time less
+    the inserted solves. Benchmark instrumentation only: the product is not changed."""
+
+    def __init__(self, rhs: np.ndarray, every: int = FLOOR_EVERY) -> None:
+        self.rhs, self.every = rhs, every
+        self.after_work: list[float] = []
+        self.alone: list[float] = []
+        self.predictor: list[float] = []
+
+    def inserted_s(self) -> float:
+        return float(np.sum(self.after_work) + np.sum(self.alone))
+
+    def __enter__(self) -> InterleavedFloor:
+        import tz3d.solvers.newmark as newmark
+
+        self._module, self._factorize = newmark, newmark.factorize
+
+        def factorize(*args, **kwargs):
+            lu = self._factorize(*args, **kwargs)
+            solve = lu.solve
+
+            def timed_solve(b, *a, **k):
+                if np.ndim(b) != 1:  # the rail and contact columns: multi-RHS blocks
+                    return solve(b, *a, **k)
+                if len(self.predictor) % self.every == 0:
+                    t0 = time.perf_counter()
+                    solve(self.rhs)
+                    t1 = time.perf_counter()
+                    solve(self.rhs)
+                    self.after_work.append(t1 - t0)
+                    self.alone.append(time.perf_counter() - t1)
+                t0 = time.perf_counter()
+                out = solve(b, *a, **k)
+                self.predictor.append(time.perf_counter() - t0)
+                return out
+
+            lu.solve = timed_solve
+            return lu
+
+        newmark.factorize = factorize
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._module.factorize = self._factorize
+
+
 def passby3d_child(mesh_size: float, dt: float) -> dict:
     import resource
 
@@ -268,20 +325,26 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     t0 = time.perf_counter()
     system = assemble(site, "3d", mesh_size=mesh_size)
     t_asm = time.perf_counter() - t0
-    # the floor, before and after the pass-by (this machine's speed drifts within minutes): the
-    # smaller of the two, so that the ratio is not flattered by a slow moment
+    # the floor as in earlier sessions too: the best of ten alone, before and after the pass-by
     bare_before = bare_back_substitution(system, dt)
     t0 = time.perf_counter()
-    ds = simulate_passby(site, "3d", system=system, dt=dt)
+    with InterleavedFloor(np.array(system.f_gravity)) as fl:
+        ds = simulate_passby(site, "3d", system=system, dt=dt)
     t_run = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds2 = simulate_passby(site, "2d", dt=dt)
     t_2d = time.perf_counter() - t0
     bare_after = bare_back_substitution(system, dt)
-    return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": ds.attrs["steps"], "dt_s": dt,
-            "assembly_s": t_asm, "passby_s": t_run, "passby_2d_s": t_2d, "bare_solve_s": min(bare_before, bare_after),
-            "bare_before_s": bare_before, "bare_after_s": bare_after,
-            "step_s": ds.attrs["step_loop_wall_time_s"] / ds.attrs["steps"],
+    steps = ds.attrs["steps"]
+    inserted = fl.inserted_s()
+    return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": steps, "dt_s": dt,
+            "assembly_s": t_asm, "passby_s": t_run - inserted, "passby_2d_s": t_2d,
+            "bare_solve_s": min(bare_before, bare_after), "bare_before_s": bare_before, "bare_after_s": bare_after,
+            "step_s": (ds.attrs["step_loop_wall_time_s"] - inserted) / steps,
+            "floor_mean_s": float(np.mean(fl.alone)), "floor_median_s": float(np.median(fl.alone)),
+            "floor_p10_p90_s": np.percentile(fl.alone, [10, 90]).tolist(), "floor_samples": len(fl.alone),
+            "after_work_mean_s": float(np.mean(fl.after_work)),
+            "predictor_solve_mean_s": float(np.mean(fl.predictor)),
             "peak_s5_force_3d": float(ds.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_s5_force_2d": float(ds2.sleeper_ballast_force.sel(sleeper=5).max()),
             "peak_memory_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2}
@@ -469,11 +532,15 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
             continue
         d = json.loads(r.stdout.strip().splitlines()[-1])
         rows.append((f"3D pass-by, 48 m, h={h:g} m, {d['dofs']} dofs, dt {dt * 1e3:g} ms", d["passby_s"], "< 900 s at 0.15 m",
-                     f"{d['steps']} steps: a step {d['step_s']:.3f} s, {d['passby_s'] / d['steps']:.3f} s with the "
-                     f"set-up; bare back-substitution {d['bare_solve_s']:.3f} s (before the pass-by "
-                     f"{d['bare_before_s']:.3f}, after {d['bare_after_s']:.3f}): a step "
-                     f"{d['step_s'] / d['bare_solve_s']:.2f}x, with the set-up "
-                     f"{d['passby_s'] / d['steps'] / d['bare_solve_s']:.2f}x (target 1.3x); assembly {d['assembly_s']:.0f} s; "
+                     f"{d['steps']} steps: a step {d['step_s']:.4f} s ({d['passby_s'] / d['steps']:.4f} s with the "
+                     f"set-up); the same factor's bare back-substitution, timed every {FLOOR_EVERY} steps among them: "
+                     f"mean {d['floor_mean_s']:.4f} s (median {d['floor_median_s']:.4f}, 10-90 % "
+                     f"{d['floor_p10_p90_s'][0]:.4f}-{d['floor_p10_p90_s'][1]:.4f}, {d['floor_samples']} solves; "
+                     f"right after a step's work {d['after_work_mean_s']:.4f}, the predictor's own "
+                     f"{d['predictor_solve_mean_s']:.4f}): a step {d['step_s'] / d['floor_mean_s']:.2f}x "
+                     f"(target 1.3x), with the set-up {d['passby_s'] / d['steps'] / d['floor_mean_s']:.2f}x; against "
+                     f"the best of ten alone ({d['bare_before_s']:.4f} before, {d['bare_after_s']:.4f} after) "
+                     f"{d['step_s'] / d['bare_solve_s']:.2f}x; assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
                      f"peak {d['peak_memory_gb']:.1f} GB"))
     return rows

@@ -85,7 +85,10 @@ def test_the_split_inertia_predictor_gives_the_same_histories(small, monkeypatch
         runs.append(simulate_passby_system(sys_k, veh, irr, x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=obs))
     a = runs[0]
     assert made[0].eager and all(c.block.shape[0] > 0 and c.rows_used > 0 for c in made[1:3])  # prefetched, added
-    assert made[3].block.shape[0] == 0 and made[3].used > 0  # no prefetch: the columns came lazily
+    # no reach: only the elements open from the start are prefetched, the others come lazily
+    open0 = np.flatnonzero(runs[3].unilateral_d[0] <= system.unilateral.gap)
+    assert open0.size and np.array_equal(np.flatnonzero(made[3].block_row >= 0), open0)
+    assert len(made[3].cols) > open0.size
     for b in runs[1:]:
         assert np.max(np.abs(a.observed - b.observed)) <= 1e-9 * np.max(np.abs(a.observed))
         assert np.max(np.abs(a.wheel_rail_force - b.wheel_rail_force)) <= 1e-9 * np.max(a.wheel_rail_force)

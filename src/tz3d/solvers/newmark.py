@@ -281,8 +281,6 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     F_hist = np.empty((n_steps + 1, 4))
     q_hist = np.empty((n_steps + 1, 8))
     wx = vehicle.positions(x_lead)
-    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper,
-                        prefetch=elements_along(system, wx.min() - PREFETCH_REACH_M, wx.max() + PREFETCH_REACH_M))
 
     # record only the dofs the observations read; observe once at the end
     obs_cols = np.unique(observe.indices) if n_obs else np.zeros(0, dtype=int)
@@ -302,6 +300,11 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     record(0, d_cur, dv_cur)
     closed0 = d_cur > gap
     active = np.flatnonzero(~closed0)  # elements whose correction is not zero: the open ones
+    # prefetched: the sleepers along the wheels' path and the elements open from the start (a
+    # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
+    along = elements_along(system, wx.min() - PREFETCH_REACH_M, wx.max() + PREFETCH_REACH_M)
+    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper,
+                        prefetch=np.union1d(along, active))
     r_act = np.zeros(active.size)
     total_iter = 0
     shape = system.rail.shape

@@ -733,12 +733,20 @@ def bench_settlement3d() -> list[tuple[str, float, str, str]]:
     out = Path(__file__).parent / "out" / "settlement3d"
     out.mkdir(parents=True, exist_ok=True)
     t3, ds3 = timed(lambda: settle_3d_loop(site, 12.0, out, log=lambda m: print(m, flush=True)), repeat=1)
+    # baseline in the same run: the loop's first two steps with a set-up made anew for each pass-by
+    t_base, base = timed(lambda: settle_3d_loop(site, 12.0, None, max_steps=2, reuse_setup=False,
+                                                log=lambda m: print("baseline:", m, flush=True)), repeat=1)
     ds2 = accumulate_settlement(site, 12.0)
     rows = []
     steps = json.loads(ds3.attrs["passby_wall_times_s"])
+    base_steps = json.loads(base.attrs["passby_wall_times_s"])
+    same = float(np.max(np.abs(base.settlement.values - ds3.settlement.values[:3])))
     rows.append(("3D settlement loop to 12 MGT, default mesh", t3, "< 3600 s, >= 6 steps",
                  f"{ds3.attrs['steps']} steps at {', '.join(f'{v:.3g}' for v in ds3.traffic_mgt.values[1:])} MGT; "
                  f"pass-bys {', '.join(f'{v:.0f}' for v in steps)} s ({ds3.attrs['passbys_this_run']} in this run)"))
+    rows.append(("baseline: its first 2 steps, each pass-by with its own set-up", t_base, "-",
+                 f"pass-bys {', '.join(f'{v:.0f}' for v in base_steps)} s against {steps[0]:.0f}, {steps[1]:.0f} s "
+                 f"with the set-up kept; the same settlement to {same:.1e} m"))
     for s in (5, 11):
         a3 = ds3.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values * 1e3
         a2 = ds2.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values * 1e3

@@ -95,6 +95,46 @@ def test_the_split_inertia_predictor_gives_the_same_histories(small, monkeypatch
         assert np.max(np.abs(a.unilateral_d - b.unilateral_d)) <= 1e-9 * np.max(np.abs(a.unilateral_d))
 
 
+def test_a_kept_set_up_gives_a_fresh_pass_by_of_other_gaps(small, monkeypatch):
+    """PassbyReuse (the 3D settlement loop's): a second pass-by over the same matrices with other
+    contact gaps (a 2 mm void under the sleeper the leading wheel passes) makes no factor, rail
+    or contact columns of its own and gives the histories of a fresh pass-by of that system;
+    other matrices drop what is held and make their own."""
+    import dataclasses
+
+    from tz3d.solvers import newmark
+
+    site, system = small
+    # the fine-mesh path: the Rayleigh split, prefetched and lazy contact columns
+    monkeypatch.setattr(newmark, "SPLIT_INERTIA_DOFS", 0)
+    monkeypatch.setattr(newmark, "EAGER_CONTACT_COLUMNS", 0)
+    factors, columns = [], []
+    real_factorize, real_rail_columns = newmark.factorize, newmark.rail_columns
+    monkeypatch.setattr(newmark, "factorize", lambda *a, **k: factors.append(1) or real_factorize(*a, **k))
+    monkeypatch.setattr(newmark, "rail_columns", lambda *a: columns.append(1) or real_rail_columns(*a))
+    veh, irr = build_vehicle(site), build_irregularity(site)
+    uni, pr = system.unilateral, system.probes
+    voided_sleeper = pr.sleeper[np.argmin(np.abs(pr.sleeper_x - 4.5))]
+    assert voided_sleeper > 0
+    voided = system.with_gap(uni.gap + np.where(uni.sleeper == voided_sleeper, 2e-3, 0.0))
+    kw = dict(x_lead_start=5.0, x_lead_end=4.0, dt=4e-3, observe=system.rail.shape_matrix(np.array([4.5]), system.n_dof))
+    reuse = newmark.PassbyReuse()
+    first = simulate_passby_system(system, veh, irr, reuse=reuse, **kw)
+    kept = simulate_passby_system(voided, veh, irr, reuse=reuse, **kw)
+    assert (len(factors), len(columns), reuse.reused) == (1, 1, 1)
+    fresh = simulate_passby_system(voided, veh, irr, **kw)
+    assert (len(factors), len(columns)) == (2, 2)
+    under = uni.sleeper == voided_sleeper
+    assert (kept.unilateral_d[:, under] <= voided.unilateral.gap[under]).any()  # the void is open at times
+    assert np.max(np.abs(kept.wheel_rail_force - first.wheel_rail_force)) > 1e-3 * site.wheel_load_n
+    for name in ("observed", "wheel_rail_force", "unilateral_d", "vehicle"):
+        a, b = getattr(kept, name), getattr(fresh, name)
+        assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(b)), name
+    other = dataclasses.replace(voided, K=voided.K.copy())  # equal values, another matrix
+    simulate_passby_system(other, veh, irr, reuse=reuse, **kw)
+    assert (len(factors), reuse.reused) == (3, 1)
+
+
 def test_the_rayleigh_rest_is_c_less_its_rayleigh_part(small):
     """D = C - alpha M - beta K keeps only the entries that are not round-off: sparser than C,
     and equal to the difference to 1e-9 of the entries' scale."""

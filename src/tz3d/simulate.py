@@ -53,15 +53,17 @@ def passby_span(site: Site) -> tuple[float, float]:
 def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
                     dt: float | None = None, x_lead_end: float | None = None,
                     progress: Callable[[int, int], None] | None = None, frames: int = 0,
-                    rail_points: tuple[float, ...] = ()) -> xr.Dataset:
+                    rail_points: tuple[float, ...] = (), reuse=None) -> xr.Dataset:
     """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset.
 
     ``x_lead_end`` stops the run early (leading-wheel x); default: ``lead_out_m`` before the
     slab-side rail end. ``rail_points`` (x in m) adds the rail displacement and moment there
     (``rail_displacement_at_point``, ``rail_bending_moment_at_point``, coordinate ``point_x``),
-    for sensors given by x rather than by sleeper. The 3D model adds the sleeper-centre displacement, the element stresses
-    p_ini, q_ini, p_am, q_am of the geomaterials and, with ``frames`` > 0, that many snapshots
-    of the nodal displacement increment (for renders).
+    for sensors given by x rather than by sleeper. The 3D model adds the sleeper-centre
+    displacement, the element stresses p_ini, q_ini, p_am, q_am of the geomaterials and, with
+    ``frames`` > 0, that many snapshots of the nodal displacement increment (for renders).
+    ``reuse`` (``newmark.PassbyReuse``) keeps the time integration's set-up for the next pass-by
+    over the same matrices (the 3D settlement loop).
     """
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
@@ -97,7 +99,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         observe = sp.vstack([observe, observer.rows]).tocsr()
     h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
                                beta=a.newmark_beta, gamma=a.newmark_gamma, observe=observe,
-                               observe_acc=sel, progress=progress, on_step=observer)
+                               observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
     o = h.observed
     parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
         ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",

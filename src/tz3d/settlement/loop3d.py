@@ -96,10 +96,13 @@ def _load(path: Path, digest: str) -> dict | None:
 def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: float | None = None,
                    dt: float | None = None, system=None, progress: Callable[[int, int], None] | None = None,
                    log: Callable[[str], None] = print, restart: bool = False,
-                   max_steps: int = MAX_STEPS_3D) -> xr.Dataset:
+                   max_steps: int = MAX_STEPS_3D, reuse_setup: bool = True) -> xr.Dataset:
     """``tz3d settle --model 3d``: the iterative stress-based loop to ``traffic_mgt``; the result
-    has the 2D loop's schema (``settlement(traffic_mgt, sleeper)`` at the steps' traffic levels)."""
+    has the 2D loop's schema (``settlement(traffic_mgt, sleeper)`` at the steps' traffic levels).
+    ``reuse_setup``: the pass-bys share one time-integration set-up (``newmark.PassbyReuse``);
+    False makes it anew for each (the benchmark's baseline)."""
     from tz3d.simulate import assemble, simulate_passby
+    from tz3d.solvers.newmark import PassbyReuse
 
     if not (traffic_mgt > 0 and np.isfinite(traffic_mgt)):
         raise SiteError(f"traffic_mgt = {traffic_mgt!r} is outside the allowed range (0, inf) MGT")
@@ -130,6 +133,9 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_siz
             f"({hist['cycles'][-1] / scale:.3g} MGT) from {ckpt}")
     fields = None if saved is None else {k[6:]: saved[k] for k in saved if k.startswith("field_")}
     passbys = 0
+    # the steps' pass-bys differ in the contact gaps only: the Newmark factor, the rail and contact
+    # columns and the predictor's products are made once for the loop (docs/solvers.md)
+    reuse = PassbyReuse() if reuse_setup else None
     while True:
         cycles = float(hist["cycles"][-1])
         step = len(hist["cycles"]) - 1
@@ -137,7 +143,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_siz
             break
         t_pb = time.perf_counter()
         settled = settled_system(system, gap0, np.asarray(hist["settlement"][-1]))
-        pb = simulate_passby(site, "3d", system=settled, dt=dt, progress=progress)
+        pb = simulate_passby(site, "3d", system=settled, dt=dt, progress=progress, reuse=reuse)
         passbys += 1
         E, denom = passby_strain(site, pb, [np.inf])  # the asymptote at this pass-by's stresses
         E = E[0]

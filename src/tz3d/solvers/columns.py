@@ -110,7 +110,9 @@ class ContactColumns:
             self.have[blk] = True
         self._last = None
 
-    def _ensure(self, active: np.ndarray) -> None:
+    def ensure(self, active: np.ndarray) -> None:
+        """Compute the columns of ``active`` that are missing (lazy: with every element of their
+        sleepers and PREFETCH_SLEEPERS neighbours on either side)."""
         missing = active[~self.have[active]]
         if missing.size and self.groups is not None:
             g = np.unique(self.groups[missing])
@@ -136,7 +138,7 @@ class ContactColumns:
 
     def subtract_into(self, active: np.ndarray, r: np.ndarray, out: np.ndarray) -> None:
         """out -= A^-1 B_active r, in place (one axpy per column)."""
-        self._ensure(active)
+        self.ensure(active)
         if self.eager:
             out -= self.cols[:, active] @ r
             return
@@ -149,7 +151,7 @@ class ContactColumns:
         gathering the (nb, |active|) columns anew took 37 ms per call at the default mesh."""
         if self._last is not None and np.array_equal(self._last[0], active):
             return self._last[1]
-        self._ensure(active)
+        self.ensure(active)
         out = self.S_cols[np.ix_(active, active if self.eager else self.slot[active])]
         self._last = (active.copy(), out)
         return out
@@ -159,7 +161,7 @@ class ContactColumns:
         computed ones (each a contiguous column; about 52 of 1 000 in a default-mesh pass-by,
         where the product over all computed columns read 11 MB a call), else one product over
         all of them (no gather)."""
-        self._ensure(active)
+        self.ensure(active)
         if self.eager:
             return self.S_cols[:, active] @ r
         if 4 * active.size < self.used:

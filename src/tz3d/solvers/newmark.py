@@ -151,6 +151,34 @@ def initial_state(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity,
     return st.u, vehicle.static_state(z_w), P
 
 
+class PassbyReuse:
+    """Opt-in: the parts of a pass-by's set-up that depend only on K, M, C, the Newmark
+    constants and the backend (the factor of K_eff, the rail columns, the predictor's Rayleigh
+    rest and mass product, the contact columns), kept for the next pass-by over the same
+    matrices. The 3D settlement loop changes only the contact gaps between its pass-bys (a
+    column K_eff^-1 B_j does not depend on them). Holding these keeps the factor and the columns
+    in memory between pass-bys, so only a caller that runs several pass-bys of one system asks
+    for it; a pass-by over other matrices drops what is held before it makes its own (never two
+    sets at once)."""
+
+    def __init__(self) -> None:
+        self._matrices: tuple = ()
+        self._constants: tuple = ()
+        self.parts: dict = {}
+        self.reused = 0  # pass-bys that found their set-up here
+
+    def parts_for(self, matrices: tuple, constants: tuple) -> dict:
+        """The held parts when ``matrices`` are the same objects and ``constants`` equal, else
+        an emptied dict for the caller to fill."""
+        same = len(matrices) == len(self._matrices) and all(a is b for a, b in zip(matrices, self._matrices, strict=True))
+        if same and constants == self._constants:
+            self.reused += 1
+            return self.parts
+        self.parts.clear()  # the old factor goes before the new one is made
+        self._matrices, self._constants = matrices, constants
+        return self.parts
+
+
 SPLIT_INERTIA_DOFS = 20_000  # above this many dofs the predictor multiplies M and C separately (predictor())
 
 
@@ -160,14 +188,15 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
                            progress: Callable[[int, int], None] | None = None,
                            backend: str | None = None,
                            on_step: Callable[[int, np.ndarray], None] | None = None,
-                           loop: str = "auto") -> PassbyHistory:
+                           loop: str = "auto", reuse: PassbyReuse | None = None) -> PassbyHistory:
     """Integrate the coupled vehicle-track system while the vehicle moves at constant speed.
 
     ``on_step(k, u)`` is called after every step with the track displacement (read-only; e.g.
     the 3D model's running maxima of the element stresses). ``loop``: "compiled" runs the steps
     in the compiled kernel (``newmark_kernel``: a banded system, every contact column computed
     at once, no ``on_step``), "python" in the interpreted loop, "auto" compiled where it applies
-    (the 2D model).
+    (the 2D model). ``reuse`` (:class:`PassbyReuse`) keeps the set-up for the next pass-by over
+    the same matrices (the interpreted loop only).
     """
     if backend is None:  # a beam model's matrices are narrow-banded after reordering; 3D: the system's solver
         backend = system.step_backend
@@ -176,7 +205,7 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     with blas_beside(backend):
         return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end, dt=dt, beta=beta,
                           gamma=gamma, observe=observe, observe_acc=observe_acc, progress=progress,
-                          backend=backend, on_step=on_step, loop=loop)
+                          backend=backend, on_step=on_step, loop=loop, reuse=reuse)
 
 
 LOOPS = ("auto", "compiled", "python")
@@ -185,25 +214,33 @@ LOOPS = ("auto", "compiled", "python")
 def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *, x_lead_start: float,
                x_lead_end: float, dt: float, beta: float, gamma: float, observe, observe_acc,
                progress: Callable[[int, int], None] | None, backend: str,
-               on_step: Callable[[int, np.ndarray], None] | None, loop: str = "auto") -> PassbyHistory:
+               on_step: Callable[[int, np.ndarray], None] | None, loop: str = "auto",
+               reuse: PassbyReuse | None = None) -> PassbyHistory:
     t0 = _time.perf_counter()
     n = system.n_dof
     nc = NewmarkConstants(dt, beta, gamma)
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M, C = system.K, system.M, system.C
-    K_eff = K + a0 * M + a1 * C
     uni = system.unilateral
     # the 2D model's steps run compiled (newmark_kernel), on one SuperLU factor for columns and steps
     compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
     if loop == "compiled" and not compilable:
         raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
     compiled = compilable and loop != "python"
+    held = {} if reuse is None or compiled else reuse.parts_for((K, M, C), (nc, backend, system.rayleigh))
+
+    def kept(name: str, make: Callable[[], object]):
+        if name not in held:
+            held[name] = make()
+        return held[name]
+
     if compiled:
         from tz3d.solvers.newmark_kernel import CompiledFactor, newmark_steps
 
-        lu = CompiledFactor(K_eff)
+        lu = CompiledFactor(K + a0 * M + a1 * C)
     else:
-        lu = factorize(K_eff, backend, **(system.solver_options if backend == system.backend else {}))
+        lu = kept("factor", lambda: factorize(K + a0 * M + a1 * C, backend,
+                                              **(system.solver_options if backend == system.backend else {})))
 
     # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
     # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
@@ -211,7 +248,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     rail_dofs = rail_dofs[rail_dofs >= 0]
     col_of = -np.ones(n, dtype=int)
     col_of[rail_dofs] = np.arange(rail_dofs.size)
-    GR_T = rail_columns(lu, n, rail_dofs)  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
+    GR_T = kept("rail_columns", lambda: rail_columns(lu, n, rail_dofs))  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
     GRR = GR_T[:, rail_dofs]  # rail-rail block
     B = uni.selector(n)
     top, bot = uni.dof_top, uni.dof_bottom
@@ -237,13 +274,14 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     u, v, acc = z[:n], z[n:2 * n], z[2 * n:]
     H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
         if n <= SPLIT_INERTIA_DOFS and not compiled else None
-    Mr, Cr = (M.tocsr(), C.tocsr()) if H is None else (None, None)
-    D = rayleigh_rest(K, M, C, *system.rayleigh) if H is None and not compiled and system.rayleigh else None
+    Mr, Cr = kept("csr", lambda: (M.tocsr(), C.tocsr())) if H is None else (None, None)
+    D = kept("rayleigh_rest", lambda: rayleigh_rest(K, M, C, *system.rayleigh)) \
+        if H is None and not compiled and system.rayleigh else None
     if D is not None:  # C = alpha M + beta K + D: the predictor's C product through K_eff (predictor())
         alpha, beta = system.rayleigh
         c_k = 1.0 + a1 * beta
         c_y, c_m, c_d = beta / c_k, alpha - beta * (a0 + a1 * alpha) / c_k, 1.0 / c_k
-        mass = mass_product(system, Mr)
+        mass = kept("mass_product", lambda: mass_product(system, Mr))
 
     def predictor() -> np.ndarray:
         """u_lin = K_eff^-1 (f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)): one matvec over
@@ -303,8 +341,10 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     # prefetched: the sleepers along the wheels' path and the elements open from the start (a
     # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
     along = elements_along(system, wx.min() - PREFETCH_REACH_M, wx.max() + PREFETCH_REACH_M)
-    cc = ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS, groups=uni.sleeper,
-                        prefetch=np.union1d(along, active))
+    prefetch = np.union1d(along, active)
+    cc = kept("contact_columns", lambda: ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS,
+                                                        groups=uni.sleeper, prefetch=prefetch))
+    cc.ensure(prefetch)  # kept columns: those this pass-by's prefetch adds (none when it has them all)
     r_act = np.zeros(active.size)
     total_iter = 0
     shape = system.rail.shape

@@ -108,10 +108,11 @@ def test_a_kept_set_up_gives_a_fresh_pass_by_of_other_gaps(small, monkeypatch):
     # the fine-mesh path: the Rayleigh split, prefetched and lazy contact columns
     monkeypatch.setattr(newmark, "SPLIT_INERTIA_DOFS", 0)
     monkeypatch.setattr(newmark, "EAGER_CONTACT_COLUMNS", 0)
-    factors, columns = [], []
-    real_factorize, real_rail_columns = newmark.factorize, newmark.rail_columns
+    factors, columns, contact = [], [], []
+    real_factorize, real_rail_columns, real_contact = newmark.factorize, newmark.rail_columns, newmark.ContactColumns
     monkeypatch.setattr(newmark, "factorize", lambda *a, **k: factors.append(1) or real_factorize(*a, **k))
     monkeypatch.setattr(newmark, "rail_columns", lambda *a: columns.append(1) or real_rail_columns(*a))
+    monkeypatch.setattr(newmark, "ContactColumns", lambda *a, **k: contact.append(1) or real_contact(*a, **k))
     veh, irr = build_vehicle(site), build_irregularity(site)
     uni, pr = system.unilateral, system.probes
     voided_sleeper = pr.sleeper[np.argmin(np.abs(pr.sleeper_x - 4.5))]
@@ -121,9 +122,9 @@ def test_a_kept_set_up_gives_a_fresh_pass_by_of_other_gaps(small, monkeypatch):
     reuse = newmark.PassbyReuse()
     first = simulate_passby_system(system, veh, irr, reuse=reuse, **kw)
     kept = simulate_passby_system(voided, veh, irr, reuse=reuse, **kw)
-    assert (len(factors), len(columns), reuse.reused) == (1, 1, 1)
+    assert (len(factors), len(columns), len(contact), reuse.reused) == (1, 1, 1, 1)
     fresh = simulate_passby_system(voided, veh, irr, **kw)
-    assert (len(factors), len(columns)) == (2, 2)
+    assert (len(factors), len(columns), len(contact)) == (2, 2, 2)
     under = uni.sleeper == voided_sleeper
     assert (kept.unilateral_d[:, under] <= voided.unilateral.gap[under]).any()  # the void is open at times
     assert np.max(np.abs(kept.wheel_rail_force - first.wheel_rail_force)) > 1e-3 * site.wheel_load_n

@@ -241,22 +241,22 @@ def bench_fe3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
-def bare_back_substitution(system, dt: float, repeat: int = 10) -> float:
+def bare_back_substitution(system, dt: float, repeat: int = 10) -> tuple[float, float]:
     """One back-substitution of the pass-by's Newmark matrix, alone (the floor of a step: issue
-    15 item 1), the best of ``repeat``."""
+    15 item 1): the best and the median of ``repeat``."""
     import numpy as np
 
     from tz3d.solvers.linear import blas_beside
 
     lu = system.factorize(system.K + (4 / dt**2) * system.M + (2 / dt) * system.C)
     b = np.array(system.f_gravity)
-    best = float("inf")
+    times = []
     with blas_beside(system.backend):
         for _ in range(repeat):
             t0 = time.perf_counter()
             lu.solve(b)
-            best = min(best, time.perf_counter() - t0)
-    return best
+            times.append(time.perf_counter() - t0)
+    return min(times), float(np.median(times))
 
 
 FLOOR_EVERY = 10  # steps between the bare back-substitutions timed inside a pass-by
@@ -326,7 +326,7 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     system = assemble(site, "3d", mesh_size=mesh_size)
     t_asm = time.perf_counter() - t0
     # the floor as in earlier sessions too: the best of ten alone, before and after the pass-by
-    bare_before = bare_back_substitution(system, dt)
+    bare_before, median_before = bare_back_substitution(system, dt)
     t0 = time.perf_counter()
     with InterleavedFloor(np.array(system.f_gravity)) as fl:
         ds = simulate_passby(site, "3d", system=system, dt=dt)
@@ -334,12 +334,13 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
     t0 = time.perf_counter()
     ds2 = simulate_passby(site, "2d", dt=dt)
     t_2d = time.perf_counter() - t0
-    bare_after = bare_back_substitution(system, dt)
+    bare_after, median_after = bare_back_substitution(system, dt)
     steps = ds.attrs["steps"]
     inserted = fl.inserted_s()
     return {"mesh_size_m": mesh_size, "dofs": system.n_dof, "steps": steps, "dt_s": dt,
             "assembly_s": t_asm, "passby_s": t_run - inserted, "passby_2d_s": t_2d,
             "bare_solve_s": min(bare_before, bare_after), "bare_before_s": bare_before, "bare_after_s": bare_after,
+            "bare_median_before_s": median_before, "bare_median_after_s": median_after,
             "step_s": (ds.attrs["step_loop_wall_time_s"] - inserted) / steps,
             "floor_mean_s": float(np.mean(fl.alone)), "floor_median_s": float(np.median(fl.alone)),
             "floor_p10_p90_s": np.percentile(fl.alone, [10, 90]).tolist(), "floor_samples": len(fl.alone),
@@ -539,7 +540,8 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
                      f"right after a step's work {d['after_work_mean_s']:.4f}, the predictor's own "
                      f"{d['predictor_solve_mean_s']:.4f}): a step {d['step_s'] / d['floor_mean_s']:.2f}x "
                      f"(target 1.3x), with the set-up {d['passby_s'] / d['steps'] / d['floor_mean_s']:.2f}x; against "
-                     f"the best of ten alone ({d['bare_before_s']:.4f} before, {d['bare_after_s']:.4f} after) "
+                     f"the best of ten alone ({d['bare_before_s']:.4f} before, {d['bare_after_s']:.4f} after; their medians "
+                     f"{d['bare_median_before_s']:.4f}, {d['bare_median_after_s']:.4f}) "
                      f"{d['step_s'] / d['bare_solve_s']:.2f}x; assembly {d['assembly_s']:.0f} s; "
                      f"2D at the same dt {d['passby_2d_s']:.2f} s: 3D/2D = {d['passby_s'] / d['passby_2d_s']:.0f}; "
                      f"peak {d['peak_memory_gb']:.1f} GB"))

@@ -152,10 +152,11 @@ def initial_state(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity,
 
 
 class PassbyReuse:
-    """Opt-in: the parts of a pass-by's set-up that depend only on K, M, C, the Newmark
-    constants and the backend (the factor of K_eff, the rail columns, the predictor's Rayleigh
-    rest and mass product, the contact columns), kept for the next pass-by over the same
-    matrices. The 3D settlement loop changes only the contact gaps between its pass-bys (a
+    """Opt-in: the parts of a pass-by's set-up that depend only on K, M, C, the rail, the
+    contact elements' dofs, the solid model, the Newmark constants and the backend (the factor
+    of K_eff, the rail columns, the predictor's Rayleigh rest and mass product, the contact
+    columns), kept for the next pass-by over the same objects (matched by identity; the
+    constants by equality). The 3D settlement loop changes only the contact gaps between its pass-bys (a
     column K_eff^-1 B_j does not depend on them). Holding these keeps the factor and the columns
     in memory between pass-bys, so only a caller that runs several pass-bys of one system asks
     for it; a pass-by over other matrices drops what is held before it makes its own (never two
@@ -168,8 +169,8 @@ class PassbyReuse:
         self.reused = 0  # pass-bys that found their set-up here
 
     def parts_for(self, matrices: tuple, constants: tuple) -> dict:
-        """The held parts when ``matrices`` are the same objects and ``constants`` equal, else
-        an emptied dict for the caller to fill."""
+        """The held parts when ``matrices`` (the objects the parts are made from) are the same
+        objects and ``constants`` equal, else an emptied dict for the caller to fill."""
         same = len(matrices) == len(self._matrices) and all(a is b for a, b in zip(matrices, self._matrices, strict=True))
         if same and constants == self._constants:
             self.reused += 1
@@ -227,7 +228,8 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     if loop == "compiled" and not compilable:
         raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
     compiled = compilable and loop != "python"
-    held = {} if reuse is None or compiled else reuse.parts_for((K, M, C), (nc, backend, system.rayleigh))
+    held = {} if reuse is None or compiled else reuse.parts_for(
+        (K, M, C, system.rail, uni.dof_top, uni.dof_bottom, uni.sleeper, system.solid), (nc, backend, system.rayleigh))
 
     def kept(name: str, make: Callable[[], object]):
         if name not in held:

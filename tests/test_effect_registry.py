@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from tests.test_fe3d_passby import SMALL as SMALL3D
-from tz3d.effects.registry import kinds
+from tz3d.params.contract import kinds
 from tz3d.params import Effect, default_site, parse_effect
 from tz3d.simulate import assemble, compute_receptance, compute_static, simulate_passby
 

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tz3d.effects.registry import get
 from tz3d.params import Effect, default_site
+from tz3d.params.contract import get
 
 KW0 = {"ballasted": {"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}}
 

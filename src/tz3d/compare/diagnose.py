@@ -30,13 +30,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare import evidence as ev
-from tz3d.compare.candidates import Proposal
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.predict import Fidelity, site_for_bundle
-from tz3d.effects.registry import get
-from tz3d.effects.registry import kinds as registered_kinds
+from tz3d.effects.proposals import Proposal
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Effect, Site
+from tz3d.params.contract import get
+from tz3d.params.contract import kinds as registered_kinds
 
 TOP_CONFOUNDED = 3  # nuisance factors refitted with each candidate: those its screening moved most ...
 TOP_NUISANCE = 1  # ... and the one the data is most sensitive to

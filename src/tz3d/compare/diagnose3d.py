@@ -33,9 +33,9 @@ from tz3d.compare.diagnose import NUISANCE_INTERVAL_PREFIX, Diagnosis, _typed, l
 from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, full_comparison
 from tz3d.compare.predict import Fidelity, Prediction, predict
-from tz3d.effects.registry import get
 from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
+from tz3d.params.contract import get
 
 N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D, at most
 RUNNER_UP_SHARE = 0.5  # a kind the 2D stage did not select is refitted if it removes this share of the best's 2D error

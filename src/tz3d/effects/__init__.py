@@ -1,15 +1,27 @@
 """The effects (``tz-effects/1``): one module per kind in :mod:`tz3d.effects.kinds`, each
-registering an :class:`~tz3d.effects.registry.EffectKind` with its keys and bounds, its
-meaning and signature, how it changes the 2D and the 3D model, and how the diagnosis looks
-for it. The assemblers, the diagnosis and the reports read the registry
-(:func:`tz3d.effects.registry.kinds`)."""
+registering an :class:`EffectKind` with its keys and bounds, its meaning and signature, how it
+changes the 2D and the 3D model's property tables, and how the diagnosis looks for it; and the
+proposal machinery the diagnosis asks the kinds for (:mod:`tz3d.effects.proposals`).
 
-from tz3d.effects.registry import EffectKind, KeySpec
+What a user's own kind needs is here: ``from tz3d.effects import EffectKind, KeySpec, register``
+(the contract itself lives at the bottom of the layers, in :mod:`tz3d.params.contract`).
+"""
 
-__all__ = ["EffectKind", "KeySpec", "describe_effects"]
+from tz3d.effects.catalogue import describe_effects
+from tz3d.params.contract import (
+    LEVELS,
+    PROPERTIES,
+    EffectKind,
+    KeySpec,
+    Solid3D,
+    Track2D,
+    get,
+    kinds,
+    load_effects_file,
+    register,
+    sleepers_location,
+    use_effects_files,
+)
 
-
-def describe_effects() -> str:
-    from tz3d.effects.catalogue import describe_effects as describe
-
-    return describe()
+__all__ = ["LEVELS", "PROPERTIES", "EffectKind", "KeySpec", "Solid3D", "Track2D", "describe_effects", "get", "kinds",
+           "load_effects_file", "register", "sleepers_location", "use_effects_files"]

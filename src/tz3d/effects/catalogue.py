@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tz3d.effects.registry import kinds
+from tz3d.params.contract import kinds
 
 
 def describe_effects() -> str:

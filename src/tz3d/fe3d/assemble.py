@@ -19,11 +19,11 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.effects.registry import EffectKind, SolidContact, SolidElements, get, kinds
 from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
-from tz3d.params.solid import MATERIALS, material
+from tz3d.params.contract import Solid3D, get, kinds, property_table
+from tz3d.params.solid import MATERIALS, at_rest_ratios, material
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 
@@ -321,13 +321,8 @@ def _match_nodes(p: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-7)
     return b[j]
 
 
-def acts_in_3d(kind: EffectKind) -> bool:
-    return not kind.refused_in_3d and any(h is not None for h in (kind.solid_elements, kind.solid_contact,
-                                                                  kind.irregularity))
-
-
 def supported_effects_3d() -> tuple[str, ...]:
-    return tuple(name for name, kind in kinds().items() if acts_in_3d(kind))
+    return tuple(name for name, kind in kinds().items() if kind.acts_in_3d)
 
 
 def _check_effects(site: Site) -> None:
@@ -335,34 +330,73 @@ def _check_effects(site: Site) -> None:
         kind = get(e.kind)
         if kind.refused_in_3d:
             raise ValueError(f"effect {e.kind!r} is {kind.in_3d}")
-        if not acts_in_3d(kind):
+        if not kind.acts_in_3d:
             raise ValueError(f"effect {e.kind!r} is not modelled in the 3D model yet; the 3D model takes "
                              f"{', '.join(supported_effects_3d())}")
 
 
-def element_modulus_factors(site: Site, tmesh: TransitionMesh) -> np.ndarray:
-    """Per element, the factor on its Young's modulus: from the site's effects that change the
-    support (soft and hard spots, wedges: their ``solid_elements``, given the SPOT_LAYERS
-    elements under the sleepers, y below half the sleeper length), and
-    solid3d.slab_support_modulus_factor on the sub-ballast and first soil layer under the base
-    slab. Ones without either."""
-    mesh = tmesh.mesh
-    out = np.ones(mesh.t.shape[1])
-    element_kinds = [(get(e.kind).solid_elements, e.parameters) for e in site.effects
-                     if get(e.kind).solid_elements is not None]
+@dataclass(frozen=True)
+class ContactNodes:
+    """The sleeper-ballast contact: sleeper-bottom nodes, their ballast-top partners, and the
+    tangential tie stiffness (the normal penalty before any effect changes it)."""
+
+    sleeper_node: np.ndarray
+    ballast_node: np.ndarray
+    tie_stiffness: np.ndarray
+
+
+def solid_properties(site: Site, tmesh: TransitionMesh, lay) -> tuple[Solid3D, ContactNodes]:
+    """Every per-element property of the 3D model (the contract's Solid3D table), then changed
+    by the site's effects (each kind's ``solid_3d``):
+
+    - each element's Young's modulus factor: solid3d.slab_support_modulus_factor on the
+      sub-ballast and first soil layer under the base slab, one elsewhere;
+    - the sleeper-ballast contact: normal penalty k = factor * E_ballast * A_node / h_element
+      (with solid3d's under-sleeper pad in series), no damping, no gap;
+    - the rail pads, one per rail seat (ballasted and slab).
+    """
+    mesh, geom = tmesh.mesh, tmesh.geometry
+    p = mesh.p
+    centre = p[:, mesh.t].mean(axis=1)  # element centres (3, ne)
+    material_index = tmesh.material_of_element
+    factor = np.ones(mesh.t.shape[1])
     slab_factor = site.solid3d.slab_support_modulus_factor
-    if not element_kinds and slab_factor == 1.0:
-        return out
-    c = mesh.p[:, mesh.t].mean(axis=1)  # element centres (3, ne)
     if slab_factor != 1.0:  # the base slab's support
-        below = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in ("sub_ballast", "soil_1")])
-        out[below & (c[0] < 0) & (c[1] <= site.solid3d.base_slab_half_width_m + 1e-9)] *= slab_factor
-    layers = np.isin(tmesh.material_of_element, [MATERIALS.index(m) for m in SPOT_LAYERS])
-    ctx = SolidElements(out, c, layers & (c[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9),
-                        site.layout.sleeper_spacing_m)
-    for apply, params in element_kinds:  # soft and hard spots, wedges: as each kind's registry entry says
-        apply(params, ctx)
-    return out
+        below = np.isin(material_index, [MATERIALS.index(m) for m in ("sub_ballast", "soil_1")])
+        factor[below & (centre[0] < 0) & (centre[1] <= site.solid3d.base_slab_half_width_m + 1e-9)] *= slab_factor
+    support = np.isin(material_index, [MATERIALS.index(m) for m in SPOT_LAYERS]) & (
+        centre[1] <= site.solid3d.sleeper_length_m / 2 + 1e-9)
+
+    # sleeper-ballast contact: sleeper bottom nodes against the coincident ballast-top nodes
+    areas = nodal_areas(mesh, tmesh.boundaries["contact"])
+    sl_nodes = np.unique(mesh.facets[:, tmesh.boundaries["contact"]])
+    ballast_nodes = np.unique(mesh.t[:, material_index == MATERIALS.index("ballast")])
+    ballast_top = ballast_nodes[np.abs(p[2, ballast_nodes]) < 1e-9]
+    partner = _match_nodes(p, sl_nodes, ballast_top) if sl_nodes.size else np.zeros(0, dtype=int)
+    h_below = geom.layer_divisions[0][0] * (geom.layer_depths[1] - geom.layer_depths[0])
+    E_ballast = material(site.materials3d, "ballast")["youngs_modulus_pa"]
+    k_n = site.solid3d.contact_penalty_factor * E_ballast * areas[sl_nodes] / h_below
+    sleeper_of_node = _sleeper_of(p[0, sl_nodes], geom)
+    k_usp = site.solid3d.under_sleeper_pad_stiffness_n_per_m
+    if k_usp > 0:  # pads in series with the penalty, spread over each sleeper by tributary area
+        share = areas[sl_nodes] / np.bincount(sleeper_of_node, areas[sl_nodes])[sleeper_of_node]
+        k_n = 1.0 / (1.0 / k_n + 1.0 / (k_usp * share))
+
+    ballasted = lay.sleeper > 0
+    k_rp = np.where(ballasted, site.ballasted.rail_pad_stiffness_n_per_m, site.slab.rail_pad_stiffness_n_per_m)
+    c_rp = np.where(ballasted, site.ballasted.rail_pad_damping_ns_per_m, site.slab.rail_pad_damping_ns_per_m)
+    table = Solid3D(
+        elements=property_table("3d", "elements", {"modulus_factor": factor}),
+        contact=property_table("3d", "contact", {"k": k_n, "c": np.zeros_like(k_n), "gap": np.zeros(sl_nodes.size)},
+                               p[0, sl_nodes]),
+        rail_pads=property_table("3d", "rail_pads", {"k": k_rp, "c": c_rp}, lay.sleeper_x),
+        centre=centre, material=np.asarray(MATERIALS)[material_index], support=support,
+        contact_area=areas[sl_nodes], contact_sleeper=sleeper_of_node, rail_pad_sleeper=lay.sleeper,
+        spacing=site.layout.sleeper_spacing_m)
+    for e in site.effects:  # as each kind's entry says
+        if (apply := get(e.kind).solid_3d) is not None:
+            apply(e.parameters, table)
+    return table, ContactNodes(sl_nodes, partner, k_n)
 
 
 _SOLID_CACHE: dict = {}
@@ -392,7 +426,9 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     geom = tmesh.geometry
     if progress:
         progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
-    factors = element_modulus_factors(site, tmesh)
+    lay = build_layout(site)
+    props3d, cn = solid_properties(site, tmesh, lay)
+    factors = props3d.elements["modulus_factor"]
     absorbing = ("lateral", "end_slab", "end_ballasted")
     spring = None
     if site.solid3d.bottom_boundary == "viscous_spring":  # the half-space below the model's bottom
@@ -404,28 +440,11 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     t = Triplets()
     t.n = n_solid
 
-    # sleeper-ballast contact: sleeper bottom nodes against the coincident ballast-top nodes
-    contact_facets = tmesh.boundaries["contact"]
-    areas = nodal_areas(mesh, contact_facets)
-    ballast_k = MATERIALS.index("ballast")
-    sl_nodes = np.unique(mesh.facets[:, contact_facets])
-    ballast_nodes = np.unique(mesh.t[:, tmesh.material_of_element == ballast_k])
-    ballast_top = ballast_nodes[np.abs(p[2, ballast_nodes]) < 1e-9]
-    partner = _match_nodes(p, sl_nodes, ballast_top) if sl_nodes.size else np.zeros(0, dtype=int)
-    h_below = geom.layer_divisions[0][0] * (geom.layer_depths[1] - geom.layer_depths[0])
-    k_n = site.solid3d.contact_penalty_factor * props["ballast"]["youngs_modulus_pa"] * areas[sl_nodes] / h_below
-    sleeper_of_node = _sleeper_of(p[0, sl_nodes], geom)
-    k_usp = site.solid3d.under_sleeper_pad_stiffness_n_per_m
-    if k_usp > 0:  # pads in series with the penalty, spread over each sleeper by tributary area
-        share = areas[sl_nodes] / np.bincount(sleeper_of_node, areas[sl_nodes])[sleeper_of_node]
-        k_n = 1.0 / (1.0 / k_n + 1.0 / (k_usp * share))
+    sl_nodes, partner = cn.sleeper_node, cn.ballast_node
     for axis in (0, 1):  # tangential ties
-        t.spring(nodal[axis, sl_nodes], nodal[axis, partner], k_n, np.zeros_like(k_n))
-    contact = SolidContact(k_n, np.zeros_like(k_n), np.zeros(sl_nodes.size), areas[sl_nodes], sleeper_of_node)
-    for e in site.effects:  # added pads (in series), voids (gaps): as each kind's registry entry says
-        if (apply := get(e.kind).solid_contact) is not None:
-            apply(e.parameters, contact)
-    k_n, c_n, gap = contact.k, contact.c, contact.gap
+        t.spring(nodal[axis, sl_nodes], nodal[axis, partner], cn.tie_stiffness, np.zeros_like(cn.tie_stiffness))
+    k_n, c_n, gap = props3d.contact["k"], props3d.contact["c"], props3d.contact["gap"]
+    sleeper_of_node = props3d.contact_sleeper
 
     # base slab on the sub-ballast (slab_support = "contact"): the same penalty contact, a void
     # under the slab end where the site gives one
@@ -434,7 +453,6 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
         t.spring(nodal[axis, slab_nodes], nodal[axis, slab_partner], k_slab, np.zeros_like(k_slab))
 
     # rail on rail pads, tied to the node under each rail seat
-    lay = build_layout(site)
     rw, rth = t.rail(site, lay, G)
     z_top = np.where(lay.sleeper > 0, -geom.sleeper_height, -(geom.pad_thickness + geom.block_height))
     seat_pts = np.stack([lay.sleeper_x, np.full(lay.sleeper.size, geom.rail_offset), z_top])
@@ -442,9 +460,7 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     centre_pts = np.stack([lay.sleeper_x[lay.sleeper > 0], np.zeros(int((lay.sleeper > 0).sum())),
                            np.full(int((lay.sleeper > 0).sum()), -geom.sleeper_height)])
     centre_nodes = _nodes_at(p, centre_pts)
-    ballasted = lay.sleeper > 0
-    k_rp = np.where(ballasted, site.ballasted.rail_pad_stiffness_n_per_m, site.slab.rail_pad_stiffness_n_per_m)
-    c_rp = np.where(ballasted, site.ballasted.rail_pad_damping_ns_per_m, site.slab.rail_pad_damping_ns_per_m)
+    k_rp, c_rp = props3d.rail_pads["k"], props3d.rail_pads["c"]
     # each pad spreads over the nodes along the rail within the sleeper width (trapezoidal
     # weights): a single-node tie would leave a lifted sleeper free to pitch about it
     rail_at_seat = rw[lay.node_at(lay.sleeper_x)]
@@ -493,8 +509,6 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
-    from tz3d.settlement.stress_based import at_rest_ratios
-
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
                        seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site),
                        scalar_mass=Ms[nodal[0]][:, nodal[0]].tocsr())  # the x-x block (each component's)
@@ -505,20 +519,6 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
                        solver_options=options, time_step_s=site.solid3d.time_step_s,
                        passby_observer=SolidPassbyObserver,
                        rayleigh=(largest["rayleigh_alpha_per_s"], largest["rayleigh_beta_s"]))
-
-
-def pads_in_series(k: np.ndarray, c: np.ndarray, k_pad: float, c_pad: float, area: np.ndarray,
-                   sleeper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Contact springs (k, c per sleeper-bottom node) with an under-sleeper pad of k_pad, c_pad
-    per half sleeper in series, the pad spread over each sleeper's nodes by tributary area.
-
-    The series stiffness is exact; the pad's damper, in series too, is represented by the
-    parallel damper that dissipates the same at low frequency: c_pad (k_series / k_pad_node)^2
-    (a Kelvin pad in series with a stiffer spring; docs/model3d.md)."""
-    share = area / np.bincount(sleeper, area)[sleeper]
-    kp, cp = k_pad * share, c_pad * share
-    k_new = 1.0 / (1.0 / k + 1.0 / kp)
-    return k_new, c + cp * (k_new / kp) ** 2
 
 
 def slab_support_contact(site: Site, tmesh: TransitionMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -34,7 +34,7 @@ def site_reference_markdown() -> str:
 ADDING_AN_EFFECT = """## Adding an effect
 
 A kind is one module in `src/tz3d/effects/kinds/` that registers one `EffectKind`
-(`tz3d.effects.registry`); the assemblers, the diagnosis, the reports and this page read
+(`tz3d.params.contract`); the assemblers, the diagnosis, the reports and this page read
 the registry and hold no per-kind code. The module gives:
 
 - `name`, `keys` (a `KeySpec` per key: unit, bounds, type, meaning) and an optional
@@ -64,7 +64,7 @@ of docs/diagnosis.md was measured without it.
 
 
 def effects_reference_markdown() -> str:
-    from tz3d.effects.registry import kinds
+    from tz3d.params.contract import kinds
 
     lines = ["# Physical effects (`tz-effects/1`)", "",
              "An effect is a piece of physics a baseline model may lack. In a site file it is one",

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from tz3d.effects.registry import KeysByKind, KeySpec, get
+from tz3d.params.contract import KeysByKind, KeySpec, get
 from tz3d.params.fields import SiteError
 
 __all__ = ["EFFECT_KEYS", "Effect", "KeySpec", "parse_effect"]

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, make_dataclass
 
+import numpy as np
+
 from tz3d.params.fields import choice, quantity
 
 #: materials of the 3D model, in the order of their physical groups
@@ -175,3 +177,21 @@ Settlement3D.__module__ = __name__
 def material(mats: object, name: str) -> dict[str, float]:
     """The five Table 2 properties of material ``name`` as a dict keyed by property."""
     return {p: getattr(mats, f"{name}_{p}") for p in MATERIAL_PROPERTIES}
+
+
+def jaky_k0(m):
+    """At-rest lateral stress ratio K0 = 1 - sin phi (Jaky), with the friction angle from the
+    slope m of Eq. 14's limit line q = s + m p: m = 6 sin phi / (3 - sin phi) (Mohr-Coulomb in
+    triaxial compression), so sin phi = 3 m / (6 + m)."""
+    return 1.0 - 3.0 * np.asarray(m, dtype=float) / (6.0 + np.asarray(m, dtype=float))
+
+
+def at_rest_ratios(site) -> np.ndarray | None:
+    """Per material (MATERIALS order) the K0 of the initial state, NaN where the elastic state
+    stays (not a geomaterial); None with ``settlement3d.initial_stress_state = "elastic"``."""
+    if site.settlement3d.initial_stress_state == "elastic":
+        return None
+    out = np.full(len(MATERIALS), np.nan)
+    for name in GEOMATERIALS:
+        out[MATERIALS.index(name)] = jaky_k0(getattr(site.settlement3d, f"{name}_m"))
+    return out

@@ -5,7 +5,7 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
-from tz3d.effects.registry import get, kinds
+from tz3d.params.contract import get, kinds
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import xarray as xr
 
 from tz3d.params import Site
-from tz3d.params.solid import GEOMATERIALS, MATERIALS
+from tz3d.params.solid import GEOMATERIALS, MATERIALS, at_rest_ratios, jaky_k0  # noqa: F401 (re-exported)
 from tz3d.results.schema import annotate, run_metadata
 
 DENOMINATOR_FLOOR = 0.5  # see the module docstring and docs/assumptions.md
@@ -47,24 +47,6 @@ def permanent_strain(p_am, q_am, p_ini, q_ini, *, m, s, eps1p0, b, a, cycles, p_
     growth = 1 - np.exp(-np.multiply.outer(np.atleast_1d(np.asarray(cycles, dtype=float)), b))  # (n_cycles, ne)
     eps = eps1p0 * growth * amplitude / np.maximum(denom, DENOMINATOR_FLOOR)
     return np.where(p_am > 0, eps, 0.0), denom
-
-
-def jaky_k0(m):
-    """At-rest lateral stress ratio K0 = 1 - sin phi (Jaky), with the friction angle from the
-    slope m of Eq. 14's limit line q = s + m p: m = 6 sin phi / (3 - sin phi) (Mohr-Coulomb in
-    triaxial compression), so sin phi = 3 m / (6 + m)."""
-    return 1.0 - 3.0 * np.asarray(m, dtype=float) / (6.0 + np.asarray(m, dtype=float))
-
-
-def at_rest_ratios(site: Site) -> np.ndarray | None:
-    """Per material (MATERIALS order) the K0 of the initial state, NaN where the elastic state
-    stays (not a geomaterial); None with ``settlement3d.initial_stress_state = "elastic"``."""
-    if site.settlement3d.initial_stress_state == "elastic":
-        return None
-    out = np.full(len(MATERIALS), np.nan)
-    for name in GEOMATERIALS:
-        out[MATERIALS.index(name)] = jaky_k0(getattr(site.settlement3d, f"{name}_m"))
-    return out
 
 
 def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:

@@ -17,29 +17,61 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.effects.registry import Support2D, get
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
+from tz3d.params.contract import Track2D, get
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 
 
-def support_properties(site: Site) -> dict[str, np.ndarray]:
-    """Per-sleeper ballasted-side properties after the site's effects are applied."""
-    b = site.ballasted
-    n = site.n_sleepers
-    props = {
-        "k_b": np.full(n, b.ballast_stiffness_n_per_m), "c_b": np.full(n, b.ballast_damping_ns_per_m),
-        "k_sb": np.full(n, b.subgrade_stiffness_n_per_m), "c_sb": np.full(n, b.subgrade_damping_ns_per_m),
-        "k_w": np.full(max(n - 1, 0), b.shear_stiffness_n_per_m),
-        "c_w": np.full(max(n - 1, 0), b.shear_damping_ns_per_m),
-        "gap": np.zeros(n), "k_usp": np.zeros(n), "c_usp": np.zeros(n),
-    }
-    support = Support2D(props, (np.arange(1, n + 1) - 0.5) * site.layout.sleeper_spacing_m)
-    for e in site.effects:  # each kind changes the support as its registry entry says
-        if (apply := get(e.kind).support_2d) is not None:
-            apply(e.parameters, support)
-    return props
+def slab_blocks(site: Site, h: float) -> tuple[int, int]:
+    """The number of top blocks and of rail elements per block."""
+    block_len = site.layout.slab_module_length_m / site.layout.blocks_per_module
+    return round(site.layout.slab_length_m / block_len), round(block_len / h)
+
+
+def properties_2d(site: Site) -> Track2D:
+    """Every per-element property of the 2D model (the contract's Track2D table), from the
+    site's uniform values, then changed by the site's effects (each kind's ``track_2d``)."""
+    b, slab = site.ballasted, site.slab
+    n, nr = site.n_sleepers, site.n_railseats
+    h = site.layout.sleeper_spacing_m / site.layout.elements_per_bay
+    n_blocks, el_per_block = slab_blocks(site, h) if nr > 0 else (0, 0)
+    n_base = round(site.layout.slab_length_m / h) if nr > 0 else 0
+    spacing = site.layout.sleeper_spacing_m
+
+    def full(count: int, value: float) -> np.ndarray:
+        return np.full(count, float(value))
+
+    nb = max(n - 1, 0)
+    block_len = site.layout.slab_module_length_m / site.layout.blocks_per_module
+    table = Track2D.from_arrays({
+        "sleeper": ({"k_rp": full(n, b.rail_pad_stiffness_n_per_m), "c_rp": full(n, b.rail_pad_damping_ns_per_m),
+                     "m_s": full(n, b.sleeper_mass_kg), "k_usp": full(n, 0.0), "c_usp": full(n, 0.0),
+                     "k_b": full(n, b.ballast_stiffness_n_per_m), "c_b": full(n, b.ballast_damping_ns_per_m),
+                     "gap": full(n, 0.0), "m_b": full(n, b.ballast_mass_kg),
+                     "k_sb": full(n, b.subgrade_stiffness_n_per_m), "c_sb": full(n, b.subgrade_damping_ns_per_m)},
+                    (np.arange(1, n + 1) - 0.5) * spacing),
+        "bay": ({"k_w": full(nb, b.shear_stiffness_n_per_m), "c_w": full(nb, b.shear_damping_ns_per_m)},
+                np.arange(1, nb + 1) * spacing),
+        "railseat": ({"k_rp": full(nr, slab.rail_pad_stiffness_n_per_m), "c_rp": full(nr, slab.rail_pad_damping_ns_per_m)},
+                     -(np.arange(nr, 0, -1) - 0.5) * spacing),
+        "block": ({"ei": full(n_blocks, slab.top_block_bending_stiffness_n_m2),
+                   "m": full(n_blocks, slab.top_block_mass_per_length_kg_per_m),
+                   "k_bp": full(n_blocks, slab.block_pad_bed_modulus_n_per_m3),
+                   "c_bp": full(n_blocks, slab.block_pad_damping_ns_per_m2)},
+                  -site.layout.slab_length_m + (np.arange(n_blocks) + 0.5) * block_len),
+        "base": ({"ei": full(n_base, slab.base_slab_bending_stiffness_n_m2),
+                  "m": full(n_base, slab.base_slab_mass_per_length_kg_per_m)},
+                 -site.layout.slab_length_m + (np.arange(n_base) + 0.5) * h),
+        "bed": ({"k_f": full(n_base + 1 if nr else 0, slab.foundation_bed_modulus_n_per_m3),
+                 "c_f": full(n_base + 1 if nr else 0, slab.foundation_damping_ns_per_m2)},
+                -site.layout.slab_length_m + np.arange(n_base + 1 if nr else 0) * h),
+    })
+    for e in site.effects:  # each kind changes the tables as its entry says
+        if (apply := get(e.kind).track_2d) is not None:
+            apply(e.parameters, table)
+    return table
 
 
 def assemble_track_2d(site: Site) -> TrackSystem:
@@ -48,64 +80,14 @@ def assemble_track_2d(site: Site) -> TrackSystem:
     t = Triplets()
     h = lay.element_length
 
-    # rail
     rw, rth = t.rail(site, lay, G)
 
-    # ballasted side
-    bal = site.ballasted
-    props = support_properties(site)
+    props = properties_2d(site)
+    sl = props.sleeper
     ns = site.n_sleepers
-    bal_x = lay.sleeper_x[lay.sleeper > 0]
-    bal_nodes = lay.node_at(bal_x)
-    sleeper_dof = t.new_dofs(ns)
-    ballast_dof = t.new_dofs(ns)
-    t.mass(sleeper_dof, bal.sleeper_mass_kg, G)
-    t.mass(ballast_dof, bal.ballast_mass_kg, G)
-    t.spring(rw[bal_nodes], sleeper_dof, bal.rail_pad_stiffness_n_per_m, bal.rail_pad_damping_ns_per_m)
-    contact_top = sleeper_dof.copy()
-    usp = props["k_usp"] > 0
-    if usp.any():  # pads glued under the sleeper: a massless node between pad and ballast
-        pad_dof = t.new_dofs(int(usp.sum()))
-        t.spring(sleeper_dof[usp], pad_dof, props["k_usp"][usp], props["c_usp"][usp])
-        contact_top[usp] = pad_dof
-    t.spring(contact_top, ballast_dof, props["k_b"], props["c_b"])
-    if ns > 1:
-        t.spring(ballast_dof[:-1], ballast_dof[1:], props["k_w"], props["c_w"])
-    t.spring(ballast_dof, np.full(ns, -1), props["k_sb"], props["c_sb"])
-
-    # slab side
-    slab = site.slab
-    nr = site.n_railseats
-    seat_block_dof = np.zeros(0, dtype=int)
-    if nr > 0:
-        block_len = site.layout.slab_module_length_m / site.layout.blocks_per_module
-        n_blocks = round(site.layout.slab_length_m / block_len)
-        el_per_block = round(block_len / h)
-        slab_nodes = np.arange(0, round(site.layout.slab_length_m / h) + 1)  # rail node indices x0..0
-        base = t.new_dofs(2 * slab_nodes.size).reshape(-1, 2)
-        t.beam_chain(base[:, 0], base[:, 1], slab.base_slab_bending_stiffness_n_m2,
-                     slab.base_slab_mass_per_length_kg_per_m, h, G)
-        trib = np.full(slab_nodes.size, h)
-        trib[[0, -1]] = h / 2
-        t.spring(base[:, 0], np.full(slab_nodes.size, -1),
-                 slab.foundation_bed_modulus_n_per_m3 * slab.base_slab_width_m * trib,
-                 slab.foundation_damping_ns_per_m2 * trib)
-        block_w_at_node = {}
-        for blk in range(n_blocks):
-            nodes = blk * el_per_block + np.arange(el_per_block + 1)
-            d = t.new_dofs(2 * nodes.size).reshape(-1, 2)
-            t.beam_chain(d[:, 0], d[:, 1], slab.top_block_bending_stiffness_n_m2,
-                         slab.top_block_mass_per_length_kg_per_m, h, G)
-            tb = np.full(nodes.size, h)
-            tb[[0, -1]] = h / 2
-            t.spring(d[:, 0], base[nodes, 0], slab.block_pad_bed_modulus_n_per_m3 * slab.top_block_width_m * tb,
-                     slab.block_pad_damping_ns_per_m2 * tb)
-            for k, n in enumerate(nodes):
-                block_w_at_node.setdefault(int(n), d[k, 0])
-        seat_x = lay.sleeper_x[lay.sleeper < 0]
-        seat_nodes = lay.node_at(seat_x)
-        seat_block_dof = np.array([block_w_at_node[int(n)] for n in seat_nodes])
-        t.spring(rw[seat_nodes], seat_block_dof, slab.rail_pad_stiffness_n_per_m, slab.rail_pad_damping_ns_per_m)
+    sleeper_dof = _ballasted_side(t, rw[lay.node_at(lay.sleeper_x[lay.sleeper > 0])], props)
+    contact_top, ballast_dof = sleeper_dof["contact_top"], sleeper_dof["ballast"]
+    seat_block_dof = _slab_side(t, rw, lay, props, h, site.slab) if site.n_railseats > 0 else np.zeros(0, dtype=int)
 
     # rail ends (at midspan): slope fixed (symmetry), w too if clamped; reduce to free dofs
     n_full = t.n
@@ -120,14 +102,71 @@ def assemble_track_2d(site: Site) -> TrackSystem:
 
     f = t.load_vector()
 
-    uni = Unilateral(dof_top=index[contact_top], dof_bottom=index[ballast_dof], stiffness=props["k_b"],
-                     damping=props["c_b"], gap=props["gap"], sleeper=np.arange(1, ns + 1))
+    uni = Unilateral(dof_top=index[contact_top], dof_bottom=index[ballast_dof], stiffness=sl["k_b"],
+                     damping=sl["c_b"], gap=sl["gap"], sleeper=np.arange(1, ns + 1))
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     # lay.sleeper ascends (-Nr..-1, 1..Ns), and so do seat_x and seat_block_dof
-    support_dof = np.concatenate([index[seat_block_dof], index[sleeper_dof]])
+    support_dof = np.concatenate([index[seat_block_dof], index[sleeper_dof["sleeper"]]])
     probes = Probes(
         sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=support_dof,
         rail_node=lay.node_at(lay.sleeper_x),
     )
     return TrackSystem("2d", matrix(t.k), matrix(t.m), matrix(t.c), f[free], rail, uni, probes, lay, banded=True,
                        time_step_s=site.analysis.time_step_s)
+
+
+def _ballasted_side(t: Triplets, rail_w: np.ndarray, props: Track2D) -> dict[str, np.ndarray]:
+    """Per sleeper (the seven-parameter substructure, paper Sec. 2.1.1): rail pad from the rail
+    node to the rigid sleeper, the bilinear ballast spring from the sleeper (or from the
+    under-sleeper-pad node) to the ballast mass, shear springs between ballast masses, the
+    subgrade to ground. Returns the sleeper, contact-top and ballast-mass dofs."""
+    sl, bay = props.sleeper, props.bay
+    ns = len(sl["k_b"])
+    sleeper_dof = t.new_dofs(ns)
+    ballast_dof = t.new_dofs(ns)
+    t.mass(sleeper_dof, sl["m_s"], G)
+    t.mass(ballast_dof, sl["m_b"], G)
+    t.spring(rail_w, sleeper_dof, sl["k_rp"], sl["c_rp"])
+    contact_top = sleeper_dof.copy()
+    usp = sl["k_usp"] > 0
+    if usp.any():  # pads glued under the sleeper: a massless node between pad and ballast
+        pad_dof = t.new_dofs(int(usp.sum()))
+        t.spring(sleeper_dof[usp], pad_dof, sl["k_usp"][usp], sl["c_usp"][usp])
+        contact_top[usp] = pad_dof
+    t.spring(contact_top, ballast_dof, sl["k_b"], sl["c_b"])
+    if ns > 1:
+        t.spring(ballast_dof[:-1], ballast_dof[1:], bay["k_w"], bay["c_w"])
+    t.spring(ballast_dof, np.full(ns, -1), sl["k_sb"], sl["c_sb"])
+    return {"sleeper": sleeper_dof, "contact_top": contact_top, "ballast": ballast_dof}
+
+
+def _slab_side(t: Triplets, rw: np.ndarray, lay, props: Track2D, h: float, widths) -> np.ndarray:
+    """The 3MB slab: rail pads at the rail seats onto non-interacting top-block beams, block
+    pads node by node onto a continuous base-slab beam, a Winkler bed under the base slab.
+    Returns the top-block deflection dof under each rail seat; ``widths``: the site's slab
+    section (the top-block and base-slab widths that turn bed moduli into springs)."""
+    blocks = props.block
+    n_blocks = len(blocks["ei"])
+    n_base = len(props.base["ei"])
+    el_per_block = n_base // n_blocks
+    slab_nodes = np.arange(0, n_base + 1)  # rail node indices x0..0
+    base = t.new_dofs(2 * slab_nodes.size).reshape(-1, 2)
+    t.beam_chain(base[:, 0], base[:, 1], props.base["ei"], props.base["m"], h, G)
+    trib = np.full(slab_nodes.size, h)
+    trib[[0, -1]] = h / 2
+    t.spring(base[:, 0], np.full(slab_nodes.size, -1), props.bed["k_f"] * widths.base_slab_width_m * trib,
+             props.bed["c_f"] * trib)
+    block_w_at_node = {}
+    for blk in range(n_blocks):
+        nodes = blk * el_per_block + np.arange(el_per_block + 1)
+        d = t.new_dofs(2 * nodes.size).reshape(-1, 2)
+        t.beam_chain(d[:, 0], d[:, 1], blocks["ei"][blk], blocks["m"][blk], h, G)
+        tb = np.full(nodes.size, h)
+        tb[[0, -1]] = h / 2
+        t.spring(d[:, 0], base[nodes, 0], blocks["k_bp"][blk] * widths.top_block_width_m * tb, blocks["c_bp"][blk] * tb)
+        for k, n in enumerate(nodes):
+            block_w_at_node.setdefault(int(n), d[k, 0])
+    seat_nodes = lay.node_at(lay.sleeper_x[lay.sleeper < 0])
+    seat_block_dof = np.array([block_w_at_node[int(n)] for n in seat_nodes])
+    t.spring(rw[seat_nodes], seat_block_dof, props.railseat["k_rp"], props.railseat["c_rp"])
+    return seat_block_dof

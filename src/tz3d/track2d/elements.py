@@ -46,18 +46,26 @@ class Triplets:
         self.n += count
         return out
 
-    def beam_chain(self, w: np.ndarray, th: np.ndarray, ei: float, m: float, h: float, g: float) -> None:
-        """A chain of equal beam elements over consecutive nodes."""
-        ke, me, fe = beam_stiffness(ei, h), beam_mass(m, h), beam_gravity(m, h, g)
+    def beam_chain(self, w: np.ndarray, th: np.ndarray, ei, m, h: float, g: float) -> None:
+        """A chain of beam elements of length h over consecutive nodes; ``ei`` and ``m`` one value
+        for all or one per element."""
         d = np.stack([w[:-1], th[:-1], w[1:], th[1:]], axis=1)  # (elements, 4), element by element
         if d.size == 0:
             return
         rows = np.repeat(d, 4, axis=1).ravel()  # the entries in the order of one block per element
         cols = np.tile(d, (1, 4)).ravel()
         n_el = d.shape[0]
-        self.k.append((rows, cols, np.tile(ke.ravel(), n_el)))
-        self.m.append((rows, cols, np.tile(me.ravel(), n_el)))
-        self.load.append((d.ravel(), np.tile(fe, n_el)))
+        if np.ndim(ei) == 0 and np.ndim(m) == 0:
+            ke, me, fe = beam_stiffness(ei, h), beam_mass(m, h), beam_gravity(m, h, g)
+            self.k.append((rows, cols, np.tile(ke.ravel(), n_el)))
+            self.m.append((rows, cols, np.tile(me.ravel(), n_el)))
+            self.load.append((d.ravel(), np.tile(fe, n_el)))
+            return
+        ei = np.broadcast_to(np.asarray(ei, dtype=float), (n_el,))  # each matrix is linear in its property
+        m = np.broadcast_to(np.asarray(m, dtype=float), (n_el,))
+        self.k.append((rows, cols, np.outer(ei, beam_stiffness(1.0, h).ravel()).ravel()))
+        self.m.append((rows, cols, np.outer(m, beam_mass(1.0, h).ravel()).ravel()))
+        self.load.append((d.ravel(), np.outer(m, beam_gravity(1.0, h, g)).ravel()))
 
     def spring(self, a: np.ndarray, b: np.ndarray, k: np.ndarray, c: np.ndarray) -> None:
         """Spring-dampers between dofs a and b (b = -1: ground)."""

@@ -47,7 +47,7 @@ class Irregularity:
 def build_irregularity(site: Site) -> Irregularity:
     """The wheel and rail irregularities of the site's effects (each kind's ``irregularity``
     in the registry); the same for both models."""
-    from tz3d.effects.registry import get
+    from tz3d.params.contract import get
 
     parts: dict[str, list] = {"rail_dips": [], "wheel_oor": []}
     for e in site.effects:

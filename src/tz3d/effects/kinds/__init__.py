@@ -1,4 +1,4 @@
-"""One module per effect kind; each registers its :class:`~tz3d.effects.registry.EffectKind`.
+"""One module per effect kind; each registers its :class:`~tz3d.params.contract.EffectKind`.
 Adding a kind is adding a module here (docs/effects.md, "Adding an effect"). ORDER is the
 catalogue's order; modules not in it follow."""
 

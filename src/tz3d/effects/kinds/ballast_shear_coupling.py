@@ -6,23 +6,22 @@ import math
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, Support2D, register
+from tz3d.effects.proposals import Proposal
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, Track2D, register
 
 SHEAR_DAMPING_RATIO = 90e3 / 120e6  # c_w/k_w of the calibrated data (s)
 SHEAR_DAMPING_LOG10 = (3.7, 6.0)  # c_w bounds (5 kN s/m to 1 MN s/m, source Table 4)
 
 
-def support_2d(p: dict, s: Support2D) -> None:
-    s.props["k_w"][:] = p["k_w_n_per_m"]
-    s.props["c_w"][:] = p["c_w_ns_per_m"]
+def track_2d(p: dict, t: Track2D) -> None:
+    t.bay["k_w"][:] = p["k_w_n_per_m"]
+    t.bay["c_w"][:] = p["c_w_ns_per_m"]
 
 
 def propose(site, bundle):
     """k_w and c_w both fitted (log10): the screening starts c_w at the calibrated c_w/k_w, the
     refinement frees it (a shear damping ratio is a property of the site, not of the model)."""
-    from tz3d.compare.candidates import Proposal
-    from tz3d.params import Effect
-
     if site.ballasted.shear_stiffness_n_per_m > 0:
         return []  # already in the model (its stiffness is a nuisance parameter)
 
@@ -47,7 +46,7 @@ KIND = register(EffectKind(
     settlement="more differential settlement near the transition",
     describe=lambda p: f"k_w = {p['k_w_n_per_m'] / 1e6:.0f} MN/m, c_w = {p['c_w_ns_per_m'] / 1e3:.0f} kNs/m",
     magnitude_key="k_w_n_per_m",
-    support_2d=support_2d,
+    track_2d=track_2d,
     refused_in_3d=True,
     in_3d="a 2D-model device (springs between the ballast masses); in the 3D continuum the ballast's shear "
           "stiffness (G = E / 2(1 + nu) of materials3d) couples neighbouring sleepers already: fit the ballast "

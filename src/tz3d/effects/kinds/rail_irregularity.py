@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, register
+from tz3d.effects.proposals import Proposal, scaled, sensor_sleepers
+from tz3d.layout import build_layout
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, register
 
 
 def irregularity(p: dict) -> tuple[str, tuple]:
@@ -14,10 +17,6 @@ def irregularity(p: dict) -> tuple[str, tuple]:
 def propose(site, bundle):
     """Short (weld) and long dips over the sensors' span; theta = (centre [m], length [m],
     depth [mm])."""
-    from tz3d.compare.candidates import Proposal, scaled, sensor_sleepers
-    from tz3d.layout import build_layout
-    from tz3d.params import Effect
-
     lay = build_layout(site)
     xs = [lay.sleeper_position(s) for s in sensor_sleepers(bundle)]
     lo = max(lay.x_start + 3.0, min(xs) - 2.4)
@@ -55,7 +54,7 @@ KIND = register(EffectKind(
                         f"x = {p['center_x_m']:.2f} m"),
     magnitude_key="depth_m",
     location=lambda p: f"x {p['center_x_m']:.2f} m, {p['length_m']:.2f} m long",
-    irregularity=irregularity,
+    irregularity=irregularity, level="rail",
     in_3d="the wheel-rail contact penetration, as in 2D (the vehicle and contact code is shared)",
     channels=("time_history",), propose=propose, repeatable=True, cost_rank=0,
     near=lambda f, t, L: abs(f["center_x_m"] - t["center_x_m"]) <= L,

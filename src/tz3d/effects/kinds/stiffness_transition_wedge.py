@@ -6,7 +6,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, SolidElements, Support2D, register
+from tz3d.effects.proposals import Proposal, scaled
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register
 
 WEDGE_LENGTHS_M = (1.8, 3.6, 7.2)  # screened lengths (3, 6 and 12 bays of 0.6 m)
 WEDGE_BASIS_SOFTENING = 0.5  # the basis runs halve the stiffness at the transition
@@ -20,24 +22,21 @@ def wedge_factor(x: np.ndarray, factor: float, length: float) -> np.ndarray:
     return np.where(x >= 0, 1.0 + (factor - 1.0) * ramp, 1.0)
 
 
-def support_2d(p: dict, s: Support2D) -> None:
-    f = wedge_factor(s.x, p["factor"], p["length_m"])
-    s.props["k_b"] *= f
-    s.props["k_sb"] *= f
+def track_2d(p: dict, t: Track2D) -> None:
+    f = wedge_factor(t.sleeper.x, p["factor"], p["length_m"])
+    t.sleeper["k_b"] *= f
+    t.sleeper["k_sb"] *= f
 
 
-def solid_elements(p: dict, e: SolidElements) -> None:
+def solid_3d(p: dict, s: Solid3D) -> None:
     """The support layers' elements under the sleepers, graded by their centre's x."""
-    f = wedge_factor(e.centre[0], p["factor"], p["length_m"])
-    e.factor[e.support] *= f[e.support]
+    f = wedge_factor(s.centre[0], p["factor"], p["length_m"])
+    s.elements["modulus_factor"][s.support] *= f[s.support]
 
 
 def propose(site, bundle):
     """One proposal per screened length; theta = (softening 1 - factor at the transition,
     length [m]), linear in the softening for the screening."""
-    from tz3d.compare.candidates import Proposal, scaled
-    from tz3d.params import Effect
-
     def build(th: np.ndarray):
         return Effect("stiffness_transition_wedge", {"factor": 1.0 - float(th[0]), "length_m": float(th[1])})
 
@@ -67,7 +66,7 @@ KIND = register(EffectKind(
     settlement="a stiff wedge spreads the stiffness step over its length and evens out the differential settlement",
     describe=_describe, magnitude_key="factor",
     location=lambda p: f"x 0-{p['length_m']:.2f} m",
-    support_2d=support_2d, solid_elements=solid_elements,
+    track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the Young's moduli of the ballast, sub-ballast and first soil layer under the sleepers, graded by each "
           "element's distance from the transition",
     propose=propose, cost_rank=4, screened_by_default=False,

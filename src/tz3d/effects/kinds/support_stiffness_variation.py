@@ -6,37 +6,36 @@ import math
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, SolidElements, Support2D, register, sleepers_location
+from tz3d.effects.proposals import Proposal, sensed_sleepers
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location
 
 SPOT_LENGTHS = tuple(range(1, 8))  # soft or hard spots over 1-7 sleepers
 SPOT_BASIS_FACTOR = 0.5  # the per-sleeper basis runs halve one sleeper's support
 SPOT_FACTOR_BOUNDS = (0.05, 20.0)
 
 
-def support_2d(p: dict, s: Support2D) -> None:
+def track_2d(p: dict, t: Track2D) -> None:
     idx = np.asarray(p["sleepers"]) - 1
-    s.props["k_b"][idx] *= p["factor"]
-    s.props["k_sb"][idx] *= p["factor"]
+    t.sleeper["k_b"][idx] *= p["factor"]
+    t.sleeper["k_sb"][idx] *= p["factor"]
 
 
-def solid_elements(p: dict, e: SolidElements) -> None:
+def solid_3d(p: dict, s: Solid3D) -> None:
     """The support layers' elements in the bays of the spot's sleepers (x within half a
     spacing of each sleeper) and under the sleeper."""
-    L = e.spacing
-    for s in p["sleepers"]:
-        e.factor[e.support & (np.abs(e.centre[0] - (s - 0.5) * L) <= L / 2 + 1e-9)] *= p["factor"]
+    L = s.spacing
+    factor = s.elements["modulus_factor"]
+    for sleeper in p["sleepers"]:
+        factor[s.support & (np.abs(s.centre[0] - (sleeper - 0.5) * L) <= L / 2 + 1e-9)] *= p["factor"]
 
 
 def spot(sleepers: tuple[int, ...], factor: float):
-    from tz3d.params import Effect
-
     return Effect("support_stiffness_variation", {"sleepers": tuple(sleepers), "factor": float(factor)})
 
 
 def spot_proposal(sleepers: tuple[int, ...], factor: float):
     """A spot found by the scan; theta = (ln factor)."""
-    from tz3d.compare.candidates import Proposal
-
     lo, hi = SPOT_FACTOR_BOUNDS
     f0 = float(np.clip(factor, lo * 1.01, hi / 1.01))
     return Proposal(f"sleepers {sleepers[0]}-{sleepers[-1]}", lambda th, sl=sleepers: spot(sl, math.exp(th[0])),
@@ -57,8 +56,6 @@ def scan(ctx) -> list:
     factors profiled) without a run of its own. Returns (J, nuisance moves, proposal) per run,
     the factor from the fitted coefficient.
     """
-    from tz3d.compare.candidates import sensed_sleepers
-
     sl = sensed_sleepers(ctx.site, ctx.bundle)
     cols = {i: ctx.obj.residual(ctx.site.with_effects(spot((i,), SPOT_BASIS_FACTOR)), fixed_shift=True) - ctx.r_base
             for i in sl}
@@ -87,7 +84,7 @@ KIND = register(EffectKind(
                  "a soft spot",
     settlement="faster settlement next to a hard spot, load shed from a soft one",
     describe=_describe, magnitude_key="factor", location=sleepers_location,
-    support_2d=support_2d, solid_elements=solid_elements,
+    track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the Young's moduli of the ballast, sub-ballast and first soil layer under those sleepers' bays",
     scan=scan, refine_n=3, repeatable=True, cost_rank=2,  # extents differ little in the linear screening: refine three
     near=lambda f, t, L: abs(float(np.mean(f["sleepers"])) - float(np.mean(t["sleepers"]))) <= 1.0,

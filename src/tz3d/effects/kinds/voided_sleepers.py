@@ -4,24 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, SolidContact, Support2D, register, sleepers_location
+from tz3d.effects.proposals import Proposal, scaled, sensed_sleepers
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location
 
 
-def support_2d(p: dict, s: Support2D) -> None:
+def track_2d(p: dict, t: Track2D) -> None:
     for sleeper, gap in zip(p["sleepers"], p["gaps_m"], strict=True):
-        s.props["gap"][sleeper - 1] += gap
+        t.sleeper["gap"][sleeper - 1] += gap
 
 
-def solid_contact(p: dict, c: SolidContact) -> None:
+def solid_3d(p: dict, s: Solid3D) -> None:
     for sleeper, gap in zip(p["sleepers"], p["gaps_m"], strict=True):
-        c.gap[c.sleeper == sleeper] += gap  # every contact node under that sleeper
+        s.contact["gap"][s.contact_sleeper == sleeper] += gap  # every contact node under that sleeper
 
 
 def propose(site, bundle):
     """One proposal per sleeper of the sensed span; theta = (gap [mm])."""
-    from tz3d.compare.candidates import Proposal, scaled, sensed_sleepers
-    from tz3d.params import Effect
-
     def make(s: int):
         return lambda th: Effect("voided_sleepers", {"sleepers": (s,), "gaps_m": (float(th[0]) * 1e-3,)})
 
@@ -50,7 +49,7 @@ KIND = register(EffectKind(
     describe=lambda p: ", ".join(f"sleeper {s}: gap {g * 1e3:.2f} mm" for s, g in zip(p["sleepers"], p["gaps_m"],
                                                                                     strict=True)),
     magnitude_key="gaps_m", location=sleepers_location, validate=validate,
-    support_2d=support_2d, solid_contact=solid_contact,
+    track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the initial gap of every contact element under the sleeper",
     propose=propose, repeatable=True, cost_rank=3,
     near=lambda f, t, L: abs(float(np.mean(f["sleepers"])) - float(np.mean(t["sleepers"]))) <= 1.0,

@@ -6,7 +6,9 @@ import math
 
 import numpy as np
 
-from tz3d.effects.registry import EffectKind, KeySpec, register
+from tz3d.effects.proposals import Proposal
+from tz3d.params import Effect
+from tz3d.params.contract import EffectKind, KeySpec, register
 
 WHEEL_BASIS_AMPLITUDE_M = 1e-4  # defect amplitude of the basis runs (the response is linear in it)
 WHEEL_SCAN = 0.15  # each basis wavelength is scanned over +-15 % (envelope approximation below)
@@ -19,16 +21,12 @@ def irregularity(p: dict) -> tuple[str, tuple]:
 
 
 def wheel_defect(wheel: int, wavelength: float, amplitude: float, phase: float):
-    from tz3d.params import Effect
-
     return Effect("wheel_out_of_roundness", {"wheel": int(wheel), "wavelength_m": float(wavelength),
                                              "amplitude_m": float(amplitude), "phase_rad": float(phase)})
 
 
 def wheel_proposal(wheel: int, wavelength: float, amplitude_mm: float, phase: float):
     """A wheel and a wavelength found by the scan; theta = (wavelength [m], amplitude [mm], phase)."""
-    from tz3d.compare.candidates import Proposal
-
     def build(th: np.ndarray):
         return wheel_defect(wheel, th[0], th[1] * 1e-3, th[2])
 
@@ -103,7 +101,7 @@ KIND = register(EffectKind(
                         f"{p['amplitude_m'] * 1e3:.2f} mm"),
     magnitude_key="amplitude_m",
     location=lambda p: f"wheel {p['wheel']}, {p['wavelength_m']:.3f} m",
-    irregularity=irregularity,
+    irregularity=irregularity, level="vehicle",
     in_3d="the wheel-rail contact penetration, as in 2D (the vehicle and contact code is shared)",
     channels=("time_history",), scan=scan, cost_rank=1,
     near=lambda f, t, L: f["wheel"] == t["wheel"],

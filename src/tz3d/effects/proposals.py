@@ -1,7 +1,8 @@
 """The diagnosis's proposals: a location (or variant) of an effect kind, its parameters in a
 fitting space and their bounds (within those of tz-effects/1), and the helpers the kinds'
 proposers share. Each kind's own proposer or scan lives in its module of tz3d.effects.kinds
-(``propose`` / ``scan`` of its registry entry).
+(``propose`` / ``scan`` of its entry); a user's kind uses the same helpers. The diagnosis
+(tz3d.compare) asks the kinds for proposals; nothing here imports it.
 
 A proposal's ``build`` turns a parameter vector theta into an Effect; the screening step
 proposes locations (which sleepers, which wheel, which x) and a start for theta.
@@ -14,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 
 
@@ -46,7 +46,8 @@ def scaled(theta0: np.ndarray, index: int) -> Callable[[np.ndarray], np.ndarray]
     return start
 
 
-def sensor_sleepers(bundle: Bundle) -> list[int]:
+def sensor_sleepers(bundle) -> list[int]:
+    """The sleepers under a bundle's time-history sensors (a measurements.Bundle; else its hammer points)."""
     out = sorted({c.sleeper for c in bundle.channels if c.sleeper is not None and c.sleeper > 0
                   and c.kind != "receptance"})
     return out or sorted({c.sleeper for c in bundle.channels if c.sleeper is not None and c.sleeper > 0})
@@ -55,7 +56,7 @@ def sensor_sleepers(bundle: Bundle) -> list[int]:
 SPAN_MARGIN = 3  # sleepers beyond the last sensor where local effects are still looked for
 
 
-def sensed_sleepers(site: Site, bundle: Bundle) -> list[int]:
+def sensed_sleepers(site: Site, bundle) -> list[int]:
     """Every sleeper from the transition to SPAN_MARGIN past the last sensor: a local effect
     can sit between or next to the sensors, not only under one."""
     sensors = sensor_sleepers(bundle)

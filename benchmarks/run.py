@@ -63,8 +63,8 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
     5 min for one effect, 8 min for two."""
     import tempfile
 
-    from tz3d.compare.acceptance import DOUBLE, SINGLE, case_bundle
     from tz3d.compare.diagnose import diagnose
+    from tz3d.workflows.acceptance import DOUBLE, SINGLE, case_bundle
 
     case = DOUBLE[1] if two else SINGLE[1]
     with tempfile.TemporaryDirectory() as tmp:
@@ -89,9 +89,9 @@ def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
     from tz3d.compare.diagnose3d import FIDELITY_3D
     from tz3d.compare.objective import full_comparison
     from tz3d.measurements import read_bundle
-    from tz3d.measurements.synth import synthesize
     from tz3d.params import Effect, load_site
     from tz3d.workflows.diagnose import run_diagnose
+    from tz3d.workflows.synth import synthesize
 
     site = default_site()
     spot = Effect("support_stiffness_variation", {"sleepers": [10, 11], "factor": 0.5})
@@ -186,6 +186,7 @@ def fe3d_child(mesh_size: float, backend: str) -> dict:
 
     from tz3d.fe3d import assemble_track_3d, transition_mesh
     from tz3d.solvers import solve_static
+    from tz3d.solvers.linear import factorize_system
 
     site = default_site().replace(solid3d={"linear_solver": backend})
     out = {"mesh_size_m": mesh_size, "backend": backend}
@@ -207,7 +208,7 @@ def fe3d_child(mesh_size: float, backend: str) -> dict:
             dt = 2e-3
             A = system.K + (4 / dt**2) * system.M + (2 / dt) * system.C
             t0 = time.perf_counter()
-            lu = system.factorize(A)
+            lu = factorize_system(system, A)
             out["factor_s"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             lu.solve(system.f_gravity)
@@ -246,9 +247,9 @@ def bare_back_substitution(system, dt: float, repeat: int = 10) -> tuple[float, 
     15 item 1): the best and the median of ``repeat``."""
     import numpy as np
 
-    from tz3d.solvers.linear import blas_beside
+    from tz3d.solvers.linear import blas_beside, factorize_system
 
-    lu = system.factorize(system.K + (4 / dt**2) * system.M + (2 / dt) * system.C)
+    lu = factorize_system(system, system.K + (4 / dt**2) * system.M + (2 / dt) * system.C)
     b = np.array(system.f_gravity)
     times = []
     with blas_beside(system.backend):
@@ -464,9 +465,9 @@ def bench_calibrate3d() -> list[tuple[str, float, str, str]]:
 
     from tz3d.compare.calibrate3d import SOIL, calibrate_3d, parameters_for
     from tz3d.measurements import read_bundle
-    from tz3d.measurements.synth import ChannelSpec, default_channels, synthesize
     from tz3d.params.solid import SOURCE_3D
     from tz3d.simulate import simulate_passby, train_induced
+    from tz3d.workflows.synth import ChannelSpec, default_channels, synthesize
 
     site = default_site()
     channels = [c for c in default_channels() if c.id in ("rec-ballasted-point", "rec-ballasted-cross",
@@ -558,8 +559,8 @@ def petsc_child(mesh_size: float, methods: list[str], passby_m: float) -> dict:
     import tempfile
     from pathlib import Path
 
-    from tz3d import mpi
     from tz3d.simulate import assemble, passby_span, simulate_passby
+    from tz3d.solvers import mpi
     from tz3d.solvers.linear import factorize
 
     site = default_site().replace(solid3d={"linear_solver": "petsc", "petsc_method": methods[0]})
@@ -650,8 +651,8 @@ def static_child(argv: list[str]) -> dict:
     """One `tz3d` command in this process (bench_static1m): its wall time and peak memory."""
     import resource
 
-    from tz3d import mpi
     from tz3d.cli import main as tz3d_main
+    from tz3d.solvers import mpi
 
     t0 = time.perf_counter()
     rc = tz3d_main(argv)
@@ -787,7 +788,7 @@ def main() -> int:
     if args.petsc_child:
         import json
 
-        from tz3d import mpi
+        from tz3d.solvers import mpi
 
         if not mpi.lead():  # the other ranks serve rank 0's solves
             return 0

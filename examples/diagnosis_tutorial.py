@@ -22,11 +22,11 @@ from pathlib import Path
 
 from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, apply_diagnosis, diagnose
 from tz3d.measurements import read_bundle
-from tz3d.measurements.synth import default_channels, synthesize
 from tz3d.params import Effect, default_site, save_site
 from tz3d.reports.compare_report import plot_history
 from tz3d.reports.diagnosis_report import write_diagnosis
 from tz3d.workflows.compare import run_compare
+from tz3d.workflows.synth import default_channels, synthesize
 
 
 def main(fast: bool = False, out: Path = Path("out/examples/diagnosis_tutorial")) -> dict:

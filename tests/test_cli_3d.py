@@ -79,8 +79,8 @@ def test_receptance_3d_cli(tmp_path, small_site):
 def test_compare_3d_cli(tmp_path, small_site):
     """`tz3d compare --model 3d`: receptance, time history and (stress-based) settlement channels
     of a bundle against the 3D model, into the same report, comparison and history."""
-    from tz3d.measurements.synth import ChannelSpec, synthesize
     from tz3d.params import load_site
+    from tz3d.workflows.synth import ChannelSpec, synthesize
 
     at = {"sleeper": 6, "at": "midspan"}
     chans = [ChannelSpec("rec-point", "receptance", excitation=at, response=at),

@@ -9,9 +9,9 @@ import pytest
 from tz3d.cli import main
 from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, diagnose
 from tz3d.measurements import read_bundle
-from tz3d.measurements.synth import default_channels, synthesize
 from tz3d.params import Effect, default_site, load_site
 from tz3d.workflows.compare import run_compare
+from tz3d.workflows.synth import default_channels, synthesize
 
 NO_SETTLEMENT = [c for c in default_channels() if c.kind != "settlement"]
 # the CLI contract needs a diagnosis, not all twelve channels: the sensors at 5 and 11 (a

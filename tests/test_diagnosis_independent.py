@@ -1,5 +1,5 @@
 """Issue 11 acceptance: the diagnosis on data made by a model that differs in form from the one
-that fits it (tz3d.compare.acceptance: finer rail, clamped ends, Rayleigh damping, a dissipative
+that fits it (tz3d.workflows.acceptance: finer rail, clamped ends, Rayleigh damping, a dissipative
 integrator, unfitted parameters perturbed by up to 10 %, noise that is not white, truths off the
 screening grid). 23 full diagnoses (about 2 h on 2 cores): slow. Set TZ3D_ACCEPTANCE_DIR to a
 folder to keep the records and resume an interrupted run.
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.compare.acceptance import DOUBLE, NULL, SINGLE, judge_case, run_suite, table
+from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, judge_case, run_suite, table
 
 pytestmark = pytest.mark.slow
 
@@ -57,7 +57,7 @@ def test_at_most_one_false_positive_in_10_bundles_without_an_effect():
 def test_the_threshold_is_that_of_the_calibration_nulls():
     """The calibration no-effect set, re-run: the rule gives today's MIN_EVIDENCE."""
     from tz3d.compare import diagnose as D
-    from tz3d.compare.acceptance import NULL_CALIBRATION, threshold_from_nulls
+    from tz3d.workflows.acceptance import NULL_CALIBRATION, threshold_from_nulls
 
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
     assert threshold_from_nulls(run_suite(folder, NULL_CALIBRATION)) == D.MIN_EVIDENCE

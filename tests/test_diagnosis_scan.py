@@ -11,10 +11,10 @@ from tz3d.compare.objective import Objective
 from tz3d.effects.kinds.wheel_out_of_roundness import scan_wheel_defect
 from tz3d.layout import build_layout
 from tz3d.measurements import read_bundle
-from tz3d.measurements.synth import default_channels, synthesize
 from tz3d.params import Effect, default_site
 from tz3d.simulate import passby_span
 from tz3d.vehicle import build_vehicle
+from tz3d.workflows.synth import default_channels, synthesize
 
 TH = [c for c in default_channels(sensor_sleepers=(5, 11)) if c.kind == "time_history"]
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from tests.test_fe3d_passby import SMALL as SMALL3D
-from tz3d.params.contract import kinds
 from tz3d.params import Effect, default_site, parse_effect
+from tz3d.params.contract import kinds
 from tz3d.simulate import assemble, compute_receptance, compute_static, simulate_passby
 
 SLEEPER = 5  # where local kinds are put: a sensor sleeper of the default bundles
@@ -136,7 +136,7 @@ def test_the_2d_diagnosis_finds_a_transition_wedge_in_data_it_did_not_make(tmp_p
     beside the kinds that could mimic it (spots over 1-7 sleepers, pads), ranks it first,
     significant, with its length within two bays."""
     from tz3d.compare.diagnose import diagnose
-    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.workflows.synth import default_channels, synthesize
 
     truth = {"factor": 2.6, "length_m": 4.7}
     path = synthesize(default_site(), [Effect("stiffness_transition_wedge", truth)], tmp_path / "b", seed=31,
@@ -166,8 +166,8 @@ def test_diagnose_model_3d_finds_a_soft_spot_in_3d_data_and_its_3d_error_falls(t
     from tz3d.compare.objective import full_comparison
     from tz3d.compare.predict import Fidelity
     from tz3d.measurements import read_bundle
-    from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import load_site, save_site
+    from tz3d.workflows.synth import default_channels, synthesize
 
     site = default_site().replace(**{**SMALL3D, "solid3d": {**SMALL3D["solid3d"], "mesh_size_m": MESH3D}})
     cfg = save_site(site, tmp_path / "site.toml")

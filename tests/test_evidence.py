@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tz3d.compare import evidence as ev
-from tz3d.measurements.synth import coloured_noise
+from tz3d.workflows.synth import coloured_noise
 
 
 def fit(per_channel, J_data=None, prior=0.0, n=1):
@@ -138,7 +138,7 @@ def test_significance_threshold_follows_from_the_calibration_nulls():
     from pathlib import Path
 
     from tz3d.compare import diagnose as D
-    from tz3d.compare.acceptance import NULL_CALIBRATION, null_statistic, threshold_from_nulls
+    from tz3d.workflows.acceptance import NULL_CALIBRATION, null_statistic, threshold_from_nulls
 
     folder = Path(__file__).parents[1] / "docs" / "acceptance" / "2026-12-16-calibration"
     recs = [json.loads((folder / f"{c.name}.json").read_text()) for c in NULL_CALIBRATION]

@@ -19,7 +19,7 @@ from tz3d.cli import main  # noqa: E402
 from tz3d.params import default_site, save_site  # noqa: E402
 from tz3d.params.site import SiteError, site_from_dict  # noqa: E402
 from tz3d.simulate import assemble, passby_span, simulate_passby  # noqa: E402
-from tz3d.solvers.linear import PETSC_METHODS, factorize, looks_symmetric  # noqa: E402
+from tz3d.solvers.linear import PETSC_METHODS, factorize, factorize_system, looks_symmetric  # noqa: E402
 from tz3d.solvers.static import solve_static  # noqa: E402
 
 SMALL = dict(layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
@@ -133,7 +133,7 @@ def test_mumps_solves_several_right_hand_sides_at_once(cache):
     system = assemble(site, "3d", mesh_size=0.5)
     rng = np.random.default_rng(3)
     B = np.column_stack([system.f_gravity, rng.standard_normal((system.n_dof, 4))])
-    X = system.factorize(system.K).solve(B)
+    X = factorize_system(system, system.K).solve(B)
     ref = factorize(system.K, "superlu").solve(B)
     assert X.shape == B.shape and _rel(X, ref) < 1e-9
 
@@ -141,7 +141,7 @@ def test_mumps_solves_several_right_hand_sides_at_once(cache):
 PASSBY_SCRIPT = """
 import sys
 import numpy as np
-from tz3d import mpi
+from tz3d.solvers import mpi
 if mpi.lead():  # rank 0 runs the pass-by; rank 1 serves its factorisations and solves, then gets False
     from tz3d.params import load_site
     from tz3d.simulate import assemble, passby_span, simulate_passby

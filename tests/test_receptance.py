@@ -38,7 +38,7 @@ def test_transfer_receptance_in_a_bundle_is_the_models(site, tmp_path):
     what predict computes for that channel, and it decays with distance from the hammer."""
     from tz3d.compare.predict import predict
     from tz3d.measurements import read_bundle
-    from tz3d.measurements.synth import ChannelSpec, synthesize
+    from tz3d.workflows.synth import ChannelSpec, synthesize
 
     hammer = {"sleeper": 25, "at": "midspan"}
     channels = [ChannelSpec("point", "receptance", excitation=hammer, response=hammer),

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from tz3d import __version__
+from tz3d._version import __version__
 from tz3d.measurements import BundleError
 from tz3d.params import SiteError, load_site
 from tz3d.workflows.progress import Progress
@@ -139,8 +139,8 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from tz3d.measurements.synth import default_channels, synthesize
     from tz3d.params import Effect, parse_effect
+    from tz3d.workflows.synth import default_channels, synthesize
 
     site = site_of(args)
     effects: list[Effect] = []
@@ -531,7 +531,7 @@ def output_folder(args: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from tz3d import mpi
+    from tz3d.solvers import mpi
 
     if not mpi.lead():  # under mpiexec the other ranks served rank 0's solves until it finished
         return 0

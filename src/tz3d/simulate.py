@@ -17,6 +17,7 @@ from tz3d.params import Site
 from tz3d.results.schema import annotate, run_metadata
 from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static, unilateral_dynamic_force
 from tz3d.solvers.harmonic import reduced_harmonic_response
+from tz3d.solvers.linear import solver_metadata
 from tz3d.system import TrackSystem
 from tz3d.vehicle import build_irregularity, build_vehicle
 
@@ -199,7 +200,7 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
                        "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
                        "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])})
         extra = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
-                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **system.solver_metadata()}
+                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **solver_metadata(system)}
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, 0, kind="static",
                                  site_name=site.name, contact_iterations=st.iterations,

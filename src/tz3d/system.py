@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -20,8 +20,6 @@ from tz3d.layout import Layout
 
 if TYPE_CHECKING:
     import xarray
-
-    from tz3d.fe3d.assemble import SolidModel
 
 
 class PassbyObserver(Protocol):
@@ -160,7 +158,7 @@ class TrackSystem:
     probes: Probes
     layout: Layout
     backend: str = "superlu"  # sparse direct solver for this system's size (solvers.linear)
-    solid: SolidModel | None = None  # the 3D model's mesh and dof maps; None in 2D
+    solid: Any = None  # the 3D model's mesh and dof maps (fe3d.assemble.SolidModel); None in 2D
     solver_options: dict = dataclasses.field(default_factory=dict)  # extra arguments of the backend
     banded: bool = False  # narrow-banded matrices (a beam model): banded solvers for time steps and sweeps
     time_step_s: float = 1e-3  # the model's pass-by time step unless a run asks for another
@@ -169,19 +167,6 @@ class TrackSystem:
     # (alpha, beta) of the Rayleigh damping most of the model shares (3D: the largest material's),
     # so that the pass-by's predictor writes C = alpha M + beta K + D with D sparse (newmark.rayleigh_rest)
     rayleigh: tuple[float, float] | None = None
-
-    def factorize(self, A: sp.spmatrix):
-        """Factorise (or precondition) a matrix of this system with its backend."""
-        from tz3d.solvers.linear import factorize
-
-        return factorize(A, self.backend, **self.solver_options)
-
-    def solver_metadata(self) -> dict:
-        """Which linear solver runs, and on how many MPI ranks (result attributes of 3D runs)."""
-        from tz3d import mpi
-
-        method = self.solver_options.get("method")
-        return {"linear_solver": self.backend + (f" ({method})" if method else ""), "mpi_ranks": mpi.size()}
 
     @property
     def step_backend(self) -> str:

@@ -47,7 +47,7 @@ class Nuisance:
 
 
 def nuisance_keys(site: Site) -> tuple[str, ...]:
-    from tz3d.measurements.synth import NUISANCE
+    from tz3d.params.site import NUISANCE
 
     return tuple(f"{s}.{k}" for s, k in NUISANCE if getattr(getattr(site, s), k) != 0)
 

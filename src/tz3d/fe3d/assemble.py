@@ -19,7 +19,9 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from tz3d.fe3d.elasticity import lame, wave_speeds
 from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
+from tz3d.fe3d.stress import SolidPassbyObserver
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.params.contract import Solid3D, get, kinds, property_table
@@ -30,17 +32,6 @@ from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 # the layers a soft or hard spot changes under its sleepers: the 2D model's ballast and subgrade
 # springs stand for the ballast, the sub-ballast and the first soil layer (docs/model3d.md)
 SPOT_LAYERS = ("ballast", "sub_ballast", "soil_1")
-
-
-def lame(E: float, nu: float) -> tuple[float, float]:
-    """Lame parameters (lambda, mu) of an isotropic material."""
-    return E * nu / ((1 + nu) * (1 - 2 * nu)), E / (2 * (1 + nu))
-
-
-def wave_speeds(E: float, nu: float, rho: float) -> tuple[float, float]:
-    """P- and S-wave speeds c_p = sqrt((lambda + 2 mu) / rho), c_s = sqrt(mu / rho)."""
-    lam, mu = lame(E, nu)
-    return np.sqrt((lam + 2 * mu) / rho), np.sqrt(mu / rho)
 
 
 @dataclass(frozen=True)
@@ -512,8 +503,6 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
                        seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site),
                        scalar_mass=Ms[nodal[0]][:, nodal[0]].tocsr())  # the x-x block (each component's)
-    from tz3d.fe3d.stress import SolidPassbyObserver
-
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid,
                        solver_options=options, time_step_s=site.solid3d.time_step_s,

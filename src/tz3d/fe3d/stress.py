@@ -10,8 +10,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from tz3d.fe3d.assemble import lame
+from tz3d.fe3d.elasticity import lame
 from tz3d.params.solid import MATERIALS
+from tz3d.solvers.linear import solver_metadata
 
 
 def centre_kinematics(system, elements: np.ndarray | None = None):
@@ -135,7 +136,7 @@ class SolidPassbyObserver:
                                   shape=(centre.size, system.n_dof))
         steps = np.unique(np.linspace(0, n_steps, frames).round().astype(int)) if frames else ()
         self.tracker = StressTracker(system, u_gravity, steps)
-        self.attrs = system.solver_metadata()
+        self.attrs = solver_metadata(system)
 
     def __call__(self, k: int, u: np.ndarray) -> None:
         self.tracker(k, u)

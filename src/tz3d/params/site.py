@@ -322,3 +322,15 @@ def save_site(site: Site, path: str | os.PathLike) -> Path:
 def default_site() -> Site:
     """The built-in default: the source's calibrated data (see docs/assumptions.md)."""
     return check_site(Site(), "<default site>")
+
+
+# the uncertain nominal parameters (source Table 4 and the slab's pad and foundation data)
+NUISANCE = (
+    ("ballasted", "rail_pad_stiffness_n_per_m"), ("ballasted", "rail_pad_damping_ns_per_m"),
+    ("ballasted", "ballast_stiffness_n_per_m"), ("ballasted", "ballast_damping_ns_per_m"),
+    ("ballasted", "ballast_mass_kg"), ("ballasted", "subgrade_stiffness_n_per_m"),
+    ("ballasted", "subgrade_damping_ns_per_m"), ("ballasted", "shear_stiffness_n_per_m"),
+    ("ballasted", "shear_damping_ns_per_m"), ("slab", "rail_pad_stiffness_n_per_m"),
+    ("slab", "rail_pad_damping_ns_per_m"), ("slab", "foundation_bed_modulus_n_per_m3"),
+    ("slab", "foundation_damping_ns_per_m2"),
+)

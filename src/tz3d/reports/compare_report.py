@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tz3d._version import __version__
 from tz3d.reports.plots import plt, readable_log_axes, save_figure, words
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
@@ -49,10 +50,8 @@ def provenance(meta: dict) -> str:
     """Which model, site, bundle, tz3d version and date a report is about (one HTML line)."""
     import time
 
-    import tz3d
-
     parts = [f"model {meta.get('model', '2d')}", f"site {meta.get('site_name', '')} (digest {meta.get('site_digest', '')})",
-             f"bundle {meta.get('bundle', '')}", f"tz3d {tz3d.__version__}", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())]
+             f"bundle {meta.get('bundle', '')}", f"tz3d {__version__}", time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())]
     return html.escape("; ".join(parts))
 
 

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-import tz3d
+from tz3d._version import __version__
 
 SCHEMA = "tz-results/1"
 
@@ -98,7 +98,7 @@ def run_metadata(model: str, site_digest: str, wall_time_s: float, dofs: int, st
                  **extra: Any) -> dict[str, Any]:
     return {"schema": SCHEMA, "model": model, "parameter_digest": site_digest,
             "wall_time_s": float(wall_time_s), "dofs": int(dofs), "steps": int(steps),
-            "tz3d_version": tz3d.__version__,
+            "tz3d_version": __version__,
             "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
 
 

@@ -17,6 +17,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from tz3d.solvers import mpi
+
 
 class Factor(Protocol):
     def solve(self, b: np.ndarray) -> np.ndarray: ...
@@ -262,13 +264,11 @@ class DistributedSystem:
     """The collective half of the ``petsc`` backend: one matrix, its KSP and its vectors, built
     and used by every rank together. Rank 0 holds the whole matrix and the right-hand sides and
     gets the solutions; every rank keeps only its block of rows (PETSc's near-equal split).
-    The other ranks build and use it on rank 0's requests (tz3d/mpi.py)."""
+    The other ranks build and use it on rank 0's requests (tz3d/solvers/mpi.py)."""
 
     def __init__(self, A: sp.csr_matrix | None, n: int, method: str, tol: float, max_iterations: int,
                  out_of_core: bool, symmetric: bool, nullspace: np.ndarray | None, n_null: int) -> None:
-        from tz3d.mpi import petsc
-
-        PETSc = petsc()
+        PETSc = mpi.petsc()
         self._PETSc = PETSc
         comm = PETSc.COMM_WORLD
         self.n = n
@@ -408,7 +408,7 @@ def _distributed_matrix(PETSc, A: sp.csr_matrix | None, n: int):
     return M
 
 
-# requests of rank 0 to the serving ranks (tz3d/mpi.py); arguments as numbers
+# requests of rank 0 to the serving ranks (tz3d/solvers/mpi.py); arguments as numbers
 _OPEN, _SOLVE, _FREE = 1, 2, 3
 _systems: dict[int, DistributedSystem] = {}  # every rank: the live systems by number
 _retired: list[int] = []  # rank 0: systems whose solver is gone, to be freed together at the next request
@@ -439,8 +439,6 @@ def _free_all() -> None:
 
 
 def _free_retired() -> None:
-    from tz3d import mpi
-
     while _retired:
         sid = _retired.pop(0)
         mpi.request(_FREE, sid)
@@ -448,8 +446,6 @@ def _free_retired() -> None:
 
 
 def _register_requests() -> None:
-    from tz3d import mpi
-
     mpi.register(_OPEN, _serve_open)
     mpi.register(_SOLVE, _serve_solve)
     mpi.register(_FREE, _serve_free)
@@ -461,7 +457,7 @@ class PETScSolver:
     the matrix and its factor are distributed by rows over the ranks.
 
     Rank 0 runs the command and holds the assembled matrix; the other ranks receive only their
-    rows and serve the factorisation and the solves (tz3d/mpi.py), so the contact Newton and
+    rows and serve the factorisation and the solves (tz3d/solvers/mpi.py), so the contact Newton and
     the time stepping run on rank 0 alone. ``method``: ``mumps`` (distributed direct), ``gamg``
     (smoothed aggregation with the rigid-body near-nullspace, CG) or ``hypre`` (BoomerAMG with
     nodal coarsening, CG); on the default mesh the AMG options need 323 (gamg) and 234 (hypre)
@@ -474,8 +470,6 @@ class PETScSolver:
 
     def __init__(self, A: sp.spmatrix, near_nullspace: np.ndarray | None = None, tol: float = 1e-9,
                  method: str = "mumps", max_iterations: int = 2000, out_of_core: bool = False) -> None:
-        from tz3d import mpi
-
         if np.iscomplexobj(A.data if sp.issparse(A) else A):
             raise ValueError("the 'petsc' backend solves real systems only (this petsc4py is the real build); "
                              "use solid3d.linear_solver = 'pardiso' or 'superlu' for receptances")
@@ -503,8 +497,6 @@ class PETScSolver:
         self._last: dict[tuple, np.ndarray] = {}
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        from tz3d import mpi
-
         b = np.asarray(b, dtype=float)
         cols = b.reshape(b.shape[0], -1)
         guess = self._last.get(cols.shape)
@@ -520,8 +512,6 @@ class PETScSolver:
     def __del__(self) -> None:
         sid = getattr(self, "_id", None)
         try:
-            from tz3d import mpi
-
             if sid not in _systems:
                 return
             if mpi.size() == 1:
@@ -594,3 +584,14 @@ def factorize(A: sp.spmatrix, backend: str = "superlu", **options) -> Factor:
 
 
 _register_requests()
+
+
+def factorize_system(system, A: sp.spmatrix) -> Factor:
+    """Factorise (or precondition) a matrix of a TrackSystem with the system's backend."""
+    return factorize(A, system.backend, **system.solver_options)
+
+
+def solver_metadata(system) -> dict:
+    """Which linear solver a system runs, and on how many MPI ranks (result attributes of 3D runs)."""
+    method = system.solver_options.get("method")
+    return {"linear_solver": system.backend + (f" ({method})" if method else ""), "mpi_ranks": mpi.size()}

@@ -22,7 +22,7 @@ from scipy.linalg import lapack
 
 from tz3d.solvers.columns import ContactColumns, rail_columns
 from tz3d.solvers.fused import newmark_advance, predictor_vectors
-from tz3d.solvers.linear import blas_beside, factorize
+from tz3d.solvers.linear import blas_beside, factorize, factorize_system
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
@@ -73,9 +73,9 @@ def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps:
     a0, a1, a2, a3, a4, a5 = nc.a
     K, M = system.K, system.M
     C = system.C if damping else sp.csc_matrix(K.shape)
-    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky") if system.banded else system.factorize(K + a0 * M + a1 * C)
+    lu = factorize(K + a0 * M + a1 * C, "banded-cholesky") if system.banded else factorize_system(system, K + a0 * M + a1 * C)
     u, v = u0.copy(), np.zeros_like(u0)
-    acc = (factorize(M, "superlu") if system.banded else system.factorize(M)).solve(-(K @ u))  # M a = -K u
+    acc = (factorize(M, "superlu") if system.banded else factorize_system(system, M)).solve(-(K @ u))  # M a = -K u
     out = np.empty(steps + 1)
     out[0] = 0.5 * u @ (K @ u)
     for k in range(1, steps + 1):

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tz3d.solvers.linear import factorize_system
 from tz3d.system import TrackSystem
 
 
@@ -36,7 +37,7 @@ def static_factor(system: TrackSystem):
     a pass-by solves the gravity state and then the state with the vehicle on one factor."""
     if _STATIC_FACTOR and _STATIC_FACTOR[0][0]() is system.K:
         return _STATIC_FACTOR[0][1]
-    lu = system.factorize(system.K)
+    lu = factorize_system(system, system.K)
     _STATIC_FACTOR[:] = [(weakref.ref(system.K), lu)]
     return lu
 

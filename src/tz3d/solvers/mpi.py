@@ -140,11 +140,10 @@ def _run_finishers() -> None:
 
 
 def serve() -> None:
-    """A rank other than 0: carry out rank 0's requests until it exits. SIGINT is left to rank 0
+    """A rank other than 0: carry out rank 0's requests until it exits (their handlers are
+    registered by the modules that make them: importing ``tz3d.solvers`` registers the PETSc ones). SIGINT is left to rank 0
     (mpiexec passes Ctrl-C to every rank; rank 0 then releases the others on its way out)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    import tz3d.solvers.linear  # noqa: F401 - registers the PETSc requests
-
     channel = _channel()
     while True:
         row = channel.exchange()

@@ -135,8 +135,8 @@ def visibility(case: Case) -> dict[str, float]:
     variance of 3 % noise: mean((y_with - y_without)^2) / (0.03 range)^2, nominal model, 2 ms."""
     from tz3d.compare.predict import model_time_history
     from tz3d.measurements import Channel
-    from tz3d.measurements.synth import default_channels
     from tz3d.simulate import simulate_passby
+    from tz3d.workflows.synth import default_channels
 
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     ds0 = simulate_passby(site, dt=2e-3)
@@ -154,7 +154,7 @@ def visibility(case: Case) -> dict[str, float]:
 def case_bundle(case: Case, folder: Path) -> tuple:
     """The case's site and its bundle (made by the independent form, once: kept in
     ``folder/bundles``)."""
-    from tz3d.measurements.synth import default_channels, synthesize
+    from tz3d.workflows.synth import default_channels, synthesize
 
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     path = Path(folder) / "bundles" / case.name

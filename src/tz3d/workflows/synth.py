@@ -32,19 +32,8 @@ import tomli_w
 
 from tz3d.measurements.bundle import SCHEMA
 from tz3d.params import Effect, Site
+from tz3d.params.site import NUISANCE
 from tz3d.results.io import atomic_write_bytes
-
-# the uncertain nominal parameters (source Table 4 and the slab's pad and foundation data)
-NUISANCE = (
-    ("ballasted", "rail_pad_stiffness_n_per_m"), ("ballasted", "rail_pad_damping_ns_per_m"),
-    ("ballasted", "ballast_stiffness_n_per_m"), ("ballasted", "ballast_damping_ns_per_m"),
-    ("ballasted", "ballast_mass_kg"), ("ballasted", "subgrade_stiffness_n_per_m"),
-    ("ballasted", "subgrade_damping_ns_per_m"), ("ballasted", "shear_stiffness_n_per_m"),
-    ("ballasted", "shear_damping_ns_per_m"), ("slab", "rail_pad_stiffness_n_per_m"),
-    ("slab", "rail_pad_damping_ns_per_m"), ("slab", "foundation_bed_modulus_n_per_m3"),
-    ("slab", "foundation_damping_ns_per_m2"),
-)
-
 
 LOGGER = logging.getLogger("tz3d.synth")
 

@@ -131,7 +131,7 @@ def test_the_checks_see_an_upward_import_and_a_cycle(tmp_path):
     (copy / "layout_a.py").write_text("import tz3d.layout_b\n")
     (copy / "layout_b.py").write_text("from tz3d import layout_a\n")
     ups = upward_imports(copy, LAYERS[:4] + ("layout_a", "layout_b") + LAYERS[4:])
-    assert [u for u in ups if "planted" in u] == ["tz3d.params.planted:2 imports tz3d.compare (params -> compare)"]
+    assert [u for u in ups if "planted" in u] == ["tz3d.params.planted:2 imports tz3d.compare.diagnose (params -> compare)"]
     assert ["tz3d.layout_a", "tz3d.layout_b"] in module_cycles(copy)
 
 

@@ -13,12 +13,17 @@ import numpy as np
 import scipy.sparse as sp
 import xarray as xr
 
-from tz3d.params import Site
+from tz3d.fe3d import assemble_track_3d
+from tz3d.fe3d.stress import centre_kinematics, centre_stresses, element_centres, initial_voigt, voigt_p_q
+from tz3d.params import Site, default_site
+from tz3d.params.solid import MATERIALS
 from tz3d.results.schema import annotate, run_metadata
 from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static, unilateral_dynamic_force
 from tz3d.solvers.harmonic import reduced_harmonic_response
 from tz3d.solvers.linear import solver_metadata
+from tz3d.solvers.static import unilateral_static_force
 from tz3d.system import TrackSystem
+from tz3d.track2d import assemble_track_2d
 from tz3d.vehicle import build_irregularity, build_vehicle
 
 MODELS = ("2d", "3d")
@@ -27,12 +32,8 @@ MODELS = ("2d", "3d")
 def assemble(site: Site, model: str = "2d", *, mesh_size: float | None = None, progress=None) -> TrackSystem:
     """The site's TrackSystem: the reduced 2D model, or the 3D solid-FE model (``mesh_size`` in m)."""
     if model == "2d":
-        from tz3d.track2d import assemble_track_2d
-
         return assemble_track_2d(site)
     if model == "3d":
-        from tz3d.fe3d import assemble_track_3d
-
         return assemble_track_3d(site, mesh_size, progress=progress)
     raise ValueError(f"unknown model {model!r}; available: {', '.join(MODELS)}")
 
@@ -149,8 +150,6 @@ GRAVITY_STATE_OF = ("sleeper_displacement", "rail_displacement", "rail_displacem
 def _gravity_state(system: TrackSystem, observe: sp.csr_matrix, u_gravity: np.ndarray, ns: int) -> dict:
     """``static_<name>``: each observed quantity in the track loaded by its own weight, before the
     train (the zero of a field sensor); with the sleeper-ballast force of that state."""
-    from tz3d.solvers.static import unilateral_static_force
-
     o = observe @ u_gravity
     out = {f"static_{name}": (("sleeper",), o[k * ns:(k + 1) * ns]) for k, name in enumerate(GRAVITY_STATE_OF)}
     uni = system.unilateral
@@ -184,9 +183,6 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
     coords = {"sleeper": pr.sleeper, "x": ("sleeper", pr.sleeper_x)}
     extra = {}
     if system.solid is not None:
-        from tz3d.fe3d.stress import centre_kinematics, centre_stresses, element_centres, initial_voigt, voigt_p_q
-        from tz3d.params.solid import MATERIALS
-
         solid = system.solid
         s6 = centre_stresses(centre_kinematics(system), st.u)
         p, q = voigt_p_q(initial_voigt(system, np.arange(s6.shape[0]), s6))
@@ -285,7 +281,5 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
 def compile_kernels() -> None:
     """Compile the 2D time-step kernel (solvers/newmark_kernel.py) and write its cache, with a
     few steps of the default site's pass-by; ``make`` runs it once at install."""
-    from tz3d.params import default_site
-
     site = default_site()
     simulate_passby(site, dt=2e-3, x_lead_end=passby_span(site)[0] - 0.05)

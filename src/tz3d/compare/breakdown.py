@@ -7,6 +7,8 @@ import numpy as np
 
 from tz3d.compare.metrics import Comparison
 from tz3d.params import Site
+from tz3d.simulate import passby_span
+from tz3d.vehicle import build_vehicle
 
 BANDS_HZ = ((20, 50), (50, 100), (100, 200), (200, 500), (500, 2000))
 MIN_BAND_POINTS = 3
@@ -14,9 +16,6 @@ MIN_BAND_POINTS = 3
 
 def wheel_passage_times(site: Site, x: float) -> np.ndarray:
     """Model times at which each wheel is above position x."""
-    from tz3d.simulate import passby_span
-    from tz3d.vehicle import build_vehicle
-
     v = build_vehicle(site)
     x0 = passby_span(site)[0]
     return (x0 + v.offsets - x) / site.vehicle.speed_m_per_s

@@ -4,7 +4,6 @@ The uncertain 3D inputs (log parameters, bounds in CALIBRATION_3D) are fitted to
 receptance channels with the Eq. 17-18 error, Phi = sum over channels of e^T Q e with
 e = log10|H_data| - log10|H_model| and Q the extrema weights, by bounded least squares
 (trust-region reflective) on the residual sqrt(Q) e with its exact Jacobian:
-
     A(w) u = f,  H = o^T u,  dH/dtheta = -(A^-1 o)^T (dK/dtheta + i w dC/dtheta) u
 
 (A complex symmetric), so each frequency costs one factorisation for the residual and its
@@ -27,8 +26,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from tz3d.compare.metrics import extrema_weights
+from tz3d.fe3d import assemble_track_3d, transition_mesh
+from tz3d.fe3d.mesh import build_geometry
+from tz3d.layout import build_layout
 from tz3d.measurements import Bundle
 from tz3d.params import Site
+from tz3d.solvers import solve_static
+from tz3d.solvers.harmonic import linearised_matrices
+from tz3d.solvers.linear import DynamicStiffness
 
 # (section, key, lower, upper): the uncertain inputs of the 3D model (docs/model3d.md, calibration)
 CALIBRATION_3D = (
@@ -108,7 +113,6 @@ def site_with(site: Site, params: list[Parameter], x: np.ndarray) -> Site:
 @dataclass
 class ReceptanceData:
     """The receptance channels on the rail points and frequencies the fit uses."""
-
     ids: list[str]
     exc_x: list[float]
     resp_x: list[float]
@@ -121,7 +125,6 @@ class ReceptanceData:
 
 def receptance_data(site: Site, bundle: Bundle, n_freq: int = CALIBRATION_FREQUENCIES_3D,
                     band: tuple[float, float] = CALIBRATION_BAND_HZ) -> ReceptanceData:
-    from tz3d.layout import build_layout
 
     lay = build_layout(site)
     rec = bundle.of_kind("receptance")
@@ -151,7 +154,6 @@ def receptance_data(site: Site, bundle: Bundle, n_freq: int = CALIBRATION_FREQUE
 
 class Calibration3D:
     """Residual and exact Jacobian of the 3D receptance error on one mesh (``tmesh``)."""
-
     def __init__(self, site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: ReceptanceData,
                  state=None) -> None:
         self.site, self.bundle, self.params, self.tmesh, self.data = site, bundle, params, tmesh, data
@@ -161,21 +163,16 @@ class Calibration3D:
         self._last: tuple | None = None
 
     def system(self, x: np.ndarray):
-        from tz3d.fe3d import assemble_track_3d
-
         self.assemblies += 1
         return assemble_track_3d(site_with(self.site, self.params, x), tmesh=self.tmesh, geostatic=False)
 
     def _matrices(self, system):
-        from tz3d.solvers.harmonic import linearised_matrices
-
         K, C, M = linearised_matrices(system, self.state)
         return K, C, M
 
     def solve(self, x: np.ndarray) -> tuple[np.ndarray, list, tuple]:
         """Complex H (response, frequency, excitation), per frequency the solutions u (n, n_exc)
         and adjoints lam (n, n_resp), and the matrices (K, C)."""
-        from tz3d.solvers.linear import DynamicStiffness
 
         system = self.system(x)
         K, C, M = self._matrices(system)
@@ -259,8 +256,6 @@ def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, 
     summary's ``coarse`` entry records the first stage. ``band``: the fitted frequencies (Hz;
     the source's 20-500 Hz of a hammer test; data from a model, such as the 2D model's
     receptances, may go lower, where the quasi-static stiffness shows)."""
-    from tz3d.fe3d.mesh import build_geometry
-
     target = build_geometry(site, mesh_size).mesh_size
     if coarse_mesh_size is None or target >= coarse_mesh_size - 1e-9:
         return _calibrate_on_mesh(site, bundle, mesh_size, names, max_iterations, n_freq, progress, band=band)
@@ -292,8 +287,6 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, mesh_size: float | None, name
     """One least-squares fit on one mesh, from the parameters of ``start`` (default ``site``)."""
     from scipy.optimize import least_squares
 
-    from tz3d.fe3d import assemble_track_3d, transition_mesh
-    from tz3d.solvers import solve_static
 
     t0 = time.perf_counter()
     tmesh = transition_mesh(site, mesh_size)

@@ -30,11 +30,13 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare import evidence as ev
+from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
-from tz3d.compare.predict import Fidelity, site_for_bundle
+from tz3d.compare.parallel import dask_client, forward_difference_jacobian
+from tz3d.compare.predict import Fidelity, predict, site_for_bundle
 from tz3d.effects.proposals import Proposal
 from tz3d.measurements import Bundle, read_bundle
-from tz3d.params import Effect, Site
+from tz3d.params import Effect, Site, parse_effect
 from tz3d.params.contract import get
 from tz3d.params.contract import kinds as registered_kinds
 
@@ -85,7 +87,6 @@ class Fit:
 
 class _NuisanceResidual:
     """Picklable residual of the nuisance factors (for parallel Jacobian columns)."""
-
     def __init__(self, site: Site, obj: Objective, keys: tuple[str, ...]) -> None:
         self.site, self.obj, self.keys = site, obj, keys
         self._last: tuple[np.ndarray, np.ndarray] | None = None
@@ -103,8 +104,6 @@ def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit
     """Nuisance factors alone: first on the receptances (cheap, no pass-by), then on all channels
     (its finite-difference Jacobian columns in parallel). Returns the factors, the fit and the
     Jacobian of the data residual in the log factors (rows: ``obj``'s residual entries)."""
-    from tz3d.compare.parallel import forward_difference_jacobian
-
     t0 = time.perf_counter()
     keys = nuisance_keys(site)
     lo, hi = math.log(NUISANCE_BOUNDS[0]), math.log(NUISANCE_BOUNDS[1])
@@ -204,7 +203,6 @@ class ScreenContext:
     bounds)`` (the least misfit of r0 plus a bounded combination of response columns, the
     nuisance factors profiled: J, coefficients, nuisance moves), the prior's share of J and
     the number of nuisance factors."""
-
     obj: Objective
     site: Site
     bundle: Bundle
@@ -221,7 +219,6 @@ class ScreenContext:
 class Screening:
     """What the screening of one kind found: the proposals, the (estimated J, start theta,
     nuisance moves, proposal index) of each screened one, sorted best first, and what it cost."""
-
     kind: str
     props: list
     screened: list
@@ -557,7 +554,6 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     unknown = [k for k in kinds if k not in every]
     if unknown:
         raise ValueError(f"unknown effect kind(s) {unknown}; allowed: {', '.join(every)}")
-    from tz3d.compare.parallel import dask_client
 
     with (dask_client(scheduler) if parallel else contextlib.nullcontext()) as client:
         log(f"diagnose: {obj.n_channels} channels fitted; baseline nuisance fit ...")
@@ -601,9 +597,6 @@ def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fit
 def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
     """Fill ``diag.discrepancy`` and ``diag.unexplained`` from the model with the selected effects
     (the baseline when none is): one more run, at the diagnosis fidelity."""
-    from tz3d.compare.metrics import compare_prediction
-    from tz3d.compare.predict import predict
-
     last = diag.selected[-1] if diag.selected else diag.baseline
     model = apply_diagnosis(site, diag, bundle) if diag.selected else with_factors(site, diag.baseline.nuisance)
     fitted = Objective(bundle, diag.fidelity)
@@ -725,6 +718,4 @@ def with_factors(site: Site, factors: dict[str, float]) -> Site:
 
 
 def _typed(kind: str, params: dict) -> dict:
-    from tz3d.params import parse_effect
-
     return parse_effect({"kind": kind, **params}, "diagnosis").parameters

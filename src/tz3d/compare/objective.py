@@ -12,11 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tz3d.compare.evidence import cell_misfits
 from tz3d.compare.metrics import Comparison, align, compare_prediction, noise_level, sensor_offset
-from tz3d.compare.predict import Fidelity, predict
+from tz3d.compare.predict import Fidelity, predict, receptance_frequencies
 from tz3d.measurements import Bundle
 from tz3d.params import Site
-from tz3d.params.site import SECTIONS
+from tz3d.params.site import NUISANCE, SECTIONS
 
 FIT_KINDS = ("receptance", "time_history")
 NUISANCE_BOUNDS = (0.65, 1.5)  # nuisance factors: nominal parameters uncertain by about +-20 %
@@ -31,7 +32,6 @@ def prior_residual(log_factors: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class Nuisance:
     """Multiplicative factors on the uncertain nominal parameters (log space)."""
-
     keys: tuple[str, ...]  # "section.key"
     log_factors: np.ndarray
 
@@ -47,14 +47,11 @@ class Nuisance:
 
 
 def nuisance_keys(site: Site) -> tuple[str, ...]:
-    from tz3d.params.site import NUISANCE
-
     return tuple(f"{s}.{k}" for s, k in NUISANCE if getattr(getattr(site, s), k) != 0)
 
 
 class Objective:
     """Residual vector of a site against a bundle (fit channels only)."""
-
     def __init__(self, bundle: Bundle, fidelity: Fidelity = Fidelity(settlement=False), model: str = "2d",
                  kinds: tuple[str, ...] = FIT_KINDS) -> None:
         import dataclasses
@@ -123,13 +120,10 @@ class Objective:
 
     def cells(self, r: np.ndarray) -> dict[str, float]:
         """Misfit per time window of the time histories of a data residual (compare/evidence.py)."""
-        from tz3d.compare.evidence import cell_misfits
 
         return cell_misfits(self.channels, r, self._size)
 
     def _size(self, c) -> int:
-        from tz3d.compare.predict import receptance_frequencies
-
         return receptance_frequencies(c, self.fidelity.max_frequencies).size if c.kind == "receptance" else c.x.size
 
     def score(self, J: float) -> float:

@@ -11,8 +11,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tz3d.measurements import Bundle, Channel
+from tz3d.layout import build_layout
+from tz3d.measurements import Bundle, BundleError, Channel
 from tz3d.params import Site
+from tz3d.settlement import accumulate_settlement
+from tz3d.settlement.stress_based import settlement_3d
+from tz3d.simulate import assemble, simulate_passby, train_induced
+from tz3d.solvers import harmonic_response
 
 # what a prediction means (part of the cache key): time histories as changes from the gravity state
 PREDICTION_CONVENTION = "train-induced/1"
@@ -24,7 +29,6 @@ SETTLEMENT_FIDELITY = {"analysis": {"settlement_time_step_s": 2e-3}, "settlement
 class Fidelity:
     """How accurately to predict: time step of the pass-by and at most how many receptance
     frequencies per channel (subsampled log-uniformly inside the valid band)."""
-
     dt: float = 1e-3
     max_frequencies: int = 80
     settlement: bool = True
@@ -34,7 +38,6 @@ class Fidelity:
 class Prediction:
     """Model values per channel: receptance magnitude at ``x``; time histories as a model time
     series (``t``, ``y``) to be aligned; settlement at the data's traffic points."""
-
     x: dict[str, np.ndarray] = field(default_factory=dict)
     y: dict[str, np.ndarray] = field(default_factory=dict)
     t: dict[str, np.ndarray] = field(default_factory=dict)
@@ -49,9 +52,6 @@ PLAUSIBLE_MAX = {"sleeper_displacement": 0.05, "rail_displacement": 0.05, "rail_
 def check_bundle_against_site(site: Site, bundle: Bundle) -> None:
     """Every channel inside the modelled track, the bundle's layout the site's, the values in
     plausible SI ranges; a BundleError naming the manifest, the channel and the limit."""
-    from tz3d.layout import build_layout
-    from tz3d.measurements import BundleError
-
     manifest = bundle.path / "bundle.toml"
     spacing = bundle.site.get("sleeper_spacing_m")
     if spacing is not None and abs(spacing - site.layout.sleeper_spacing_m) > 1e-6 * spacing:
@@ -106,9 +106,6 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
     at its own time step (``solid3d.time_step_s``), at most ``solid3d.receptance_points``
     frequencies per receptance channel, and predicts settlement with the stress-based model
     from the same pass-by."""
-    from tz3d.simulate import assemble, simulate_passby
-    from tz3d.solvers import harmonic_response
-
     site = site_for_bundle(site, bundle)
     system = assemble(site, model, mesh_size=mesh_size)
     lay = system.layout
@@ -146,13 +143,9 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
 
     if st:
         if solid:
-            from tz3d.settlement.stress_based import settlement_3d
-
             traffic = np.unique(np.concatenate([[0.0], *[c.x for c in st]]))
             sds = settlement_3d(site, ds, system.solid.tmesh, traffic)
         else:
-            from tz3d.settlement import accumulate_settlement
-
             mgt = max(float(c.x[-1]) for c in st)
             sds = accumulate_settlement(site.replace(**SETTLEMENT_FIDELITY), mgt, model=model)
         for c in st:
@@ -165,8 +158,6 @@ def model_time_history(ds, ch: Channel, lay) -> np.ndarray:
     """The model's series for a time-history channel (quantity at its location), as field
     sensors record it: the change from the track loaded by its own weight before the train
     (measurement spec, channel files)."""
-    from tz3d.simulate import train_induced
-
     q, loc = ch.quantity, ch.location
     if q == "wheel_rail_force":
         return ds.wheel_rail_force.sel(wheel=loc["wheel"]).values

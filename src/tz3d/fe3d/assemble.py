@@ -26,6 +26,7 @@ from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.params.contract import Solid3D, get, kinds, property_table
 from tz3d.params.solid import MATERIALS, at_rest_ratios, material
+from tz3d.solvers.linear import factorize, resolve_backend
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
 
@@ -37,7 +38,6 @@ SPOT_LAYERS = ("ballast", "sub_ballast", "soil_1")
 @dataclass(frozen=True)
 class SolidModel:
     """What the 3D post-processing needs besides K, M, C: mesh, dof maps, materials."""
-
     tmesh: TransitionMesh
     n_solid_dofs: int  # full (unconstrained) solid dofs, scikit-fem numbering
     free: np.ndarray  # full dof index of each free dof
@@ -330,7 +330,6 @@ def _check_effects(site: Site) -> None:
 class ContactNodes:
     """The sleeper-ballast contact: sleeper-bottom nodes, their ballast-top partners, and the
     tangential tie stiffness (the normal penalty before any effect changes it)."""
-
     sleeper_node: np.ndarray
     ballast_node: np.ndarray
     tie_stiffness: np.ndarray
@@ -339,7 +338,6 @@ class ContactNodes:
 def solid_properties(site: Site, tmesh: TransitionMesh, lay) -> tuple[Solid3D, ContactNodes]:
     """Every per-element property of the 3D model (the contract's Solid3D table), then changed
     by the site's effects (each kind's ``solid_3d``):
-
     - each element's Young's modulus factor: solid3d.slab_support_modulus_factor on the
       sub-ballast and first soil layer under the base slab, one elsewhere;
     - the sleeper-ballast contact: normal penalty k = factor * E_ballast * A_node / h_element
@@ -409,8 +407,6 @@ def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: Tran
     """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh).
     ``geostatic=False`` leaves out the geostatic boundary tractions (one factorisation): for
     K, M and C alone (receptances, their parameter derivatives)."""
-    from tz3d.solvers.linear import resolve_backend
-
     _check_effects(site)
     tmesh = transition_mesh(site, mesh_size, progress=progress) if tmesh is None else tmesh
     mesh = tmesh.mesh
@@ -552,8 +548,6 @@ def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend
     Solves K_OO u_O = f_O with u = 0 on the rollers; K u = f + r then holds for the unconstrained K
     with r the roller reactions, so the returned f + r makes the roller state the equilibrium.
     """
-    from tz3d.solvers.linear import factorize
-
     rollers = rollers[rollers >= 0]
     other = np.setdiff1d(np.arange(K.shape[0]), rollers)
     K = K.tocsr()

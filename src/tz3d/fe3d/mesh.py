@@ -21,6 +21,7 @@ import numpy as np
 
 from tz3d.fe3d.geometry import Geometry, build_geometry, fractions_between
 from tz3d.params import Site
+from tz3d.params.solid import MATERIALS
 
 MESH_VERSION = 1  # bump when the construction changes, so cached meshes are rebuilt
 BOUNDARIES = ("bottom", "lateral", "symmetry", "end_slab", "end_ballasted", "contact", "slab_contact")
@@ -159,7 +160,6 @@ def build_gmsh_mesh(geom: Geometry, path: Path) -> dict:
 @dataclass(frozen=True)
 class TransitionMesh:
     """The scikit-fem mesh with its physical groups and the geometry it was built from."""
-
     mesh: object  # skfem.MeshHex1
     geometry: Geometry
     path: Path
@@ -185,8 +185,6 @@ def read_mesh(path: Path):
 def transition_mesh(site: Site, mesh_size: float | None = None, *, cache: Path | None = None,
                     progress=None) -> TransitionMesh:
     """The 3D mesh of the site's transition, from the cache or built now."""
-    from tz3d.params.solid import MATERIALS
-
     geom = build_geometry(site, mesh_size)
     digest = mesh_digest(geom)
     path = (mesh_cache_dir() if cache is None else Path(cache)) / f"transition-{digest}.msh"

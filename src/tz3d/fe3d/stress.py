@@ -11,7 +11,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from tz3d.fe3d.elasticity import lame
-from tz3d.params.solid import MATERIALS
+from tz3d.params.solid import GEOMATERIALS, MATERIALS
+from tz3d.solvers.fused import StressMaxima
 from tz3d.solvers.linear import solver_metadata
 
 
@@ -94,10 +95,7 @@ class StressTracker:
     initial state (``initial_voigt``: the gravity state, by default with the layers' K0).
     ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
     """
-
     def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:
-        from tz3d.params.solid import GEOMATERIALS
-
         solid = system.solid
         geo = [MATERIALS.index(m) for m in GEOMATERIALS]
         self.system = system
@@ -114,7 +112,6 @@ class StressTracker:
 
     def __call__(self, k: int, u: np.ndarray) -> None:
         if self._maxima is None:  # compiled on first use (solvers/fused.py: voigt_p_q and the maxima in one pass)
-            from tz3d.solvers.fused import StressMaxima
 
             self._maxima = StressMaxima(*self.kinematics, self.s0)
         self._maxima.update(u, self.p_am, self.q_am)
@@ -127,7 +124,6 @@ class SolidPassbyObserver:
     vertical displacement at each sleeper's centre, the geomaterial elements' stresses of the
     settlement law (:class:`StressTracker`: p_ini, q_ini, p_am, q_am) and, with ``frames`` > 0,
     that many snapshots of the nodal displacement increment (renders)."""
-
     def __init__(self, system, u_gravity: np.ndarray, n_steps: int, frames: int = 0) -> None:
         solid = system.solid
         self.system = system

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from tz3d.params.contract import kinds
 from tz3d.params.fields import section_docs
 from tz3d.params.site import SECTIONS
 
@@ -64,8 +65,6 @@ of docs/diagnosis.md was measured without it.
 
 
 def effects_reference_markdown() -> str:
-    from tz3d.params.contract import kinds
-
     lines = ["# Physical effects (`tz-effects/1`)", "",
              "An effect is a piece of physics a baseline model may lack. In a site file it is one",
              "`[[effects]]` table with a `kind` and its keys (SI units); the diagnosis names effects",

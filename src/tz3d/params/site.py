@@ -18,6 +18,7 @@ from typing import Any
 from tz3d.params.effects import Effect, parse_effect
 from tz3d.params.fields import SiteError, build_section, choice, quantity, section_to_dict
 from tz3d.params.solid import Materials3D, Settlement3D, Solid3D
+from tz3d.results.io import atomic_write_bytes
 
 G = 9.81
 
@@ -25,7 +26,6 @@ G = 9.81
 @dataclass(frozen=True)
 class Layout:
     """Sleeper / rail-seat layout along the track (x = 0 at the transition)."""
-
     sleeper_spacing_m: float = quantity(0.6, "m", "uniform sleeper and rail-seat spacing", low=0.3, high=1.0)
     ballasted_length_m: float = quantity(28.8, "m", "ballasted track length (x > 0)", low=1.0, high=500.0)
     slab_length_m: float = quantity(19.2, "m", "slab track length (x < 0); 4 modules of 4.8 m", low=0.0, high=500.0)
@@ -41,7 +41,6 @@ class Layout:
 @dataclass(frozen=True)
 class Rail:
     """The rail (one rail line of the half track), Euler-Bernoulli beam."""
-
     bending_stiffness_n_m2: float = quantity(6.4e6, "N m^2", "EI of one rail", low=0, low_open=True)
     mass_per_length_kg_per_m: float = quantity(60.0, "kg/m", "rail mass per length", low=0, low_open=True)
 
@@ -49,7 +48,6 @@ class Rail:
 @dataclass(frozen=True)
 class Ballasted:
     """Ballasted side: rail pad, rigid sleeper and the seven-parameter substructure (per sleeper)."""
-
     rail_pad_stiffness_n_per_m: float = quantity(110e6, "N/m", "rail pad k_rp", low=0, low_open=True)
     rail_pad_damping_ns_per_m: float = quantity(15e3, "N s/m", "rail pad c_rp", low=0)
     sleeper_mass_kg: float = quantity(150.0, "kg", "half-sleeper mass m_s", low=0, low_open=True)
@@ -67,7 +65,6 @@ class Ballasted:
 @dataclass(frozen=True)
 class Slab:
     """3MB slab side: top blocks on block pads on a continuous base slab on a Winkler bed."""
-
     rail_pad_stiffness_n_per_m: float = quantity(30e6, "N/m", "rail pad on slab (tuned value)", low=0, low_open=True)
     rail_pad_damping_ns_per_m: float = quantity(15e3, "N s/m", "rail pad damping on slab (tuned)", low=0)
     top_block_bending_stiffness_n_m2: float = quantity(11e6, "N m^2", "top block EI", low=0, low_open=True)
@@ -85,7 +82,6 @@ class Slab:
 @dataclass(frozen=True)
 class Vehicle:
     """Two bogies of two adjacent wagons, half vehicle (one rail)."""
-
     speed_m_per_s: float = quantity(60 / 3.6, "m/s", "train speed (towards the slab side)", low=0, high=100, low_open=True)
     axle_load_kg: float = quantity(31500.0, "kg", "static axle load", low=0, high=60000, low_open=True)
     wheel_mass_kg: float = quantity(1341.0, "kg", "unsprung mass per wheel of the half model", low=0, low_open=True)
@@ -108,7 +104,6 @@ class Vehicle:
 @dataclass(frozen=True)
 class Analysis:
     """Time integration of the pass-by and the receptance sweep."""
-
     time_step_s: float = quantity(5e-4, "s", "Newmark time step of the pass-by", low=1e-6, high=0.01)
     lead_in_m: float = quantity(3.0, "m", "distance from the rail end to the rear wheel at the start", low=0.3, high=100)
     lead_out_m: float = quantity(3.0, "m", "distance from the leading wheel to the far rail end at the end", low=0.3, high=100)
@@ -125,7 +120,6 @@ class Analysis:
 @dataclass(frozen=True)
 class Settlement:
     """Threshold settlement model, Eqs. 7-9, and the long-term loop."""
-
     alpha_m_per_cycle: tuple = field(
         default=(0.02e-3 / 1e5,), metadata={"unit": "m", "doc": "alpha_k per load cycle (0.02 mm per 1e5 cycles)",
                                             "low": 0.0, "high": 1.0})
@@ -149,7 +143,6 @@ SECTIONS: dict[str, type] = {
 @dataclass(frozen=True)
 class Site:
     """A transition-zone site: layout, track, vehicle, analysis and settlement data, and effects."""
-
     name: str = "default (source calibrated data)"
     layout: Layout = field(default_factory=Layout)
     rail: Rail = field(default_factory=Rail)
@@ -314,7 +307,6 @@ def save_site(site: Site, path: str | os.PathLike) -> Path:
     """Write a site TOML file atomically."""
     import tomli_w
 
-    from tz3d.results.io import atomic_write_bytes
 
     return atomic_write_bytes(Path(path), tomli_w.dumps(site.to_dict()).encode())
 

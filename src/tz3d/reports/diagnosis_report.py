@@ -5,7 +5,10 @@ from __future__ import annotations
 import html
 from pathlib import Path
 
+from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
+from tz3d.compare.diagnose3d import COUNTERPARTS_3D
 from tz3d.params.contract import get, kinds
+from tz3d.reports.compare_report import provenance
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
 
@@ -60,8 +63,6 @@ def unexplained_section(diag) -> str:
 
 def describe_nuisance_3d(factors: dict) -> str:
     """The 3D refit's nuisance factors on the 3D parameters they scale."""
-    from tz3d.compare.diagnose3d import COUNTERPARTS_3D
-
     return "; ".join(f"{', '.join(COUNTERPARTS_3D[k])} x {f:.2f}" for k, f in factors.items()) or "none"
 
 
@@ -115,8 +116,6 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> No
         f"{html.escape(f.best_share[0])}'s misfit above its discrepancy level, but its evidence ({f.evidence:.2f}) "
         "is below significance: the data hold it in too few channels to claim it. A sensor at the neighbouring "
         "sleepers, or a second pass-by, would decide.</p>" for f in diag.hints)
-    from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
-    from tz3d.reports.compare_report import provenance
 
     nuis = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.3f}</td></tr>" for k, v in diag.baseline.nuisance.items())
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diagnosis</title>

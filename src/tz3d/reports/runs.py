@@ -7,7 +7,13 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from tz3d.params import default_site
+from tz3d.params.fields import section_to_dict
+from tz3d.params.site import SECTIONS
+from tz3d.reports.plots import plot_profile, plot_receptances, plot_time_histories
 from tz3d.results import atomic_write_bytes, atomic_write_json, peak_summary, write_netcdf
+from tz3d.settlement import differential_settlement
+from tz3d.simulate import passby_span, train_induced
 
 
 def passby_summary(ds: xr.Dataset) -> dict:
@@ -27,9 +33,6 @@ def likely_cause(site) -> str:
     implausible run (a unit slip, a stiffness typed in the wrong unit)."""
     import math
 
-    from tz3d.params import default_site
-    from tz3d.params.fields import section_to_dict
-    from tz3d.params.site import SECTIONS
 
     ref = default_site()
     worst, text = 0.0, "no parameter differs from the default site by more than a factor 10"
@@ -49,8 +52,6 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
     """Warnings for a pass-by that cannot describe a track: sleepers moving more than
     MAX_SLEEPER_DISPLACEMENT_M under the train, a wheel off the rail for longer than
     MAX_CONTACT_LOSS_S; each names the likely cause."""
-    from tz3d.simulate import train_induced
-
     out = []
     disp = float(np.nanmax(np.abs(train_induced(ds, "sleeper_displacement").values)))
     if disp > MAX_SLEEPER_DISPLACEMENT_M:
@@ -79,8 +80,6 @@ def write_passby(ds: xr.Dataset, out: Path, plots: bool, site=None) -> dict:
         summary["warnings"] = plausibility(ds, site)
     atomic_write_json(out / "summary.json", summary)
     if plots:
-        from tz3d.reports.plots import plot_time_histories
-
         plot_time_histories(ds, out / "passby_sleepers_5_11.png",
                             title=f"{ds.attrs['model']} pass-by, {ds.attrs['speed_m_per_s'] * 3.6:.0f} km/h")
     return summary
@@ -102,8 +101,6 @@ def write_receptance(ds: xr.Dataset, out: Path, plots: bool) -> dict:
                "point_peaks_hz": receptance_peaks(f, ds.receptance_magnitude.sel(response="point").values)}
     atomic_write_json(out / "summary.json", summary)
     if plots:
-        from tz3d.reports.plots import plot_receptances
-
         curves = [(f"{r} ({ds.attrs['model']})", f, ds.receptance_magnitude.sel(response=r).values)
                   for r in ("point", "cross_railseat")]
         plot_receptances(curves, out / "receptance.png", title=f"rail receptance at sleeper {ds.attrs['at_sleeper']}")
@@ -115,8 +112,6 @@ def write_markdown(path: Path, lines: list[str]) -> Path:
 
 
 def settlement_summary(ds: xr.Dataset) -> dict:
-    from tz3d.settlement import differential_settlement
-
     last = ds.isel(traffic_mgt=-1)
     out = {"model": ds.attrs["model"], "steps": ds.attrs["steps"], "traffic_mgt": float(ds.traffic_mgt[-1]),
            "wall_time_s": ds.attrs["wall_time_s"], "parameter_digest": ds.attrs["parameter_digest"],
@@ -135,8 +130,6 @@ def settlement_summary(ds: xr.Dataset) -> dict:
 
 
 def write_settlement(ds: xr.Dataset, out: Path, sleepers: list[int], at_mgt: list[float], site=None) -> dict:
-    from tz3d.reports.plots import plot_profile
-
     summary = settlement_summary(ds)
     atomic_write_json(out / "summary.json", summary)
     mgt = ds.traffic_mgt.values
@@ -147,8 +140,6 @@ def write_settlement(ds: xr.Dataset, out: Path, sleepers: list[int], at_mgt: lis
     x = ds.x.values if "x" in ds.coords else ds.sleeper.values
     note, shade = "", None
     if site is not None:
-        from tz3d.simulate import passby_span
-
         x_lead_start = passby_span(site)[0]  # past this x the leading wheels never roll
         shade = (x_lead_start, float(np.max(x)))
         note = (f"shaded, x > {x_lead_start:.1f} m: not rolled over by every wheel of the modelled pass-by "

@@ -9,8 +9,10 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+from tz3d.fe3d import transition_mesh
 from tz3d.params import Site
 from tz3d.params.solid import MATERIALS
+from tz3d.reports.render3d import render_mesh, render_static
 from tz3d.results import atomic_write_json, write_netcdf
 
 
@@ -29,8 +31,6 @@ def mesh_statistics(tmesh) -> dict:
 
 def write_mesh(site: Site, out: Path, mesh_size: float | None, log=print, render: bool = True) -> dict:
     """``tz3d mesh``: OUT/mesh.msh (gmsh 4.1), OUT/summary.json, OUT/mesh.png."""
-    from tz3d.fe3d import transition_mesh
-
     t0 = time.perf_counter()
     tmesh = transition_mesh(site, mesh_size, progress=log)
     out.mkdir(parents=True, exist_ok=True)
@@ -39,8 +39,6 @@ def write_mesh(site: Site, out: Path, mesh_size: float | None, log=print, render
     tmp.replace(out / "mesh.msh")
     summary = {**mesh_statistics(tmesh), "wall_time_s": time.perf_counter() - t0}
     if render:
-        from tz3d.reports.render3d import render_mesh
-
         log("rendering the mesh")
         render_mesh(tmesh, out / "mesh.png")
     atomic_write_json(out / "summary.json", summary)
@@ -60,8 +58,6 @@ def write_static(system, ds: xr.Dataset, out: Path, renders: bool = True) -> dic
             summary[f"max_{name}_pa"] = float(ds[name].max())
         summary["mesh_digest"] = a["mesh_digest"]
         if renders:
-            from tz3d.reports.render3d import render_static
-
             summary["renders"] = [p.name for p in render_static(system.solid.mesh, ds, out)]
     atomic_write_json(out / "summary.json", summary)
     return summary

@@ -23,6 +23,8 @@ from tz3d.params import Site, SiteError
 from tz3d.results import annotate, atomic_write_bytes, run_metadata, write_netcdf
 from tz3d.settlement.passage import max_force_per_wheel
 from tz3d.settlement.threshold import settlement_rate, step_cycles, threshold_force
+from tz3d.simulate import assemble, simulate_passby
+from tz3d.solvers import solve_static
 
 MAX_STEPS = 5000
 FIELDS = ("cycles", "ballast_settlement", "settlement", "threshold_force", "max_sleeper_ballast_force", "void_gap")
@@ -31,7 +33,6 @@ FIELDS = ("cycles", "ballast_settlement", "settlement", "threshold_force", "max_
 @dataclass(frozen=True)
 class TrackResponse:
     """What one settlement step needs from a model, for the current ballast settlement."""
-
     max_force: np.ndarray  # (n_wheels, n_sleepers) [N]
     settlement: np.ndarray  # permanent unloaded sleeper position vs the virgin track [m]
     void_gap: np.ndarray  # open gap in the unloaded track [m]
@@ -42,9 +43,6 @@ ForceModel = Callable[[np.ndarray], TrackResponse]
 
 def track_response_2d(site: Site, model: str = "2d") -> ForceModel:
     """The 2D model as a force model: one pass-by and one static solve per call."""
-    from tz3d.simulate import assemble, simulate_passby
-    from tz3d.solvers import solve_static
-
     system = assemble(site, model)
     gap0 = system.unilateral.gap.copy()
     # the ballasted sleepers need the run only until the rear wheel is lead_out_m past x = 0

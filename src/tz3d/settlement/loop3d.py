@@ -38,6 +38,8 @@ from tz3d.params import Site, SiteError
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 from tz3d.results import annotate, atomic_write_bytes, run_metadata, write_netcdf
 from tz3d.settlement.stress_based import DENOMINATOR_FLOOR, column_operator, law_parameters, layer_shares, passby_strain
+from tz3d.simulate import assemble, simulate_passby
+from tz3d.solvers.newmark import PassbyReuse
 
 MAX_STEPS_3D = 200
 # what the result keeps of the last pass-by, per geomaterial element (also in the checkpoint)
@@ -55,7 +57,6 @@ def step_length(eps: np.ndarray, asymptote: np.ndarray, b: np.ndarray, W: np.nda
     """Scaled cycles dN of the next step: the largest sleeper increment W (eps(dN) - eps)
     equals ``cap``, or the whole ``remaining`` traffic when it stays below. Bisection (the
     increment grows monotonically with dN)."""
-
     def largest(dn: float) -> float:
         return float(np.max(W @ (strain_step(eps, asymptote, b, dn) - eps), initial=0.0))
 
@@ -101,9 +102,6 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_siz
     has the 2D loop's schema (``settlement(traffic_mgt, sleeper)`` at the steps' traffic levels).
     ``reuse_setup``: the pass-bys share one time-integration set-up (``newmark.PassbyReuse``);
     False makes it anew for each (the benchmark's baseline)."""
-    from tz3d.simulate import assemble, simulate_passby
-    from tz3d.solvers.newmark import PassbyReuse
-
     if not (traffic_mgt > 0 and np.isfinite(traffic_mgt)):
         raise SiteError(f"traffic_mgt = {traffic_mgt!r} is outside the allowed range (0, inf) MGT")
     t0 = time.perf_counter()

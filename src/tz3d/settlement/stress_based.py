@@ -2,7 +2,6 @@
 
 Per geomaterial element, from the train-induced stresses p_am, q_am (maxima over a pass-by of
 the increment over the gravity state) and the initial stresses p_ini, q_ini:
-
     eps1p(N) = eps1p0 (1 - exp(-B N)) (sqrt(p_am^2 + q_am^2) / p_a)^a
                / (m (1 + p_ini / p_am) + s / p_am - (q_ini + q_am) / p_am)          (Eq. 14)
 
@@ -26,8 +25,11 @@ import numpy as np
 import xarray as xr
 
 from tz3d.params import Site
+from tz3d.params.site import Settlement, Settlement3D
 from tz3d.params.solid import GEOMATERIALS, MATERIALS, at_rest_ratios, jaky_k0  # noqa: F401 (re-exported)
+from tz3d.results import write_netcdf
 from tz3d.results.schema import annotate, run_metadata
+from tz3d.simulate import assemble, simulate_passby
 
 DENOMINATOR_FLOOR = 0.5  # see the module docstring and docs/assumptions.md
 S_UNIT_PA = 1e3  # Table 5's s is read in kPa
@@ -141,7 +143,6 @@ def passby_digest(site: Site) -> str:
     sets its initial stresses p_ini, q_ini (the initial state and the m that give the K0)."""
     import dataclasses
 
-    from tz3d.params.site import Settlement, Settlement3D
 
     p3 = site.settlement3d
     initial = {"initial_stress_state": p3.initial_stress_state}
@@ -154,9 +155,6 @@ def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: fl
               system=None, progress=None, log=print, restart: bool = False, points: int = 13) -> xr.Dataset:
     """``tz3d settle --model 3d``: one 3D pass-by (checkpointed as OUT/passby.nc, reused by a
     resumed run), then Eqs. 14-15 at ``points`` traffic levels up to ``traffic_mgt``."""
-    from tz3d.results import write_netcdf
-    from tz3d.simulate import assemble, simulate_passby
-
     system = assemble(site, "3d", mesh_size=mesh_size, progress=log) if system is None else system
     ckpt = None if out is None else Path(out) / "passby.nc"
     passby = None

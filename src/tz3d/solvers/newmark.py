@@ -21,8 +21,9 @@ import scipy.sparse as sp
 from scipy.linalg import lapack
 
 from tz3d.solvers.columns import ContactColumns, rail_columns
-from tz3d.solvers.fused import newmark_advance, predictor_vectors
+from tz3d.solvers.fused import NodalMass, expanded_scalar_mass, newmark_advance, predictor_vectors
 from tz3d.solvers.linear import blas_beside, factorize, factorize_system
+from tz3d.solvers.newmark_kernel import CompiledFactor, newmark_steps
 from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
@@ -50,7 +51,6 @@ class NewmarkConstants:
 @dataclass
 class PassbyHistory:
     """Raw histories of one pass-by (SI units); turned into the result schema by results.schema."""
-
     time: np.ndarray
     wheel_x: np.ndarray  # (nt, 4)
     observed: np.ndarray  # (nt, n_obs) rows of the observation matrix
@@ -119,7 +119,6 @@ def mass_product(system: TrackSystem, M: sp.csr_matrix):
     solid = system.solid
     if solid is None or getattr(solid, "scalar_mass", None) is None:
         return M.__matmul__
-    from tz3d.solvers.fused import NodalMass, expanded_scalar_mass
 
     node_dofs = solid.index[solid.nodal_dofs].T  # (n_nodes, 3) free dof, -1 where constrained
     rest = sparse_rest(M, [(1.0, expanded_scalar_mass(solid.scalar_mass, node_dofs, M.shape[0]))], rtol=1e-12)
@@ -161,7 +160,6 @@ class PassbyReuse:
     in memory between pass-bys, so only a caller that runs several pass-bys of one system asks
     for it; a pass-by over other matrices drops what is held before it makes its own (never two
     sets at once)."""
-
     def __init__(self) -> None:
         self._matrices: tuple = ()
         self._constants: tuple = ()
@@ -237,8 +235,6 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
         return held[name]
 
     if compiled:
-        from tz3d.solvers.newmark_kernel import CompiledFactor, newmark_steps
-
         lu = CompiledFactor(K + a0 * M + a1 * C)
     else:
         lu = kept("factor", lambda: factorize(K + a0 * M + a1 * C, backend,

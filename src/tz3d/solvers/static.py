@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tz3d.solvers.columns import ContactColumns
 from tz3d.solvers.linear import factorize_system
 from tz3d.system import TrackSystem
 
@@ -51,8 +52,6 @@ def solve_static(system: TrackSystem, load: np.ndarray | None = None, *, gravity
     K^-1 B_O (one block of back-substitutions per newly opened sleeper, ContactColumns): one
     factorisation per solve instead of one per contact-state iteration (4.8 s each at the
     default 3D mesh)."""
-    from tz3d.solvers.columns import ContactColumns
-
     uni = system.unilateral
     n = system.n_dof
     B = uni.selector(n)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tz3d.params import G, Site
+from tz3d.vehicle.contact import hertz_penetration
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,6 @@ class VehicleModel:
 
     def contact_penetration(self, force: np.ndarray) -> np.ndarray:
         """Static penetration of each wheel under ``force`` for the contact law in use."""
-        from tz3d.vehicle.contact import hertz_penetration
 
         if self.linear_contact_stiffness > 0:
             return np.maximum(force, 0.0) / self.linear_contact_stiffness

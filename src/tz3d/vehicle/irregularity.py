@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tz3d.params import Site
+from tz3d.params.contract import get
 
 
 @dataclass(frozen=True)
@@ -47,8 +48,6 @@ class Irregularity:
 def build_irregularity(site: Site) -> Irregularity:
     """The wheel and rail irregularities of the site's effects (each kind's ``irregularity``
     in the registry); the same for both models."""
-    from tz3d.params.contract import get
-
     parts: dict[str, list] = {"rail_dips": [], "wheel_oor": []}
     for e in site.effects:
         if (entry := get(e.kind).irregularity) is not None:

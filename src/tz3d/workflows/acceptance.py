@@ -21,8 +21,28 @@ from pathlib import Path
 
 import numpy as np
 
+from tz3d.compare.diagnose import (
+    DIAGNOSIS_FIDELITY,
+    MIN_CHANNEL_SHARE,
+    Fit,
+    _typed,
+    apply_diagnosis,
+    diagnose,
+    fit_baseline,
+    forward_selection,
+    judge,
+    what_remains,
+    with_factors,
+)
+from tz3d.compare.objective import Objective, full_comparison
+from tz3d.compare.parallel import dask_client
+from tz3d.compare.predict import Fidelity, model_time_history, site_for_bundle
+from tz3d.measurements import Channel, read_bundle
 from tz3d.params import Effect, default_site
 from tz3d.params.contract import get
+from tz3d.results import atomic_write_json
+from tz3d.simulate import simulate_passby
+from tz3d.workflows.synth import default_channels, synthesize
 
 KW0 = {"ballasted": {"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}}
 
@@ -76,8 +96,6 @@ THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rou
 def first_round(record: dict):
     """The baseline and the first-round fits of a record's diagnosis, re-judged by today's rule
     (diagnose.judge: evidence, channel shares, significance), best first."""
-    from tz3d.compare.diagnose import judge
-
     d = record["diagnosis"]
     base = restored_fit(d["baseline"])
     fits = [restored_fit(x) for x in d["fits"] if not x.get("given")]
@@ -86,8 +104,6 @@ def first_round(record: dict):
 
 def restored_fit(x: dict):
     """A diagnose.Fit from its record (asdict), fields unknown to today's Fit left out."""
-    from tz3d.compare.diagnose import Fit
-
     f = Fit(**{k: v for k, v in x.items() if k in Fit.__dataclass_fields__})
     f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
     return f
@@ -97,8 +113,6 @@ def null_statistic(record: dict) -> float:
     """What decides a false positive on a no-effect bundle: the top-ranked first-round fit's
     evidence when it removes MIN_CHANNEL_SHARE of some channel's excess (else it can never be
     selected, whatever the threshold: -inf)."""
-    from tz3d.compare.diagnose import MIN_CHANNEL_SHARE
-
     _, ranked = first_round(record)
     top = ranked[0] if ranked else None
     if top is None or not np.isfinite(top.J) or top.best_share[1] < MIN_CHANNEL_SHARE:
@@ -133,11 +147,6 @@ def located(kind: str, fitted: dict, truth: dict) -> bool:
 def visibility(case: Case) -> dict[str, float]:
     """Energy of the hidden effects' signature in each time-history channel, in units of the
     variance of 3 % noise: mean((y_with - y_without)^2) / (0.03 range)^2, nominal model, 2 ms."""
-    from tz3d.compare.predict import model_time_history
-    from tz3d.measurements import Channel
-    from tz3d.simulate import simulate_passby
-    from tz3d.workflows.synth import default_channels
-
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     ds0 = simulate_passby(site, dt=2e-3)
     ds1 = simulate_passby(site.with_effects(*[Effect(k, p) for k, p in case.effects]), dt=2e-3)
@@ -154,8 +163,6 @@ def visibility(case: Case) -> dict[str, float]:
 def case_bundle(case: Case, folder: Path) -> tuple:
     """The case's site and its bundle (made by the independent form, once: kept in
     ``folder/bundles``)."""
-    from tz3d.workflows.synth import default_channels, synthesize
-
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     path = Path(folder) / "bundles" / case.name
     if not (path / "bundle.toml").exists():
@@ -167,8 +174,6 @@ def case_bundle(case: Case, folder: Path) -> tuple:
 
 def run_case(case: Case, folder: Path) -> dict:
     """Make the case's bundle, diagnose it, apply the selection and score before and after."""
-    from tz3d.compare.diagnose import diagnose
-
     site, path = case_bundle(case, folder)
     t0 = time.perf_counter()
     diag = diagnose(site, path)
@@ -182,20 +187,6 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     code. When the first round selects something the baseline is refitted (deterministic; its
     Jacobian seeds the later rounds). The record's ``wall_time_s`` becomes that of the first
     round as recorded plus today's judgement."""
-    from tz3d.compare.diagnose import (
-        DIAGNOSIS_FIDELITY,
-        _typed,
-        fit_baseline,
-        forward_selection,
-        judge,
-        what_remains,
-        with_factors,
-    )
-    from tz3d.compare.objective import Objective
-    from tz3d.compare.parallel import dask_client
-    from tz3d.compare.predict import site_for_bundle
-    from tz3d.measurements import read_bundle
-
     site0, path = case_bundle(case, folder)
     t0 = time.perf_counter()
     bundle = read_bundle(path)
@@ -232,11 +223,6 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
 
 def case_record(case: Case, site, path, diag, wall: float) -> dict:
     """The JSON-able record of a diagnosed case: truth, selection, scores before and after."""
-    from tz3d.compare.diagnose import apply_diagnosis
-    from tz3d.compare.objective import full_comparison
-    from tz3d.compare.predict import Fidelity
-    from tz3d.measurements import read_bundle
-
     bundle = read_bundle(path)
     fid = Fidelity(settlement=False)
     before = full_comparison(site, bundle, fid).total
@@ -282,8 +268,6 @@ def run_suite(folder: Path, cases=CASES, log=print, rejudge_from: Path | None = 
     """Every case (records cached as ``folder/records/<case>.json``: an interrupted suite
     resumes). With ``rejudge_from`` (a folder of earlier records), a case recorded there is
     judged again (rejudge_case) rather than diagnosed from scratch."""
-    from tz3d.results import atomic_write_json
-
     folder = Path(folder)
     (folder / "records").mkdir(parents=True, exist_ok=True)
     out = []

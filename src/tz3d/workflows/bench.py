@@ -15,7 +15,10 @@ import numpy as np
 from tz3d.params import Site
 from tz3d.reports.plots import plt, save_figure
 from tz3d.reports.runs import receptance_peaks, write_markdown
-from tz3d.simulate import train_induced
+from tz3d.results import atomic_write_json
+from tz3d.settlement import accumulate_settlement
+from tz3d.settlement.stress_based import settlement_3d
+from tz3d.simulate import assemble, compute_receptance, frequencies, simulate_passby, train_induced
 
 QUANTITIES = ("rail_bending_moment", "sleeper_displacement", "sleeper_ballast_force")
 SCALES = {"rail_bending_moment": (1e-3, "kN m"), "sleeper_displacement": (1e3, "mm"),
@@ -45,10 +48,6 @@ def receptance_points(site: Site) -> tuple[int, int]:
 
 
 def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, log=print, progress=None) -> dict:
-    from tz3d.settlement import accumulate_settlement
-    from tz3d.settlement.stress_based import settlement_3d
-    from tz3d.simulate import assemble, compute_receptance, frequencies, simulate_passby
-
     s = BenchSettings() if settings is None else settings
     out.mkdir(parents=True, exist_ok=True)
     t_all = time.perf_counter()
@@ -104,7 +103,6 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
         "mesh_size_m": sys3.solid.tmesh.geometry.mesh_size, "total_s": time.perf_counter() - t_all,
     }
     _report(site, result, figs, out, s)
-    from tz3d.results import atomic_write_json
 
     atomic_write_json(out / "summary.json", result)
     return result

@@ -12,12 +12,15 @@ from pathlib import Path
 import numpy as np
 
 from tz3d.compare.breakdown import breakdown
-from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ
+from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ, calibrate_3d
 from tz3d.compare.metrics import Comparison, compare_prediction, extrema_weights
 from tz3d.compare.predict import PREDICTION_CONVENTION, Fidelity, Prediction, predict, site_for_bundle
+from tz3d.layout import build_layout
 from tz3d.measurements import Bundle, read_bundle
-from tz3d.params import Site
-from tz3d.results import atomic_write_bytes
+from tz3d.params import Site, save_site
+from tz3d.reports.compare_report import append_history, write_comparison
+from tz3d.reports.plots import plot_receptances
+from tz3d.results import atomic_write_bytes, atomic_write_json
 
 TABLE4_BOUNDS = {  # source Table 4: calibration bounds of the 2D ballasted track
     "rail_pad_stiffness_n_per_m": (10e6, 1000e6), "rail_pad_damping_ns_per_m": (5e3, 1000e3),
@@ -66,8 +69,6 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
 def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path | None = None,
                 revision: str | None = None, fidelity: Fidelity = Fidelity(), model: str = "2d",
                 mesh_size: float | None = None) -> tuple[Comparison, dict]:
-    from tz3d.layout import build_layout
-    from tz3d.reports.compare_report import append_history, write_comparison
 
     t0 = time.perf_counter()
     bundle = read_bundle(bundle_path)
@@ -140,8 +141,6 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
     new = dataclasses.replace(site_of(res.x), name=f"{site.name} (calibrated)")
     after = receptance_objective(new, rec)
     out = Path(out)
-    from tz3d.params import save_site
-    from tz3d.reports.plots import plot_receptances
 
     save_site(new, out / "calibrated_site.toml")
     p0, p1 = predict(site, rec, Fidelity(max_frequencies=10_000)), predict(new, rec, Fidelity(max_frequencies=10_000))
@@ -153,7 +152,6 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
     summary = {"objective_before": before, "objective_after": after, "evaluations": int(res.nfev),
                "message": str(res.message),
                "parameters": {f"{s}.{k}": float(math.exp(v)) for (s, k, *_), v in zip(params, res.x, strict=True)}}
-    from tz3d.results import atomic_write_json
 
     atomic_write_json(out / "calibration.json", summary)
     return new, summary
@@ -163,11 +161,6 @@ def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = N
                     progress=None, band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
     """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
     and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
-    from tz3d.compare.calibrate3d import calibrate_3d
-    from tz3d.params import save_site
-    from tz3d.reports.plots import plot_receptances
-    from tz3d.results import atomic_write_json
-
     bundle = read_bundle(bundle_path)
     site = site_for_bundle(site, bundle)
     summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress,

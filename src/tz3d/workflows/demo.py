@@ -14,13 +14,12 @@ from tz3d.reports.runs import (
     write_receptance,
     write_settlement,
 )
+from tz3d.settlement import accumulate_settlement
+from tz3d.simulate import compute_receptance, simulate_passby
+from tz3d.workflows.progress import Progress
 
 
 def run_demo(site: Site, out: Path, quiet: bool = False) -> Path:
-    from tz3d.settlement import accumulate_settlement
-    from tz3d.simulate import compute_receptance, simulate_passby
-    from tz3d.workflows.progress import Progress
-
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     bar = Progress(quiet, "2d pass-by")

@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 
 from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, Diagnosis, apply_diagnosis, diagnose
+from tz3d.compare.diagnose3d import apply_diagnosis_3d, diagnose_3d
 from tz3d.measurements import read_bundle
 from tz3d.params import Site, save_site
 from tz3d.reports.diagnosis_report import write_diagnosis
@@ -36,8 +37,6 @@ def run_diagnose(site: Site, bundle_path: str | Path, out: Path, *, model: str =
     diag = diagnose(site, bundle, kinds=kinds, scheduler=scheduler, fidelity=fidelity)
     d3 = None
     if model == "3d":
-        from tz3d.compare.diagnose3d import diagnose_3d
-
         site3 = site.replace(solid3d={"mesh_size_m": mesh_size}) if mesh_size else site
         d3 = diagnose_3d(site3, bundle, diag)
     write_diagnosis(diag, bundle, out, site_name=site.name, d3=d3)
@@ -46,8 +45,6 @@ def run_diagnose(site: Site, bundle_path: str | Path, out: Path, *, model: str =
         if d3 is None:
             new, n = apply_diagnosis(site, diag, bundle), len(diag.selected)
         else:
-            from tz3d.compare.diagnose3d import apply_diagnosis_3d
-
             new, n = apply_diagnosis_3d(site, d3), int(d3.best is not None)
         path = save_site(new, out / "site.toml")
     return DiagnoseRun(diag, d3, path, n)

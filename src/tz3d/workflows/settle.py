@@ -7,7 +7,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 from tz3d.params import Site
+from tz3d.reports.render3d import render_element_fields
 from tz3d.reports.runs import write_settlement
+from tz3d.results import write_netcdf
+from tz3d.settlement import accumulate_settlement
+from tz3d.settlement.loop3d import settle_3d_loop
+from tz3d.settlement.stress_based import settle_3d
+from tz3d.simulate import assemble
 
 
 def check_settle_request(site: Site, traffic_mgt: float, sleepers: list[int]) -> None:
@@ -27,11 +33,6 @@ def run_settle(site: Site, model: str, traffic_mgt: float, out: Path, *, sleeper
     """The request is checked before any model is assembled (3D: the mesh from the cache or built)."""
     check_settle_request(site, traffic_mgt, sleepers)
     if model == "3d":
-        from tz3d.results import write_netcdf
-        from tz3d.settlement.loop3d import settle_3d_loop
-        from tz3d.settlement.stress_based import settle_3d
-        from tz3d.simulate import assemble
-
         system = assemble(site, "3d", mesh_size=mesh_size, progress=log)
         if single_pass:
             ds = settle_3d(site, traffic_mgt, out, system=system, progress=progress, log=log, restart=restart)
@@ -40,11 +41,7 @@ def run_settle(site: Site, model: str, traffic_mgt: float, out: Path, *, sleeper
             ds = settle_3d_loop(site, traffic_mgt, out, system=system, progress=progress, log=log,
                                 restart=restart)
         if renders:
-            from tz3d.reports.render3d import render_element_fields
-
             render_element_fields(system.solid.mesh, ds, out, names=("p_am", "q_am", "permanent_strain"))
     else:
-        from tz3d.settlement import accumulate_settlement
-
         ds = accumulate_settlement(site, traffic_mgt, model=model, out=out, restart=restart, progress=progress)
     return write_settlement(ds, out, sleepers=sleepers, at_mgt=at_mgt, site=site)

@@ -30,10 +30,15 @@ from pathlib import Path
 import numpy as np
 import tomli_w
 
+from tz3d.compare.predict import model_time_history
+from tz3d.layout import build_layout
 from tz3d.measurements.bundle import SCHEMA
 from tz3d.params import Effect, Site
 from tz3d.params.site import NUISANCE
 from tz3d.results.io import atomic_write_bytes
+from tz3d.settlement import accumulate_settlement
+from tz3d.simulate import assemble, compute_receptance, simulate_passby
+from tz3d.track2d import assemble_track_2d
 
 LOGGER = logging.getLogger("tz3d.synth")
 
@@ -100,7 +105,6 @@ def independent_system(site: Site):
     stiffness-proportional Rayleigh damping added to the discrete dampers."""
     import dataclasses
 
-    from tz3d.track2d import assemble_track_2d
 
     system = assemble_track_2d(site)
     return dataclasses.replace(system, C=(system.C + RAYLEIGH_BETA_S * system.K).tocsc())
@@ -163,9 +167,6 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
                name: str = "synthetic transition", form: str = "same", replace: bool = False) -> Path:
     """Write a bundle folder ``out`` (bundle.toml, one CSV per channel, truth.toml); with
     ``replace``, files of an earlier bundle there that this one does not write are removed."""
-    from tz3d.settlement import accumulate_settlement
-    from tz3d.simulate import compute_receptance, simulate_passby
-
     if form not in FORMS:
         raise ValueError(f"form {form!r}: allowed {', '.join(FORMS)}")
     independent = form in ("independent", "3d")  # the 3d form: the independent form's noise
@@ -178,8 +179,6 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     truth_site = truth_site.with_effects(*effects)
     model = "3d" if form == "3d" else "2d"
     if form == "3d":
-        from tz3d.simulate import assemble
-
         system = assemble(truth_site, "3d")
         dt = truth_site.solid3d.time_step_s  # the 3D model's own step; sampled at least that coarsely
         sample_dt = max(sample_dt, dt)
@@ -219,8 +218,6 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     # time histories: one passage at a finer step, decimated, shifted origin, spread and noise
     th = [c for c in channels if c.kind == "time_history"]
     if th:
-        from tz3d.compare.predict import model_time_history
-
         LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th)} time histories ...")
         ds = simulate_passby(truth_site, model, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
@@ -269,6 +266,4 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
 
 
 def _layout(site: Site):
-    from tz3d.layout import build_layout
-
     return build_layout(site)

@@ -188,16 +188,16 @@ def fe3d_child(mesh_size: float, backend: str) -> dict:
     from tz3d.solvers import solve_static
     from tz3d.solvers.linear import factorize_system
 
-    site = default_site().replace(solid3d={"linear_solver": backend})
+    site = default_site().replace(solid3d={"linear_solver": backend, "mesh_size_m": mesh_size})
     out = {"mesh_size_m": mesh_size, "backend": backend}
     with tempfile.TemporaryDirectory() as cache:
         t0 = time.perf_counter()
-        tmesh = transition_mesh(site, mesh_size, cache=cache)
+        tmesh = transition_mesh(site, cache=cache)
         out["mesh_s"] = time.perf_counter() - t0
         out["nodes"] = int(tmesh.mesh.p.shape[1])
         out["hexahedra"] = int(tmesh.mesh.t.shape[1])
         t0 = time.perf_counter()
-        system = assemble_track_3d(site, mesh_size, tmesh=tmesh)
+        system = assemble_track_3d(site, tmesh=tmesh)
         out["assembly_s"] = time.perf_counter() - t0  # includes the geostatic (roller) solve
         out["dofs"] = system.n_dof
         if backend == "amg":
@@ -324,7 +324,7 @@ def passby3d_child(mesh_size: float, dt: float) -> dict:
 
     site = default_site()
     t0 = time.perf_counter()
-    system = assemble(site, "3d", mesh_size=mesh_size)
+    system = assemble(site.replace(solid3d={"mesh_size_m": mesh_size}), "3d")
     t_asm = time.perf_counter() - t0
     # the floor as in earlier sessions too: the best of ten alone, before and after the pass-by
     bare_before, median_before = bare_back_substitution(system, dt)
@@ -377,7 +377,7 @@ def convergence_child(mesh_size: float) -> dict:
     x_start, _ = passby_span(site)
     short = site.replace(analysis={"lead_in_m": site.analysis.lead_in_m + x_start - (x11 + 5.0)})
     t0 = time.perf_counter()
-    system = assemble(short, "3d", mesh_size=mesh_size)
+    system = assemble(short.replace(solid3d={"mesh_size_m": mesh_size}), "3d")
     t_asm = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds = simulate_passby(short, "3d", system=system, dt=2e-3, x_lead_end=x5 - 2.0 - span)
@@ -565,7 +565,7 @@ def petsc_child(mesh_size: float, methods: list[str], passby_m: float) -> dict:
 
     site = default_site().replace(solid3d={"linear_solver": "petsc", "petsc_method": methods[0]})
     t0 = time.perf_counter()
-    system = assemble(site, "3d", mesh_size=mesh_size)
+    system = assemble(site.replace(solid3d={"mesh_size_m": mesh_size}), "3d")
     out = {"dofs": system.n_dof, "ranks": mpi.size(), "assembly_s": time.perf_counter() - t0}
     K, f = system.K, system.f_gravity
     ref_path = Path(tempfile.gettempdir()) / f"tz3d-bench-pardiso-{mesh_size:g}.npy"
@@ -595,7 +595,7 @@ def petsc_child(mesh_size: float, methods: list[str], passby_m: float) -> dict:
         ds = simulate_passby(site, "3d", system=system, dt=2e-3, x_lead_end=x_start - passby_m)
         out["passby"] = {"steps": int(ds.attrs["steps"]), "s_per_step": (time.perf_counter() - t0) / ds.attrs["steps"]}
         if mpi.size() == 1:  # the baseline in the same run: PARDISO's pass-by
-            direct = assemble(default_site(), "3d", mesh_size=mesh_size)
+            direct = assemble(default_site().replace(solid3d={"mesh_size_m": mesh_size}), "3d")
             t0 = time.perf_counter()
             ds = simulate_passby(default_site(), "3d", system=direct, dt=2e-3, x_lead_end=x_start - passby_m)
             out["passby_pardiso"] = {"steps": int(ds.attrs["steps"]),

@@ -21,8 +21,9 @@ def main(fast: bool = False, out: Path = Path("out/examples/benchmark_2d_vs_3d")
     if fast:
         site = site.replace(layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4},
                             analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
-                            solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
-        settings = BenchSettings(mesh_size=0.4, dt_3d=4e-3, receptance_points_3d=6, traffic_mgt=2.0)
+                            solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0,
+                                     "mesh_size_m": 0.4})
+        settings = BenchSettings(dt_3d=4e-3, receptance_points_3d=6, traffic_mgt=2.0)
     result = run_benchmark(site, Path(out), settings)
     print(f"report: {Path(out) / 'report.md'}; 3D/2D pass-by time {result['passby_time_ratio']:.0f}x, "
           f"dofs {result['dofs']['3d']} vs {result['dofs']['2d']}")

@@ -41,7 +41,7 @@ def _bundle(site, freqs):
     """Point and cross receptances on both sides, from the 3D model of ``site`` (mesh 0.6 m)."""
     from tz3d.simulate import assemble, compute_receptance
 
-    system = assemble(site, "3d", mesh_size=0.6)
+    system = assemble(site.replace(solid3d={"mesh_size_m": 0.6}), "3d")
     channels = []
     for side, s in (("ballasted", 5), ("slab", -2)):
         ds = compute_receptance(site, s, "3d", system=system, freqs=freqs, method="direct")
@@ -86,7 +86,7 @@ def test_calibration_recovers_three_perturbed_inputs(small, bundle):
     from tz3d.compare.calibrate3d import calibrate_3d
 
     truth = _truth(small)
-    out = calibrate_3d(small, bundle, mesh_size=0.6, names=FIT)
+    out = calibrate_3d(small.replace(solid3d={"mesh_size_m": 0.6}), bundle, names=FIT)
     print({k: (v, out["parameters_before"][k]) for k, v in out["parameters"].items()}, out["iterations"],
           out["objective_before"], out["objective_after"])
     for name in FIT:
@@ -103,7 +103,8 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
 
     calls = []
 
-    def fake(site, bundle, mesh_size, names, max_iterations, n_freq, progress, start=None, band=None):
+    def fake(site, bundle, names, max_iterations, n_freq, progress, start=None, band=None):
+        mesh_size = site.solid3d.mesh_size_m
         calls.append((mesh_size, max_iterations, start))
         coarse = start is None
         return {"site": f"optimum on {mesh_size}", "mesh_size_m": mesh_size, "objective_before": 12.0 if coarse else 9.6,
@@ -115,13 +116,13 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
 
     monkeypatch.setattr(C, "_calibrate_on_mesh", fake)
     out = C.calibrate_3d(default_site(), None)  # the default mesh, 0.3 m
-    assert calls == [(C.COARSE_MESH_M, 12, None), (None, C.FINE_ITERATIONS, "optimum on 0.6")]
-    assert out["site"] == "optimum on None" and out["coarse"]["mesh_size_m"] == C.COARSE_MESH_M
+    assert calls == [(C.COARSE_MESH_M, 12, None), (0.3, C.FINE_ITERATIONS, "optimum on 0.6")]
+    assert out["site"] == "optimum on 0.3" and out["coarse"]["mesh_size_m"] == C.COARSE_MESH_M
     assert out["objective_before"] == 12.0 and out["objective_start_on_target_mesh"] == 9.6
     assert out["objective_after"] == 9.3 and out["iterations"] == 15 and out["factorisations"] == 390
     assert out["parameters_before"] == {"a": 1.0} and out["curves"]["c"]["before"] == [1.0]
     calls.clear()
-    C.calibrate_3d(default_site(), None, mesh_size=0.6)  # not finer than the coarse mesh: one stage
+    C.calibrate_3d(default_site().replace(solid3d={"mesh_size_m": 0.6}), None)  # not finer than the coarse mesh: one stage
     assert calls == [(0.6, 12, None)]
 
 

@@ -91,7 +91,7 @@ def _3d_response(site):
     from tz3d.solvers.newmark import simulate_passby_system
     from tz3d.vehicle import build_irregularity, build_vehicle
 
-    system = assemble(site, "3d", mesh_size=MESH3D)
+    system = assemble(site.replace(solid3d={"mesh_size_m": MESH3D}), "3d")
     st = compute_static(site, "3d", system=system)
     rec = compute_receptance(site, SLEEPER, "3d", system=system, freqs=FREQS[:2], method="direct")
     x0 = (SLEEPER + 1) * 0.6
@@ -111,7 +111,7 @@ def test_the_3d_model_changes_where_the_kind_says(name, base3d):
     site = default_site().replace(**SMALL3D).with_effects(example(name))
     if kind.refused_in_3d:
         with pytest.raises(ValueError, match=name):
-            assemble(site, "3d", mesh_size=MESH3D)
+            assemble(site.replace(solid3d={"mesh_size_m": MESH3D}), "3d")
         return
     st0, rec0, F0 = base3d
     st, rec, F = _3d_response(site)

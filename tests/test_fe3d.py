@@ -188,7 +188,7 @@ def small_3d(tmp_path_factory):
         layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
         solid3d={"lateral_extent_m": 4.0, "soil_1_thickness_m": 1.5, "soil_2_thickness_m": 1.5, **SOURCE_3D["solid3d"]},
         materials3d=SOURCE_3D["materials3d"])  # the source's trackbed, on which these checks were measured
-    return site, assemble(site, "3d", mesh_size=0.3)
+    return site, assemble(site.replace(solid3d={"mesh_size_m": 0.3}), "3d")
 
 
 def test_total_mass_equals_sum_of_volume_times_density(small_3d):
@@ -245,7 +245,7 @@ def test_a_prescribed_void_opens_the_contact(small_3d):
 
     site, _ = small_3d
     voided = site.with_effects(Effect("voided_sleepers", {"sleepers": [6], "gaps_m": [2e-3]}))
-    system = assemble(voided, "3d", mesh_size=0.3)
+    system = assemble(voided.replace(solid3d={"mesh_size_m": 0.3}), "3d")
     st = solve_static(system)
     numbers, S = system.unilateral.per_sleeper()
     force = S @ st.force
@@ -307,11 +307,11 @@ def test_the_base_slab_rests_on_the_sub_ballast_through_unilateral_contact(small
     assert np.any(f_half > 0) and np.any(f_half == 0)
     assert np.all(f_half[d_half <= g] == 0.0) and np.all(f_half[d_half > g] > 0)
     # the same void from the site file
-    voided = assemble(site.replace(solid3d={"slab_end_gap_m": 5e-3, "slab_end_gap_length_m": 0.6}), "3d",
-                      mesh_size=0.3)
+    voided = assemble(site.replace(solid3d={"slab_end_gap_m": 5e-3, "slab_end_gap_length_m": 0.6, "mesh_size_m": 0.3}),
+                      "3d")
     assert np.array_equal(voided.unilateral.gap, np.where(np.isin(np.arange(uni.size), slab[void]), 5e-3, uni.gap))
     # bonded (shared nodes) differs from the closed contact by the penalty's compliance only
-    bonded = assemble(site.replace(solid3d={"slab_support": "bonded"}), "3d", mesh_size=0.3)
+    bonded = assemble(site.replace(solid3d={"slab_support": "bonded", "mesh_size_m": 0.3}), "3d")
     assert not np.any(bonded.unilateral.sleeper == 0)
     b = solve_static(bonded, rail_point_load(bonded, np.array([-0.3]), np.array([200e3])))
     seat_b = bonded.probes.sleeper_dof[bonded.probes.sleeper == -1][0]
@@ -341,18 +341,18 @@ def test_soft_spots_and_pads_in_3d_change_the_track_where_they_are(small_3d):
 
     site, system = small_3d
     spot = site.with_effects(Effect("support_stiffness_variation", {"sleepers": [6, 7, 8], "factor": 0.5}))
-    soft = assemble(spot, "3d", mesh_size=0.3)
+    soft = assemble(spot.replace(solid3d={"mesh_size_m": 0.3}), "3d")
     f = soft.solid.modulus_factor
     assert set(np.unique(f)) == {0.5, 1.0}
-    same = assemble(site.with_effects(Effect("support_stiffness_variation", {"sleepers": [6, 7, 8], "factor": 1.0})),
-                    "3d", mesh_size=0.3)
+    same = assemble(site.with_effects(Effect("support_stiffness_variation", {"sleepers": [6, 7, 8], "factor": 1.0}))
+                    .replace(solid3d={"mesh_size_m": 0.3}), "3d")
     assert abs(same.K - system.K).max() == 0.0
     w = {s: (_wheel_deflection(soft, site, s), _wheel_deflection(system, site, s)) for s in (7, 14)}
     print({s: f"{a * 1e3:.3f} vs {b * 1e3:.3f} mm" for s, (a, b) in w.items()})
     assert w[7][0] > 1.05 * w[7][1]  # softer over the spot
     assert w[14][0] == pytest.approx(w[14][1], rel=0.01)  # and not six sleepers away
-    pads = assemble(site.with_effects(Effect("under_sleeper_pads", {"k_n_per_m": 30e6, "c_ns_per_m": 20e3})), "3d",
-                    mesh_size=0.3)
+    pads = assemble(site.with_effects(Effect("under_sleeper_pads", {"k_n_per_m": 30e6, "c_ns_per_m": 20e3}))
+                    .replace(solid3d={"mesh_size_m": 0.3}), "3d")
     sl = pads.unilateral.sleeper > 0
     assert np.all(pads.unilateral.stiffness[sl] < system.unilateral.stiffness[sl])
     assert np.all(pads.unilateral.damping[sl] > 0)
@@ -360,8 +360,8 @@ def test_soft_spots_and_pads_in_3d_change_the_track_where_they_are(small_3d):
     assert np.all(k_sleeper < 30e6)  # in series with 30 MN/m per half sleeper
     assert _wheel_deflection(pads, site, 7) > 1.1 * w[7][1]
     with pytest.raises(ValueError, match="shear stiffness"):
-        assemble(site.with_effects(Effect("ballast_shear_coupling", {"k_w_n_per_m": 1e8, "c_w_ns_per_m": 1e5})),
-                 "3d", mesh_size=0.3)
+        assemble(site.with_effects(Effect("ballast_shear_coupling", {"k_w_n_per_m": 1e8, "c_w_ns_per_m": 1e5}))
+                 .replace(solid3d={"mesh_size_m": 0.3}), "3d")
 
 
 @pytest.mark.parametrize("backend", ["pardiso", "superlu"])

@@ -27,7 +27,7 @@ def small(tmp_path_factory):
 
     os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
     site = default_site().replace(**SMALL)
-    return site, assemble(site, "3d", mesh_size=0.3)
+    return site, assemble(site.replace(solid3d={"mesh_size_m": 0.3}), "3d")
 
 
 def test_slow_moving_load_gives_the_static_deflection(small):
@@ -178,7 +178,7 @@ def test_free_vibration_conserves_energy_without_damping(small):
 def test_contact_opens_over_a_void_and_closes_without_tension(small):
     site, _ = small
     voided = site.with_effects(Effect("voided_sleepers", {"sleepers": [2], "gaps_m": [0.5e-3]}))
-    system = assemble(voided, "3d", mesh_size=0.3)
+    system = assemble(voided.replace(solid3d={"mesh_size_m": 0.3}), "3d")
     ds = simulate_passby(voided, "3d", system=system, dt=4e-3)
     f = ds.sleeper_ballast_force.sel(sleeper=2).values
     assert f[0] == 0.0  # hanging in its void before the train comes (the wheels start 3 m away)

@@ -30,7 +30,7 @@ def test_3d_static_rail_deflection_within_30_percent_of_2d(mesh_cache):
 
 
 def _ballasted_peaks(site, at, mesh_size, freqs):
-    ds = compute_receptance(site, at, "3d", system=assemble(site, "3d", mesh_size=mesh_size), freqs=freqs)
+    ds = compute_receptance(site, at, "3d", system=assemble(site.replace(solid3d={"mesh_size_m": mesh_size}), "3d"), freqs=freqs)
     mag = ds.receptance_magnitude.sel(response="point").values
     return receptance_peaks(freqs, mag), mag
 
@@ -69,7 +69,7 @@ def test_dense_3d_receptance_by_reduced_order_matches_direct_solves(mesh_cache):
     site = default_site().replace(
         layout={"ballasted_length_m": 7.2, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
         solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.0})
-    system = assemble(site, "3d", mesh_size=0.6)
+    system = assemble(site.replace(solid3d={"mesh_size_m": 0.6}), "3d")
     freqs = np.geomspace(5.0, 500.0, 200)
     ds = compute_receptance(site, 6, "3d", system=system, freqs=freqs)
     assert ds.attrs["sweep"] == "reduced-order model" and ds.attrs["factorisations"] < 60

@@ -40,9 +40,9 @@ def _rel(a, b):
 def test_petsc_static_contact_state_equals_the_direct_solvers(cache, method):
     """The gravity state with its contact Newton: every PETSc method against PARDISO/SuperLU."""
     site = default_site().replace(**SMALL)
-    ref = solve_static(assemble(site, "3d", mesh_size=0.5))
+    ref = solve_static(assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d"))
     site_p = site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc", "petsc_method": method})
-    system = assemble(site_p, "3d", mesh_size=0.5)
+    system = assemble(site_p.replace(solid3d={"mesh_size_m": 0.5}), "3d")
     assert system.backend == "petsc" and system.solver_options["method"] == method
     st = solve_static(system)
     assert _rel(st.u, ref.u) < 1e-6
@@ -54,9 +54,9 @@ def test_petsc_out_of_core_mumps_gives_the_same_state(cache, tmp_path, monkeypat
     the same contact state and displacements as in memory."""
     monkeypatch.setenv("MUMPS_OOC_TMPDIR", str(tmp_path))
     site = default_site().replace(**SMALL)
-    ref = solve_static(assemble(site, "3d", mesh_size=0.5))
+    ref = solve_static(assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d"))
     site_p = site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc", "petsc_out_of_core": True})
-    system = assemble(site_p, "3d", mesh_size=0.5)
+    system = assemble(site_p.replace(solid3d={"mesh_size_m": 0.5}), "3d")
     assert system.solver_options["out_of_core"] is True
     solver = factorize(system.K, "petsc", **system.solver_options)
     assert solver._ksp.getPC().getFactorMatrix().getMumpsIcntl(22) == 1
@@ -83,7 +83,7 @@ def test_mumps_factorises_a_symmetric_matrix_by_ldlt_and_another_by_lu():
 
 def test_petsc_solver_counts_iterations_and_starts_from_the_last_solution(cache):
     site = default_site().replace(**{**SMALL, "solid3d": {**SMALL["solid3d"], "linear_solver": "petsc"}})
-    system = assemble(site, "3d", mesh_size=0.5)
+    system = assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d")
     solver = factorize(system.K, "petsc", near_nullspace=system.solver_options["near_nullspace"], method="gamg")
     b = system.f_gravity
     x1 = solver.solve(b)
@@ -130,7 +130,7 @@ def test_static_under_mpiexec_matches_pardiso_and_only_rank_0_writes(tmp_path, c
 def test_mumps_solves_several_right_hand_sides_at_once(cache):
     """The pass-by's multi-column solves (rail and contact columns) in one MUMPS call."""
     site = default_site().replace(**{**SMALL, "solid3d": {**SMALL["solid3d"], "linear_solver": "petsc"}})
-    system = assemble(site, "3d", mesh_size=0.5)
+    system = assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d")
     rng = np.random.default_rng(3)
     B = np.column_stack([system.f_gravity, rng.standard_normal((system.n_dof, 4))])
     X = factorize_system(system, system.K).solve(B)
@@ -146,7 +146,7 @@ if mpi.lead():  # rank 0 runs the pass-by; rank 1 serves its factorisations and 
     from tz3d.params import load_site
     from tz3d.simulate import assemble, passby_span, simulate_passby
     site = load_site(sys.argv[1])
-    ds = simulate_passby(site, "3d", system=assemble(site, "3d", mesh_size=0.5), dt=2e-3,
+    ds = simulate_passby(site, "3d", system=assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d"), dt=2e-3,
                          x_lead_end=passby_span(site)[0] - 0.6)
     np.savez(sys.argv[2], ranks=mpi.size(), sleeper=ds.sleeper_displacement.values, p_am=ds.p_am.values,
              force=ds.wheel_rail_force.values)
@@ -158,7 +158,7 @@ def test_passby_under_mpiexec_matches_pardiso(tmp_path, cache):
     half of each matrix's rows and serves the factorisations and the multi-column solves (rail
     columns, contact columns): the histories of one process with PARDISO to 1e-9."""
     site = default_site().replace(**SMALL)
-    ref = simulate_passby(site, "3d", system=assemble(site, "3d", mesh_size=0.5), dt=2e-3,
+    ref = simulate_passby(site, "3d", system=assemble(site.replace(solid3d={"mesh_size_m": 0.5}), "3d"), dt=2e-3,
                           x_lead_end=passby_span(site)[0] - 0.6)
     cfg = tmp_path / "small.toml"
     save_site(site.replace(solid3d={**SMALL["solid3d"], "linear_solver": "petsc"}), cfg)

@@ -56,7 +56,7 @@ def tiny(tmp_path_factory):
     os.environ["TZ3D_MESH_CACHE"] = str(tmp_path_factory.mktemp("meshes"))
     site = default_site().replace(**TINY).with_effects(Effect("voided_sleepers", {"sleepers": (VOID,),
                                                                                   "gaps_m": (0.5e-3,)}))
-    return site, assemble(site, "3d", mesh_size=0.6)
+    return site, assemble(site.replace(solid3d={"mesh_size_m": 0.6}), "3d")
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,8 @@ from pathlib import Path
 from tz3d._version import __version__
 from tz3d.measurements import BundleError
 from tz3d.params import SiteError, load_site
+from tz3d.params.models import model as model_entry
+from tz3d.params.models import model_names
 from tz3d.workflows.progress import Progress
 
 
@@ -19,19 +21,30 @@ def log(args: argparse.Namespace, msg: str) -> None:
         print(msg, file=sys.stderr)
 
 
+def load_effect_files(args: argparse.Namespace) -> None:
+    """--effects PATH.py (repeatable): the user's own effect kinds, loaded before any site is read
+    (and named in TZ3D_EFFECTS for the diagnosis's worker processes)."""
+    from tz3d.params.contract import use_effects_files
+
+    for name in use_effects_files(getattr(args, "effect_files", None) or []):
+        log(args, f"effect kind {name!r} loaded")
+
+
 def site_of(args: argparse.Namespace):
-    """The command's site: --config (or the default site) with --solver applied."""
+    """The command's site: --config (or the default site) with the options that set a site
+    quantity applied into it, once: --solver (solid3d.linear_solver), --mesh-size
+    (solid3d.mesh_size_m). Nothing below the command line takes them as arguments."""
     site = load_site(args.config)
-    if getattr(args, "solver", None):
-        site = site.replace(solid3d={"linear_solver": args.solver})
-    return site
+    overrides = {"linear_solver": getattr(args, "solver", None), "mesh_size_m": getattr(args, "mesh_size", None)}
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return site.replace(solid3d=overrides) if overrides else site
 
 
 def system_for(args: argparse.Namespace, site):
     """The assembled model the command asked for (3D: mesh from the cache or built, with progress)."""
     from tz3d.simulate import assemble
 
-    return assemble(site, args.model, mesh_size=getattr(args, "mesh_size", None), progress=lambda m: log(args, m))
+    return assemble(site, args.model, progress=lambda m: log(args, m))
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -41,13 +54,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     site = site_of(args)
     system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} pass-by")
-    frames = args.frames if args.frames is not None else (6 if args.model == "3d" else 0)
+    entry = model_entry(args.model)
+    frames = args.frames if args.frames is not None else entry.passby_frames
     ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
     bar.close()
-    summary = write_passby(ds, Path(args.out), args.plots or args.model == "3d", site=site)
+    summary = write_passby(ds, Path(args.out), args.plots or entry.always_plots, site=site)
     for w in summary["warnings"]:
         print(f"tz3d: warning: {w}", file=sys.stderr)
-    if args.model == "3d" and not args.no_renders:
+    if entry.renders and not args.no_renders:
         from tz3d.reports.render3d import render_element_fields, render_frames
 
         log(args, "rendering p_am, q_am and the pass-by frames")
@@ -70,19 +84,19 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     bar = Progress(args.quiet, f"{args.model} receptance", unit="freq")
     ds = compute_receptance(site, args.at, args.model, system=system, progress=bar)
     bar.close()
-    summary = write_receptance(ds, Path(args.out), args.plots or args.model == "3d")
+    summary = write_receptance(ds, Path(args.out), args.plots or model_entry(args.model).always_plots)
     log(args, f"receptance at sleeper {args.at}: peaks {summary['point_peaks_hz']} Hz -> {args.out}/result.nc")
     return 0
 
 
 def cmd_settle(args: argparse.Namespace) -> int:
-    from tz3d.workflows.settle import run_settle
+    from tz3d.workflows.settle import SETTLE_PROGRESS, run_settle
 
-    bar = Progress(args.quiet, "3d pass-by for the stresses" if args.model == "3d" else f"{args.model} settlement",
-                   unit="step" if args.model == "3d" else "MGT")
+    what, unit = SETTLE_PROGRESS[model_entry(args.model).settlement_law]
+    bar = Progress(args.quiet, f"{args.model} {what}", unit=unit)
     summary = run_settle(site_of(args), args.model, args.traffic_mgt, Path(args.out),
                          sleepers=parse_ints(args.sleepers), at_mgt=parse_floats(args.at_mgt),
-                         mesh_size=getattr(args, "mesh_size", None), progress=bar, log=lambda m: log(args, m),
+                         progress=bar, log=lambda m: log(args, m),
                          restart=args.restart, single_pass=args.single_pass, renders=not args.no_renders)
     bar.close()
     log(args, f"settlement: {summary['steps']} steps to {summary['traffic_mgt']:g} MGT -> {args.out}/result.nc")
@@ -108,7 +122,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     site = site_of(args)
     cmp, bd = run_compare(site, args.data, Path(args.out), history=Path(args.history) if args.history else None,
-                          revision=args.revision, model=args.model, mesh_size=args.mesh_size)
+                          revision=args.revision, model=args.model)
     log(args, f"total error {cmp.total:.2f} x noise; worst channel {bd['channels'][0]['id']} "
               f"({bd['channels'][0]['normalised']:.2f}) -> {args.out}/report.html")
     return 0
@@ -123,7 +137,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     site = site_of(args)
     run = run_diagnose(site, args.data, Path(args.out), model=args.model,
                        kinds=tuple(args.kinds.split(",")) if args.kinds else None, scheduler=args.scheduler,
-                       dt=args.dt, mesh_size=args.mesh_size, apply=args.apply)
+                       dt=args.dt, apply=args.apply)
     diag = run.diagnosis
     if run.site_path is not None:
         log(args, f"updated site with {run.applied} effect(s) -> {run.site_path}")
@@ -202,13 +216,13 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from tz3d.workflows.compare import calibrate
 
     site = site_of(args)
-    if args.model == "3d":
+    if model_entry(args.model).calibration == "exact_gradient":
         from tz3d.workflows.compare import calibrate_3d_to
 
         if args.band[0] >= args.band[1]:
             raise ValueError(f"--band {args.band[0]:g} {args.band[1]:g}: the lower edge must lie below the upper")
-        summary = calibrate_3d_to(site, args.data, Path(args.out), mesh_size=args.mesh_size,
-                                  max_iterations=args.iterations, progress=None if args.quiet else print,
+        summary = calibrate_3d_to(site, args.data, Path(args.out), max_iterations=args.iterations,
+                                  progress=None if args.quiet else print,
                                   band=tuple(args.band))
         log(args, f"3D receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
                   f"{summary['iterations']} iterations ({summary['factorisations']} factorisations, "
@@ -224,7 +238,7 @@ def cmd_mesh(args: argparse.Namespace) -> int:
     from tz3d.reports.runs3d import write_mesh
 
     site = site_of(args)
-    summary = write_mesh(site, Path(args.out), args.mesh_size, log=lambda m: log(args, m))
+    summary = write_mesh(site, Path(args.out), log=lambda m: log(args, m))
     log(args, f"mesh: {summary['nodes']} nodes, {summary['hexahedra']} hexahedra, {summary['dofs']} dofs "
               f"-> {args.out}/summary.json")
     return 0
@@ -255,7 +269,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from tz3d.workflows.bench import BenchSettings, run_benchmark
 
     site = site_of(args)
-    settings = BenchSettings(mesh_size=args.mesh_size, dt_3d=args.dt, receptance_points_3d=args.receptance_points,
+    settings = BenchSettings(dt_3d=args.dt, receptance_points_3d=args.receptance_points,
                              traffic_mgt=args.traffic_mgt)
     bar = Progress(args.quiet, "3d pass-by")
     r = run_benchmark(site, Path(args.out), settings, log=lambda m: log(args, m), progress=bar)
@@ -286,12 +300,18 @@ def cmd_site(args: argparse.Namespace) -> int:
     return 0
 
 
+def effects_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--effects", action="append", dest="effect_files", metavar="PATH.py",
+                   help="a Python file of your own effect kinds (repeatable; docs/effects.md, 'Adding an effect')")
+
+
 def common(p: argparse.ArgumentParser, model: bool = True, out: bool = True, data: bool = False) -> None:
     p.add_argument("--config", help="site TOML file (default: the built-in default site)")
+    effects_option(p)
     if data:
         p.add_argument("--data", required=True, help="measurement bundle folder")
     if model:
-        p.add_argument("--model", default="2d", choices=["2d", "3d"], help="model to run")
+        p.add_argument("--model", default="2d", choices=model_names(), help="model to run")
         mesh_size_option(p)
         p.add_argument("--solver", choices=["auto", "pardiso", "superlu", "amg", "petsc"], default=None,
                        help="3D linear solver (default: the site's solid3d.linear_solver); petsc runs under "
@@ -420,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("diagnose", help="find which physical effect the model is missing")
     common(p, model=False, data=True)
-    p.add_argument("--model", default="2d", choices=["2d", "3d"],
+    p.add_argument("--model", default="2d", choices=model_names(),
                    help="3d: the 2D diagnosis's best candidates refitted in the 3D model (its error before and after)")
     mesh_size_option(p)
     p.add_argument("--json", action="store_true", help="print the ranking as one JSON object on stdout")
@@ -464,6 +484,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands["calibrate"] = cmd_calibrate
 
     p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")
+    effects_option(p)
     commands["effects"] = cmd_effects
 
     p = sub.add_parser("site", help="print or write the (default) site file")
@@ -541,6 +562,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging(quiet=getattr(args, "quiet", False))
     try:
         with output_folder(args):
+            load_effect_files(args)
             return args._commands[args.command](args)
     except (SiteError, BundleError, ValueError, RuntimeError) as exc:
         if getattr(args, "debug", False):

@@ -13,29 +13,20 @@ import numpy as np
 import scipy.sparse as sp
 import xarray as xr
 
-from tz3d.fe3d import assemble_track_3d
-from tz3d.fe3d.stress import centre_kinematics, centre_stresses, element_centres, initial_voigt, voigt_p_q
 from tz3d.params import Site, default_site
-from tz3d.params.solid import MATERIALS
+from tz3d.params.models import model as model_entry
 from tz3d.results.schema import annotate, run_metadata
 from tz3d.solvers import harmonic_response, simulate_passby_system, solve_static, unilateral_dynamic_force
 from tz3d.solvers.harmonic import reduced_harmonic_response
-from tz3d.solvers.linear import solver_metadata
 from tz3d.solvers.static import unilateral_static_force
 from tz3d.system import TrackSystem
-from tz3d.track2d import assemble_track_2d
 from tz3d.vehicle import build_irregularity, build_vehicle
 
-MODELS = ("2d", "3d")
 
-
-def assemble(site: Site, model: str = "2d", *, mesh_size: float | None = None, progress=None) -> TrackSystem:
-    """The site's TrackSystem: the reduced 2D model, or the 3D solid-FE model (``mesh_size`` in m)."""
-    if model == "2d":
-        return assemble_track_2d(site)
-    if model == "3d":
-        return assemble_track_3d(site, mesh_size, progress=progress)
-    raise ValueError(f"unknown model {model!r}; available: {', '.join(MODELS)}")
+def assemble(site: Site, model: str = "2d", *, progress=None) -> TrackSystem:
+    """The site's TrackSystem from the model registry: "2d" (the reduced 2D model), "3d" (the 3D
+    solid-FE model on the mesh solid3d.mesh_size_m)."""
+    return model_entry(model).assemble(site, progress)
 
 
 def midspan_x(system: TrackSystem) -> np.ndarray:
@@ -170,11 +161,11 @@ def train_induced(ds: xr.Dataset, name: str) -> xr.DataArray:
 
 
 def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
-                   mesh_size: float | None = None, progress=None) -> xr.Dataset:
+                   progress=None) -> xr.Dataset:
     """The gravity state (initial state of every run): sleeper and rail displacements; for the
     3D model also the displacement of every node and p_ini, q_ini of every element."""
     t0 = time.perf_counter()
-    system = assemble(site, model, mesh_size=mesh_size, progress=progress) if system is None else system
+    system = assemble(site, model, progress=progress) if system is None else system
     st = solve_static(system)
     pr = system.probes
     n = system.n_dof
@@ -182,21 +173,10 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
             "static_rail_displacement": (("sleeper",), system.rail.shape_matrix(pr.sleeper_x, n) @ st.u)}
     coords = {"sleeper": pr.sleeper, "x": ("sleeper", pr.sleeper_x)}
     extra = {}
-    if system.solid is not None:
-        solid = system.solid
-        s6 = centre_stresses(centre_kinematics(system), st.u)
-        p, q = voigt_p_q(initial_voigt(system, np.arange(s6.shape[0]), s6))
-        centres = element_centres(system)
-        mesh = solid.mesh
-        data.update({"displacement": (("node", "component"), solid.nodal_field(st.u)),
-                     "p_ini": (("element",), p), "q_ini": (("element",), q),
-                     "von_mises_stress": (("element",), voigt_p_q(s6)[1]),
-                     "material": (("element",), solid.tmesh.material_of_element.astype(np.int32))})
-        coords.update({"component": ["x", "y", "z"], "node_x": ("node", mesh.p[0]), "node_y": ("node", mesh.p[1]),
-                       "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
-                       "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])})
-        extra = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
-                 "mesh_size_m": solid.tmesh.geometry.mesh_size, **solver_metadata(system)}
+    if (more := model_entry(model).static_fields) is not None:  # the 3D model: nodes and elements
+        fields, more_coords, extra = more(system, st.u)
+        data.update(fields)
+        coords.update(more_coords)
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, 0, kind="static",
                                  site_name=site.name, contact_iterations=st.iterations,
@@ -204,18 +184,10 @@ def compute_static(site: Site, model: str = "2d", *, system: TrackSystem | None 
     return annotate(ds)
 
 
-REDUCED_FROM = 12  # the 3D sweep uses the reduced-order model above this many frequencies
-
-
 def frequencies(site: Site, model: str = "2d") -> np.ndarray:
-    """The receptance sweep: uniform steps for the 2D model; for the 3D model
-    ``solid3d.receptance_points`` log-spaced frequencies (a reduced-order sweep above
-    REDUCED_FROM of them, see compute_receptance)."""
-    a = site.analysis
-    if model == "3d":
-        return np.geomspace(a.receptance_min_hz, a.receptance_max_hz, site.solid3d.receptance_points)
-    n = int(np.floor((a.receptance_max_hz - a.receptance_min_hz) / a.receptance_step_hz + 1e-9)) + 1
-    return a.receptance_min_hz + a.receptance_step_hz * np.arange(n)
+    """The model's receptance sweep (its registry entry's): uniform steps for the 2D model,
+    ``solid3d.receptance_points`` log-spaced frequencies for the 3D model."""
+    return model_entry(model).frequencies(site)
 
 
 def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackSystem | None = None,
@@ -229,7 +201,8 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
 
     ``method``: "direct" (one factorisation per frequency), "reduced" (a reduced-order model
     from a few factorisations, checked against direct solves: solvers/harmonic.py), or "auto":
-    reduced for the 3D model on more than REDUCED_FROM frequencies, direct otherwise."""
+    reduced where the model's entry asks for it (the 3D model: above ``reduced_sweep_from``
+    frequencies), direct otherwise."""
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
     freqs = frequencies(site, model) if freqs is None else np.asarray(freqs, dtype=float)
@@ -247,7 +220,8 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     state = solve_static(system)
     if method not in ("auto", "direct", "reduced"):
         raise ValueError(f"method = {method!r}; allowed: auto, direct, reduced")
-    reduced = method == "reduced" or (method == "auto" and model == "3d" and freqs.size > REDUCED_FROM)
+    threshold = model_entry(model).reduced_sweep_from
+    reduced = method == "reduced" or (method == "auto" and threshold is not None and freqs.size > threshold)
     rom_attrs = {}
     if reduced:
         H, info = reduced_harmonic_response(system, freqs, force, observe, state, check_rows=slice(0, len(rail_x)),

@@ -242,26 +242,28 @@ COARSE_MESH_M = 0.6  # the coarse-to-fine start: calibrate on this mesh first wh
 FINE_ITERATIONS = 4  # ... then at most this many evaluations on the target mesh
 
 
-def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, names: tuple[str, ...] | None = None,
+def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = None,
                  max_iterations: int = 12, n_freq: int = CALIBRATION_FREQUENCIES_3D, progress=None,
                  coarse_mesh_size: float | None = COARSE_MESH_M, fine_iterations: int = FINE_ITERATIONS,
                  band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
     """Fit the 3D inputs to the bundle's receptances; returns the summary (parameters and error
     before and after, iterations, runs, wall time) with the calibrated site under "site".
 
-    Coarse to fine: when the target mesh is finer than ``coarse_mesh_size`` (None: off), the
+    Coarse to fine: when the target mesh (solid3d.mesh_size_m) is finer than ``coarse_mesh_size``
+    (None: off), the
     fit runs there first (``max_iterations``; an evaluation costs about a sixth), and the
     target mesh refines from its optimum in at most ``fine_iterations`` evaluations (the
     parameters move little between the meshes: the receptances differ by a few per cent). The
     summary's ``coarse`` entry records the first stage. ``band``: the fitted frequencies (Hz;
     the source's 20-500 Hz of a hammer test; data from a model, such as the 2D model's
     receptances, may go lower, where the quasi-static stiffness shows)."""
-    target = build_geometry(site, mesh_size).mesh_size
+    target = build_geometry(site).mesh_size
     if coarse_mesh_size is None or target >= coarse_mesh_size - 1e-9:
-        return _calibrate_on_mesh(site, bundle, mesh_size, names, max_iterations, n_freq, progress, band=band)
+        return _calibrate_on_mesh(site, bundle, names, max_iterations, n_freq, progress, band=band)
     t0 = time.perf_counter()
-    coarse = _calibrate_on_mesh(site, bundle, coarse_mesh_size, names, max_iterations, n_freq, progress, band=band)
-    fine = _calibrate_on_mesh(site, bundle, mesh_size, names, fine_iterations, n_freq, progress,
+    coarse = _calibrate_on_mesh(site.replace(solid3d={"mesh_size_m": coarse_mesh_size}), bundle, names,
+                                max_iterations, n_freq, progress, band=band)
+    fine = _calibrate_on_mesh(site, bundle, names, fine_iterations, n_freq, progress,
                               start=coarse["site"], band=band)
     fine["parameters_before"] = coarse["parameters_before"]
     fine["coarse"] = {k: coarse[k] for k in ("mesh_size_m", "objective_before", "objective_after", "iterations",
@@ -281,15 +283,14 @@ def calibrate_3d(site: Site, bundle: Bundle, *, mesh_size: float | None = None, 
     return fine
 
 
-def _calibrate_on_mesh(site: Site, bundle: Bundle, mesh_size: float | None, names: tuple[str, ...] | None,
+def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None,
                        max_iterations: int, n_freq: int, progress, start: Site | None = None,
                        band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
-    """One least-squares fit on one mesh, from the parameters of ``start`` (default ``site``)."""
+    """One least-squares fit on the site's mesh, from the parameters of ``start`` (default ``site``)."""
     from scipy.optimize import least_squares
 
-
     t0 = time.perf_counter()
-    tmesh = transition_mesh(site, mesh_size)
+    tmesh = transition_mesh(site)
     params = parameters_for(bundle, names)
     begin = site if start is None else start
     x0 = np.array([math.log(min(max(p.value(begin), p.lower), p.upper)) for p in params])

@@ -33,9 +33,11 @@ from tz3d.compare.diagnose import NUISANCE_INTERVAL_PREFIX, Diagnosis, _typed, l
 from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, full_comparison
 from tz3d.compare.predict import Fidelity, Prediction, predict
+from tz3d.fe3d.model import COUNTERPARTS_3D
 from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 from tz3d.params.contract import get
+from tz3d.params.models import model as model_entry
 
 N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D, at most
 RUNNER_UP_SHARE = 0.5  # a kind the 2D stage did not select is refitted if it removes this share of the best's 2D error
@@ -47,21 +49,6 @@ SAME_SCALE = 0.1  # |ln(s / s_run)| below this: a scale already run in 3D
 # factorisation (9.4 s at the default mesh), so the 80 of a comparison cost about 700 s per 3D run
 # against 190 s for the pass-by (20 frequencies: 188 s); ``compare --model 3d`` scores at 80
 FIDELITY_3D = Fidelity(settlement=False, max_frequencies=16)
-# the 2D nuisance factors a 3D run can refit: the same parameter where both models have it (the
-# rail pads), else the 3D parameters that play the 2D spring's part (the moduli of the layers it
-# stands for, the slab's support); the 2D damping, ballast mass and shear springs have none (the
-# 3D model's damping is Rayleigh per material, its shear stiffness is the continuum's)
-COUNTERPARTS_3D = {
-    "ballasted.rail_pad_stiffness_n_per_m": ("ballasted.rail_pad_stiffness_n_per_m",),
-    "ballasted.rail_pad_damping_ns_per_m": ("ballasted.rail_pad_damping_ns_per_m",),
-    "slab.rail_pad_stiffness_n_per_m": ("slab.rail_pad_stiffness_n_per_m",),
-    "slab.rail_pad_damping_ns_per_m": ("slab.rail_pad_damping_ns_per_m",),
-    "ballasted.ballast_stiffness_n_per_m": ("materials3d.ballast_youngs_modulus_pa",),
-    "ballasted.subgrade_stiffness_n_per_m": ("materials3d.sub_ballast_youngs_modulus_pa",
-                                             "materials3d.soil_1_youngs_modulus_pa",
-                                             "materials3d.soil_2_youngs_modulus_pa"),
-    "slab.foundation_bed_modulus_n_per_m3": ("solid3d.slab_support_modulus_factor",),
-}
 N_NUISANCE_3D = 2  # nuisance factors refitted with a candidate in 3D, at most: the ones its 2D fit moved most
 NUISANCE_STEP = math.log(1.1)  # the 2D model's nuisance sensitivities: forward differences in ln(factor)
 
@@ -130,7 +117,7 @@ def with_nuisance(site: Site, factors: dict[str, float], model: str) -> Site:
     to the keys themselves, in the 3D model to their counterparts (COUNTERPARTS_3D)."""
     changes: dict[str, dict] = {}
     for key, f in factors.items():
-        for target in (COUNTERPARTS_3D[key] if model == "3d" else (key,)):
+        for target in model_entry(model).counterparts(key):
             section, name = target.split(".")
             changes.setdefault(section, {})[name] = getattr(getattr(site, section), name) * f
     return site.replace(**changes) if changes else site

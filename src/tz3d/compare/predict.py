@@ -14,6 +14,7 @@ import numpy as np
 from tz3d.layout import build_layout
 from tz3d.measurements import Bundle, BundleError, Channel
 from tz3d.params import Site
+from tz3d.params.models import model as model_entry
 from tz3d.settlement import accumulate_settlement
 from tz3d.settlement.stress_based import settlement_3d
 from tz3d.simulate import assemble, simulate_passby, train_induced
@@ -100,24 +101,25 @@ def receptance_frequencies(ch: Channel, max_n: int) -> np.ndarray:
     return idx
 
 
-def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d",
-            mesh_size: float | None = None) -> Prediction:
-    """The channels' predictions. The 3D model (``mesh_size`` in m, default the site's) runs
+def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d") -> Prediction:
+    """The channels' predictions. The 3D model (mesh solid3d.mesh_size_m) runs
     at its own time step (``solid3d.time_step_s``), at most ``solid3d.receptance_points``
     frequencies per receptance channel, and predicts settlement with the stress-based model
     from the same pass-by."""
     site = site_for_bundle(site, bundle)
-    system = assemble(site, model, mesh_size=mesh_size)
+    system = assemble(site, model)
     lay = system.layout
     pred = Prediction()
-    solid = model == "3d"
+    entry = model_entry(model)
 
     rec = bundle.of_kind("receptance")
     if rec:
         n = system.n_dof
         exc_x = sorted({lay.point_x(c.excitation) for c in rec})
         resp_x = sorted({lay.point_x(c.response) for c in rec})
-        max_n = min(fidelity.max_frequencies, site.solid3d.receptance_points) if solid else fidelity.max_frequencies
+        max_n = fidelity.max_frequencies
+        if entry.receptance_limit is not None:
+            max_n = min(max_n, entry.receptance_limit(site))
         idx = {c.id: receptance_frequencies(c, max_n) for c in rec}
         freqs = np.unique(np.concatenate([c.x[idx[c.id]] for c in rec]))
         forces = system.rail.shape_matrix(exc_x, n).T.toarray()  # one column per excitation point
@@ -132,17 +134,19 @@ def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: 
     th = bundle.of_kind("time_history")
     st = bundle.of_kind("settlement") if fidelity.settlement else []
     ds = None
-    if th or (st and solid):
+    stress_based = entry.settlement_law == "stress_based"  # from the same pass-by's stresses
+    if th or (st and stress_based):
         # the whole span: near the transition the track still responds while the wheels run
         # on the slab, and the data's window is unknown
         points = tuple(sorted({float(c.location["x_m"]) for c in th if "x_m" in c.location}))
-        ds = simulate_passby(site, model, system=system, dt=None if solid else fidelity.dt, rail_points=points)
+        ds = simulate_passby(site, model, system=system, dt=None if entry.own_time_step else fidelity.dt,
+                             rail_points=points)
         for c in th:
             pred.t[c.id] = ds.time.values
             pred.y[c.id] = model_time_history(ds, c, lay)
 
     if st:
-        if solid:
+        if stress_based:
             traffic = np.unique(np.concatenate([[0.0], *[c.x for c in st]]))
             sds = settlement_3d(site, ds, system.solid.tmesh, traffic)
         else:

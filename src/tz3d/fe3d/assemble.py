@@ -402,13 +402,13 @@ def _solid_matrices_cached(tmesh, mats, absorbing, factors, spring):
                                                                         spring_boundary=spring), 1)
 
 
-def assemble_track_3d(site: Site, mesh_size: float | None = None, *, tmesh: TransitionMesh | None = None,
+def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
                       progress=None, geostatic: bool = True) -> TrackSystem:
     """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh).
     ``geostatic=False`` leaves out the geostatic boundary tractions (one factorisation): for
     K, M and C alone (receptances, their parameter derivatives)."""
     _check_effects(site)
-    tmesh = transition_mesh(site, mesh_size, progress=progress) if tmesh is None else tmesh
+    tmesh = transition_mesh(site, progress=progress) if tmesh is None else tmesh
     mesh = tmesh.mesh
     geom = tmesh.geometry
     if progress:

@@ -88,10 +88,10 @@ class Geometry:
                 sum(d.size for d in self.layer_divisions))
 
 
-def build_geometry(site: Site, mesh_size: float | None = None) -> Geometry:
+def build_geometry(site: Site) -> Geometry:
     so = site.solid3d
     lay = site.layout
-    h = so.mesh_size_m if mesh_size is None else float(mesh_size)
+    h = so.mesh_size_m
     L = lay.sleeper_spacing_m
     x0, x1 = -site.n_railseats * L, site.n_sleepers * L
     ro, half_sl, bw = so.rail_offset_m, so.sleeper_length_m / 2, site.slab.top_block_width_m

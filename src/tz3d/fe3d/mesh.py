@@ -182,10 +182,9 @@ def read_mesh(path: Path):
     return from_meshio(m, ignore_orientation=True)
 
 
-def transition_mesh(site: Site, mesh_size: float | None = None, *, cache: Path | None = None,
-                    progress=None) -> TransitionMesh:
-    """The 3D mesh of the site's transition, from the cache or built now."""
-    geom = build_geometry(site, mesh_size)
+def transition_mesh(site: Site, *, cache: Path | None = None, progress=None) -> TransitionMesh:
+    """The 3D mesh of the site's transition (element edge solid3d.mesh_size_m), from the cache or built now."""
+    geom = build_geometry(site)
     digest = mesh_digest(geom)
     path = (mesh_cache_dir() if cache is None else Path(cache)) / f"transition-{digest}.msh"
     if not path.exists():

@@ -159,3 +159,24 @@ class SolidPassbyObserver:
             coords.update({"frame": np.arange(len(steps)), "frame_time": ("frame", time[steps]),
                            "component": ["x", "y", "z"]})
         return xr.Dataset(data, coords=coords)
+
+
+def static_fields(system, u: np.ndarray) -> tuple[dict, dict, dict]:
+    """The 3D gravity state's fields (``compute_static``): every node's displacement, every
+    element's p_ini, q_ini (the settlement law's initial state), von Mises stress and material,
+    with their coordinates and the mesh's attributes."""
+    solid = system.solid
+    s6 = centre_stresses(centre_kinematics(system), u)
+    p, q = voigt_p_q(initial_voigt(system, np.arange(s6.shape[0]), s6))
+    centres = element_centres(system)
+    mesh = solid.mesh
+    data = {"displacement": (("node", "component"), solid.nodal_field(u)),
+            "p_ini": (("element",), p), "q_ini": (("element",), q),
+            "von_mises_stress": (("element",), voigt_p_q(s6)[1]),
+            "material": (("element",), solid.tmesh.material_of_element.astype(np.int32))}
+    coords = {"component": ["x", "y", "z"], "node_x": ("node", mesh.p[0]), "node_y": ("node", mesh.p[1]),
+              "node_z": ("node", mesh.p[2]), "element_x": ("element", centres[:, 0]),
+              "element_y": ("element", centres[:, 1]), "element_z": ("element", centres[:, 2])}
+    attrs = {"materials": ",".join(MATERIALS), "mesh_digest": solid.tmesh.digest,
+             "mesh_size_m": solid.tmesh.geometry.mesh_size, **solver_metadata(system)}
+    return data, coords, attrs

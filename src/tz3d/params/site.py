@@ -307,7 +307,6 @@ def save_site(site: Site, path: str | os.PathLike) -> Path:
     """Write a site TOML file atomically."""
     import tomli_w
 
-
     return atomic_write_bytes(Path(path), tomli_w.dumps(site.to_dict()).encode())
 
 

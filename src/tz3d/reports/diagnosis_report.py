@@ -6,7 +6,7 @@ import html
 from pathlib import Path
 
 from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
-from tz3d.compare.diagnose3d import COUNTERPARTS_3D
+from tz3d.fe3d.model import COUNTERPARTS_3D
 from tz3d.params.contract import get, kinds
 from tz3d.reports.compare_report import provenance
 from tz3d.results import atomic_write_bytes, atomic_write_json

@@ -33,7 +33,6 @@ def likely_cause(site) -> str:
     implausible run (a unit slip, a stiffness typed in the wrong unit)."""
     import math
 
-
     ref = default_site()
     worst, text = 0.0, "no parameter differs from the default site by more than a factor 10"
     for name in SECTIONS:

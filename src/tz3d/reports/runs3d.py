@@ -29,10 +29,10 @@ def mesh_statistics(tmesh) -> dict:
             "mesh_digest": tmesh.digest, "cache_file": str(tmesh.path)}
 
 
-def write_mesh(site: Site, out: Path, mesh_size: float | None, log=print, render: bool = True) -> dict:
+def write_mesh(site: Site, out: Path, log=print, render: bool = True) -> dict:
     """``tz3d mesh``: OUT/mesh.msh (gmsh 4.1), OUT/summary.json, OUT/mesh.png."""
     t0 = time.perf_counter()
-    tmesh = transition_mesh(site, mesh_size, progress=log)
+    tmesh = transition_mesh(site, progress=log)
     out.mkdir(parents=True, exist_ok=True)
     tmp = out / ".mesh.msh.tmp"
     shutil.copyfile(tmesh.path, tmp)

@@ -94,8 +94,8 @@ def _load(path: Path, digest: str) -> dict | None:
         return {k: z[k] for k in z.files}
 
 
-def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: float | None = None,
-                   dt: float | None = None, system=None, progress: Callable[[int, int], None] | None = None,
+def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: float | None = None,
+                   system=None, progress: Callable[[int, int], None] | None = None,
                    log: Callable[[str], None] = print, restart: bool = False,
                    max_steps: int = MAX_STEPS_3D, reuse_setup: bool = True) -> xr.Dataset:
     """``tz3d settle --model 3d``: the iterative stress-based loop to ``traffic_mgt``; the result
@@ -105,7 +105,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, mesh_siz
     if not (traffic_mgt > 0 and np.isfinite(traffic_mgt)):
         raise SiteError(f"traffic_mgt = {traffic_mgt!r} is outside the allowed range (0, inf) MGT")
     t0 = time.perf_counter()
-    system = assemble(site, "3d", mesh_size=mesh_size, progress=log) if system is None else system
+    system = assemble(site, "3d", progress=log) if system is None else system
     tmesh = system.solid.tmesh
     p3 = site.settlement3d
     scale = site.cycles_per_mgt / p3.cycles_scale  # scaled cycles (Eq. 14's N) per MGT

@@ -143,7 +143,6 @@ def passby_digest(site: Site) -> str:
     sets its initial stresses p_ini, q_ini (the initial state and the m that give the K0)."""
     import dataclasses
 
-
     p3 = site.settlement3d
     initial = {"initial_stress_state": p3.initial_stress_state}
     if p3.initial_stress_state != "elastic":
@@ -151,11 +150,11 @@ def passby_digest(site: Site) -> str:
     return dataclasses.replace(site, settlement=Settlement(), settlement3d=Settlement3D(**initial)).digest()
 
 
-def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, mesh_size: float | None = None, dt: float | None = None,
+def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, dt: float | None = None,
               system=None, progress=None, log=print, restart: bool = False, points: int = 13) -> xr.Dataset:
     """``tz3d settle --model 3d``: one 3D pass-by (checkpointed as OUT/passby.nc, reused by a
     resumed run), then Eqs. 14-15 at ``points`` traffic levels up to ``traffic_mgt``."""
-    system = assemble(site, "3d", mesh_size=mesh_size, progress=log) if system is None else system
+    system = assemble(site, "3d", progress=log) if system is None else system
     ckpt = None if out is None else Path(out) / "passby.nc"
     passby = None
     if ckpt is not None and ckpt.exists() and not restart:

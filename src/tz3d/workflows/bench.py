@@ -27,7 +27,6 @@ SCALES = {"rail_bending_moment": (1e-3, "kN m"), "sleeper_displacement": (1e3, "
 
 @dataclass
 class BenchSettings:
-    mesh_size: float | None = None  # 3D mesh (default: solid3d.mesh_size_m)
     dt_3d: float | None = None  # 3D pass-by step (default: solid3d.time_step_s)
     receptance_points_3d: int | None = None  # default: solid3d.receptance_points (a dense, reduced-order sweep)
     traffic_mgt: float = 12.0
@@ -63,7 +62,7 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
     set2 = _timed(s, "2d_settlement", lambda: accumulate_settlement(site, s.traffic_mgt))
 
     log("3D model: mesh and assembly")
-    sys3 = _timed(s, "3d_assembly", lambda: assemble(site, "3d", mesh_size=s.mesh_size, progress=log))
+    sys3 = _timed(s, "3d_assembly", lambda: assemble(site, "3d", progress=log))
     log(f"3D pass-by ({sys3.n_dof} dofs)")
     pb3 = _timed(s, "3d_passby", lambda: simulate_passby(site, "3d", system=sys3, dt=s.dt_3d, progress=progress))
     log(f"3D receptances ({f3.size} frequencies each)")

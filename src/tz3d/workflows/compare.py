@@ -18,6 +18,7 @@ from tz3d.compare.predict import PREDICTION_CONVENTION, Fidelity, Prediction, pr
 from tz3d.layout import build_layout
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Site, save_site
+from tz3d.params.models import model as model_entry
 from tz3d.reports.compare_report import append_history, write_comparison
 from tz3d.reports.plots import plot_receptances
 from tz3d.results import atomic_write_bytes, atomic_write_json
@@ -40,14 +41,14 @@ def bundle_digest(bundle: Bundle) -> str:
     return h.hexdigest()[:16]
 
 
-def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path | None, model: str = "2d",
-                   mesh_size: float | None = None) -> Prediction:
-    """Predictions cached by the digest of the site, the bundle's channels, the fidelity and the
-    model (with its mesh size)."""
+def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path | None,
+                   model: str = "2d") -> Prediction:
+    """Predictions cached by the digest of the site (the 3D mesh size with it), the bundle's
+    channels, the fidelity and the model."""
     if cache is None:
-        return predict(site, bundle, fidelity, model, mesh_size)
+        return predict(site, bundle, fidelity, model)
     what = f"{PREDICTION_CONVENTION}|{site.digest()}|{bundle_digest(bundle)}|{fidelity}"
-    what += "" if model == "2d" else f"|{model}|{mesh_size}"
+    what += f"|{model}"
     key = hashlib.sha256(what.encode()).hexdigest()[:20]
     path = cache / f"{key}.npz"
     if path.exists():
@@ -57,7 +58,7 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
                 part, cid = name.split(":", 1)
                 getattr(pred, part)[cid] = z[name]
             return pred
-    pred = predict(site, bundle, fidelity, model, mesh_size)
+    pred = predict(site, bundle, fidelity, model)
     import io
 
     buf = io.BytesIO()
@@ -67,8 +68,8 @@ def cached_predict(site: Site, bundle: Bundle, fidelity: Fidelity, cache: Path |
 
 
 def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path | None = None,
-                revision: str | None = None, fidelity: Fidelity = Fidelity(), model: str = "2d",
-                mesh_size: float | None = None) -> tuple[Comparison, dict]:
+                revision: str | None = None, fidelity: Fidelity = Fidelity(),
+                model: str = "2d") -> tuple[Comparison, dict]:
 
     t0 = time.perf_counter()
     bundle = read_bundle(bundle_path)
@@ -79,13 +80,13 @@ def run_compare(site: Site, bundle_path: str | Path, out: Path, *, history: Path
 
     logging.getLogger("tz3d.compare").info(
         f"compare: {model} model for {len(bundle.channels)} channels of {bundle.path} (cached predictions reused) ...")
-    pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache", model, mesh_size)
+    pred = cached_predict(site, bundle, fidelity, history / ".tz3d-cache", model)
     cmp = compare_prediction(bundle, pred)
     bd = breakdown(cmp, site, build_layout(site))
     meta = {"site_name": site.name, "site_digest": site.digest(), "bundle": str(bundle.path),
             "bundle_site": bundle.site.get("name"), "model": model, "wall_time_s": time.perf_counter() - t0}
     write_comparison(cmp, bd, out, f"{site.name} versus {bundle.site.get('name')}", meta)
-    default = site.name if model == "2d" else f"{site.name} (3D)"
+    default = site.name + model_entry(model).revision_label
     append_history(history, {"revision": revision or default, "site_digest": site.digest(), "model": model,
                              "bundle": str(Path(bundle.path).resolve()), "bundle_digest": bundle_digest(bundle),
                              "total_error": cmp.total, "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
@@ -157,14 +158,13 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
     return new, summary
 
 
-def calibrate_3d_to(site: Site, bundle_path, out, *, mesh_size: float | None = None, max_iterations: int = 12,
+def calibrate_3d_to(site: Site, bundle_path, out, *, max_iterations: int = 12,
                     progress=None, band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
     """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
     and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
     bundle = read_bundle(bundle_path)
     site = site_for_bundle(site, bundle)
-    summary = calibrate_3d(site, bundle, mesh_size=mesh_size, max_iterations=max_iterations, progress=progress,
-                           band=band)
+    summary = calibrate_3d(site, bundle, max_iterations=max_iterations, progress=progress, band=band)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     save_site(summary.pop("site"), out / "calibrated_site.toml")

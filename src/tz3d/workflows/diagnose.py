@@ -10,6 +10,7 @@ from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, Diagnosis, apply_diagnosis
 from tz3d.compare.diagnose3d import apply_diagnosis_3d, diagnose_3d
 from tz3d.measurements import read_bundle
 from tz3d.params import Site, save_site
+from tz3d.params.models import model as model_entry
 from tz3d.reports.diagnosis_report import write_diagnosis
 
 JSON_FIELDS = ("baseline_error", "effects", "selected", "hints", "unexplained")
@@ -18,7 +19,7 @@ JSON_FIELDS = ("baseline_error", "effects", "selected", "hints", "unexplained")
 @dataclasses.dataclass
 class DiagnoseRun:
     diagnosis: Diagnosis
-    diagnosis_3d: object | None  # compare.diagnose3d.Diagnosis3D when model == "3d"
+    diagnosis_3d: object | None  # compare.diagnose3d.Diagnosis3D for a model that refits the 2D ranking
     site_path: Path | None  # the updated site when apply was asked for
     applied: int  # number of effects put into that site
 
@@ -30,15 +31,13 @@ class DiagnoseRun:
 
 
 def run_diagnose(site: Site, bundle_path: str | Path, out: Path, *, model: str = "2d", kinds=None,
-                 scheduler: str | None = None, dt: float | None = None, mesh_size: float | None = None,
-                 apply: bool = False) -> DiagnoseRun:
+                 scheduler: str | None = None, dt: float | None = None, apply: bool = False) -> DiagnoseRun:
     bundle = read_bundle(bundle_path)
     fidelity = DIAGNOSIS_FIDELITY if dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=dt)
     diag = diagnose(site, bundle, kinds=kinds, scheduler=scheduler, fidelity=fidelity)
     d3 = None
-    if model == "3d":
-        site3 = site.replace(solid3d={"mesh_size_m": mesh_size}) if mesh_size else site
-        d3 = diagnose_3d(site3, bundle, diag)
+    if model_entry(model).refits_ranking:  # the 2D ranking's best candidates refitted in this model
+        d3 = diagnose_3d(site, bundle, diag)
     write_diagnosis(diag, bundle, out, site_name=site.name, d3=d3)
     path, n = None, 0
     if apply:

@@ -105,7 +105,6 @@ def independent_system(site: Site):
     stiffness-proportional Rayleigh damping added to the discrete dampers."""
     import dataclasses
 
-
     system = assemble_track_2d(site)
     return dataclasses.replace(system, C=(system.C + RAYLEIGH_BETA_S * system.K).tocsc())
 

@@ -88,3 +88,51 @@ def test_an_implausible_run_warns_and_names_the_parameter(tmp_path, capsys):
     assert "warning: train-induced sleeper displacement" in err and "ballasted.ballast_stiffness_n_per_m" in err
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert any("ballast_stiffness" in w for w in summary["warnings"])
+
+
+def test_a_passby_result_is_small_and_within_its_stored_precision(tmp_path):
+    """The default 2D pass-by's result.nc: under 4 MB (it was 14 MB of float64), every quantized
+    variable within half its unit's step plus float32's rounding of the computed value, and
+    the coordinates and the gravity state exact."""
+    import numpy as np
+
+    from tz3d.params import default_site
+    from tz3d.reports.runs import write_passby
+    from tz3d.results.schema import STORED_DECIMALS, stored_precision
+    from tz3d.simulate import simulate_passby
+
+    ds = simulate_passby(default_site())
+    write_passby(ds, tmp_path, plots=False)
+    path = tmp_path / "result.nc"
+    assert path.stat().st_size < 4e6
+    back = xr.load_dataset(path)
+    quantized = 0
+    for name, v in ds.data_vars.items():
+        stored = back[name].values
+        if "time" in v.dims and v.attrs["units"] in STORED_DECIMALS:
+            quantized += 1
+            tol = stored_precision(v.attrs["units"], np.nanmax(np.abs(v.values)))
+            assert np.nanmax(np.abs(stored - v.values)) <= tol, name
+            assert back[name].dtype == np.float32
+        else:
+            np.testing.assert_array_equal(stored, v.values, err_msg=name)
+    assert quantized >= 9
+    np.testing.assert_array_equal(back.time.values, ds.time.values)
+
+
+def test_progress_is_plain_lines_when_stderr_is_not_a_terminal():
+    import io
+
+    from tz3d.workflows.progress import Progress
+
+    log = io.StringIO()
+    bar = Progress(False, "2d pass-by", stream=log)
+    for k in range(101):
+        bar(k, 100)
+    bar.close()
+    lines = log.getvalue().splitlines()
+    assert lines[0].startswith("2d pass-by: 0/100 step (0 %)") and lines[-1].startswith("2d pass-by: 100/100 step (100 %)")
+    assert len(lines) == 2 and "\r" not in log.getvalue() and "?step/s" not in log.getvalue()
+    quiet = io.StringIO()
+    Progress(True, "x", stream=quiet)(5, 10)
+    assert quiet.getvalue() == ""

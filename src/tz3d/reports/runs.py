@@ -73,7 +73,7 @@ def longest_run(mask: np.ndarray) -> int:
 
 
 def write_passby(ds: xr.Dataset, out: Path, plots: bool, site=None) -> dict:
-    write_netcdf(ds, out / "result.nc")
+    write_netcdf(ds, out / "result.nc", quantize=True)
     summary = passby_summary(ds)
     if site is not None:
         summary["warnings"] = plausibility(ds, site)

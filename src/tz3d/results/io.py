@@ -8,6 +8,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from tz3d.results.schema import STORED_DECIMALS
+
 
 def _umask_mode() -> int:
     """The mode a plain open() would give a new file (mkstemp makes 0600 whatever the umask)."""
@@ -50,15 +52,22 @@ def _jsonable(v: Any) -> Any:
 NETCDF_COMPRESSION = {"zlib": True, "complevel": 4, "shuffle": True}
 
 
-def write_netcdf(ds: Any, path: Path) -> Path:
-    """Write an xarray Dataset to netCDF (zlib-compressed variables) via a temporary file and a
-    rename."""
+def write_netcdf(ds: Any, path: Path, *, quantize: bool = False) -> Path:
+    """Write an xarray Dataset to netCDF (zlib-compressed, shuffled variables) via a temporary
+    file and a rename. ``quantize``: the float variables along time or over elements and nodes
+    stored at the schema's precision per unit (STORED_DECIMALS: float32, rounded to that many
+    decimals), a result file for people; checkpoints keep float64."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".nc", dir=path.parent)
     os.close(fd)
     try:
         encoding = {name: dict(NETCDF_COMPRESSION) for name, v in ds.data_vars.items() if v.dtype.kind in "fiub"}
+        if quantize:
+            for name, v in ds.data_vars.items():
+                units = v.attrs.get("units")
+                if v.dtype.kind == "f" and units in STORED_DECIMALS and set(v.dims) & {"time", "element", "node"}:
+                    encoding[name].update(dtype="float32", least_significant_digit=STORED_DECIMALS[units])
         ds.to_netcdf(tmp, engine="netcdf4", encoding=encoding)
         os.chmod(tmp, _umask_mode())
         os.replace(tmp, path)

@@ -16,6 +16,22 @@ from tz3d._version import __version__
 
 SCHEMA = "tz-results/1"
 
+# The precision a pass-by's time histories and element fields are stored with (write_netcdf's
+# quantize): an absolute step per unit, far below what any sensor resolves (a displacement
+# transducer ~1 um, a strain-gauge moment ~10 N m, a load cell ~10 N), then float32 with shuffle
+# and zlib. A stored value is within half the step plus float32's rounding (6e-8 of the value)
+# of the computed one; checkpoints and every other file keep float64.
+STORED_DECIMALS: dict[str, int] = {"m": 8, "N m": 0, "N": 0, "m/s^2": 4, "Pa": 0, "-": 6}
+
+
+def stored_precision(units: str, magnitude: float) -> float:
+    """The largest difference between a quantized stored value of size ``magnitude`` and the
+    computed one (inf: the unit is not quantized)."""
+    if units not in STORED_DECIMALS:
+        return float("inf")
+    return 0.5 * 10.0 ** -STORED_DECIMALS[units] + 6e-8 * abs(magnitude)
+
+
 # name -> (units, long name)
 QUANTITIES: dict[str, tuple[str, str]] = {
     "sleeper_displacement": ("m", "vertical sleeper displacement (top block under the rail seat on the slab side), downward"),

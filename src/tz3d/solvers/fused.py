@@ -122,7 +122,7 @@ def _predictor_vectors(u, v, acc, a0, a1, a2, a3, a4, a5, c_m, c_d, x, yd, y):  
 def predictor_vectors(u: np.ndarray, v: np.ndarray, acc: np.ndarray, a: tuple[float, ...], c_m: float,
                       c_d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Newmark's predictor vectors in one pass: y = a1 u + a4 v + a5 a, x = a0 u + a2 v + a3 a + c_m y
-    and c_d y (``newmark._integrate``, the split Rayleigh damping)."""
+    and c_d y (``newmark.Stepper.predict``, the split Rayleigh damping)."""
     x, yd, y = np.empty_like(u), np.empty_like(u), np.empty_like(u)
     _predictor_vectors(u, v, acc, *a, c_m, c_d, x, yd, y)
     return x, yd, y

@@ -215,11 +215,10 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
                progress: Callable[[int, int], None] | None, backend: str,
                on_step: Callable[[int, np.ndarray], None] | None, loop: str = "auto",
                reuse: PassbyReuse | None = None) -> PassbyHistory:
+    """Set up (the factor, the columns, the wheels' path), run the steps (compiled or through
+    :class:`Stepper`), observe."""
     t0 = _time.perf_counter()
-    n = system.n_dof
     nc = NewmarkConstants(dt, beta, gamma)
-    a0, a1, a2, a3, a4, a5 = nc.a
-    K, M, C = system.K, system.M, system.C
     uni = system.unilateral
     # the 2D model's steps run compiled (newmark_kernel), on one SuperLU factor for columns and steps
     compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
@@ -227,272 +226,373 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
         raise ValueError("loop='compiled' needs a banded system (the 2D model), eager contact columns and no on_step")
     compiled = compilable and loop != "python"
     held = {} if reuse is None or compiled else reuse.parts_for(
-        (K, M, C, system.rail, uni.dof_top, uni.dof_bottom, uni.sleeper, system.solid), (nc, backend, system.rayleigh))
+        (system.K, system.M, system.C, system.rail, uni.dof_top, uni.dof_bottom, uni.sleeper, system.solid),
+        (nc, backend, system.rayleigh))
+    st = Stepper(system, vehicle, irr, nc, held, backend, compiled, x_lead_start, x_lead_end)
+    rec = Recorder(st, observe, observe_acc)
+    rec.record(0)
+    t_loop = _time.perf_counter()
+    if compiled:
+        run_compiled(st, rec, progress)
+    else:
+        for k in range(1, st.n_steps + 1):
+            st.step(k)
+            rec.record(k)  # the next step starts from this step's set of open elements
+            if on_step is not None:
+                on_step(k, st.u)
+            if progress is not None and (k % st.progress_every == 0 or k == st.n_steps):
+                progress(k, st.n_steps)
+    obs, acc_hist = rec.observed()
+    t_end = _time.perf_counter()
+    return PassbyHistory(st.times, st.wx, obs, acc_hist, rec.d_hist, rec.v_hist, rec.F_hist, rec.q_hist,
+                         st.total_iter, t_end - t0, t_end - t_loop)
 
+
+def kept_in(held: dict):
+    """name, make -> held[name], made once."""
     def kept(name: str, make: Callable[[], object]):
         if name not in held:
             held[name] = make()
         return held[name]
+    return kept
 
-    if compiled:
-        lu = CompiledFactor(K + a0 * M + a1 * C)
-    else:
-        lu = kept("factor", lambda: factorize(K + a0 * M + a1 * C, backend,
-                                              **(system.solver_options if backend == system.backend else {})))
 
-    # precomputed columns of K_eff^-1 at the rail dofs (one multi-RHS solve); the unilateral
-    # elements' columns only where needed (ContactColumns): all at once in 2D, lazily in 3D
-    rail_dofs = np.unique(np.concatenate([system.rail.w_dof, system.rail.theta_dof]))
-    rail_dofs = rail_dofs[rail_dofs >= 0]
-    col_of = -np.ones(n, dtype=int)
-    col_of[rail_dofs] = np.arange(rail_dofs.size)
-    GR_T = kept("rail_columns", lambda: rail_columns(lu, n, rail_dofs))  # (n_rail, n): row j = K_eff^-1 e_{rail_j}
-    GRR = GR_T[:, rail_dofs]  # rail-rail block
-    B = uni.selector(n)
-    top, bot = uni.dof_top, uni.dof_bottom
-    GBR_T = GR_T[:, top] - np.where(bot >= 0, GR_T[:, np.maximum(bot, 0)], 0.0)  # (n_rail, nb) = E^T K^-1 B
-    kb, cb, gap = uni.stiffness, uni.damping, uni.gap
+class Stepper:
+    """One pass-by's Newmark-Newton steps. Fixed over the pass-by (``__init__``): the factor of
+    K_eff = K + a0 M + a1 C, the columns of K_eff^-1 at the rail dofs and at the unilateral
+    elements, the vehicle's effective matrices and the wheels' path. Each step (:meth:`step`):
 
-    # vehicle
-    Kv_eff = vehicle.K + a0 * vehicle.M + a1 * vehicle.C
-    Kv_inv = np.linalg.inv(Kv_eff)
-    Dv = Kv_inv[:4, :4]
-    Kv_inv_w = Kv_inv[:, :4]
-    c_h = vehicle.hertz_constant
-    k_lin = vehicle.linear_contact_stiffness
+    1. :meth:`predict`: the linear track's answer u_lin to the Newmark predictor;
+    2. :meth:`wheels`: the rail under the wheels, per unit wheel force (W) and per unit
+       contact correction (V), and the wheel-rail penetration of the linear state;
+    3. :meth:`sweep`: the contact state of the unilateral elements, swept until it agrees
+       with the displacements it gives; for each state the open elements' corrections are
+       eliminated (:meth:`condense_open`) and Newton runs on the four wheel forces
+       (:meth:`wheel_newton`);
+    4. :meth:`advance`: u, v, a of the track, the vehicle and the unilateral elements.
 
-    travel = x_lead_start - x_lead_end
-    n_steps = int(np.ceil(travel / (vehicle.speed * dt) - 1e-9))
-    times = np.arange(n_steps + 1) * dt
-    x_lead = x_lead_start - vehicle.speed * times
+    The compiled 2D kernel (``newmark_kernel.newmark_steps``) runs the same four functions.
+    """
 
-    u0, q, F = initial_state(system, vehicle, irr, x_lead_start)
-    z = np.zeros(3 * n)  # track state [u; v; a], one array so the predictor is one matvec
-    z[:n] = u0
-    u, v, acc = z[:n], z[n:2 * n], z[2 * n:]
-    H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
-        if n <= SPLIT_INERTIA_DOFS and not compiled else None
-    Mr, Cr = kept("csr", lambda: (M.tocsr(), C.tocsr())) if H is None else (None, None)
-    D = kept("rayleigh_rest", lambda: rayleigh_rest(K, M, C, *system.rayleigh)) \
-        if H is None and not compiled and system.rayleigh else None
-    if D is not None:  # C = alpha M + beta K + D: the predictor's C product through K_eff (predictor())
-        alpha, beta = system.rayleigh
-        c_k = 1.0 + a1 * beta
-        c_y, c_m, c_d = beta / c_k, alpha - beta * (a0 + a1 * alpha) / c_k, 1.0 / c_k
-        mass = kept("mass_product", lambda: mass_product(system, Mr))
+    def __init__(self, system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, nc: NewmarkConstants,
+                 held: dict, backend: str, compiled: bool, x_lead_start: float, x_lead_end: float) -> None:
+        kept = kept_in(held)
+        self.nc, self.a = nc, nc.a
+        a0, a1, a2, a3, a4, a5 = self.a
+        n = self.n = system.n_dof
+        K, M, C = system.K, system.M, system.C
+        uni = self.uni = system.unilateral
+        if compiled:
+            self.lu = CompiledFactor(K + a0 * M + a1 * C)
+        else:
+            self.lu = kept("factor", lambda: factorize(K + a0 * M + a1 * C, backend,
+                                                       **(system.solver_options if backend == system.backend else {})))
+        self._rail_columns(system, kept)
+        self._vehicle(vehicle)
+        self._path(system, vehicle, irr, x_lead_start, x_lead_end)
+        # state: the track's [u; v; a] in one array (the small systems' predictor is one matvec)
+        u0, self.q, self.F = initial_state(system, vehicle, irr, x_lead_start)
+        self.z = np.zeros(3 * n)
+        self.z[:n] = u0
+        self.u, self.v, self.acc = self.z[:n], self.z[n:2 * n], self.z[2 * n:]
+        self.qd, self.qdd = np.zeros(8), np.zeros(8)
+        self.F_prev = self.F.copy()
+        self._predictor(system, compiled, kept)
+        # an element closed over a gap pushes k gap more than the closed element of K: that part is a
+        # constant load, so only open elements need a correction (a settled 3D track has every
+        # contact element over a gap, and would otherwise carry them all as unknowns at every step)
+        self.B = uni.selector(n)
+        self.BT = self.B.T.tocsr()
+        self.kb, self.cb, self.gap = uni.stiffness, uni.damping, uni.gap
+        self.top, self.bot = uni.dof_top, uni.dof_bottom
+        self.all_bot = bool((self.bot >= 0).all())
+        self.f_ext = system.f_gravity + self.B @ (self.kb * self.gap)
+        self.d_cur, self.dv_cur, self.da_cur = self.BT @ self.u, np.zeros(uni.size), np.zeros(uni.size)
+        self.closed0 = self.d_cur > self.gap
+        self.active = np.flatnonzero(~self.closed0)  # elements whose correction is not zero: the open ones
+        self.r_act = np.zeros(self.active.size)
+        # prefetched: the sleepers along the wheels' path and the elements open from the start (a
+        # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
+        along = elements_along(system, self.wx.min() - PREFETCH_REACH_M, self.wx.max() + PREFETCH_REACH_M)
+        prefetch = np.union1d(along, self.active)
+        self.cc = kept("contact_columns", lambda: ContactColumns(self.lu, self.B,
+                                                                 eager=uni.size <= EAGER_CONTACT_COLUMNS,
+                                                                 groups=uni.sleeper, prefetch=prefetch))
+        self.cc.ensure(prefetch)  # kept columns: those this pass-by's prefetch adds (none when it has them all)
+        self.GBR_T = self.GR_T[:, self.top] - np.where(self.bot >= 0, self.GR_T[:, np.maximum(self.bot, 0)], 0.0)
+        self.total_iter = 0
+        self.tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
+        self.progress_every = 200 if system.banded else 5
 
-    def predictor() -> np.ndarray:
+    # --- set-up -------------------------------------------------------------------------------
+
+    def _rail_columns(self, system: TrackSystem, kept) -> None:
+        """Columns of K_eff^-1 at the rail dofs (one multi-RHS solve): row j of GR_T is K_eff^-1 e_{rail_j}."""
+        rail_dofs = np.unique(np.concatenate([system.rail.w_dof, system.rail.theta_dof]))
+        self.rail_dofs = rail_dofs = rail_dofs[rail_dofs >= 0]
+        self.col_of = -np.ones(self.n, dtype=int)
+        self.col_of[rail_dofs] = np.arange(rail_dofs.size)
+        self.GR_T = kept("rail_columns", lambda: rail_columns(self.lu, self.n, rail_dofs))  # (n_rail, n)
+        self.GRR = self.GR_T[:, rail_dofs]  # rail-rail block
+        self.GRR_flat = self.GRR.ravel()
+        self.n_rail = rail_dofs.size
+
+    def _vehicle(self, vehicle: VehicleModel) -> None:
+        """The vehicle's Newmark step is linear: q_new = q_lin - Kv_eff^-1 [I; 0] F."""
+        a0, a1, a2, a3, a4, a5 = self.a
+        Kv_inv = np.linalg.inv(vehicle.K + a0 * vehicle.M + a1 * vehicle.C)
+        self.Dv = Kv_inv[:4, :4]
+        self.Kv_inv_w = Kv_inv[:, :4]
+        self.Hv = Kv_inv @ np.hstack([a0 * vehicle.M + a1 * vehicle.C, a2 * vehicle.M + a4 * vehicle.C,
+                                      a3 * vehicle.M + a5 * vehicle.C])
+        self.qv_const = Kv_inv @ vehicle.f_static
+        self.c_h = vehicle.hertz_constant
+        self.k_lin = vehicle.linear_contact_stiffness
+        self.qz = np.empty(24)
+
+    def _path(self, system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, x_lead_start: float,
+              x_lead_end: float) -> None:
+        """The wheels' positions at every step, the rail dofs and shape-function values under them,
+        and the irregularity's penetration offsets."""
+        dt = self.nc.dt
+        self.n_steps = int(np.ceil((x_lead_start - x_lead_end) / (vehicle.speed * dt) - 1e-9))
+        self.times = np.arange(self.n_steps + 1) * dt
+        self.wx = vehicle.positions(x_lead_start - vehicle.speed * self.times)
+        dofs_all, vals_all = system.rail.shape(self.wx.ravel())
+        self.dofs_all = dofs_all.reshape(-1, 4, 4)
+        self.vals_all = vals_all.reshape(-1, 4, 4)
+        self.cols_all = self.col_of[self.dofs_all]
+        self.offsets = None if irr.is_zero else np.array([irr.penetration_offset(self.wx[k], vehicle.speed * self.times[k])
+                                                          for k in range(self.n_steps + 1)])
+        self.n_rows, self.n_cols = np.repeat(np.arange(4), 4), np.arange(16)
+        self.Nblk = np.zeros((4, 16))
+
+    def _predictor(self, system: TrackSystem, compiled: bool, kept) -> None:
+        a0, a1, a2, a3, a4, a5 = self.a
+        M, C, K = system.M, system.C, system.K
+        self.H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
+            if self.n <= SPLIT_INERTIA_DOFS and not compiled else None
+        self.Mr, self.Cr = kept("csr", lambda: (M.tocsr(), C.tocsr())) if self.H is None else (None, None)
+        self.D = kept("rayleigh_rest", lambda: rayleigh_rest(K, M, C, *system.rayleigh)) \
+            if self.H is None and not compiled and system.rayleigh else None
+        if self.D is not None:  # C = alpha M + beta K + D: the predictor's C product through K_eff (predict())
+            alpha, beta = system.rayleigh
+            c_k = 1.0 + a1 * beta
+            self.c_y, self.c_m, self.c_d = beta / c_k, alpha - beta * (a0 + a1 * alpha) / c_k, 1.0 / c_k
+            self.mass = kept("mass_product", lambda: mass_product(system, self.Mr))
+
+    # --- one step -----------------------------------------------------------------------------
+
+    def step(self, k: int) -> None:
+        u_lin = self.predict()
+        self.qz[:8], self.qz[8:16], self.qz[16:] = self.q, self.qd, self.qdd
+        q_lin = self.qv_const + self.Hv @ self.qz
+        cflat, W, V, delta_lin = self.wheels(k, u_lin, q_lin)
+        self.F, self.F_prev = 2 * self.F - self.F_prev, self.F  # linear extrapolation as the Newton start
+        d_all = self.sweep(k, u_lin, W, V, delta_lin)
+        self.advance(k, u_lin, q_lin, cflat, d_all)
+
+    def predict(self) -> np.ndarray:
         """u_lin = K_eff^-1 (f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)): one matvec over
         [u; v; a] for small systems; for large ones M and C once each on combined vectors (two
         matrices of K's pattern instead of three blocks of it); with a dominant Rayleigh pair,
         C = alpha M + beta K + D and beta K y = beta / c_k (K_eff y - (a0 + a1 alpha) M y - a1 D y),
         c_k = 1 + a1 beta, so that the solve returns the K_eff y part exactly and the step
         multiplies M and the sparse rest D only (default mesh: 12.8 -> 5.0 ms)."""
-        if H is not None:
-            return lu.solve(f_ext + H @ z)
-        if D is None:
-            return lu.solve(f_ext + Mr @ (a0 * u + a2 * v + a3 * acc) + Cr @ (a1 * u + a4 * v + a5 * acc))
-        x, yd, y = predictor_vectors(u, v, acc, nc.a, c_m, c_d)
-        rhs = mass(x)
-        rhs += f_ext
-        rhs += D @ yd
-        out = lu.solve(rhs)
-        out += c_y * y
+        a0, a1, a2, a3, a4, a5 = self.a
+        u, v, acc = self.u, self.v, self.acc
+        if self.H is not None:
+            return self.lu.solve(self.f_ext + self.H @ self.z)
+        if self.D is None:
+            return self.lu.solve(self.f_ext + self.Mr @ (a0 * u + a2 * v + a3 * acc)
+                                 + self.Cr @ (a1 * u + a4 * v + a5 * acc))
+        x, yd, y = predictor_vectors(u, v, acc, self.a, self.c_m, self.c_d)
+        rhs = self.mass(x)
+        rhs += self.f_ext
+        rhs += self.D @ yd
+        out = self.lu.solve(rhs)
+        out += self.c_y * y
         return out
-    qd = np.zeros(8)
-    qdd = np.zeros(8)
-    # an element closed over a gap pushes k gap more than the closed element of K: that part is a
-    # constant load, so only open elements need a correction (a settled 3D track has every
-    # contact element over a gap, and would otherwise carry them all as unknowns at every step)
-    f_ext = system.f_gravity + B @ (kb * gap)
-    fv = vehicle.f_static
-    BT = B.T.tocsr()
 
-    n_obs = 0 if observe is None else observe.shape[0]
-    n_acc = 0 if observe_acc is None else observe_acc.shape[0]
-    observe = None if observe is None else observe.tocsr()
-    observe_acc = None if observe_acc is None else observe_acc.tocsr()
-    d_hist = np.empty((n_steps + 1, uni.size))
-    v_hist = np.empty((n_steps + 1, uni.size))
-    F_hist = np.empty((n_steps + 1, 4))
-    q_hist = np.empty((n_steps + 1, 8))
-    wx = vehicle.positions(x_lead)
+    def wheels(self, k: int, u_lin: np.ndarray, q_lin: np.ndarray):
+        """The rail under the four wheels at step k: W (4, 4), its displacement per unit wheel force,
+        V (4, nb) per unit correction of each unilateral element, and the wheel-rail
+        penetration of the linear state, delta_lin (with the irregularity's offset)."""
+        vals, flat, cflat = self.vals_all[k], self.dofs_all[k].ravel(), self.cols_all[k].ravel()
+        Nblk = self.Nblk
+        Nblk[self.n_rows, self.n_cols] = vals.ravel()
+        W = Nblk @ self.GRR_flat.take(cflat[:, None] * self.n_rail + cflat) @ Nblk.T
+        V = Nblk @ self.GBR_T[cflat]
+        delta_lin = q_lin[:4] - Nblk @ u_lin[flat]
+        if self.offsets is not None:
+            delta_lin += self.offsets[k]
+        return cflat, W, V, delta_lin
 
-    # record only the dofs the observations read; observe once at the end
-    obs_cols = np.unique(observe.indices) if n_obs else np.zeros(0, dtype=int)
-    acc_cols = np.unique(observe_acc.indices) if n_acc else np.zeros(0, dtype=int)
-    u_rec = np.empty((n_steps + 1, obs_cols.size))
-    a_rec = np.empty((n_steps + 1, acc_cols.size))
-
-    def record(k, d, dv):
-        u_rec[k] = u[obs_cols]
-        a_rec[k] = acc[acc_cols]
-        d_hist[k] = d
-        v_hist[k] = dv
-        F_hist[k] = F
-        q_hist[k] = q
-
-    d_cur, dv_cur, da_cur = BT @ u, np.zeros(uni.size), np.zeros(uni.size)
-    record(0, d_cur, dv_cur)
-    closed0 = d_cur > gap
-    active = np.flatnonzero(~closed0)  # elements whose correction is not zero: the open ones
-    # prefetched: the sleepers along the wheels' path and the elements open from the start (a
-    # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
-    along = elements_along(system, wx.min() - PREFETCH_REACH_M, wx.max() + PREFETCH_REACH_M)
-    prefetch = np.union1d(along, active)
-    cc = kept("contact_columns", lambda: ContactColumns(lu, B, eager=uni.size <= EAGER_CONTACT_COLUMNS,
-                                                        groups=uni.sleeper, prefetch=prefetch))
-    cc.ensure(prefetch)  # kept columns: those this pass-by's prefetch adds (none when it has them all)
-    r_act = np.zeros(active.size)
-    total_iter = 0
-    shape = system.rail.shape
-    irr_zero = irr.is_zero
-    eye4 = np.eye(4)
-    tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
-    n_rail = rail_dofs.size
-    GRR_flat = GRR.ravel()
-    all_bot = bool((bot >= 0).all())
-    Hv = Kv_inv @ np.hstack([a0 * vehicle.M + a1 * vehicle.C, a2 * vehicle.M + a4 * vehicle.C,
-                             a3 * vehicle.M + a5 * vehicle.C])
-    qv_const = Kv_inv @ fv
-    qz = np.empty(24)
-    n_rows = np.repeat(np.arange(4), 4)
-    n_cols = np.arange(16)
-    Nblk = np.zeros((4, 16))
-    dofs_all, vals_all = shape(wx.ravel())
-    dofs_all = dofs_all.reshape(-1, 4, 4)
-    vals_all = vals_all.reshape(-1, 4, 4)
-    cols_all = col_of[dofs_all]
-    offsets = None if irr_zero else np.array([irr.penetration_offset(wx[k], vehicle.speed * times[k])
-                                              for k in range(n_steps + 1)])
-    dgesv = lapack.dgesv
-    F_prev = F.copy()
-    progress_every = 200 if system.banded else 5
-    first = 1  # the interpreted loop's first step: past the end when the kernel ran them all
-    t_loop = _time.perf_counter()
-    if compiled:
-        F_prev, F, q = F_prev.astype(np.float64), F.astype(np.float64), q.astype(np.float64)  # copies, updated in place
-        open_ = ~closed0
-        counters = np.zeros(1, dtype=np.int64)
-        # one dtype and layout per argument, so that the kernel is compiled (and cached) once
-        def f64(a):
-            return np.ascontiguousarray(a, dtype=np.float64)
-
-        def i64(a):
-            return np.ascontiguousarray(a, dtype=np.int64)
-        fixed = (*lu.arrays, f64(Mr.data), i64(Mr.indices), i64(Mr.indptr), f64(Cr.data), i64(Cr.indices),
-                 i64(Cr.indptr), f64(f_ext), f64(GR_T), f64(GRR), f64(GBR_T), f64(cc.S_cols), f64(cc.cols.T),
-                 f64(kb), f64(cb), f64(gap), i64(top), i64(bot),
-                 f64(Dv), f64(Hv), f64(qv_const), f64(Kv_inv_w), float(c_h), float(k_lin or 0.0),
-                 f64(vals_all), i64(dofs_all), i64(np.maximum(cols_all, 0)),
-                 np.zeros((n_steps + 1, 4)) if offsets is None else f64(offsets),
-                 a0, a1, a2, a3, a4, a5, dt, gamma, tol2, MAX_STATE_SWEEPS,
-                 i64(obs_cols), i64(acc_cols), u_rec, a_rec, d_hist, v_hist, F_hist, q_hist)
-        for k0 in range(0, n_steps, progress_every):
-            k1 = min(k0 + progress_every, n_steps)
-            failed = newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_, counters, *fixed)
-            if failed:
-                raise RuntimeError(f"Newton did not converge at step {failed} (t = {times[failed]:.4f} s)")
-            if progress is not None:
-                progress(k1, n_steps)
-        total_iter = int(counters[0])
-        first = n_steps + 1
-    for k in range(first, n_steps + 1):
-        u_lin = predictor()
-        qz[:8], qz[8:16], qz[16:] = q, qd, qdd
-        q_lin = qv_const + Hv @ qz
-        vals = vals_all[k]
-        flat = dofs_all[k].ravel()
-        cflat = cols_all[k].ravel()
-        Nblk[n_rows, n_cols] = vals.ravel()
-        W = Nblk @ GRR_flat.take(cflat[:, None] * n_rail + cflat) @ Nblk.T
-        V = Nblk @ GBR_T[cflat]  # (4, nb): rail displacement at the wheels per unit correction
-        w_lin = Nblk @ u_lin[flat]
-        delta_lin = q_lin[:4] - w_lin
-        if offsets is not None:
-            delta_lin += offsets[k]
-        F, F_prev = 2 * F - F_prev, F  # linear extrapolation as the Newton start
-        d_lin = u_lin[top] - u_lin[bot] if all_bot else BT @ u_lin
-        vel_const = -a1 * d_cur - a4 * dv_cur - a5 * da_cur  # d' = a1 d + vel_const
-        A_DW = Dv + W
-
-        # Outer loop: contact state of the unilateral elements. For a fixed state the
-        # corrections are linear, r_A = D d_A + e (open: D = -(k + c a1), e = -c v0 + k gap, the
-        # load k gap of f_ext taken back; closed: r = 0), so they are eliminated exactly and
-        # Newton runs on the four Hertz forces only.
+    def sweep(self, k: int, u_lin: np.ndarray, W: np.ndarray, V: np.ndarray, delta_lin: np.ndarray) -> np.ndarray:
+        """The contact state of the unilateral elements, swept until the displacements it gives
+        agree with it (at most MAX_STATE_SWEEPS: the damper makes the force jump where a gap
+        closes with speed, and the state can then cycle between two neighbours; the last is
+        kept). Sets F, the open set and its corrections; returns every element's d = B^T u_new."""
+        a1 = self.a[1]
+        kb, cb, gap = self.kb, self.cb, self.gap
+        d_lin = u_lin[self.top] - u_lin[self.bot] if self.all_bot else self.BT @ u_lin
+        vel_const = -a1 * self.d_cur - self.a[4] * self.dv_cur - self.a[5] * self.da_cur  # d' = a1 d + vel_const
+        A_DW = self.Dv + W
+        active = self.active
         for outer in range(MAX_STATE_SWEEPS):
+            dl, A_eff, r0, R1 = self.condense_open(active, V, d_lin, vel_const, delta_lin, A_DW)
+            self.F = self.wheel_newton(k, dl, A_eff, self.F)
             if active.size:
-                Va = V[:, active]
-                Saa = cc.S_block(active)
-                ka, ca, ga = kb[active], cb[active], gap[active]
-                Dg = -(ka + ca * a1)
-                e = ka * ga - ca * vel_const[active]
-                Mx = np.eye(active.size) + Dg[:, None] * Saa
-                rhs_r = np.empty((active.size, 5))
-                rhs_r[:, 0] = Dg * d_lin[active] + e
-                rhs_r[:, 1:] = Dg[:, None] * Va.T
-                sol = dgesv(Mx, rhs_r)[2]
-                r0, R1 = sol[:, 0], sol[:, 1:]
-                dl = delta_lin + Va @ r0
-                A_eff = A_DW - Va @ R1
+                r_act = r0 + R1 @ self.F
+                d_all = d_lin + V.T @ self.F - self.cc.S_dot(active, r_act)
             else:
-                dl, A_eff = delta_lin, A_DW
-            for _it in range(50):
-                total_iter += 1
-                delta = np.maximum(dl - A_eff @ F, 0.0)
-                if k_lin:  # linearised contact: F = k <d>+
-                    slope, force = np.where(delta > 0, k_lin, 0.0), k_lin * delta
-                else:  # Hertz law, inline: F = C_H d^1.5, dF/dd = 1.5 C_H d^0.5
-                    root = np.sqrt(delta)
-                    slope, force = 1.5 * c_h * root, c_h * delta * root
-                step = dgesv(eye4 + slope[:, None] * A_eff, F - force)[2]
-                F = F - step
-                if step @ step < tol2:
-                    break
-            else:
-                raise RuntimeError(f"Newton did not converge at step {k} (t = {times[k]:.4f} s)")
-            if active.size:
-                r_act = r0 + R1 @ F
-                d_all = d_lin + V.T @ F - cc.S_dot(active, r_act)
-            else:
-                d_all = d_lin + V.T @ F
-            vel_all = a1 * d_all + vel_const
-            closed_all = (d_all > gap) & (kb * (d_all - gap) + cb * vel_all > 0)
-            state_ok = not closed_all[active].any()
+                r_act = np.zeros(0)
+                d_all = d_lin + V.T @ self.F
+            closed_all = contact_closed(d_all, a1 * d_all + vel_const, kb, cb, gap)
             outside = np.ones(kb.size, dtype=bool)
             outside[active] = False
-            state_ok &= bool(closed_all[outside].all())
-            if state_ok or outer == MAX_STATE_SWEEPS - 1:
-                # (after MAX_STATE_SWEEPS the state is kept: the damper makes the force jump where
-                # a gap closes with speed, and the state can then cycle between two neighbours)
+            if (not closed_all[active].any() and bool(closed_all[outside].all())) or outer == MAX_STATE_SWEEPS - 1:
                 break
             active = np.flatnonzero(~closed_all)
-        # the new state
-        if not active.size:
-            r_act = np.zeros(0)
-        rows_b, r_b, rest, r_rest = cc.split_block(active, r_act)
-        if rest.size:
-            cc.subtract_into(rest, r_rest, u_lin)  # u_lin is not needed past this step
-        # u = u_lin + the wheels' rail columns - the prefetched contact columns, and Newmark's v,
-        # a: one pass over the state (fused.newmark_advance)
-        newmark_advance(u, v, acc, u_lin, (GR_T, cflat, (vals * F[:, None]).ravel()), (cc.block, rows_b, -r_b),
-                        a0=a0, a2=a2, a3=a3, dt=dt, gamma=gamma)
-        q_new = q_lin - Kv_inv_w @ F
-        qdd_new = a0 * (q_new - q) - a2 * qd - a3 * qdd
-        qd = qd + dt * ((1 - gamma) * qdd + gamma * qdd_new)
-        q, qdd = q_new, qdd_new
-        # unilateral kinematics: d_all is B^T u_new; d', d'' follow from Newmark (linear in u)
-        da_new = a0 * (d_all - d_cur) - a2 * dv_cur - a3 * da_cur
-        dv_cur = dv_cur + dt * ((1 - gamma) * da_cur + gamma * da_new)
-        d_cur, da_cur = d_all, da_new
-        record(k, d_cur, dv_cur)  # the next step starts from this step's set of open elements
-        if on_step is not None:
-            on_step(k, u)
-        if progress is not None and (k % progress_every == 0 or k == n_steps):
-            progress(k, n_steps)
+        self.active, self.r_act = active, r_act
+        return d_all
 
-    obs = u_rec @ observe[:, obs_cols].T.toarray() if n_obs else np.empty((n_steps + 1, 0))
-    acc_hist = a_rec @ observe_acc[:, acc_cols].T.toarray() if n_acc else np.empty((n_steps + 1, 0))
-    t_end = _time.perf_counter()
-    return PassbyHistory(times, wx, obs, acc_hist, d_hist, v_hist, F_hist, q_hist, total_iter, t_end - t0,
-                         t_end - t_loop)
+    def condense_open(self, active: np.ndarray, V: np.ndarray, d_lin: np.ndarray, vel_const: np.ndarray,
+                      delta_lin: np.ndarray, A_DW: np.ndarray):
+        """For a fixed state the open elements' corrections are linear in the wheel forces,
+        r_A = r0 + R1 F (open: r = D d + e, D = -(k + c a1), e = -c v0 + k gap, the load k gap of
+        f_ext taken back; closed: r = 0), and are eliminated exactly: the wheels then see the
+        penetration dl - A_eff F."""
+        if not active.size:
+            return delta_lin, A_DW, None, None
+        Va = V[:, active]
+        Saa = self.cc.S_block(active)
+        ka, ca, ga = self.kb[active], self.cb[active], self.gap[active]
+        Dg = -(ka + ca * self.a[1])
+        e = ka * ga - ca * vel_const[active]
+        Mx = np.eye(active.size) + Dg[:, None] * Saa
+        rhs_r = np.empty((active.size, 5))
+        rhs_r[:, 0] = Dg * d_lin[active] + e
+        rhs_r[:, 1:] = Dg[:, None] * Va.T
+        sol = lapack.dgesv(Mx, rhs_r)[2]
+        r0, R1 = sol[:, 0], sol[:, 1:]
+        return delta_lin + Va @ r0, A_DW - Va @ R1, r0, R1
+
+    def wheel_newton(self, k: int, dl: np.ndarray, A_eff: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Newton on the four wheel-rail forces: F = contact_law(max(dl - A_eff F, 0))."""
+        eye4 = np.eye(4)
+        for _it in range(50):
+            self.total_iter += 1
+            delta = np.maximum(dl - A_eff @ F, 0.0)
+            slope, force = contact_law(delta, self.c_h, self.k_lin)
+            step = lapack.dgesv(eye4 + slope[:, None] * A_eff, F - force)[2]
+            F = F - step
+            if step @ step < self.tol2:
+                return F
+        raise RuntimeError(f"Newton did not converge at step {k} (t = {self.times[k]:.4f} s)")
+
+    def advance(self, k: int, u_lin: np.ndarray, q_lin: np.ndarray, cflat: np.ndarray, d_all: np.ndarray) -> None:
+        """The new state: u = u_lin + the wheels' rail columns - the open elements' contact columns,
+        and Newmark's v, a in one pass (fused.newmark_advance); the vehicle; the unilateral
+        elements' d, d', d'' (linear in u)."""
+        a0, a1, a2, a3, a4, a5 = self.a
+        dt, gamma = self.nc.dt, self.nc.gamma
+        rows_b, r_b, rest, r_rest = self.cc.split_block(self.active, self.r_act)
+        if rest.size:
+            self.cc.subtract_into(rest, r_rest, u_lin)  # u_lin is not needed past this step
+        newmark_advance(self.u, self.v, self.acc, u_lin,
+                        (self.GR_T, cflat, (self.vals_all[k] * self.F[:, None]).ravel()), (self.cc.block, rows_b, -r_b),
+                        a0=a0, a2=a2, a3=a3, dt=dt, gamma=gamma)
+        q_new = q_lin - self.Kv_inv_w @ self.F
+        qdd_new = a0 * (q_new - self.q) - a2 * self.qd - a3 * self.qdd
+        self.qd = self.qd + dt * ((1 - gamma) * self.qdd + gamma * qdd_new)
+        self.q, self.qdd = q_new, qdd_new
+        da_new = a0 * (d_all - self.d_cur) - a2 * self.dv_cur - a3 * self.da_cur
+        self.dv_cur = self.dv_cur + dt * ((1 - gamma) * self.da_cur + gamma * da_new)
+        self.d_cur, self.da_cur = d_all, da_new
+
+
+def contact_law(delta: np.ndarray, c_h: float, k_lin: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Slope and force of the wheel-rail contact at penetration delta >= 0: Hertz F = C_H d^1.5
+    (dF/dd = 1.5 C_H d^0.5), or linearised F = k <d>+."""
+    if k_lin:
+        return np.where(delta > 0, k_lin, 0.0), k_lin * delta
+    root = np.sqrt(delta)
+    return 1.5 * c_h * root, c_h * delta * root
+
+
+def contact_closed(d: np.ndarray, vel: np.ndarray, kb: np.ndarray, cb: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """A unilateral element is closed where it is over its gap and pushes: k (d - gap) + c d' > 0."""
+    return (d > gap) & (kb * (d - gap) + cb * vel > 0)
+
+
+class Recorder:
+    """The histories of a pass-by: the dofs the observations read (observed once at the end),
+    the unilateral elements, the wheel forces and the vehicle."""
+
+    def __init__(self, st: Stepper, observe, observe_acc) -> None:
+        self.st = st
+        n1 = st.n_steps + 1
+        self.observe = None if observe is None else observe.tocsr()
+        self.observe_acc = None if observe_acc is None else observe_acc.tocsr()
+        self.obs_cols = np.unique(self.observe.indices) if observe is not None and observe.shape[0] \
+            else np.zeros(0, dtype=int)
+        self.acc_cols = np.unique(self.observe_acc.indices) if observe_acc is not None and observe_acc.shape[0] \
+            else np.zeros(0, dtype=int)
+        self.u_rec = np.empty((n1, self.obs_cols.size))
+        self.a_rec = np.empty((n1, self.acc_cols.size))
+        self.d_hist = np.empty((n1, st.uni.size))
+        self.v_hist = np.empty((n1, st.uni.size))
+        self.F_hist = np.empty((n1, 4))
+        self.q_hist = np.empty((n1, 8))
+
+    def record(self, k: int) -> None:
+        st = self.st
+        self.u_rec[k] = st.u[self.obs_cols]
+        self.a_rec[k] = st.acc[self.acc_cols]
+        self.d_hist[k] = st.d_cur
+        self.v_hist[k] = st.dv_cur
+        self.F_hist[k] = st.F
+        self.q_hist[k] = st.q
+
+    def observed(self) -> tuple[np.ndarray, np.ndarray]:
+        n1 = self.st.n_steps + 1
+        obs = self.u_rec @ self.observe[:, self.obs_cols].T.toarray() if self.observe is not None \
+            and self.observe.shape[0] else np.empty((n1, 0))
+        acc = self.a_rec @ self.observe_acc[:, self.acc_cols].T.toarray() if self.observe_acc is not None \
+            and self.observe_acc.shape[0] else np.empty((n1, 0))
+        return obs, acc
+
+
+def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None] | None) -> None:
+    """Every step in the compiled kernel (newmark_kernel.newmark_steps), in blocks of
+    ``progress_every`` steps; the state and the histories are updated in place."""
+    a0, a1, a2, a3, a4, a5 = st.a
+    st.F_prev, st.F, st.q = st.F_prev.astype(np.float64), st.F.astype(np.float64), st.q.astype(np.float64)
+    open_ = ~st.closed0
+    counters = np.zeros(1, dtype=np.int64)
+
+    # one dtype and layout per argument, so that the kernel is compiled (and cached) once
+    def f64(a):
+        return np.ascontiguousarray(a, dtype=np.float64)
+
+    def i64(a):
+        return np.ascontiguousarray(a, dtype=np.int64)
+    fixed = (*st.lu.arrays, f64(st.Mr.data), i64(st.Mr.indices), i64(st.Mr.indptr), f64(st.Cr.data),
+             i64(st.Cr.indices), i64(st.Cr.indptr), f64(st.f_ext), f64(st.GR_T), f64(st.GRR), f64(st.GBR_T),
+             f64(st.cc.S_cols), f64(st.cc.cols.T), f64(st.kb), f64(st.cb), f64(st.gap), i64(st.top), i64(st.bot),
+             f64(st.Dv), f64(st.Hv), f64(st.qv_const), f64(st.Kv_inv_w), float(st.c_h), float(st.k_lin or 0.0),
+             f64(st.vals_all), i64(st.dofs_all), i64(np.maximum(st.cols_all, 0)),
+             np.zeros((st.n_steps + 1, 4)) if st.offsets is None else f64(st.offsets),
+             a0, a1, a2, a3, a4, a5, st.nc.dt, st.nc.gamma, st.tol2, MAX_STATE_SWEEPS,
+             i64(rec.obs_cols), i64(rec.acc_cols), rec.u_rec, rec.a_rec, rec.d_hist, rec.v_hist, rec.F_hist,
+             rec.q_hist)
+    for k0 in range(0, st.n_steps, st.progress_every):
+        k1 = min(k0 + st.progress_every, st.n_steps)
+        failed = newmark_steps(k0, k1, st.z, st.q, st.qd, st.qdd, st.F, st.F_prev, st.d_cur, st.dv_cur, st.da_cur,
+                               open_, counters, *fixed)
+        if failed:
+            raise RuntimeError(f"Newton did not converge at step {failed} (t = {st.times[failed]:.4f} s)")
+        if progress is not None:
+            progress(k1, st.n_steps)
+    st.total_iter = int(counters[0])

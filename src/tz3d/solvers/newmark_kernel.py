@@ -1,4 +1,4 @@
-"""The 2D pass-by's time steps compiled (Numba): the same algorithm as ``newmark._integrate``.
+"""The 2D pass-by's time steps compiled (Numba): the same algorithm as ``newmark.Stepper``, function by function.
 
 A 2D step is a sparse back-substitution (n ~ 1 300), a sparse predictor and a few 4 x 4 and
 |open| x |open| solves: some 40 000 flops, on which the interpreted loop spent ~0.5 ms of NumPy
@@ -72,6 +72,169 @@ class CompiledFactor:
 
 
 @njit(cache=True)
+def predict(u, v, acc, a0, a1, a2, a3, a4, a5, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
+            lu, zm, zc, rhs, work, u_lin):
+    """Stepper.predict: K_eff u_lin = f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)."""
+    n = f_ext.size
+    for i in range(n):
+        zm[i] = a0 * u[i] + a2 * v[i] + a3 * acc[i]
+        zc[i] = a1 * u[i] + a4 * v[i] + a5 * acc[i]
+    for i in range(n):
+        s = f_ext[i]
+        for p in range(M_indptr[i], M_indptr[i + 1]):
+            s += M_data[p] * zm[M_indices[p]]
+        for p in range(C_indptr[i], C_indptr[i + 1]):
+            s += C_data[p] * zc[C_indices[p]]
+        rhs[i] = s
+    Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c = lu
+    lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, rhs, work, u_lin)
+
+
+@njit(cache=True)
+def wheels(vals, dofs, cols, GRR, GBR_T, u_lin, q_lin, offset, W, V, delta_lin):
+    """Stepper.wheels: the rail under the wheels per unit wheel force (W) and per unit
+    correction (V), and the linear state's wheel-rail penetration."""
+    nb = V.shape[1]
+    for a in range(4):
+        for b in range(4):
+            s = 0.0
+            for j in range(4):
+                for m in range(4):
+                    s += vals[a, j] * GRR[cols[a, j], cols[b, m]] * vals[b, m]
+            W[a, b] = s
+        for e in range(nb):
+            s = 0.0
+            for j in range(4):
+                s += vals[a, j] * GBR_T[cols[a, j], e]
+            V[a, e] = s
+        w = 0.0
+        for j in range(4):
+            w += vals[a, j] * u_lin[dofs[a, j]]
+        delta_lin[a] = q_lin[a] - w + offset[a]
+
+
+@njit(cache=True)
+def condense_open(active, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin, A_DW):
+    """Stepper.condense_open: the open elements' corrections r = r0 + R1 F eliminated; returns
+    (dl, A_eff, r0, R1)."""
+    na = active.size
+    if na == 0:
+        return delta_lin.copy(), A_DW.copy(), np.zeros(0), np.zeros((0, 4))
+    Va = np.empty((4, na))
+    Mx = np.empty((na, na))
+    rhs_r = np.empty((na, 5))
+    for i in range(na):
+        ei = active[i]
+        Dg = -(kb[ei] + cbd[ei] * a1)
+        for a in range(4):
+            Va[a, i] = V[a, ei]
+        for j in range(na):
+            Mx[i, j] = Dg * S_all[ei, active[j]]
+        Mx[i, i] += 1.0
+        rhs_r[i, 0] = Dg * d_lin[ei] + kb[ei] * gap[ei] - cbd[ei] * vel_const[ei]
+        for a in range(4):
+            rhs_r[i, 1 + a] = Dg * V[a, ei]
+    sol = np.linalg.solve(Mx, rhs_r)
+    r0 = sol[:, 0].copy()
+    R1 = sol[:, 1:].copy()
+    return delta_lin + Va @ r0, A_DW - Va @ R1, r0, R1
+
+
+@njit(cache=True)
+def wheel_newton(dl, A_eff, F, c_h, k_lin, tol2, counters):
+    """Stepper.wheel_newton (and contact_law): Newton on the four wheel forces, F updated in
+    place; False if it did not converge."""
+    eye4 = np.eye(4)
+    for _it in range(50):
+        counters[0] += 1
+        delta = np.maximum(dl - A_eff @ F, 0.0)
+        slope = np.empty(4)
+        force = np.empty(4)
+        for a in range(4):
+            if k_lin > 0.0:
+                slope[a] = k_lin if delta[a] > 0.0 else 0.0
+                force[a] = k_lin * delta[a]
+            else:
+                root = np.sqrt(delta[a])
+                slope[a] = 1.5 * c_h * root
+                force[a] = c_h * delta[a] * root
+        step = np.linalg.solve(eye4 + slope.reshape(4, 1) * A_eff, F - force)
+        F -= step
+        if step @ step < tol2:
+            return True
+    return False
+
+
+@njit(cache=True)
+def sweep(open_, F, V, S_all, kb, cbd, gap, a1, c_h, k_lin, tol2, max_sweeps, d_lin, vel_const, delta_lin, A_DW,
+          d_all, closed, counters):
+    """Stepper.sweep: the contact state swept until it agrees with the displacements it gives;
+    F, ``open_`` and d_all updated in place; returns (converged, active, r_act)."""
+    nb = kb.size
+    active = np.flatnonzero(open_)
+    r_act = np.zeros(0)
+    for outer in range(max_sweeps):
+        na = active.size
+        dl, A_eff, r0, R1 = condense_open(active, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin, A_DW)
+        if not wheel_newton(dl, A_eff, F, c_h, k_lin, tol2, counters):
+            return False, active, r_act
+        if na:
+            r_act = r0 + R1 @ F
+        state_ok = True
+        for e in range(nb):  # contact_closed
+            s = d_lin[e]
+            for a in range(4):
+                s += V[a, e] * F[a]
+            for i in range(na):
+                s -= S_all[e, active[i]] * r_act[i]
+            d_all[e] = s
+            vel = a1 * s + vel_const[e]
+            closed[e] = (s > gap[e]) and (kb[e] * (s - gap[e]) + cbd[e] * vel > 0.0)
+            if closed[e] == open_[e]:
+                state_ok = False
+        if state_ok or outer == max_sweeps - 1:
+            break  # after max_sweeps the state is kept (see newmark.Stepper.sweep)
+        for e in range(nb):
+            open_[e] = not closed[e]
+        active = np.flatnonzero(open_)
+    return True, active, r_act
+
+
+@njit(cache=True)
+def advance(u, v, acc, u_lin, u_new, vals, cols, F, GR_T, active, r_act, G_T, q, qd, qdd, q_lin, Kv_inv_w,
+            d_all, d_cur, dv_cur, da_cur, a0, a2, a3, dt, gamma):
+    """Stepper.advance: the track's u, v, a, the vehicle and the unilateral elements' d, d', d''."""
+    n = u.size
+    u_new[:] = u_lin
+    for a in range(4):
+        for j in range(4):
+            c = vals[a, j] * F[a]
+            row = cols[a, j]
+            for i in range(n):
+                u_new[i] += c * GR_T[row, i]
+    for i in range(active.size):
+        c = r_act[i]
+        e = active[i]
+        for j in range(n):
+            u_new[j] -= c * G_T[e, j]
+    for i in range(n):
+        acc_new = a0 * (u_new[i] - u[i]) - a2 * v[i] - a3 * acc[i]
+        v[i] += dt * ((1.0 - gamma) * acc[i] + gamma * acc_new)
+        u[i] = u_new[i]
+        acc[i] = acc_new
+    q_new = q_lin - Kv_inv_w @ F
+    qdd_new = a0 * (q_new - q) - a2 * qd - a3 * qdd
+    qd[:] = qd + dt * ((1.0 - gamma) * qdd + gamma * qdd_new)
+    q[:] = q_new
+    qdd[:] = qdd_new
+    for e in range(d_all.size):
+        da_new = a0 * (d_all[e] - d_cur[e]) - a2 * dv_cur[e] - a3 * da_cur[e]
+        dv_cur[e] += dt * ((1.0 - gamma) * da_cur[e] + gamma * da_new)
+        d_cur[e] = d_all[e]
+        da_cur[e] = da_new
+
+
+@njit(cache=True)
 def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_, counters,
                   Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
                   GR_T, GRR, GBR_T, S_all, G_T, kb, cbd, gap, top, bot,
@@ -79,7 +242,8 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
                   vals_all, dofs_all, cols_all, offsets,
                   a0, a1, a2, a3, a4, a5, dt, gamma, tol2, max_sweeps,
                   obs_cols, acc_cols, u_rec, a_rec, d_hist, v_hist, F_hist, q_hist):
-    """Steps k0..k1-1 of ``newmark._integrate`` (each step k + 1 from the state of step k).
+    """Steps k0..k1-1 of ``newmark.Stepper`` (each step k + 1 from the state of step k), through
+    the same four functions: predict, wheels, sweep (condense_open, wheel_newton), advance.
 
     M and C are CSR arrays. State (updated): z = [u; v; a] of the track, q, qd, qdd of the vehicle, the wheel forces F
     and the previous step's F_prev, the unilateral elements' d, d', d'' and their open set
@@ -91,6 +255,7 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
     u = z[:n]
     v = z[n:2 * n]
     acc = z[2 * n:]
+    lu = (Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c)
     rhs = np.empty(n)
     zm = np.empty(n)
     zc = np.empty(n)
@@ -106,44 +271,14 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
     vel_const = np.empty(nb)
     d_all = np.empty(nb)
     closed = np.zeros(nb, dtype=np.bool_)
-    eye4 = np.eye(4)
     for k in range(k0 + 1, k1 + 1):
-        # linear predictor: K_eff u_lin = f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)
-        for i in range(n):
-            zm[i] = a0 * u[i] + a2 * v[i] + a3 * acc[i]
-            zc[i] = a1 * u[i] + a4 * v[i] + a5 * acc[i]
-        for i in range(n):
-            s = f_ext[i]
-            for p in range(M_indptr[i], M_indptr[i + 1]):
-                s += M_data[p] * zm[M_indices[p]]
-            for p in range(C_indptr[i], C_indptr[i + 1]):
-                s += C_data[p] * zc[C_indices[p]]
-            rhs[i] = s
-        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, rhs, work, u_lin)
+        predict(u, v, acc, a0, a1, a2, a3, a4, a5, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
+                lu, zm, zc, rhs, work, u_lin)
         qz[:8] = q
         qz[8:16] = qd
         qz[16:] = qdd
         q_lin[:] = qv_const + Hv @ qz
-        vals = vals_all[k]
-        dofs = dofs_all[k]
-        cols = cols_all[k]
-        # the wheels' rail displacement per unit wheel force (W) and per unit correction (V)
-        for a in range(4):
-            for b in range(4):
-                s = 0.0
-                for j in range(4):
-                    for m in range(4):
-                        s += vals[a, j] * GRR[cols[a, j], cols[b, m]] * vals[b, m]
-                W[a, b] = s
-            for e in range(nb):
-                s = 0.0
-                for j in range(4):
-                    s += vals[a, j] * GBR_T[cols[a, j], e]
-                V[a, e] = s
-            w = 0.0
-            for j in range(4):
-                w += vals[a, j] * u_lin[dofs[a, j]]
-            delta_lin[a] = q_lin[a] - w + offsets[k, a]
+        wheels(vals_all[k], dofs_all[k], cols_all[k], GRR, GBR_T, u_lin, q_lin, offsets[k], W, V, delta_lin)
         for a in range(4):
             f = F[a]
             F[a] = 2.0 * f - F_prev[a]  # linear extrapolation as the Newton start
@@ -151,106 +286,12 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
         for e in range(nb):
             d_lin[e] = u_lin[top[e]] - (u_lin[bot[e]] if bot[e] >= 0 else 0.0)
             vel_const[e] = -a1 * d_cur[e] - a4 * dv_cur[e] - a5 * da_cur[e]
-        A_DW = Dv + W
-
-        active = np.flatnonzero(open_)
-        r_act = np.zeros(0)
-        for outer in range(max_sweeps):
-            na = active.size
-            if na:
-                Va = np.empty((4, na))
-                Mx = np.empty((na, na))
-                rhs_r = np.empty((na, 5))
-                for i in range(na):
-                    ei = active[i]
-                    Dg = -(kb[ei] + cbd[ei] * a1)
-                    for a in range(4):
-                        Va[a, i] = V[a, ei]
-                    for j in range(na):
-                        Mx[i, j] = Dg * S_all[ei, active[j]]
-                    Mx[i, i] += 1.0
-                    rhs_r[i, 0] = Dg * d_lin[ei] + kb[ei] * gap[ei] - cbd[ei] * vel_const[ei]
-                    for a in range(4):
-                        rhs_r[i, 1 + a] = Dg * V[a, ei]
-                sol = np.linalg.solve(Mx, rhs_r)
-                r0 = sol[:, 0].copy()
-                R1 = sol[:, 1:].copy()
-                dl = delta_lin + Va @ r0
-                A_eff = A_DW - Va @ R1
-            else:
-                r0 = np.zeros(0)
-                R1 = np.zeros((0, 4))
-                dl = delta_lin.copy()
-                A_eff = A_DW.copy()
-            converged = False
-            for _it in range(50):  # Newton on the four Hertz (or linearised) contact forces
-                counters[0] += 1
-                delta = np.maximum(dl - A_eff @ F, 0.0)
-                slope = np.empty(4)
-                force = np.empty(4)
-                for a in range(4):
-                    if k_lin > 0.0:
-                        slope[a] = k_lin if delta[a] > 0.0 else 0.0
-                        force[a] = k_lin * delta[a]
-                    else:
-                        root = np.sqrt(delta[a])
-                        slope[a] = 1.5 * c_h * root
-                        force[a] = c_h * delta[a] * root
-                Jn = eye4 + slope.reshape(4, 1) * A_eff
-                step = np.linalg.solve(Jn, F - force)
-                F -= step
-                if step @ step < tol2:
-                    converged = True
-                    break
-            if not converged:
-                return k
-            if na:
-                r_act = r0 + R1 @ F
-            state_ok = True
-            for e in range(nb):
-                s = d_lin[e]
-                for a in range(4):
-                    s += V[a, e] * F[a]
-                for i in range(na):
-                    s -= S_all[e, active[i]] * r_act[i]
-                d_all[e] = s
-                vel = a1 * s + vel_const[e]
-                closed[e] = (s > gap[e]) and (kb[e] * (s - gap[e]) + cbd[e] * vel > 0.0)
-                if closed[e] == open_[e]:
-                    state_ok = False
-            if state_ok or outer == max_sweeps - 1:
-                break  # after max_sweeps the state is kept (see newmark._integrate)
-            for e in range(nb):
-                open_[e] = not closed[e]
-            active = np.flatnonzero(open_)
-        # the new state
-        u_new[:] = u_lin
-        for a in range(4):
-            for j in range(4):
-                c = vals[a, j] * F[a]
-                row = cols[a, j]
-                for i in range(n):
-                    u_new[i] += c * GR_T[row, i]
-        for i in range(active.size):
-            c = r_act[i]
-            e = active[i]
-            for j in range(n):
-                u_new[j] -= c * G_T[e, j]
-        for i in range(n):
-            acc_new = a0 * (u_new[i] - u[i]) - a2 * v[i] - a3 * acc[i]
-            v[i] += dt * ((1.0 - gamma) * acc[i] + gamma * acc_new)
-            u[i] = u_new[i]
-            acc[i] = acc_new
-        q_new = q_lin - Kv_inv_w @ F
-        qdd_new = a0 * (q_new - q) - a2 * qd - a3 * qdd
-        qd[:] = qd + dt * ((1.0 - gamma) * qdd + gamma * qdd_new)
-        q[:] = q_new
-        qdd[:] = qdd_new
-        for e in range(nb):
-            da_new = a0 * (d_all[e] - d_cur[e]) - a2 * dv_cur[e] - a3 * da_cur[e]
-            dv_cur[e] += dt * ((1.0 - gamma) * da_cur[e] + gamma * da_new)
-            d_cur[e] = d_all[e]
-            da_cur[e] = da_new
+        ok, active, r_act = sweep(open_, F, V, S_all, kb, cbd, gap, a1, c_h, k_lin, tol2, max_sweeps, d_lin,
+                                  vel_const, delta_lin, Dv + W, d_all, closed, counters)
+        if not ok:
+            return k
+        advance(u, v, acc, u_lin, u_new, vals_all[k], cols_all[k], F, GR_T, active, r_act, G_T, q, qd, qdd, q_lin,
+                Kv_inv_w, d_all, d_cur, dv_cur, da_cur, a0, a2, a3, dt, gamma)
         for i in range(obs_cols.size):
             u_rec[k, i] = u[obs_cols[i]]
         for i in range(acc_cols.size):
@@ -260,4 +301,3 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
         F_hist[k] = F
         q_hist[k] = q
     return 0
-

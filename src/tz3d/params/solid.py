@@ -6,7 +6,7 @@ here are chosen and explained in docs/assumptions.md ("3D model").
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, make_dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -112,27 +112,87 @@ class Solid3D:
         "6.5 against 9.8 GB at 434 390 dofs, the solve 13 % slower)"})
 
 
-def _material_fields() -> list[tuple[str, type, object]]:
-    units = {"youngs_modulus_pa": "Pa", "poisson_ratio": "-", "density_kg_per_m3": "kg/m^3",
-             "rayleigh_alpha_per_s": "1/s", "rayleigh_beta_s": "s"}
-    limits = {"youngs_modulus_pa": (0, None, True), "poisson_ratio": (0, 0.49, False),
-              "density_kg_per_m3": (0, None, True), "rayleigh_alpha_per_s": (0, None, False),
-              "rayleigh_beta_s": (0, None, False)}
-    out = []
-    for mat, values in _TABLE_2.items():
-        if mat in CALIBRATED_MODULI:
-            values = (CALIBRATED_MODULI[mat], *values[1:])
-        for prop, value in zip(MATERIAL_PROPERTIES, values, strict=True):
-            low, high, open_ = limits[prop]
-            out.append((f"{mat}_{prop}", float, quantity(value, units[prop], f"{mat.replace('_', ' ')}: {prop}",
-                                                          low=low, high=high, low_open=open_)))
-    return out
+_MATERIAL_UNITS = {"youngs_modulus_pa": "Pa", "poisson_ratio": "-", "density_kg_per_m3": "kg/m^3",
+                   "rayleigh_alpha_per_s": "1/s", "rayleigh_beta_s": "s"}
+_MATERIAL_LIMITS = {"youngs_modulus_pa": (0, None, True), "poisson_ratio": (0, 0.49, False),
+                    "density_kg_per_m3": (0, None, True), "rayleigh_alpha_per_s": (0, None, False),
+                    "rayleigh_beta_s": (0, None, False)}
 
 
-Materials3D = make_dataclass("Materials3D", _material_fields(), frozen=True)
-Materials3D.__doc__ = ("3D model materials (Table 2; the geomaterials' moduli calibrated, docs/model3d.md): linear "
-                        "elastic, Rayleigh damping C = alpha M + beta K.")
-Materials3D.__module__ = __name__
+def _material(mat: str, prop: str):
+    """The field of one Table 2 property of one material (the calibrated modulus where there is one)."""
+    value = _TABLE_2[mat][MATERIAL_PROPERTIES.index(prop)]
+    if prop == "youngs_modulus_pa" and mat in CALIBRATED_MODULI:
+        value = CALIBRATED_MODULI[mat]
+    low, high, open_ = _MATERIAL_LIMITS[prop]
+    return quantity(value, _MATERIAL_UNITS[prop], f"{mat.replace('_', ' ')}: {prop}", low=low, high=high,
+                    low_open=open_)
+
+
+@dataclass(frozen=True)
+class Materials3D:
+    """3D model materials (Table 2; the geomaterials' moduli calibrated, docs/model3d.md): linear
+    elastic, Rayleigh damping C = alpha M + beta K.
+
+    One field per material and property, ``{material}_{property}``; ``material(mats, name)``
+    gives one material's five as a dict."""
+
+    # ballast
+    ballast_youngs_modulus_pa: float = _material("ballast", "youngs_modulus_pa")
+    ballast_poisson_ratio: float = _material("ballast", "poisson_ratio")
+    ballast_density_kg_per_m3: float = _material("ballast", "density_kg_per_m3")
+    ballast_rayleigh_alpha_per_s: float = _material("ballast", "rayleigh_alpha_per_s")
+    ballast_rayleigh_beta_s: float = _material("ballast", "rayleigh_beta_s")
+
+    # sub ballast
+    sub_ballast_youngs_modulus_pa: float = _material("sub_ballast", "youngs_modulus_pa")
+    sub_ballast_poisson_ratio: float = _material("sub_ballast", "poisson_ratio")
+    sub_ballast_density_kg_per_m3: float = _material("sub_ballast", "density_kg_per_m3")
+    sub_ballast_rayleigh_alpha_per_s: float = _material("sub_ballast", "rayleigh_alpha_per_s")
+    sub_ballast_rayleigh_beta_s: float = _material("sub_ballast", "rayleigh_beta_s")
+
+    # soil 1
+    soil_1_youngs_modulus_pa: float = _material("soil_1", "youngs_modulus_pa")
+    soil_1_poisson_ratio: float = _material("soil_1", "poisson_ratio")
+    soil_1_density_kg_per_m3: float = _material("soil_1", "density_kg_per_m3")
+    soil_1_rayleigh_alpha_per_s: float = _material("soil_1", "rayleigh_alpha_per_s")
+    soil_1_rayleigh_beta_s: float = _material("soil_1", "rayleigh_beta_s")
+
+    # soil 2
+    soil_2_youngs_modulus_pa: float = _material("soil_2", "youngs_modulus_pa")
+    soil_2_poisson_ratio: float = _material("soil_2", "poisson_ratio")
+    soil_2_density_kg_per_m3: float = _material("soil_2", "density_kg_per_m3")
+    soil_2_rayleigh_alpha_per_s: float = _material("soil_2", "rayleigh_alpha_per_s")
+    soil_2_rayleigh_beta_s: float = _material("soil_2", "rayleigh_beta_s")
+
+    # sleeper
+    sleeper_youngs_modulus_pa: float = _material("sleeper", "youngs_modulus_pa")
+    sleeper_poisson_ratio: float = _material("sleeper", "poisson_ratio")
+    sleeper_density_kg_per_m3: float = _material("sleeper", "density_kg_per_m3")
+    sleeper_rayleigh_alpha_per_s: float = _material("sleeper", "rayleigh_alpha_per_s")
+    sleeper_rayleigh_beta_s: float = _material("sleeper", "rayleigh_beta_s")
+
+    # base slab
+    base_slab_youngs_modulus_pa: float = _material("base_slab", "youngs_modulus_pa")
+    base_slab_poisson_ratio: float = _material("base_slab", "poisson_ratio")
+    base_slab_density_kg_per_m3: float = _material("base_slab", "density_kg_per_m3")
+    base_slab_rayleigh_alpha_per_s: float = _material("base_slab", "rayleigh_alpha_per_s")
+    base_slab_rayleigh_beta_s: float = _material("base_slab", "rayleigh_beta_s")
+
+    # block pad
+    block_pad_youngs_modulus_pa: float = _material("block_pad", "youngs_modulus_pa")
+    block_pad_poisson_ratio: float = _material("block_pad", "poisson_ratio")
+    block_pad_density_kg_per_m3: float = _material("block_pad", "density_kg_per_m3")
+    block_pad_rayleigh_alpha_per_s: float = _material("block_pad", "rayleigh_alpha_per_s")
+    block_pad_rayleigh_beta_s: float = _material("block_pad", "rayleigh_beta_s")
+
+    # top block
+    top_block_youngs_modulus_pa: float = _material("top_block", "youngs_modulus_pa")
+    top_block_poisson_ratio: float = _material("top_block", "poisson_ratio")
+    top_block_density_kg_per_m3: float = _material("top_block", "density_kg_per_m3")
+    top_block_rayleigh_alpha_per_s: float = _material("top_block", "rayleigh_alpha_per_s")
+    top_block_rayleigh_beta_s: float = _material("top_block", "rayleigh_beta_s")
+
 
 # Table 5 per geomaterial: m, s, eps1p0, B, a
 _TABLE_5 = {
@@ -143,35 +203,66 @@ _TABLE_5 = {
 }
 
 
-def _settlement_fields() -> list[tuple[str, type, object]]:
-    docs = {"m": ("-", "m, slope of the critical state line (Mohr-Coulomb: 6 sin phi / (3 - sin phi), at most 3)"),
-            "s": ("-", "s, in units of p_am (see assumptions)"),
-            "eps1p0": ("-", "eps1p0, permanent strain amplitude"), "b": ("-", "B, in exp(-B N)"),
-            "a": ("-", "a, stress exponent")}
-    out = []
-    for mat, values in _TABLE_5.items():
-        for key, value in zip(("m", "s", "eps1p0", "b", "a"), values, strict=True):
-            unit, doc = docs[key]
-            out.append((f"{mat}_{key}", float, quantity(value, unit, f"{mat.replace('_', ' ')}: {doc}", low=0,
-                                                        high=3.0 if key == "m" else None)))
-    out.append(("reference_pressure_pa", float, quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric "
-                                                                 "reference pressure (printed as 100 Pa)", low=0, low_open=True)))
-    out.append(("cycles_scale", float, quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
-                                                "(see docs/assumptions.md)", low=0, low_open=True)))
-    out.append(("initial_stress_state", str, choice(
+_SETTLEMENT_DOCS = {
+    "m": ("-", "m, slope of the critical state line (Mohr-Coulomb: 6 sin phi / (3 - sin phi), at most 3)"),
+    "s": ("-", "s, in units of p_am (see assumptions)"),
+    "eps1p0": ("-", "eps1p0, permanent strain amplitude"), "b": ("-", "B, in exp(-B N)"),
+    "a": ("-", "a, stress exponent")}
+SETTLEMENT_PROPERTIES = ("m", "s", "eps1p0", "b", "a")
+
+
+def _law(mat: str, key: str):
+    """The field of one Table 5 constant of one geomaterial."""
+    unit, doc = _SETTLEMENT_DOCS[key]
+    return quantity(_TABLE_5[mat][SETTLEMENT_PROPERTIES.index(key)], unit, f"{mat.replace('_', ' ')}: {doc}", low=0,
+                    high=3.0 if key == "m" else None)
+
+
+@dataclass(frozen=True)
+class Settlement3D:
+    """Stress-based settlement model of the 3D model (Eqs. 14-15, Table 5), per geomaterial.
+
+    One field per geomaterial and constant: ``{geomaterial}_{m, s, eps1p0, b, a}``."""
+
+    # ballast
+    ballast_m: float = _law("ballast", "m")
+    ballast_s: float = _law("ballast", "s")
+    ballast_eps1p0: float = _law("ballast", "eps1p0")
+    ballast_b: float = _law("ballast", "b")
+    ballast_a: float = _law("ballast", "a")
+
+    # sub ballast
+    sub_ballast_m: float = _law("sub_ballast", "m")
+    sub_ballast_s: float = _law("sub_ballast", "s")
+    sub_ballast_eps1p0: float = _law("sub_ballast", "eps1p0")
+    sub_ballast_b: float = _law("sub_ballast", "b")
+    sub_ballast_a: float = _law("sub_ballast", "a")
+
+    # soil 1
+    soil_1_m: float = _law("soil_1", "m")
+    soil_1_s: float = _law("soil_1", "s")
+    soil_1_eps1p0: float = _law("soil_1", "eps1p0")
+    soil_1_b: float = _law("soil_1", "b")
+    soil_1_a: float = _law("soil_1", "a")
+
+    # soil 2
+    soil_2_m: float = _law("soil_2", "m")
+    soil_2_s: float = _law("soil_2", "s")
+    soil_2_eps1p0: float = _law("soil_2", "eps1p0")
+    soil_2_b: float = _law("soil_2", "b")
+    soil_2_a: float = _law("soil_2", "a")
+
+    reference_pressure_pa: float = quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric reference "
+                                            "pressure (printed as 100 Pa)", low=0, low_open=True)
+    cycles_scale: float = quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
+                                   "(see docs/assumptions.md)", low=0, low_open=True)
+    initial_stress_state: str = choice(
         "jaky_k0", ("jaky_k0", "elastic"), "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static "
         "gravity analysis with each geomaterial's horizontal stresses at rest, K0 = 1 - sin phi (Jaky), phi from its "
         "m (sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
-        "confined layer, the source's); see docs/assumptions.md")))
-    out.append(("max_increment_m", float, quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement "
-                                                   "in one step (sets how many MGT a step covers)", low=0, high=0.05,
-                                                   low_open=True)))
-    return out
-
-
-Settlement3D = make_dataclass("Settlement3D", _settlement_fields(), frozen=True)
-Settlement3D.__doc__ = "Stress-based settlement model of the 3D model (Eqs. 14-15, Table 5), per geomaterial."
-Settlement3D.__module__ = __name__
+        "confined layer, the source's); see docs/assumptions.md")
+    max_increment_m: float = quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement in one step "
+                                      "(sets how many MGT a step covers)", low=0, high=0.05, low_open=True)
 
 
 def material(mats: object, name: str) -> dict[str, float]:

@@ -406,63 +406,27 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
                       progress=None, geostatic: bool = True) -> TrackSystem:
     """Build the 3D TrackSystem of the site (mesh from the cache, or built with gmsh).
     ``geostatic=False`` leaves out the geostatic boundary tractions (one factorisation): for
-    K, M and C alone (receptances, their parameter derivatives)."""
+    K, M and C alone (receptances, their parameter derivatives).
+
+    The solid (elasticity, Rayleigh damping, absorbing boundaries), then what couples to it in
+    the triplets ``t``: the sleeper-ballast and slab contact, the rail on its pads, the
+    constraints; then the geostatic state and the solver backend."""
     _check_effects(site)
     tmesh = transition_mesh(site, progress=progress) if tmesh is None else tmesh
-    mesh = tmesh.mesh
-    geom = tmesh.geometry
     if progress:
-        progress(f"assembling {mesh.t.shape[1]} hexahedra, {3 * mesh.p.shape[1]} solid dofs")
+        progress(f"assembling {tmesh.mesh.t.shape[1]} hexahedra, {3 * tmesh.mesh.p.shape[1]} solid dofs")
     lay = build_layout(site)
     props3d, cn = solid_properties(site, tmesh, lay)
     factors = props3d.elements["modulus_factor"]
-    absorbing = ("lateral", "end_slab", "end_ballasted")
-    spring = None
-    if site.solid3d.bottom_boundary == "viscous_spring":  # the half-space below the model's bottom
-        absorbing += ("bottom",)
-        spring = ("bottom", float(geom.layer_depths[-1]))
+    absorbing, spring = _absorbing(site, tmesh)
     nodal, Ks, Ms, Cs, fs, props = _solid_matrices_cached(tmesh, site.materials3d, absorbing, factors, spring)
     n_solid = Ks.shape[0]
-    p = mesh.p
     t = Triplets()
     t.n = n_solid
-
-    sl_nodes, partner = cn.sleeper_node, cn.ballast_node
-    for axis in (0, 1):  # tangential ties
-        t.spring(nodal[axis, sl_nodes], nodal[axis, partner], cn.tie_stiffness, np.zeros_like(cn.tie_stiffness))
-    k_n, c_n, gap = props3d.contact["k"], props3d.contact["c"], props3d.contact["gap"]
-    sleeper_of_node = props3d.contact_sleeper
-
-    # base slab on the sub-ballast (slab_support = "contact"): the same penalty contact, a void
-    # under the slab end where the site gives one
-    slab_nodes, slab_partner, k_slab, gap_slab = slab_support_contact(site, tmesh)
-    for axis in (0, 1):
-        t.spring(nodal[axis, slab_nodes], nodal[axis, slab_partner], k_slab, np.zeros_like(k_slab))
-
-    # rail on rail pads, tied to the node under each rail seat
-    rw, rth = t.rail(site, lay, G)
-    z_top = np.where(lay.sleeper > 0, -geom.sleeper_height, -(geom.pad_thickness + geom.block_height))
-    seat_pts = np.stack([lay.sleeper_x, np.full(lay.sleeper.size, geom.rail_offset), z_top])
-    seat_nodes = _nodes_at(p, seat_pts)
-    centre_pts = np.stack([lay.sleeper_x[lay.sleeper > 0], np.zeros(int((lay.sleeper > 0).sum())),
-                           np.full(int((lay.sleeper > 0).sum()), -geom.sleeper_height)])
-    centre_nodes = _nodes_at(p, centre_pts)
-    k_rp, c_rp = props3d.rail_pads["k"], props3d.rail_pads["c"]
-    # each pad spreads over the nodes along the rail within the sleeper width (trapezoidal
-    # weights): a single-node tie would leave a lifted sleeper free to pitch about it
-    rail_at_seat = rw[lay.node_at(lay.sleeper_x)]
-    for k, (xc, zt) in enumerate(zip(lay.sleeper_x, z_top, strict=True)):
-        nodes, weights = _pad_patch(p, xc, geom.rail_offset, zt, geom.sleeper_half_width)
-        t.spring(np.full(nodes.size, rail_at_seat[k]), nodal[2, nodes], k_rp[k] * weights, c_rp[k] * weights)
-
-    # constraints: the bottom fixed (or on its viscous-spring boundary), u_y = 0 on the symmetry
-    # plane, rail-end slopes (as in 2D)
-    bottom = nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel()
-    fixed = [bottom if site.solid3d.bottom_boundary == "fixed" else np.zeros(0, dtype=int),
-             nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])],
-             rail_end_constraints(rw, rth, site.layout.rail_end_condition)]
+    contact = _contact(site, tmesh, t, nodal, props3d, cn)
+    rw, rth, seat_nodes, centre_nodes = _rail_on_pads(site, tmesh, lay, t, nodal, props3d)
     n_full = t.n
-    free, index = free_dofs(n_full, np.concatenate(fixed))
+    free, index = free_dofs(n_full, _constraints(site, tmesh, nodal, rw, rth))
 
     def full(A, store):
         extra = _coo(store, n_full)
@@ -470,33 +434,18 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
         A = sp.block_diag([A, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr") + extra
         return A[free][:, free].tocsc()
 
-    # unilateral normal contact is part of K (closed state)
-    uni_top = np.concatenate([nodal[2, sl_nodes], nodal[2, slab_nodes]])
-    uni_bot = np.concatenate([nodal[2, partner], nodal[2, slab_partner]])
-    k_uni = np.concatenate([k_n, k_slab])
-    c_uni = np.concatenate([c_n, np.zeros_like(k_slab)])
-    t.spring(uni_top, uni_bot, k_uni, c_uni)
+    t.spring(contact.top, contact.bottom, contact.k, contact.c)  # unilateral normal contact: closed in K
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
     f = t.load_vector(np.concatenate([fs, np.zeros(n_full - n_solid)]))
-    # geostatic state: rollers on the absorbing boundaries; their reactions become constant
-    # boundary tractions, so that the dashpot-bounded model rests in that state under gravity
-    rollers = np.concatenate([nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["lateral"]])],
-                              nodal[0, np.unique(mesh.facets[:, np.concatenate([tmesh.boundaries["end_slab"],
-                                                                                tmesh.boundaries["end_ballasted"]])])]])
     backend = resolve_backend(site.solid3d.linear_solver)
-    options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend in ("amg", "petsc") else {}
-    if backend == "petsc":
-        options["method"] = site.solid3d.petsc_method
-        options["out_of_core"] = site.solid3d.petsc_out_of_core
-    f_free = geostatic_load(K, f[free], index[np.unique(rollers)], backend, options) if geostatic else f[free]
-    # slab contact elements belong to no sleeper (number 0: left out of the per-sleeper sums)
-    uni = Unilateral(dof_top=index[uni_top], dof_bottom=index[uni_bot], stiffness=k_uni,
-                     damping=c_uni, gap=np.concatenate([gap, gap_slab]),
-                     sleeper=np.concatenate([sleeper_of_node, np.zeros(slab_nodes.size, dtype=int)]))
+    options = _solver_options(site, backend, tmesh.mesh.p, nodal, free, n_full)
+    f_free = _geostatic_state(tmesh, nodal, K, f[free], index, backend, options) if geostatic else f[free]
+    uni = Unilateral(dof_top=index[contact.top], dof_bottom=index[contact.bottom], stiffness=contact.k,
+                     damping=contact.c, gap=contact.gap, sleeper=contact.sleeper)
     rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
     probes = Probes(sleeper=lay.sleeper, sleeper_x=lay.sleeper_x, sleeper_dof=index[nodal[2, seat_nodes]],
                     rail_node=lay.node_at(lay.sleeper_x))
-    solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([sl_nodes, partner], axis=1),
+    solid = SolidModel(tmesh, n_solid, free, index, nodal, props, np.stack([cn.sleeper_node, cn.ballast_node], axis=1),
                        seat_nodes, centre_nodes, modulus_factor=factors, initial_k0=at_rest_ratios(site),
                        scalar_mass=Ms[nodal[0]][:, nodal[0]].tocsr())  # the x-x block (each component's)
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]
@@ -504,6 +453,98 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
                        solver_options=options, time_step_s=site.solid3d.time_step_s,
                        passby_observer=SolidPassbyObserver,
                        rayleigh=(largest["rayleigh_alpha_per_s"], largest["rayleigh_beta_s"]))
+
+
+def _absorbing(site: Site, tmesh: TransitionMesh) -> tuple[tuple[str, ...], tuple[str, float] | None]:
+    """The Lysmer boundaries, and the viscous-spring bottom (its boundary and depth) where the
+    site puts the half-space of the last soil layer below the model."""
+    absorbing = ("lateral", "end_slab", "end_ballasted")
+    if site.solid3d.bottom_boundary != "viscous_spring":
+        return absorbing, None
+    return absorbing + ("bottom",), ("bottom", float(tmesh.geometry.layer_depths[-1]))
+
+
+@dataclass(frozen=True)
+class _Contact:
+    """The unilateral normal contact elements: sleeper-ballast first, then base slab on sub-ballast."""
+
+    top: np.ndarray  # the upper node's vertical dof (full numbering)
+    bottom: np.ndarray
+    k: np.ndarray
+    c: np.ndarray
+    gap: np.ndarray
+    sleeper: np.ndarray  # the sleeper an element belongs to; 0 for the slab's
+
+
+def _contact(site: Site, tmesh: TransitionMesh, t: Triplets, nodal: np.ndarray, props3d, cn) -> _Contact:
+    """Penalty contact under the sleepers and (slab_support = "contact") under the base slab: the
+    tangential ties go into ``t``; the normal elements are returned (unilateral in the pass-by)."""
+    sl_nodes, partner = cn.sleeper_node, cn.ballast_node
+    for axis in (0, 1):  # tangential ties
+        t.spring(nodal[axis, sl_nodes], nodal[axis, partner], cn.tie_stiffness, np.zeros_like(cn.tie_stiffness))
+    # the base slab on the sub-ballast: the same penalty contact, a void under the slab end where
+    # the site gives one
+    slab_nodes, slab_partner, k_slab, gap_slab = slab_support_contact(site, tmesh)
+    for axis in (0, 1):
+        t.spring(nodal[axis, slab_nodes], nodal[axis, slab_partner], k_slab, np.zeros_like(k_slab))
+    return _Contact(top=np.concatenate([nodal[2, sl_nodes], nodal[2, slab_nodes]]),
+                    bottom=np.concatenate([nodal[2, partner], nodal[2, slab_partner]]),
+                    k=np.concatenate([props3d.contact["k"], k_slab]),
+                    c=np.concatenate([props3d.contact["c"], np.zeros_like(k_slab)]),
+                    gap=np.concatenate([props3d.contact["gap"], gap_slab]),
+                    sleeper=np.concatenate([props3d.contact_sleeper, np.zeros(slab_nodes.size, dtype=int)]))
+
+
+def _rail_on_pads(site: Site, tmesh: TransitionMesh, lay, t: Triplets, nodal: np.ndarray, props3d):
+    """The rail (beam dofs appended to ``t``) on its rail pads, each tied to the solid's nodes
+    under its rail seat; returns the rail's w and theta dofs, the seat nodes and the sleepers'
+    centre nodes."""
+    p, geom = tmesh.mesh.p, tmesh.geometry
+    rw, rth = t.rail(site, lay, G)
+    z_top = np.where(lay.sleeper > 0, -geom.sleeper_height, -(geom.pad_thickness + geom.block_height))
+    seat_nodes = _nodes_at(p, np.stack([lay.sleeper_x, np.full(lay.sleeper.size, geom.rail_offset), z_top]))
+    n_ballasted = int((lay.sleeper > 0).sum())
+    centre_nodes = _nodes_at(p, np.stack([lay.sleeper_x[lay.sleeper > 0], np.zeros(n_ballasted),
+                                          np.full(n_ballasted, -geom.sleeper_height)]))
+    k_rp, c_rp = props3d.rail_pads["k"], props3d.rail_pads["c"]
+    # each pad spreads over the nodes along the rail within the sleeper width (trapezoidal
+    # weights): a single-node tie would leave a lifted sleeper free to pitch about it
+    rail_at_seat = rw[lay.node_at(lay.sleeper_x)]
+    for k, (xc, zt) in enumerate(zip(lay.sleeper_x, z_top, strict=True)):
+        nodes, weights = _pad_patch(p, xc, geom.rail_offset, zt, geom.sleeper_half_width)
+        t.spring(np.full(nodes.size, rail_at_seat[k]), nodal[2, nodes], k_rp[k] * weights, c_rp[k] * weights)
+    return rw, rth, seat_nodes, centre_nodes
+
+
+def _constraints(site: Site, tmesh: TransitionMesh, nodal: np.ndarray, rw: np.ndarray, rth: np.ndarray) -> np.ndarray:
+    """The fixed dofs: the bottom (unless on its viscous-spring boundary), u_y = 0 on the symmetry
+    plane, the rail-end slopes (as in 2D)."""
+    mesh = tmesh.mesh
+    bottom = nodal[:, np.unique(mesh.facets[:, tmesh.boundaries["bottom"]])].ravel()
+    return np.concatenate([bottom if site.solid3d.bottom_boundary == "fixed" else np.zeros(0, dtype=int),
+                           nodal[1, np.unique(mesh.facets[:, tmesh.boundaries["symmetry"]])],
+                           rail_end_constraints(rw, rth, site.layout.rail_end_condition)])
+
+
+def _solver_options(site: Site, backend: str, p: np.ndarray, nodal: np.ndarray, free: np.ndarray, n_full: int) -> dict:
+    """The backend's options: the rigid-body near-nullspace for AMG and PETSc, PETSc's method."""
+    options = {"near_nullspace": rigid_body_modes(p, nodal, free, n_full)} if backend in ("amg", "petsc") else {}
+    if backend == "petsc":
+        options["method"] = site.solid3d.petsc_method
+        options["out_of_core"] = site.solid3d.petsc_out_of_core
+    return options
+
+
+def _geostatic_state(tmesh: TransitionMesh, nodal: np.ndarray, K, f_free: np.ndarray, index: np.ndarray,
+                     backend: str, options: dict) -> np.ndarray:
+    """The load with the geostatic state: rollers on the absorbing boundaries, whose reactions
+    become constant boundary tractions, so that the dashpot-bounded model rests in that state
+    under gravity."""
+    b = tmesh.boundaries
+    rollers = np.concatenate([nodal[1, np.unique(tmesh.mesh.facets[:, b["lateral"]])],
+                              nodal[0, np.unique(tmesh.mesh.facets[:, np.concatenate([b["end_slab"],
+                                                                                      b["end_ballasted"]])])]])
+    return geostatic_load(K, f_free, index[np.unique(rollers)], backend, options)
 
 
 def slab_support_contact(site: Site, tmesh: TransitionMesh) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -12,6 +12,7 @@ point. docs/effects.md, "Adding an effect", and ``examples/add_your_own_effect.p
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import os
@@ -299,8 +300,10 @@ def load_effects_file(path: str | os.PathLike) -> list[str]:
     if p.suffix != ".py":
         raise EffectsFileError(f"--effects {path}: an effect file is a Python module (.py)")
     _load_builtin()  # a user's kind may not take a built-in name
-    before = set(_REGISTRY)
-    spec = importlib.util.spec_from_file_location(f"tz3d_user_effects_{abs(hash(str(p)))}", p)
+    before = dict(_REGISTRY)
+    # one module name per file in every process (Dask's workers load the same files by TZ3D_EFFECTS)
+    digest = hashlib.sha1(str(p).encode()).hexdigest()[:12]
+    spec = importlib.util.spec_from_file_location(f"tz3d_user_effects_{p.stem}_{digest}", p)
     module = importlib.util.module_from_spec(spec)
     _loading_from.append(str(p))
     try:
@@ -312,7 +315,7 @@ def load_effects_file(path: str | os.PathLike) -> list[str]:
     finally:
         _loading_from.pop()
     _loaded_files.add(str(p))
-    added = sorted(set(_REGISTRY) - before)
+    added = sorted(n for n, k in _REGISTRY.items() if k is not before.get(n))  # new, or re-registered by it
     if not added:
         raise EffectsFileError(f"--effects {path}: the file registered no effect kind "
                                "(call tz3d.effects.register(EffectKind(...)) at its top level)")

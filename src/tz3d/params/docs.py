@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from tz3d.params.contract import kinds
+from tz3d.params.contract import LEVELS, PROPERTIES, kinds
 from tz3d.params.fields import section_docs
 from tz3d.params.site import SECTIONS
 
@@ -23,7 +23,7 @@ def site_reference_markdown() -> str:
              "optional and defaults to the source's calibrated data. SI units. `tz3d site --write FILE`",
              "writes the default site. Generated from the code (`python scripts/gen_docs.py`).", ""]
     for name, cls in SECTIONS.items():
-        lines += [f"## [{name}]", "", (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else "", "",
+        lines += [f"## [{name}]", "", " ".join((cls.__doc__ or "").strip().split("\n\n")[0].split()), "",
                   "| key | default | unit | allowed | meaning |", "| --- | --- | --- | --- | --- |"]
         for key, default, unit, rng, doc in section_docs(cls):
             lines.append(f"| `{key}` | {_fmt(default)} | {unit} | {rng} | {doc} |")
@@ -34,34 +34,69 @@ def site_reference_markdown() -> str:
 
 ADDING_AN_EFFECT = """## Adding an effect
 
-A kind is one module in `src/tz3d/effects/kinds/` that registers one `EffectKind`
-(`tz3d.params.contract`); the assemblers, the diagnosis, the reports and this page read
-the registry and hold no per-kind code. The module gives:
+A kind is one `EffectKind` (`tz3d.params.contract`, re-exported by `tz3d.effects`) passed to
+`register`. The assemblers, the diagnosis, the reports and this page read the registry and
+hold no per-kind code, so a kind of your own works like a built-in one:
+
+- **in a file of your own**: `tz3d diagnose --effects my_kinds.py ...` (the option is on every
+  command that reads a site or diagnoses, and may be repeated), or
+  `TZ3D_EFFECTS=my_kinds.py[:other.py]` in the environment (the diagnosis's worker processes
+  read it); a file that fails to load, or registers nothing, is an error naming the file;
+- **in an installed package**: an entry point in the group `tz3d.effects` naming a module (or a
+  callable) that registers its kinds;
+- **in tz3d itself**: a module in `src/tz3d/effects/kinds/` (add its name to `ORDER` there for
+  its place in this page and run `python scripts/gen_docs.py`).
+
+`examples/add_your_own_effect.py` is such a file (worn rail pads, `rail_pad_degradation`, in
+about 40 lines) and a script that runs the whole loop with it: diagnose with the catalogue as
+shipped (nothing significant; the "unexplained" report points between rail and sleeper and
+lists the properties below that act there), then with the new kind (found at the right
+sleepers, the error down to within 10 % of the model holding the true worn pads). Copy it.
+
+A kind gives:
 
 - `name`, `keys` (a `KeySpec` per key: unit, bounds, type, meaning) and an optional
   `validate` for checks across keys;
 - the catalogue text: `meaning`, and its signature in `receptance`, `time_history` and
   `settlement` data; `describe` (the fitted parameters in words), `magnitude_key`,
-  `location`;
-- how it changes the models: `support_2d` (the 2D model's per-sleeper ballast, subgrade,
-  shear and pad properties, `Support2D`), `solid_elements` (the 3D elements' modulus
-  factors, `SolidElements`), `solid_contact` (the 3D sleeper-ballast contact elements'
-  stiffness, damping and gap, `SolidContact`), `irregularity` (the wheel-rail path, shared by
-  both models); `in_3d` says how the 3D model represents it (`refused_in_3d` for a
+  `location`; `level`, where in the structure it acts (one of the levels below);
+- how it changes the models: `track_2d(parameters, Track2D)` and `solid_3d(parameters, Solid3D)`
+  change the property tables below in place, `irregularity(parameters)` the wheel-rail path
+  that both models share; `in_3d` says how the 3D model represents it (`refused_in_3d` for a
   2D-model device, with the reason);
 - how the diagnosis looks for it: `propose(site, bundle)` (proposals screened one by one,
-  linear in a magnitude where possible) or `scan(ctx)` (its own screening), `channels` (a
-  kind a hammer test cannot see is screened on time histories only), `refine_n`,
-  `repeatable` (may occur twice), `cost_rank` (Dask scheduling), `screened_by_default`, and
-  `near` (at the truth's place, for the acceptance tables).
+  linear in a magnitude where possible; `tz3d.effects.proposals` has the helpers) or
+  `scan(ctx)` (its own screening from response columns), `channels` (a kind a hammer test
+  cannot see is screened on time histories only), `refine_n`, `repeatable` (may occur twice),
+  `cost_rank` (Dask scheduling), `screened_by_default`, and `near` (at the truth's place, for
+  the acceptance tables).
 
-Add the name to `ORDER` in `tz3d/effects/kinds/__init__.py` for its place in this page, run
-`python scripts/gen_docs.py`, and `tests/test_effect_registry.py` runs the new kind through
-both models: applied at its bounds' midpoint, the response must change where the kind says
-it acts and nowhere it says it does not. `stiffness_transition_wedge` was added this way
-(one file). It is not screened by `diagnose` unless asked (`--kinds`): the acceptance table
-of docs/diagnosis.md was measured without it.
+`tests/test_effect_registry.py` runs every registered kind through both models: applied at
+its bounds' midpoint, the response must change where the kind says it acts and nowhere it
+says it does not. `stiffness_transition_wedge` was added this way (one file).
+
+### What a kind may change
+
+Every per-element property of both models, one table per kind of element
+(`Track2D`: `sleeper`, `bay`, `railseat`, `block`, `base`, `bed`; `Solid3D`: `elements`,
+`contact`, `rail_pads`). Each table is a mapping of arrays, one entry per element, with the
+elements' positions `x` (m from the transition; negative on the slab) where they have one; the
+3D tables come with each hexahedron's centre and material, the support elements, the contact
+nodes' areas and sleepers and the rail seats' sleepers. Reading or writing a property a table
+does not have is a KeyError naming it and the table's properties.
+
 """
+
+
+def property_reference_markdown() -> str:
+    """The documented property table, and the structural levels the "unexplained" report names."""
+    lines = ["| model | table | property | unit | one entry per | level | meaning |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    lines += [f"| {p.model} | `{p.table}` | `{p.name}` | {p.unit} | {p.per} | {p.level} | {p.doc} |"
+              for p in PROPERTIES]
+    lines += ["", "The levels (`level` of a kind and of a property), top to bottom:", ""]
+    lines += [f"- `{name}`: {text}" for name, text in LEVELS.items()]
+    return "\n".join(lines) + "\n"
 
 
 def effects_reference_markdown() -> str:
@@ -69,7 +104,7 @@ def effects_reference_markdown() -> str:
              "An effect is a piece of physics a baseline model may lack. In a site file it is one",
              "`[[effects]]` table with a `kind` and its keys (SI units); the diagnosis names effects",
              "and reports fitted parameters with the same keys. Generated from the code.", ""]
-    for kind in kinds().values():
+    for kind in (k for k in kinds().values() if k.source == "tz3d"):  # the catalogue as shipped
         lines += [f"## `{kind.name}`", "", kind.meaning[0].upper() + kind.meaning[1:] + ".", "",
                   "| key | unit | bounds | meaning |", "| --- | --- | --- | --- |"]
         for key, ks in kind.keys.items():
@@ -80,4 +115,4 @@ def effects_reference_markdown() -> str:
                   f"- diagnosis: {'screened by default' if kind.screened_by_default else 'screened when asked (--kinds)'}"
                   f"{', time histories only' if kind.time_only else ''}{', may occur more than once' if kind.repeatable else ''}",
                   ""]
-    return "\n".join(lines) + "\n" + ADDING_AN_EFFECT
+    return "\n".join(lines) + "\n" + ADDING_AN_EFFECT + property_reference_markdown()

@@ -12,7 +12,7 @@ PACKAGE = Path(tz3d.__file__).parent
 
 # bottom first; a module may import its own package and the layers below its own
 LAYERS = ("_version", "results", "params", "layout", "vehicle", "effects", "system", "solvers", "track2d", "fe3d",
-          "models", "simulate", "settlement", "measurements", "compare", "reports", "workflows", "cli", "__init__")
+          "simulate", "settlement", "measurements", "compare", "reports", "workflows", "cli", "__init__")
 
 
 def _module_name(path: Path, root: Path) -> str:
@@ -149,5 +149,6 @@ def test_nothing_imports_the_command_line():
     assert [name for name, imports in _modules().items() if _uses(imports, "tz3d.cli") and name != "tz3d.cli"] == []
 
 
-def test_the_contract_imports_no_tz3d_code():
+def test_the_contracts_import_no_tz3d_code():
     assert _imports(PACKAGE / "params" / "contract.py") == []
+    assert _imports(PACKAGE / "params" / "channels.py") == []

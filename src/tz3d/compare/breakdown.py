@@ -7,6 +7,7 @@ import numpy as np
 
 from tz3d.compare.metrics import Comparison
 from tz3d.params import Site
+from tz3d.params.channels import channel_kind
 from tz3d.simulate import passby_span
 from tz3d.vehicle import build_vehicle
 
@@ -44,12 +45,12 @@ def breakdown(cmp: Comparison, site: Site, lay) -> dict:
                       key=lambda d: -d["share"])
     by_sleeper: dict[int, list[float]] = {}
     for c in cmp.channels:
-        if c.sleeper is not None and c.kind != "receptance":
+        if c.sleeper is not None and not channel_kind(c.kind).spectral:
             by_sleeper.setdefault(c.sleeper, []).append(c.normalised**2)
     location = [{"sleeper": s, "normalised": float(np.sqrt(np.mean(v)))} for s, v in sorted(by_sleeper.items())]
     bands = []
     for c in cmp.channels:
-        if c.kind != "receptance":
+        if not channel_kind(c.kind).spectral:
             continue
         e = np.log10(c.data) - np.log10(c.model)
         for lo, hi in BANDS_HZ:
@@ -59,7 +60,7 @@ def breakdown(cmp: Comparison, site: Site, lay) -> dict:
                               "bias_decades": float(np.mean(e[m]))})
     windows = []
     for c in cmp.channels:
-        if c.kind != "time_history" or c.sleeper is None:
+        if not channel_kind(c.kind).time_aligned or c.sleeper is None:
             continue
         times = wheel_passage_times(site, lay.sleeper_position(c.sleeper)) - c.shift_s
         edges = np.concatenate([[times[0] + 0.5 * (times[0] - times[1])], 0.5 * (times[1:] + times[:-1]),

@@ -21,6 +21,7 @@ significant ones.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import math
 import time
@@ -37,6 +38,7 @@ from tz3d.compare.predict import Fidelity, predict, site_for_bundle
 from tz3d.effects.proposals import Proposal
 from tz3d.measurements import Bundle, read_bundle
 from tz3d.params import Effect, Site, parse_effect
+from tz3d.params.channels import channel_kind
 from tz3d.params.contract import get
 from tz3d.params.contract import kinds as registered_kinds
 
@@ -178,7 +180,7 @@ def periodic_wavelengths(obj: Objective, site: Site, r: np.ndarray, n: int = 3) 
     power = np.zeros(f_grid.size)
     for c in obj.channels:
         m = obj._size(c)
-        if c.kind == "time_history":
+        if channel_kind(c.kind).time_aligned:
             res = r[k:k + m]
             dt = float(np.median(np.diff(c.x)))
             spec = np.abs(np.fft.rfft((res - res.mean()) * np.hanning(res.size))) ** 2
@@ -503,6 +505,7 @@ class Diagnosis:
     fidelity: Fidelity
     discrepancy: dict[str, float] = field(default_factory=dict)  # per channel, after the selected effects
     unexplained: list[dict] = field(default_factory=list)  # what no selected effect explains
+    unexplained_levels: list[dict] = field(default_factory=list)  # the same grouped by structural level
     later_rounds: list[Fit] = field(default_factory=list)  # every fit of the forward selection's later rounds
 
     @property
@@ -534,6 +537,7 @@ class Diagnosis:
                 "hints": [{"kind": f.kind, "location": f.location, "parameters": f.parameters, "evidence": f.evidence,
                            "channel": f.best_share[0], "share": f.best_share[1]} for f in self.hints],
                 "unexplained": self.unexplained,
+                "unexplained_levels": self.unexplained_levels,
                 "discrepancy_levels": self.discrepancy,
                 "baseline": asdict(self.baseline),
                 "fits": [asdict(f) for f in self.fits],
@@ -580,7 +584,7 @@ def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fit
     ranked = judge(base, fits, obj.n_channels)
     accepted = [f for f in ranked[:1] if f.significant]
     # refitted with the accepted effects: the kinds that showed evidence on their own
-    groups = {c.id: c.quantity for c in obj.channels if c.kind == "time_history"}
+    groups = {c.id: c.quantity for c in obj.channels if channel_kind(c.kind).time_aligned}
     promising = promising_kinds(base, ranked, accepted, groups)
     later: list[Fit] = []
     while accepted and len(accepted) < MAX_EFFECTS and (promising or get(accepted[-1].kind).repeatable):
@@ -601,14 +605,13 @@ def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
     model = apply_diagnosis(site, diag, bundle) if diag.selected else with_factors(site, diag.baseline.nuisance)
     fitted = Objective(bundle, diag.fidelity)
     kept = [c.id for c in fitted.channels]
-    import dataclasses
-
     cmp = compare_prediction(dataclasses.replace(bundle, channels=tuple(fitted.channels)),
                              predict(model, bundle, diag.fidelity))
     diag.discrepancy = {c: max(NOISE_FLOOR, last.per_channel.get(c, NOISE_FLOOR)) for c in kept}
     excitation = {c.id: c.excitation["sleeper"] for c in fitted.channels
-                  if c.kind == "receptance" and "sleeper" in (c.excitation or {})}
+                  if channel_kind(c.kind).spectral and "sleeper" in (c.excitation or {})}
     diag.unexplained = ev.unexplained(cmp, last.per_channel, excitation)
+    diag.unexplained_levels = ev.structure_levels(diag.unexplained, {f.kind for f in diag.fits})
 
 
 def peer_levels(levels: dict[str, float], groups: dict[str, str]) -> dict[str, float]:

@@ -36,6 +36,9 @@ import math
 
 import numpy as np
 
+from tz3d.params.channels import channel_kind
+from tz3d.params.contract import LEVELS, PROPERTIES, kinds
+
 NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
 PENALTY_PER_PARAMETER = 0.25  # evidence charged per fitted effect parameter
 EVIDENCE_WINDOWS = 8  # equal time windows per time history
@@ -62,7 +65,7 @@ def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS)
         n = size(c)
         rc = r[k:k + n]
         k += n
-        if c.kind == "time_history" and n >= windows:
+        if channel_kind(c.kind).time_aligned and n >= windows:
             for w, part in enumerate(np.array_split(rc * rc, windows)):
                 out[f"{c.id}|{w}"] = float(np.sum(part)) * windows
     return out
@@ -205,6 +208,45 @@ def worst_band(x: np.ndarray, r: np.ndarray) -> tuple[int, int]:
     return lo, hi
 
 
+def receptance_unexplained(ch, sleeper_of_excitation: dict[str, int]) -> dict:
+    """Where a receptance's residual is: its worst band, its size and direction, the physics."""
+    e = np.log10(ch.data) - np.log10(ch.model)  # measured minus model (Eq. 17)
+    lo, hi = worst_band(ch.x, e)
+    band = e[lo:hi + 1]
+    f_lo, f_hi = float(ch.x[lo]), float(ch.x[hi])
+    slab = sleeper_of_excitation.get(ch.id, 1) < 0
+    return {"where": f"{f_lo:.0f}-{f_hi:.0f} Hz", "band_hz": [f_lo, f_hi],
+            "size": f"{float(np.max(np.abs(band))):.2f} decades",
+            "direction": "model too stiff" if float(np.mean(band)) > 0 else "model too soft",
+            "physics": receptance_hint(f_lo, f_hi, slab)}
+
+
+def time_history_unexplained(ch, sleeper_of_excitation: dict[str, int]) -> dict:
+    """Where a pass-by record's residual is: its worst window, its size, its character."""
+    r = ch.model - ch.data
+    lo, hi = worst_band(ch.x, r)
+    char = ch.character
+    shares = {k: char.get(f"{k}_share", 0.0) for k in ("offset", "scale", "shift", "periodic")}
+    main = max(shares, key=shares.get)
+    physics = {
+        "offset": "a sensor zero or a static preload beyond the allowed offset",
+        "scale": "load or sensor calibration (axle load, transducer gain) or a stiffness the "
+                 "nuisance factors cannot reach",
+        "shift": "train speed or sensor position",
+        "periodic": f"periodic excitation at {char.get('periodic_hz', float('nan')):.0f} Hz outside the "
+                    "catalogue (wheel or rail roughness harmonics, sleeper passing)",
+    }[main] if shares[main] > 0.3 else "a local condition near this sensor that no catalogue effect reproduces"
+    scale, unit = DISPLAY_UNITS.get(ch.quantity, (1.0, ""))
+    rms = float(np.sqrt(np.mean(r[lo:hi + 1] ** 2))) * scale
+    return {"where": f"t {ch.x[lo]:.2f}-{ch.x[hi]:.2f} s", "window_s": [float(ch.x[lo]), float(ch.x[hi])],
+            "size": f"RMS {rms:.3g} {unit} in the window", "character": main if shares[main] > 0.3 else "mixed",
+            "physics": physics}
+
+
+#: where an unexplained channel's residual lies, per channel kind (settlement curves are not fitted)
+UNEXPLAINED_WHERE = {"receptance": receptance_unexplained, "time_history": time_history_unexplained}
+
+
 def unexplained(comparison, per_channel: dict[str, float], sleeper_of_excitation: dict[str, int]) -> list[dict]:
     """The channels whose misfit stays above UNEXPLAINED_LEVEL after the best explanation, each
     with where (frequency band or time window), how much, and the physics outside the
@@ -214,41 +256,76 @@ def unexplained(comparison, per_channel: dict[str, float], sleeper_of_excitation
         J = per_channel.get(ch.id)
         if J is None or J < UNEXPLAINED_LEVEL or ch.x is None:
             continue
-        entry = {"channel": ch.id, "misfit": float(J)}
-        if ch.kind == "receptance":
-            e = np.log10(ch.data) - np.log10(ch.model)  # measured minus model (Eq. 17)
-            lo, hi = worst_band(ch.x, e)
-            band = e[lo:hi + 1]
-            f_lo, f_hi = float(ch.x[lo]), float(ch.x[hi])
-            slab = sleeper_of_excitation.get(ch.id, 1) < 0
-            entry.update(where=f"{f_lo:.0f}-{f_hi:.0f} Hz", band_hz=[f_lo, f_hi],
-                         size=f"{float(np.max(np.abs(band))):.2f} decades",
-                         direction="model too stiff" if float(np.mean(band)) > 0 else "model too soft",
-                         physics=receptance_hint(f_lo, f_hi, slab))
-            entry["text"] = (f"{ch.id} {entry['where']}, {entry['size']} ({entry['direction']}): "
-                             f"{entry['physics']}")
-        elif ch.kind == "time_history":
-            r = ch.model - ch.data
-            lo, hi = worst_band(ch.x, r)
-            char = ch.character
-            shares = {k: char.get(f"{k}_share", 0.0) for k in ("offset", "scale", "shift", "periodic")}
-            main = max(shares, key=shares.get)
-            physics = {
-                "offset": "a sensor zero or a static preload beyond the allowed offset",
-                "scale": "load or sensor calibration (axle load, transducer gain) or a stiffness the "
-                         "nuisance factors cannot reach",
-                "shift": "train speed or sensor position",
-                "periodic": f"periodic excitation at {char.get('periodic_hz', float('nan')):.0f} Hz outside the "
-                            "catalogue (wheel or rail roughness harmonics, sleeper passing)",
-            }[main] if shares[main] > 0.3 else "a local support condition near this sensor that no catalogue " \
-                                               "effect reproduces"
-            scale, unit = DISPLAY_UNITS.get(ch.quantity, (1.0, ""))
-            rms = float(np.sqrt(np.mean(r[lo:hi + 1] ** 2))) * scale
-            entry.update(where=f"t {ch.x[lo]:.2f}-{ch.x[hi]:.2f} s", window_s=[float(ch.x[lo]), float(ch.x[hi])],
-                         size=f"RMS {rms:.3g} {unit} in the window",
-                         character=main if shares[main] > 0.3 else "mixed", physics=physics)
-            entry["text"] = f"{ch.id} {entry['where']}, {entry['size']}: {physics}"
-        else:
+        where = UNEXPLAINED_WHERE.get(ch.kind)
+        if where is None:
             continue
+        entry = {"channel": ch.id, "misfit": float(J), **where(ch, sleeper_of_excitation)}
+        entry["text"] = f"{ch.id} {entry['where']}, {entry['size']}"
+        entry["text"] += f" ({entry['direction']}): " if "direction" in entry else ": "
+        entry["text"] += entry["physics"]
+        entry["level"] = channel_level(ch, entry, per_channel, comparison, sleeper_of_excitation)
+        entry["text"] += f"; it points at {LEVELS[entry['level']]}"
         out.append(entry)
     return sorted(out, key=lambda e: -e["misfit"])
+
+
+# --- where in the structure -----------------------------------------------------------------
+# Frozen on 2026-12-20 before any bundle was diagnosed with it (docs/diagnosis.md).
+
+ABOVE_SLEEPER_QUANTITIES = ("rail_bending_moment", "rail_displacement", "wheel_rail_force")
+AT_SLEEPER_QUANTITIES = ("sleeper_displacement", "sleeper_acceleration", "sleeper_ballast_force")
+ABOVE_RATIO = 2.0  # a rail quantity's misfit this many times the sleeper's at the same sensor: above the sleeper
+PAD_BAND_HZ = 150.0  # a receptance band centred above this: the rail-on-pad resonance
+MEASUREMENT_CHARACTERS = {"offset": "measurement", "shift": "measurement", "scale": "measurement",
+                          "periodic": "vehicle"}
+
+
+def channel_level(ch, entry: dict, per_channel: dict[str, float], comparison,
+                  sleeper_of_excitation: dict[str, int]) -> str:
+    """The structural level (contract.LEVELS) an unexplained channel's residual points at.
+
+    Receptances: the slab side -> slab; a band centred above PAD_BAND_HZ -> rail_sleeper;
+    lower -> under_sleeper. Time histories: a residual that is mostly an offset, scale or
+    shift -> measurement, mostly periodic -> vehicle; a slab sensor -> slab; otherwise the
+    quantities at the same sensor decide: a rail quantity (moment, rail displacement) whose
+    misfit is ABOVE_RATIO times the sleeper's there (or whose sensor has no sleeper channel)
+    -> rail_sleeper, else under_sleeper.
+    """
+    if channel_kind(ch.kind).spectral:
+        if sleeper_of_excitation.get(ch.id, 1) < 0:
+            return "slab"
+        f_lo, f_hi = entry["band_hz"]
+        return "rail_sleeper" if math.sqrt(f_lo * f_hi) > PAD_BAND_HZ else "under_sleeper"
+    if entry.get("character") in MEASUREMENT_CHARACTERS:
+        return MEASUREMENT_CHARACTERS[entry["character"]]
+    if ch.sleeper is not None and ch.sleeper < 0:
+        return "slab"
+    if ch.quantity in ABOVE_SLEEPER_QUANTITIES:
+        peers = [per_channel.get(c.id, 0.0) for c in comparison.channels
+                 if channel_kind(c.kind).time_aligned and c.quantity in AT_SLEEPER_QUANTITIES and c.sleeper == ch.sleeper]
+        own = per_channel.get(ch.id, 0.0)
+        return "rail_sleeper" if not peers or own >= ABOVE_RATIO * max(peers) else "under_sleeper"
+    return "under_sleeper"
+
+
+def structure_levels(entries: list[dict], screened: set[str] | None = None) -> list[dict]:
+    """The unexplained channels grouped by the level they point at, each with the catalogue kinds
+    that act there and the properties (docs/effects.md, "What a kind may change") a kind of the
+    user's own could change; the level with the largest summed misfit first. ``screened``: the
+    kinds the diagnosis fitted (the others acting there are marked "not screened")."""
+    by_level: dict[str, list[dict]] = {}
+    for e in entries:
+        by_level.setdefault(e["level"], []).append(e)
+    out = []
+    for level, group in by_level.items():
+        acting = [k.name for k in kinds().values() if k.level == level]
+        named = [n if screened is None or n in screened else f"{n} (not screened)" for n in acting]
+        props = [f"{p.model} {p.table}.{p.name}" for p in PROPERTIES if p.level == level]
+        channels = [e["channel"] for e in group]
+        text = (f"{LEVELS[level]}: {', '.join(channels)} (misfit {sum(e['misfit'] for e in group):.1f}); "
+                f"kinds acting there: {', '.join(named) or 'none'}"
+                + (f"; a kind of your own could change {', '.join(props)}" if props else ""))
+        out.append({"level": level, "meaning": LEVELS[level], "channels": channels,
+                    "misfit": float(sum(e["misfit"] for e in group)), "kinds": acting, "properties": props,
+                    "text": text})
+    return sorted(out, key=lambda d: -d["misfit"])

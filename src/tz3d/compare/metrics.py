@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from tz3d.measurements import Bundle, Channel
+from tz3d.params.channels import channel_kind
 
 PERIODIC_MIN_HZ = 5.0  # periodic residual content is looked for above this frequency
 SHIFT_FRACTION = 1.0  # bound on the alignment shift, as a fraction of the model run's duration
@@ -140,40 +141,60 @@ def residual_character(res: np.ndarray, data: np.ndarray, model: np.ndarray, dt:
     return out
 
 
+def receptance_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray | None = None) -> ChannelError:
+    """A receptance against the model's magnitudes ``y`` at the frequencies ``x`` (Eqs. 17-18)."""
+    idx = np.searchsorted(ch.x, x)
+    logd = np.log10(ch.y[idx])
+    logm = np.log10(y)
+    e = logd - logm  # Eq. 17 (measured minus model, in decades)
+    q = extrema_weights(logd)
+    phi = float(e @ (q * e))  # Eq. 18
+    sigma = noise_level(np.log10(ch.y[(ch.x >= x[0]) & (ch.x <= x[-1])]))
+    return ChannelError(ch.id, ch.kind, None, ch.sleeper, float(np.sqrt(phi / q.sum())),
+                        channel_kind(ch.kind).metric_name,
+                        None, float(np.sqrt(np.mean(e**2))) / sigma, sigma, int(x.size),
+                        x=x, data=ch.y[idx], model=y,
+                        character=residual_character(-e, logd, logm, None))
+
+
+def time_history_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray | None = None) -> ChannelError:
+    """A pass-by record against the model's series ``y`` on ``t_model``, aligned here (a shift
+    and a sensor offset)."""
+    shift, ym = align(t_model, y, ch.x, ch.y)
+    offset = sensor_offset(ch, ym)
+    ym = ym + offset
+    res = ym - ch.y
+    span = float(np.ptp(ch.y)) or 1.0
+    sigma = noise_level(ch.y)
+    peak_d = float(np.max(np.abs(ch.y)))
+    peak = (float(np.max(np.abs(ym))) - peak_d) / (peak_d or 1.0)
+    dt = float(np.median(np.diff(ch.x)))
+    return ChannelError(ch.id, ch.kind, ch.quantity, ch.sleeper, float(np.sqrt(np.mean(res**2))) / span,
+                        channel_kind(ch.kind).metric_name, peak, float(np.sqrt(np.mean(res**2))) / sigma, sigma,
+                        int(ch.x.size),
+                        shift_s=shift, offset=offset, x=ch.x, data=ch.y, model=ym, low=ch.low, high=ch.high,
+                        character=residual_character(res, ch.y, ym, dt))
+
+
+def settlement_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray | None = None) -> ChannelError:
+    """A settlement curve against the model's settlement ``y`` at the data's traffic."""
+    res = y - ch.y
+    sigma = max(noise_level(ch.y), 0.02 * (float(np.ptp(ch.y)) or 1e-3), 1e-5)
+    return ChannelError(ch.id, ch.kind, None, ch.sleeper, float(np.sqrt(np.mean(res**2))),
+                        channel_kind(ch.kind).metric_name, None,
+                        float(np.sqrt(np.mean(res**2))) / sigma, sigma, int(ch.x.size), x=ch.x, data=ch.y,
+                        model=y, character=residual_character(res, ch.y, y, None))
+
+
+#: each channel kind's metric (one entry per kind of params/channels.py)
+CHANNEL_ERRORS = {"receptance": receptance_error, "time_history": time_history_error,
+                  "settlement": settlement_error}
+
+
 def channel_error(ch: Channel, x: np.ndarray, y: np.ndarray, t_model: np.ndarray | None = None) -> ChannelError:
     """Compare one channel; ``y`` is the model on ``x`` (receptance/settlement) or a model
     time series on ``t_model`` (time histories, aligned here)."""
-    if ch.kind == "receptance":
-        idx = np.searchsorted(ch.x, x)
-        logd = np.log10(ch.y[idx])
-        logm = np.log10(y)
-        e = logd - logm  # Eq. 17 (measured minus model, in decades)
-        q = extrema_weights(logd)
-        phi = float(e @ (q * e))  # Eq. 18
-        sigma = noise_level(np.log10(ch.y[(ch.x >= x[0]) & (ch.x <= x[-1])]))
-        return ChannelError(ch.id, ch.kind, None, ch.sleeper, float(np.sqrt(phi / q.sum())), "log10_rms",
-                            None, float(np.sqrt(np.mean(e**2))) / sigma, sigma, int(x.size),
-                            x=x, data=ch.y[idx], model=y,
-                            character=residual_character(-e, logd, logm, None))
-    if ch.kind == "time_history":
-        shift, ym = align(t_model, y, ch.x, ch.y)
-        offset = sensor_offset(ch, ym)
-        ym = ym + offset
-        res = ym - ch.y
-        span = float(np.ptp(ch.y)) or 1.0
-        sigma = noise_level(ch.y)
-        peak_d = float(np.max(np.abs(ch.y)))
-        peak = (float(np.max(np.abs(ym))) - peak_d) / (peak_d or 1.0)
-        dt = float(np.median(np.diff(ch.x)))
-        return ChannelError(ch.id, ch.kind, ch.quantity, ch.sleeper, float(np.sqrt(np.mean(res**2))) / span,
-                            "nrms", peak, float(np.sqrt(np.mean(res**2))) / sigma, sigma, int(ch.x.size),
-                            shift_s=shift, offset=offset, x=ch.x, data=ch.y, model=ym, low=ch.low, high=ch.high,
-                            character=residual_character(res, ch.y, ym, dt))
-    res = y - ch.y
-    sigma = max(noise_level(ch.y), 0.02 * (float(np.ptp(ch.y)) or 1e-3), 1e-5)
-    return ChannelError(ch.id, ch.kind, None, ch.sleeper, float(np.sqrt(np.mean(res**2))), "rms_m", None,
-                        float(np.sqrt(np.mean(res**2))) / sigma, sigma, int(ch.x.size), x=ch.x, data=ch.y,
-                        model=y, character=residual_character(res, ch.y, y, None))
+    return CHANNEL_ERRORS[ch.kind](ch, x, y, t_model)
 
 
 @dataclass
@@ -193,7 +214,7 @@ def compare_prediction(bundle: Bundle, pred) -> Comparison:
     for ch in bundle.channels:
         if ch.id not in pred.y:
             continue
-        if ch.kind == "time_history":
+        if channel_kind(ch.kind).time_aligned:
             out.append(channel_error(ch, ch.x, pred.y[ch.id], pred.t[ch.id]))
         else:
             out.append(channel_error(ch, pred.x[ch.id], pred.y[ch.id]))

@@ -17,9 +17,10 @@ from tz3d.compare.metrics import Comparison, align, compare_prediction, noise_le
 from tz3d.compare.predict import Fidelity, predict, receptance_frequencies
 from tz3d.measurements import Bundle
 from tz3d.params import Site
+from tz3d.params.channels import channel_kind, kinds_where
 from tz3d.params.site import NUISANCE, SECTIONS
 
-FIT_KINDS = ("receptance", "time_history")
+FIT_KINDS = kinds_where(fitted=True)
 NUISANCE_BOUNDS = (0.65, 1.5)  # nuisance factors: nominal parameters uncertain by about +-20 %
 NUISANCE_PRIOR_SIGMA = 0.12  # log-factor std of that uncertainty (uniform +-20 % has std 0.115)
 
@@ -63,7 +64,7 @@ class Objective:
         self.channels = list(bundle.channels)
         self.sigma = {}
         for c in self.channels:
-            self.sigma[c.id] = noise_level(np.log10(c.y) if c.kind == "receptance" else c.y)
+            self.sigma[c.id] = noise_level(np.log10(c.y) if channel_kind(c.kind).spectral else c.y)
         self.evaluations = 0
         self.shifts: dict[str, float] = {}
 
@@ -76,7 +77,7 @@ class Objective:
         pred = predict(site, self.bundle, self.fidelity, self.model)
         parts = []
         for c in self.channels:
-            if c.kind == "receptance":
+            if channel_kind(c.kind).spectral:
                 idx = np.searchsorted(c.x, pred.x[c.id])
                 res = np.log10(pred.y[c.id]) - np.log10(c.y[idx])
             else:
@@ -103,7 +104,7 @@ class Objective:
         """Model time of each residual entry of the last aligned ``residual`` (NaN for receptances)."""
         parts = []
         for c in self.channels:
-            if c.kind == "receptance":
+            if not channel_kind(c.kind).time_aligned:
                 parts.append(np.full(self._size(c), np.nan))
             else:
                 parts.append(c.x + self.shifts[c.id])
@@ -124,7 +125,9 @@ class Objective:
         return cell_misfits(self.channels, r, self._size)
 
     def _size(self, c) -> int:
-        return receptance_frequencies(c, self.fidelity.max_frequencies).size if c.kind == "receptance" else c.x.size
+        if channel_kind(c.kind).spectral:
+            return receptance_frequencies(c, self.fidelity.max_frequencies).size
+        return c.x.size
 
     def score(self, J: float) -> float:
         """Total error in noise units (1 = down to the noise)."""

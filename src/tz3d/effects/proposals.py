@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tz3d.params import Effect, Site
+from tz3d.params.channels import channel_kind
 
 
 @dataclass(frozen=True)
@@ -49,7 +50,7 @@ def scaled(theta0: np.ndarray, index: int) -> Callable[[np.ndarray], np.ndarray]
 def sensor_sleepers(bundle) -> list[int]:
     """The sleepers under a bundle's time-history sensors (a measurements.Bundle; else its hammer points)."""
     out = sorted({c.sleeper for c in bundle.channels if c.sleeper is not None and c.sleeper > 0
-                  and c.kind != "receptance"})
+                  and not channel_kind(c.kind).spectral})
     return out or sorted({c.sleeper for c in bundle.channels if c.sleeper is not None and c.sleeper > 0})
 
 

@@ -16,19 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
+from tz3d.params.channels import CHANNEL_KINDS, channel_kind
+
 SCHEMA = "tz-measurements/1"
-KINDS = ("receptance", "time_history", "settlement")
+KINDS = tuple(CHANNEL_KINDS)
 QUANTITY_UNITS = {
     "sleeper_displacement": "m", "sleeper_acceleration": "m/s^2", "rail_displacement": "m",
     "rail_bending_moment": "N m", "sleeper_ballast_force": "N", "wheel_rail_force": "N",
 }
 SLEEPER_QUANTITIES = ("sleeper_displacement", "sleeper_acceleration", "sleeper_ballast_force")
 RAIL_QUANTITIES = ("rail_displacement", "rail_bending_moment")
-COLUMNS = {
-    "receptance": (("frequency_hz", "magnitude_m_per_n"), ("coherence",)),
-    "time_history": (("time_s", "value"), ("low", "high")),
-    "settlement": (("traffic_mgt", "settlement_m"), ()),
-}
 ID_RE = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -74,6 +71,11 @@ class Bundle:
                 return c
         raise KeyError(cid)
 
+    @property
+    def needs_train(self) -> bool:
+        """Whether a channel needs the [train] table (a pass-by record or a settlement curve)."""
+        return any(channel_kind(c.kind).needs_train for c in self.channels)
+
     def of_kind(self, kind: str) -> list[Channel]:
         return [c for c in self.channels if c.kind == kind]
 
@@ -105,8 +107,28 @@ def _sleeper_location(value: object, where: str) -> dict:
     return {"sleeper": s}
 
 
+def _receptance_rows(arrays: dict, where: str) -> None:
+    nonpos = np.flatnonzero(arrays["magnitude_m_per_n"] <= 0)
+    if nonpos.size:
+        raise BundleError(f"{where}: row {nonpos[0] + 2}: magnitude_m_per_n must be > 0")
+
+
+def _band_rows(arrays: dict, where: str) -> None:
+    if ("low" in arrays) != ("high" in arrays):
+        raise BundleError(f"{where}: row 1: 'low' and 'high' come together")
+    if "low" in arrays:
+        inverted = np.flatnonzero(arrays["low"] > arrays["high"])
+        if inverted.size:
+            raise BundleError(f"{where}: row {inverted[0] + 2}: low must not exceed high")
+
+
+#: the checks of each kind's CSV beyond the common ones (one entry per channel kind)
+ROW_CHECKS = {"receptance": _receptance_rows, "time_history": _band_rows, "settlement": lambda arrays, where: None}
+
+
 def read_channel_csv(path: Path, kind: str, cid: str) -> dict[str, np.ndarray]:
-    required, optional = COLUMNS[kind]
+    entry = channel_kind(kind)
+    required = entry.columns
     where = f"{path}: channel {cid!r}"
     if not path.is_file():
         raise BundleError(f"{where}: file not found")
@@ -120,10 +142,7 @@ def read_channel_csv(path: Path, kind: str, cid: str) -> dict[str, np.ndarray]:
     header = [h.strip() for h in rows[0]]
     if tuple(header[:len(required)]) != required:
         raise BundleError(f"{where}: row 1: header must start with {','.join(required)}, got {','.join(header)}")
-    extra = header[len(required):]  # optional columns; readers accept (and ignore) others
-    if kind == "time_history" and ("low" in extra) != ("high" in extra):
-        raise BundleError(f"{where}: row 1: 'low' and 'high' come together")
-    data = {h: [] for h in header}
+    data = {h: [] for h in header}  # optional columns after the required; readers accept (and ignore) others
     for r, row in enumerate(rows[1:], start=2):
         if not row or all(not c.strip() for c in row):
             continue
@@ -145,20 +164,44 @@ def read_channel_csv(path: Path, kind: str, cid: str) -> dict[str, np.ndarray]:
     if bad.size:
         raise BundleError(f"{where}: row {bad[0] + 3}: {required[0]} must increase strictly "
                           f"({x[bad[0]]:g} then {x[bad[0] + 1]:g})")
-    if kind == "receptance":
-        y = arrays["magnitude_m_per_n"]
-        nonpos = np.flatnonzero(y <= 0)
-        if nonpos.size:
-            raise BundleError(f"{where}: row {nonpos[0] + 2}: magnitude_m_per_n must be > 0")
-        if x[0] < 0:
-            raise BundleError(f"{where}: row 2: frequency_hz must be >= 0")
-    if kind == "settlement" and x[0] < 0:
-        raise BundleError(f"{where}: row 2: traffic_mgt must be >= 0")
-    if kind == "time_history" and "low" in arrays:
-        inverted = np.flatnonzero(arrays["low"] > arrays["high"])
-        if inverted.size:
-            raise BundleError(f"{where}: row {inverted[0] + 2}: low must not exceed high")
+    if x[0] < entry.x_min:
+        raise BundleError(f"{where}: row 2: {required[0]} must be >= {entry.x_min:g}")
+    ROW_CHECKS[kind](arrays, where)
     return arrays
+
+
+def _receptance_fields(t: dict, where: str) -> dict:
+    kw = {"excitation": _rail_point(t.get("excitation"), f"{where}: excitation"),
+          "response": _rail_point(t.get("response"), f"{where}: response")}
+    if "valid_hz" in t:
+        v = t["valid_hz"]
+        if (not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, int | float) for x in v)
+                or not 0 <= v[0] < v[1]):
+            raise BundleError(f"{where}: valid_hz must be [low, high] with 0 <= low < high, got {v!r}")
+        kw["valid_hz"] = (float(v[0]), float(v[1]))
+    return kw
+
+
+def _time_history_fields(t: dict, where: str) -> dict:
+    q = t.get("quantity")
+    if q not in QUANTITY_UNITS:
+        raise BundleError(f"{where}: unknown quantity {q!r}; allowed: {', '.join(QUANTITY_UNITS)}")
+    loc = t.get("location")
+    if q in SLEEPER_QUANTITIES:
+        return {"quantity": q, "location": _sleeper_location(loc, f"{where}: location")}
+    if q in RAIL_QUANTITIES:
+        return {"quantity": q, "location": _rail_point(loc, f"{where}: location")}
+    if not isinstance(loc, dict) or loc.get("wheel") not in (1, 2, 3, 4):
+        raise BundleError(f"{where}: location must be {{ wheel = n }} with n in 1..4")
+    return {"quantity": q, "location": {"wheel": int(loc["wheel"])}}
+
+
+#: the manifest fields of each kind's [[channels]] table (one entry per channel kind)
+MANIFEST_READERS = {
+    "receptance": _receptance_fields,
+    "time_history": _time_history_fields,
+    "settlement": lambda t, where: {"location": _sleeper_location(t.get("location"), f"{where}: location")},
+}
 
 
 def read_bundle(path: str | Path) -> Bundle:
@@ -207,34 +250,9 @@ def read_bundle(path: str | Path) -> Bundle:
         fpath = folder / fname
         if Path(fname).is_absolute() or not fpath.resolve().is_relative_to(folder.resolve()):
             raise BundleError(f"{where}: file {fname!r} must lie inside the bundle folder {folder}")
-        kw: dict = {}
-        if kind == "receptance":
-            kw["excitation"] = _rail_point(t.get("excitation"), f"{where}: excitation")
-            kw["response"] = _rail_point(t.get("response"), f"{where}: response")
-            if "valid_hz" in t:
-                v = t["valid_hz"]
-                if (not isinstance(v, list) or len(v) != 2 or not all(isinstance(x, int | float) for x in v)
-                        or not 0 <= v[0] < v[1]):
-                    raise BundleError(f"{where}: valid_hz must be [low, high] with 0 <= low < high, got {v!r}")
-                kw["valid_hz"] = (float(v[0]), float(v[1]))
-        elif kind == "time_history":
-            q = t.get("quantity")
-            if q not in QUANTITY_UNITS:
-                raise BundleError(f"{where}: unknown quantity {q!r}; allowed: {', '.join(QUANTITY_UNITS)}")
-            kw["quantity"] = q
-            loc = t.get("location")
-            if q in SLEEPER_QUANTITIES:
-                kw["location"] = _sleeper_location(loc, f"{where}: location")
-            elif q in RAIL_QUANTITIES:
-                kw["location"] = _rail_point(loc, f"{where}: location")
-            else:
-                if not isinstance(loc, dict) or loc.get("wheel") not in (1, 2, 3, 4):
-                    raise BundleError(f"{where}: location must be {{ wheel = n }} with n in 1..4")
-                kw["location"] = {"wheel": int(loc["wheel"])}
-        else:
-            kw["location"] = _sleeper_location(t.get("location"), f"{where}: location")
+        kw = MANIFEST_READERS[kind](t, where)
         arrays = read_channel_csv(fpath, kind, cid)
-        cols = COLUMNS[kind][0]
+        cols = channel_kind(kind).columns
         if "valid_hz" in kw:
             f = arrays[cols[0]]
             lo, hi = kw["valid_hz"]
@@ -244,13 +262,13 @@ def read_bundle(path: str | Path) -> Bundle:
         channels.append(Channel(cid, kind, fpath, arrays[cols[0]], arrays[cols[1]],
                                 low=arrays.get("low"), high=arrays.get("high"),
                                 coherence=arrays.get("coherence"), **kw))
-    needs_train = any(c.kind != "receptance" for c in channels)
-    train = meta.get("train")
-    if needs_train:
+    bundle = Bundle(folder, site, meta.get("train"), tuple(channels))
+    train = bundle.train
+    if bundle.needs_train:
         if not isinstance(train, dict):
             raise BundleError(f"{manifest}: [train] is required when a time_history or settlement channel exists")
         for key in ("speed_m_per_s", "axle_load_kg"):
             v = train.get(key)
             if not isinstance(v, int | float) or isinstance(v, bool) or v <= 0:
                 raise BundleError(f"{manifest}: train.{key} must be a positive number, got {v!r}")
-    return Bundle(folder, site, train, tuple(channels))
+    return bundle

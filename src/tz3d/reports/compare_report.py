@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from tz3d._version import __version__
+from tz3d.params.channels import channel_kind
 from tz3d.reports.plots import plt, readable_log_axes, save_figure, words
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
@@ -20,13 +21,14 @@ UNIT_SCALE = {"sleeper_displacement": (1e3, "mm"), "rail_displacement": (1e3, "m
 
 def channel_figure(c, path: Path) -> Path:
     fig, (ax, axr) = plt.subplots(2, 1, figsize=(7, 4.2), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
-    if c.kind == "receptance":
+    kind = channel_kind(c.kind)
+    if kind.spectral:
         ax.loglog(c.x, c.data, ".", ms=3, label="data")
         ax.loglog(c.x, c.model, "-", label="model")
         axr.semilogx(c.x, np.log10(c.model) - np.log10(c.data), "-")
         ax.set_ylabel("Receptance magnitude [m/N]")
         axr.set_ylabel("model - data\n[decades]")
-        axr.set_xlabel("Frequency [Hz]")
+        axr.set_xlabel(kind.x_label)
         readable_log_axes(ax)
         readable_log_axes(axr, y=False)
     else:
@@ -38,7 +40,7 @@ def channel_figure(c, path: Path) -> Path:
         axr.plot(c.x, (c.model - c.data) * scale, "-")
         ax.set_ylabel(f"{words(c.quantity or 'settlement')} [{unit}]")
         axr.set_ylabel(f"model - data\n[{unit}]")
-        axr.set_xlabel("Time [s] (data clock)" if c.kind == "time_history" else "Traffic [MGT]")
+        axr.set_xlabel(kind.x_label)
     ax.set_title(f"{c.id}: {c.metric_name} {c.metric:.3g}, {c.normalised:.2f} x noise")
     ax.legend(fontsize=7)
     for a in (ax, axr):

@@ -57,8 +57,12 @@ def unexplained_section(diag) -> str:
         return "<p>Every fitted channel is explained to within twice its noise variance.</p>"
     items = "".join(f"<li>{html.escape(u['text'])} (misfit {u['misfit']:.1f} noise variances)</li>"
                     for u in diag.unexplained)
+    levels = "".join(f"<li>{html.escape(lv['text'])}</li>" for lv in diag.unexplained_levels)
     return ("<p>After the selected effects these channels keep a misfit that no effect of the catalogue "
-            f"removes; the physics that could lie behind each:</p><ul>{items}</ul>")
+            f"removes; the physics that could lie behind each:</p><ul>{items}</ul>"
+            "<p>Where in the structure the residual points, from which quantities carry it at which sensors "
+            "(docs/diagnosis.md, 'Where in the structure'):</p>"
+            f"<ul>{levels}</ul>")
 
 
 def describe_nuisance_3d(factors: dict) -> str:

@@ -39,6 +39,7 @@ from tz3d.compare.parallel import dask_client
 from tz3d.compare.predict import Fidelity, model_time_history, site_for_bundle
 from tz3d.measurements import Channel, read_bundle
 from tz3d.params import Effect, default_site
+from tz3d.params.channels import channel_kind
 from tz3d.params.contract import get
 from tz3d.results import atomic_write_json
 from tz3d.simulate import simulate_passby
@@ -152,7 +153,7 @@ def visibility(case: Case) -> dict[str, float]:
     ds1 = simulate_passby(site.with_effects(*[Effect(k, p) for k, p in case.effects]), dt=2e-3)
     out = {}
     for c in default_channels():
-        if c.kind != "time_history":
+        if not channel_kind(c.kind).time_aligned:
             continue
         ch = Channel(c.id, c.kind, "", np.zeros(1), np.zeros(1), quantity=c.quantity, location=c.location)
         y0, y1 = model_time_history(ds0, ch, None), model_time_history(ds1, ch, None)
@@ -166,7 +167,7 @@ def case_bundle(case: Case, folder: Path) -> tuple:
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     path = Path(folder) / "bundles" / case.name
     if not (path / "bundle.toml").exists():
-        channels = [c for c in default_channels() if c.kind != "settlement"]
+        channels = [c for c in default_channels() if channel_kind(c.kind).fitted]
         path = synthesize(site, [Effect(k, p) for k, p in case.effects], path, seed=case.seed, channels=channels,
                           form="independent", noise=0.03)
     return site, path

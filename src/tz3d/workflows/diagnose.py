@@ -13,7 +13,7 @@ from tz3d.params import Site, save_site
 from tz3d.params.models import model as model_entry
 from tz3d.reports.diagnosis_report import write_diagnosis
 
-JSON_FIELDS = ("baseline_error", "effects", "selected", "hints", "unexplained")
+JSON_FIELDS = ("baseline_error", "effects", "selected", "hints", "unexplained", "unexplained_levels")
 
 
 @dataclasses.dataclass

@@ -63,7 +63,8 @@ def test_receptance_error_gradient_matches_finite_differences(small, bundle):
     names = ("materials3d.ballast_youngs_modulus_pa", "ballasted.rail_pad_damping_ns_per_m",
              "solid3d.under_sleeper_pad_stiffness_n_per_m", "solid3d.slab_support_modulus_factor")
     params = parameters_for(bundle, names)
-    tmesh = transition_mesh(small, 0.6)
+    small = small.replace(solid3d={"mesh_size_m": 0.6})
+    tmesh = transition_mesh(small)
     state = solve_static(assemble_track_3d(small, tmesh=tmesh))
     cal = Calibration3D(small, bundle, params, tmesh, receptance_data(small, bundle, 4), state)
     x = np.array([math.log(p.value(small)) for p in params])

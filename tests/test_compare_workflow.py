@@ -79,7 +79,7 @@ def diagnose_cli(bundle, out, kinds, capsys):
     assert main(["diagnose", "--data", str(bundle), "--out", str(out), "--apply", "--json", "--quiet",
                  "--kinds", kinds, "--dt", "0.008"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained"}
+    assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained", "unexplained_levels"}
     assert (out / "report.html").stat().st_size > 1000
     return printed
 

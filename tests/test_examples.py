@@ -20,6 +20,15 @@ def test_every_example_is_checked():
 
 
 CHECKS = {
+    # worn pads at 10-13 (x 0.2) in independent-form data: the shipped catalogue attributes
+    # nothing and points between rail and sleeper; the plug-in kind is found there and the error
+    # falls to within 10 % of the model holding the true pads (nuisance fitted alike)
+    "add_your_own_effect": lambda r: (r["significant_before"] == [] and "rail_sleeper" in r["levels_before"]
+                                      and r["found"] == "rail_pad_degradation"
+                                      and set(r["parameters"]["sleepers"]) <= set(range(9, 15))
+                                      and len(set(r["parameters"]["sleepers"]) & {10, 11, 12, 13}) >= 3
+                                      and abs(r["parameters"]["factor"] - 0.2) < 0.1
+                                      and r["after"] < r["baseline"] and r["after"] <= 1.1 * r["true"]),
     "benchmark_2d_vs_3d": lambda r: (r["dofs"]["3d"] > 10 * r["dofs"]["2d"] and r["passby_time_ratio"] > 1
                                      and all(v["3d"] > 0 for v in r["peaks"].values())
                                      and all(v["3d"] > 0 for v in r["settlement_m"].values())),

@@ -8,8 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.params import Effect, default_site
-from tz3d.params import contract
+from tz3d.params import Effect, contract, default_site
 from tz3d.track2d.assemble import assemble_track_2d
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -48,10 +48,23 @@ hold no per-kind code, so a kind of your own works like a built-in one:
   its place in this page and run `python scripts/gen_docs.py`).
 
 `examples/add_your_own_effect.py` is such a file (worn rail pads, `rail_pad_degradation`, in
-about 40 lines) and a script that runs the whole loop with it: diagnose with the catalogue as
-shipped (nothing significant; the "unexplained" report points between rail and sleeper and
-lists the properties below that act there), then with the new kind (found at the right
-sleepers, the error down to within 10 % of the model holding the true worn pads). Copy it.
+about 40 lines) and a script that runs the whole loop with it on a bundle of the independent
+form (pads 80 % softer at sleepers 10-13; sleeper displacement and rail moment at sleepers 2, 5,
+11 and 20, rail displacement at 5 and 11). Measured on 2026-12-20 with the test suite's
+settings (a 4 ms step, the shipped kinds `voided_sleepers` and `under_sleeper_pads`, 131 s):
+
+- the catalogue as shipped: nothing significant. The "unexplained" report names three levels:
+  the slab's layers (the slab receptances, misfit 299 noise variances: the independent form's
+  slab), between rail and sleeper (the rail moment at sleeper 11 and the ballasted
+  receptances, 31), and the measurement (the rail and sleeper displacement at sleeper 11 and
+  the moment at 20, 30: their residual is mostly a scale, which the frozen rule reads as a
+  sensor gain). For each level it lists the kinds acting there (`rail_pad_degradation (not
+  screened)`) and the properties a new kind could change (`2d sleeper.k_rp`, `3d rail_pads.k`, ...).
+- with the kind: `rail_pad_degradation` at sleepers 10-13, factor 0.21, significant; the error
+  falls from 5.14 (nuisance fitted) to 4.91 times the noise, where the model holding the true
+  pads, its nuisance fitted alike, reaches 4.92.
+
+Copy it.
 
 A kind gives:
 

@@ -146,3 +146,74 @@ def test_significance_threshold_follows_from_the_calibration_nulls():
     assert D.MIN_EVIDENCE == threshold_from_nulls(recs)
     assert D.HINT_EVIDENCE == 0.5 * D.MIN_EVIDENCE
     assert all(null_statistic(r) < D.MIN_EVIDENCE for r in recs)
+
+
+def test_the_level_an_unexplained_residual_points_at():
+    """The frozen rule of compare/evidence.py, case by case: the quantities at one sensor decide
+    between the rail pads and the support; receptance bands by frequency; a residual that is
+    an offset or a periodic signal points at the measurement or the vehicle."""
+    from types import SimpleNamespace as NS
+
+    moment = NS(id="m11", kind="time_history", quantity="rail_bending_moment", sleeper=11)
+    disp = NS(id="d11", kind="time_history", quantity="sleeper_displacement", sleeper=11)
+    alone = NS(id="m5", kind="time_history", quantity="rail_bending_moment", sleeper=5)
+    rec = NS(id="rec11", kind="receptance", quantity=None, sleeper=11)
+    slab = NS(id="rec-slab", kind="receptance", quantity=None, sleeper=-3)
+    cmp = NS(channels=[moment, disp, alone, rec, slab])
+    mixed = {"character": "mixed"}
+
+    def level(ch, per_channel, entry=mixed, excitation=None):
+        return ev.channel_level(ch, entry, per_channel, cmp, excitation or {})
+
+    assert level(moment, {"m11": 9.0, "d11": 4.0}) == "rail_sleeper"  # the moment carries it: above the sleeper
+    assert level(moment, {"m11": 9.0, "d11": 5.0}) == "under_sleeper"  # 9 < 2 x 5: the support
+    assert level(alone, {"m5": 3.0}) == "rail_sleeper"  # no sleeper channel at that sensor
+    assert level(disp, {"m11": 9.0, "d11": 5.0}) == "under_sleeper"
+    assert level(moment, {"m11": 9.0}, {"character": "offset"}) == "measurement"
+    assert level(moment, {"m11": 9.0}, {"character": "periodic"}) == "vehicle"
+    assert level(rec, {}, {"band_hz": [200.0, 400.0]}) == "rail_sleeper"  # centred at 283 Hz > 150 Hz
+    assert level(rec, {}, {"band_hz": [20.0, 100.0]}) == "under_sleeper"
+    assert level(slab, {}, {"band_hz": [20.0, 100.0]}, {"rec-slab": -3}) == "slab"
+
+    entries = [{"channel": "m11", "misfit": 9.0, "level": "rail_sleeper"},
+               {"channel": "m5", "misfit": 3.0, "level": "rail_sleeper"},
+               {"channel": "d11", "misfit": 5.0, "level": "under_sleeper"}]
+    grouped = ev.structure_levels(entries, screened={"voided_sleepers"})
+    assert [g["level"] for g in grouped] == ["rail_sleeper", "under_sleeper"]  # the larger summed misfit first
+    assert grouped[0]["channels"] == ["m11", "m5"] and grouped[0]["misfit"] == 12.0
+    assert "2d sleeper.k_rp" in grouped[0]["properties"] and "3d rail_pads.k" in grouped[0]["properties"]
+    under = grouped[1]
+    assert "voided_sleepers" in under["kinds"] and "voided_sleepers (not screened)" not in under["text"]
+    assert "under_sleeper_pads (not screened)" in under["text"]
+
+
+def test_places_the_data_cannot_tell_apart():
+    """A local kind's screened places within MIN_EVIDENCE of the best are reported: as the union
+    of their sleepers, or the interval of their dips' centres; one place alone is not."""
+    import numpy as np
+
+    from tz3d.compare.diagnose import MIN_EVIDENCE, Screening, places_alike
+    from tz3d.effects.proposals import Proposal
+    from tz3d.params import Effect
+
+    def spot(a, b):
+        return Proposal(f"sleepers {a}-{b}", lambda th, a=a, b=b: Effect(
+            "support_stiffness_variation", {"sleepers": tuple(range(a, b + 1)), "factor": float(th[0])}),
+            np.array([0.5]), np.array([0.05]), np.array([20.0]))
+
+    def dip(x):
+        return Proposal(f"x {x} m", lambda th, x=x: Effect(
+            "rail_irregularity", {"center_x_m": x, "length_m": 0.7, "depth_m": float(th[0])}),
+            np.array([1e-3]), np.array([-0.01]), np.array([0.01]))
+
+    props = [spot(9, 11), spot(10, 12), spot(4, 5)]
+    J = [100.0, 100.0 + 0.9 * MIN_EVIDENCE, 100.0 + 1.1 * MIN_EVIDENCE]
+    sc = Screening("support_stiffness_variation", props, [(J[k], props[k].theta0, None, k) for k in (0, 1, 2)],
+                   200.0, 3, 0.0)
+    alike = places_alike(sc)
+    assert alike["labels"] == ["sleepers 9-11", "sleepers 10-12"] and alike["sleepers"] == [9, 10, 11, 12]
+    props = [dip(4.1), dip(3.5), dip(6.0)]
+    sc = Screening("rail_irregularity", props, [(50.0 + d, props[k].theta0, None, k) for k, d in ((0, 0.0), (1, 0.5), (2, 0.7))],
+                   200.0, 3, 0.0)
+    assert places_alike(sc)["x_m"] == [3.5, 6.0]
+    assert places_alike(sc, within=0.1) == {}  # one place alone

@@ -85,6 +85,7 @@ class Fit:
     best_share: tuple[str, float] = ("", 0.0)  # the channel whose excess misfit it removes most, and the share
     hint: bool = False  # below significance, but the best candidate removes half of one channel's excess
     per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window of a time history ("id|w")
+    places_alike: dict = field(default_factory=dict)  # the places the data cannot tell from the best (places_alike)
 
 
 class _NuisanceResidual:
@@ -345,9 +346,35 @@ def refine_proposal(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, j
     return fit
 
 
+def places_alike(sc: Screening, within: float = MIN_EVIDENCE) -> dict:
+    """Where the data cannot tell the places of a local kind apart: the screened proposals
+    whose screening misfit lies within ``within`` (noise variances, summed over channels) of
+    the best one's. A fit's evidence cannot exceed the misfit it removes, so no place in the
+    set could be preferred to another with significance. Gives the proposals' labels and,
+    from their effects, the set of sleepers (kinds placed by ``sleepers``) or the x-interval
+    of their centres (``center_x_m``); empty for a kind with one place (or none)."""
+    if not sc.screened:
+        return {}
+    best = sc.screened[0][0]
+    near = [(sc.props[k], theta) for J, theta, _, k in sc.screened if J <= best + within]
+    labels = list(dict.fromkeys(prop.label for prop, _ in near))
+    if len(labels) < 2:
+        return {}
+    out: dict = {"labels": labels, "within": float(within)}
+    effects = [prop.build(np.clip(theta, prop.lower, prop.upper)).parameters for prop, theta in near]
+    if all("sleepers" in e for e in effects):
+        out["sleepers"] = sorted({int(i) for e in effects for i in e["sleepers"]})
+    elif all("center_x_m" in e for e in effects):
+        xs = [float(e["center_x_m"]) for e in effects]
+        out["x_m"] = [min(xs), max(xs)]
+    return out
+
+
 def best_refinement(sc: Screening, fits: list[Fit]) -> Fit:
-    """The kind's fit: its best refined proposal, with the whole kind's runs and time."""
+    """The kind's fit: its best refined proposal, with the whole kind's runs and time, and the
+    places the screening could not tell apart from it."""
     best = min(fits, key=lambda f: f.J)  # the first of equals, as the refinements' order
+    best.places_alike = places_alike(sc)
     best.message = f"screened {len(sc.props)} proposals; {best.message}"
     best.evaluations = sc.evaluations + sum(f.evaluations for f in fits)
     best.wall_time_s = sc.wall_time_s + sum(f.wall_time_s for f in fits)
@@ -532,7 +559,8 @@ class Diagnosis:
                 "effects": [{"kind": f.kind, "parameters": f.parameters, "error": f.error,
                              "evidence": f.evidence, "significant": f.significant, "explains": f.explains,
                              "intervals": f.intervals, "pinned": f.pinned,
-                             "alternative_to": f.alternative_to, "given": f.given} for f in self.fits],
+                             "alternative_to": f.alternative_to, "given": f.given,
+                             "places_alike": f.places_alike} for f in self.fits],
                 "selected": [f.kind for f in self.selected],
                 "hints": [{"kind": f.kind, "location": f.location, "parameters": f.parameters, "evidence": f.evidence,
                            "channel": f.best_share[0], "share": f.best_share[1]} for f in self.hints],
@@ -706,8 +734,6 @@ def apply_diagnosis(site: Site, diag: Diagnosis, bundle: Bundle) -> Site:
     new = with_factors(site, sig[-1].nuisance)
     effects = [Effect(f.kind, _typed(f.kind, f.parameters)) for f in sig]
     names = ", ".join(f.kind for f in sig)
-    import dataclasses
-
     return dataclasses.replace(new.with_effects(*effects), name=f"{site.name} + {names}")
 
 

@@ -42,11 +42,24 @@ def describe_intervals(f) -> str:
     return "; ".join(parts)
 
 
+def describe_places(alike: dict) -> str:
+    """The places a fit cannot be told from, in words (Fit.places_alike)."""
+    if "sleepers" in alike:
+        where = f"the sleepers {', '.join(str(i) for i in alike['sleepers'])}"
+    elif "x_m" in alike:
+        where = f"x {alike['x_m'][0]:.2f}-{alike['x_m'][1]:.2f} m"
+    else:
+        where = "; ".join(alike["labels"])
+    return f"{where} ({len(alike['labels'])} places within {alike['within']:g} noise variances)"
+
+
 def ranking_row(k: int, f) -> str:
     fitted = describe_parameters(f.kind, f.parameters) if f.parameters else f.message
     verdict = ("yes" if f.significant else "no") + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
     if f.given:
         verdict += f" (fitted with {', '.join(f.given)} in the model)"
+    if f.places_alike:
+        fitted += f"; the data cannot tell it from {describe_places(f.places_alike)}"
     cells = [str(k + 1), f.kind, fitted, describe_intervals(f), f"{f.error:.2f}", f"{f.evidence:.1f}", verdict,
              ", ".join(f.explains), str(f.evaluations)]
     return "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in cells) + "</tr>"

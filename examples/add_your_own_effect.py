@@ -94,7 +94,7 @@ def main(fast: bool = False, out: Path = Path("out/examples/add_your_own_effect"
 
     from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, apply_diagnosis, diagnose, fit_baseline, with_factors
     from tz3d.compare.objective import Objective
-    from tz3d.effects import kinds, use_effects_files
+    from tz3d.effects import registered_kinds, use_effects_files
     from tz3d.measurements import read_bundle
     from tz3d.params import default_site
     from tz3d.reports.diagnosis_report import write_diagnosis
@@ -113,7 +113,7 @@ def main(fast: bool = False, out: Path = Path("out/examples/add_your_own_effect"
                              form="independent")
     bundle = read_bundle(bundle_path)
     fidelity = dataclasses.replace(DIAGNOSIS_FIDELITY, dt=4e-3) if fast else DIAGNOSIS_FIDELITY
-    shipped = [k for k, kind in kinds().items() if kind.source == "tz3d" and kind.screened_by_default]
+    shipped = [k for k, kind in registered_kinds().items() if kind.source == "tz3d" and kind.screened_by_default]
     if fast:  # a local and a global support explanation (the catalogue's pad kind)
         shipped = ["voided_sleepers", "under_sleeper_pads"]
 

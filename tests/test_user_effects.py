@@ -96,3 +96,14 @@ def test_the_command_line_loads_the_example_plug_in(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "tz3d.cli", "effects", "--effects", "nope.py"],
                          capture_output=True, text=True, cwd=tmp_path)
     assert bad.returncode == 2 and f"tz3d: error: --effects {tmp_path / 'nope.py'}: no such file" in bad.stderr
+
+
+def test_the_registry_listing_survives_the_kinds_subpackage():
+    """tz3d.effects.kinds is the built-in kinds' subpackage; the listing a plug-in author calls
+    is tz3d.effects.registered_kinds, which importing the subpackage does not replace."""
+    import importlib
+
+    import tz3d.effects as effects
+
+    importlib.import_module("tz3d.effects.kinds.voided_sleepers")
+    assert callable(effects.registered_kinds) and "voided_sleepers" in effects.registered_kinds()

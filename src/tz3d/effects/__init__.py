@@ -16,12 +16,15 @@ from tz3d.params.contract import (
     Solid3D,
     Track2D,
     get,
-    kinds,
     load_effects_file,
     register,
     sleepers_location,
     use_effects_files,
 )
 
-__all__ = ["LEVELS", "PROPERTIES", "EffectKind", "KeySpec", "Solid3D", "Track2D", "describe_effects", "get", "kinds",
-           "load_effects_file", "register", "sleepers_location", "use_effects_files"]
+# the registry's listing, named apart from the subpackage tz3d.effects.kinds (whose import
+# would otherwise replace a function of that name on this package)
+from tz3d.params.contract import kinds as registered_kinds
+
+__all__ = ["LEVELS", "PROPERTIES", "EffectKind", "KeySpec", "Solid3D", "Track2D", "describe_effects", "get",
+           "load_effects_file", "register", "registered_kinds", "sleepers_location", "use_effects_files"]

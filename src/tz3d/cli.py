@@ -48,16 +48,22 @@ def system_for(args: argparse.Namespace, site):
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from tz3d.reports.runs import write_passby
+    from tz3d.reports.runs import likely_cause, write_passby
     from tz3d.simulate import simulate_passby
+    from tz3d.solvers.newmark import PassbyDiverged
 
     site = site_of(args)
     system = system_for(args, site)
     bar = Progress(args.quiet, f"{args.model} pass-by")
     entry = model_entry(args.model)
     frames = args.frames if args.frames is not None else entry.passby_frames
-    ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
-    bar.close()
+    try:
+        ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
+    except PassbyDiverged as exc:  # a wrong answer is not delivered as a result
+        raise RuntimeError(f"{exc} The site's parameter furthest from the default site's: {likely_cause(site)}") \
+            from exc
+    finally:
+        bar.close()
     summary = write_passby(ds, Path(args.out), args.plots or entry.always_plots, site=site)
     for w in summary["warnings"]:
         print(f"tz3d: warning: {w}", file=sys.stderr)

@@ -29,6 +29,8 @@ from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
 
 MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
+DIVERGED_DISPLACEMENT_M = 0.5  # a track displacement past this (ten times the plausibility warning's): diverged
+CHATTER_SHARE = 0.5  # an element that opened or closed in more than this share of the recent steps chatters
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
 # above it, the columns of the sleepers within this distance of the wheels' path are computed
 # before the steps, in full blocks: a 3D pass-by opens elements of every sleeper it passes
@@ -240,12 +242,49 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
             rec.record(k)  # the next step starts from this step's set of open elements
             if on_step is not None:
                 on_step(k, st.u)
-            if progress is not None and (k % st.progress_every == 0 or k == st.n_steps):
-                progress(k, st.n_steps)
+            if k % st.progress_every == 0 or k == st.n_steps:
+                if (error := diverged(st, k, st.progress_every)) is not None:
+                    raise error
+                st.switches[:] = 0
+                if progress is not None:
+                    progress(k, st.n_steps)
     obs, acc_hist = rec.observed()
     t_end = _time.perf_counter()
     return PassbyHistory(st.times, st.wx, obs, acc_hist, rec.d_hist, rec.v_hist, rec.F_hist, rec.q_hist,
                          st.total_iter, t_end - t0, t_end - t_loop)
+
+
+class PassbyDiverged(RuntimeError):
+    """A pass-by whose displacements grew past any track's: stopped, nothing written. Carries
+    the step, its time and the contact elements that chattered before it."""
+
+    def __init__(self, message: str, step: int, time_s: float, chattering: np.ndarray) -> None:
+        super().__init__(message)
+        self.step, self.time_s, self.chattering = step, time_s, chattering
+
+
+def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
+    """The error to raise when the state after step ``k`` is no track's (not finite, or a
+    displacement past DIVERGED_DISPLACEMENT_M); None otherwise. ``steps``: how many steps the
+    chatter counts (Stepper.switches) cover."""
+    umax = float(np.max(np.abs(st.u)))
+    if np.isfinite(umax) and umax <= DIVERGED_DISPLACEMENT_M:
+        return None
+    chattering = np.flatnonzero(st.switches > CHATTER_SHARE * max(steps, 1))
+    where = int(np.argmax(np.abs(np.nan_to_num(st.u, nan=np.inf))))
+    sleepers = sorted({int(i) for i in st.uni.sleeper[chattering]})
+    if chattering.size:
+        names = ", ".join("the slab" if i == 0 else f"sleeper {i}" for i in sleepers[:12])
+        cause = (f"{chattering.size} of {st.uni.size} contact elements ({names}) opened and closed in more than "
+                 f"{CHATTER_SHARE:.0%} of the last {steps} steps: contact chatter feeding the stiff modes that "
+                 f"average-acceleration Newmark does not damp (a softer or voided support, a larger time step)")
+    else:
+        cause = ("no contact chatter was counted (the compiled 2D loop does not count it): a support or "
+                 "pad far softer or stiffer than a track's, or a time step too large for the contact")
+    return PassbyDiverged(f"the pass-by diverged at step {k} (t = {st.times[k]:.4f} s, the wheels at "
+                          f"x = {st.wx[k].min():.2f}-{st.wx[k].max():.2f} m): a displacement reached {umax:.3g} m at dof {where} (a track's "
+                          f"stay below {DIVERGED_DISPLACEMENT_M:g} m); {cause}. Nothing was written.",
+                          k, float(st.times[k]), chattering)
 
 
 def kept_in(held: dict):
@@ -311,6 +350,7 @@ class Stepper:
         self.closed0 = self.d_cur > self.gap
         self.active = np.flatnonzero(~self.closed0)  # elements whose correction is not zero: the open ones
         self.r_act = np.zeros(self.active.size)
+        self.switches = np.zeros(uni.size, dtype=np.int64)  # per element: state changes since the last check
         # prefetched: the sleepers along the wheels' path and the elements open from the start (a
         # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
         along = elements_along(system, self.wx.min() - PREFETCH_REACH_M, self.wx.max() + PREFETCH_REACH_M)
@@ -454,6 +494,8 @@ class Stepper:
             if (not closed_all[active].any() and bool(closed_all[outside].all())) or outer == MAX_STATE_SWEEPS - 1:
                 break
             active = np.flatnonzero(~closed_all)
+        if active.size or self.active.size:  # the elements that opened or closed in this step
+            self.switches[np.setxor1d(active, self.active, assume_unique=True)] += 1
         self.active, self.r_act = active, r_act
         return d_all
 
@@ -593,6 +635,8 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
                                open_, counters, *fixed)
         if failed:
             raise RuntimeError(f"Newton did not converge at step {failed} (t = {st.times[failed]:.4f} s)")
+        if (error := diverged(st, k1, k1 - k0)) is not None:
+            raise error
         if progress is not None:
             progress(k1, st.n_steps)
     st.total_iter = int(counters[0])

@@ -282,8 +282,8 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
         cause = ("no contact chatter was counted (the compiled 2D loop does not count it): a support or "
                  "pad far softer or stiffer than a track's, or a time step too large for the contact")
     return PassbyDiverged(f"the pass-by diverged at step {k} (t = {st.times[k]:.4f} s, the wheels at "
-                          f"x = {st.wx[k].min():.2f}-{st.wx[k].max():.2f} m): a displacement reached {umax:.3g} m at dof {where} (a track's "
-                          f"stay below {DIVERGED_DISPLACEMENT_M:g} m); {cause}. Nothing was written.",
+                          f"x = {st.wx[k].min():.2f}-{st.wx[k].max():.2f} m): a displacement reached {umax:.3g} m at "
+                          f"dof {where} (a track's stay below {DIVERGED_DISPLACEMENT_M:g} m); {cause}. Nothing was written.",
                           k, float(st.times[k]), chattering)
 
 

@@ -69,6 +69,6 @@ KIND = register(EffectKind(
     track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the Young's moduli of the ballast, sub-ballast and first soil layer under the sleepers, graded by each "
           "element's distance from the transition",
-    propose=propose, cost_rank=4, screened_by_default=False,
+    propose=propose, cost_rank=4,
     near=lambda f, t, L: abs(f["length_m"] - t["length_m"]) <= max(2 * L, 0.3 * t["length_m"]),
 ))

@@ -82,12 +82,22 @@ def test_outputs_follow_the_umask(tmp_path):
 
 def test_an_implausible_run_warns_and_names_the_parameter(tmp_path, capsys):
     site = tmp_path / "soft.toml"
-    site.write_text("[ballasted]\nballast_stiffness_n_per_m = 1.0\n")
+    site.write_text("[ballasted]\nballast_stiffness_n_per_m = 3e5\n")  # 163 mm under the train
     assert main(["run", "--config", str(site), "--out", str(tmp_path / "r"), "--quiet", "--dt", "0.002"]) == 0
     err = capsys.readouterr().err
     assert "warning: train-induced sleeper displacement" in err and "ballasted.ballast_stiffness_n_per_m" in err
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert any("ballast_stiffness" in w for w in summary["warnings"])
+
+
+def test_a_run_that_is_no_track_stops_and_names_the_parameter(tmp_path, capsys):
+    """1 N/m of ballast: displacements of some 200 m, which used to be written with a warning."""
+    site = tmp_path / "soft.toml"
+    site.write_text("[ballasted]\nballast_stiffness_n_per_m = 1.0\n")
+    assert main(["run", "--config", str(site), "--out", str(tmp_path / "r"), "--quiet", "--dt", "0.002"]) == 2
+    err = capsys.readouterr().err
+    assert "tz3d: error: the pass-by diverged at step 200" in err and "ballasted.ballast_stiffness_n_per_m" in err
+    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
 
 
 def test_a_passby_result_is_small_and_within_its_stored_precision(tmp_path):

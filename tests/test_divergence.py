@@ -37,3 +37,32 @@ def test_both_loops_check_and_the_python_loop_counts_the_chatter(monkeypatch, lo
     assert err.step == 200 and err.time_s == pytest.approx(0.8)
     assert isinstance(err.chattering, np.ndarray)
     assert ("no contact chatter was counted" in str(err)) == (loop == "compiled" or err.chattering.size == 0)
+
+
+SOFT_SLAB = """[materials3d]
+ballast_youngs_modulus_pa = 50.1e6
+sub_ballast_youngs_modulus_pa = 67.8e6
+soil_1_youngs_modulus_pa = 370e6
+soil_2_youngs_modulus_pa = 709e6
+
+[solid3d]
+under_sleeper_pad_stiffness_n_per_m = 84.7e6
+slab_support_modulus_factor = 0.19
+bottom_boundary = "fixed"
+mesh_size_m = 0.6
+"""
+
+
+@pytest.mark.slow
+def test_the_soft_slab_passby_that_diverged_stops_naming_the_chatter(tmp_path, capsys):
+    """The 3D case of docs/model3d.md ("Not calibrated: the slab support"): a calibration's
+    ballasted side with its slab support at 0.19 exited 0 with sleeper displacements of 11.2 m.
+    Measured 2026-12-20 (0.6 m mesh, 45 s): stopped at step 500, 81 of 1 116 contact elements
+    (the slab's and sleeper 6's) chattering."""
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(SOFT_SLAB)
+    out = tmp_path / "run"
+    assert main(["run", "--model", "3d", "--config", str(cfg), "--out", str(out), "--quiet", "--no-renders"]) == 2
+    err = capsys.readouterr().err
+    assert "the pass-by diverged at step" in err and "contact elements (the slab" in err and "chatter" in err, err
+    assert not out.exists() or not any(out.iterdir())

@@ -11,7 +11,7 @@ import numpy as np
 
 from tz3d._version import __version__
 from tz3d.params.channels import channel_kind
-from tz3d.reports.plots import plt, readable_log_axes, save_figure, words
+from tz3d.reports.plots import pyplot, readable_log_axes, save_figure, words
 from tz3d.results import atomic_write_bytes, atomic_write_json
 
 UNIT_SCALE = {"sleeper_displacement": (1e3, "mm"), "rail_displacement": (1e3, "mm"),
@@ -20,7 +20,7 @@ UNIT_SCALE = {"sleeper_displacement": (1e3, "mm"), "rail_displacement": (1e3, "m
 
 
 def channel_figure(c, path: Path) -> Path:
-    fig, (ax, axr) = plt.subplots(2, 1, figsize=(7, 4.2), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
+    fig, (ax, axr) = pyplot().subplots(2, 1, figsize=(7, 4.2), sharex=True, gridspec_kw={"height_ratios": [3, 1]})
     kind = channel_kind(c.kind)
     if kind.spectral:
         ax.loglog(c.x, c.data, ".", ms=3, label="data")
@@ -70,7 +70,7 @@ def write_comparison(cmp, bd: dict, out: Path, title: str, meta: dict) -> None:
     out.mkdir(parents=True, exist_ok=True)
     figs = {c.id: channel_figure(c, out / f"{c.id}.png").name for c in cmp.channels}
     if bd["location"]:
-        fig, ax = plt.subplots(figsize=(6, 3))
+        fig, ax = pyplot().subplots(figsize=(6, 3))
         ax.bar([d["sleeper"] for d in bd["location"]], [d["normalised"] for d in bd["location"]])
         ax.set_xticks(sorted({d["sleeper"] for d in bd["location"]}))  # whole sleepers, no fractions
         ax.set_xlabel("Sleeper (1 = next to the transition)")
@@ -122,7 +122,7 @@ def append_history(history_dir: Path, entry: dict) -> Path:
 
 def plot_history(history_dir: Path, out: Path) -> Path:
     items = json.loads((history_dir / "history.json").read_text())
-    fig, ax = plt.subplots(figsize=(8, 4))
+    fig, ax = pyplot().subplots(figsize=(8, 4))
     x = np.arange(len(items))
     ax.plot(x, [i["total_error"] for i in items], "k-o", lw=2, label="total")
     ids = sorted({k for i in items for k in i["channels"]})

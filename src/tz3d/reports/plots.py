@@ -5,16 +5,23 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+import xarray as xr
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from tz3d.results.io import atomic_write_bytes  # noqa: E402
+from tz3d.results.io import atomic_write_bytes
 
 SCALE = {"m": (1e3, "mm"), "N": (1e-3, "kN"), "N m": (1e-3, "kN m"), "m/s^2": (1.0, "m/s^2")}
+
+
+def pyplot():
+    """matplotlib.pyplot on the headless Agg backend, imported with the first figure: a run
+    that draws none does not pay its 0.6 s of import."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def save_figure(fig, path: Path) -> Path:
@@ -22,7 +29,7 @@ def save_figure(fig, path: Path) -> Path:
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
+    pyplot().close(fig)
     return atomic_write_bytes(Path(path), buf.getvalue())
 
 
@@ -51,7 +58,7 @@ def readable_log_axes(ax, x: bool = True, y: bool = True) -> None:
 
 def colours(n: int):
     """n distinguishable colours (tab20 beyond ten lines: no colour is reused under one legend)."""
-    cmap = plt.get_cmap("tab10" if n <= 10 else "tab20")
+    cmap = pyplot().get_cmap("tab10" if n <= 10 else "tab20")
     return [cmap(k % cmap.N) for k in range(n)]
 
 
@@ -66,7 +73,7 @@ def plot_time_histories(ds: xr.Dataset, path: Path, sleepers: Sequence[int] = (5
                         names: Sequence[str] = ("rail_bending_moment", "sleeper_displacement",
                                                 "sleeper_ballast_force", "wheel_rail_force"),
                         title: str = "") -> Path:
-    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.4 * len(names)), sharex=True)
+    fig, axes = pyplot().subplots(len(names), 1, figsize=(8, 2.4 * len(names)), sharex=True)
     for ax, name in zip(np.atleast_1d(axes), names, strict=True):
         var = ds[name]
         scale, ylabel = label(var)
@@ -87,7 +94,7 @@ def plot_time_histories(ds: xr.Dataset, path: Path, sleepers: Sequence[int] = (5
 
 def plot_receptances(curves: Sequence[tuple[str, np.ndarray, np.ndarray]], path: Path, title: str = "") -> Path:
     """Receptance magnitudes on log axes; curves are (label, frequency, magnitude)."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig, ax = pyplot().subplots(figsize=(7, 4))
     for name, f, mag in curves:
         ax.loglog(f, mag, label=name)
     ax.set_xlabel("Frequency [Hz]")
@@ -106,7 +113,7 @@ def plot_profile(x: np.ndarray, curves: Sequence[tuple[str, np.ndarray]], path: 
     """Curves over x (metres along the track by default, the transition marked) or another
     abscissa (``transition=False``); ``note`` is written on the plot and ``shade`` greys a range
     (e.g. an artefact and its cause)."""
-    fig, ax = plt.subplots(figsize=(8, 3.5))
+    fig, ax = pyplot().subplots(figsize=(8, 3.5))
     if shade is not None:
         ax.axvspan(*shade, color="0.9", zorder=0)
     for (name, y), c in zip(curves, colours(len(curves)), strict=True):

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tz3d.params import Site
-from tz3d.reports.plots import plt, save_figure
+from tz3d.reports.plots import pyplot, save_figure
 from tz3d.reports.runs import receptance_peaks, write_markdown
 from tz3d.results import atomic_write_json
 from tz3d.settlement import accumulate_settlement
@@ -108,7 +108,7 @@ def run_benchmark(site: Site, out: Path, settings: BenchSettings | None = None, 
 
 
 def _plot_receptances(rec2, rec3, path):
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = pyplot().subplots(figsize=(8, 4.5))
     for (name, recs), style in zip((("2D", rec2), ("3D", rec3)), ("-", "--"), strict=True):
         for at, r in recs.items():
             side = "ballasted" if at > 0 else "slab"
@@ -123,7 +123,7 @@ def _plot_receptances(rec2, rec3, path):
 
 
 def _plot_passby(pb2, pb3, sleepers, path):
-    fig, axes = plt.subplots(len(QUANTITIES), len(sleepers), figsize=(11, 8), sharex=True, squeeze=False)
+    fig, axes = pyplot().subplots(len(QUANTITIES), len(sleepers), figsize=(11, 8), sharex=True, squeeze=False)
     for i, q in enumerate(QUANTITIES):
         scale, unit = SCALES[q]
         for j, sl in enumerate(sleepers):
@@ -140,7 +140,7 @@ def _plot_passby(pb2, pb3, sleepers, path):
 
 
 def _plot_settlement(set2, set3, sleepers, path):
-    fig, ax = plt.subplots(figsize=(8, 4.5))
+    fig, ax = pyplot().subplots(figsize=(8, 4.5))
     for sl in sleepers:
         ax.plot(set2.traffic_mgt.values, set2.settlement.sel(sleeper=sl).values * 1e3, "-",
                 label=f"2D threshold model (Eqs. 7-9), sleeper {sl}")

@@ -66,3 +66,17 @@ def test_the_soft_slab_passby_that_diverged_stops_naming_the_chatter(tmp_path, c
     err = capsys.readouterr().err
     assert "the pass-by diverged at step" in err and "contact elements (the slab" in err and "chatter" in err, err
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.mark.slow
+def test_the_soft_slab_passby_runs_with_generalised_alpha(tmp_path, capsys):
+    """The same pass-by with rho_inf = 0 (generalised-alpha, the stiff modes annihilated):
+    measured 2026-12-20, it runs through (43 s) with no plausibility warning, and so at 0.5
+    (peaks within 0.07 % of rho_inf = 0); at rho_inf = 0.8 it still diverged, at step 810
+    instead of 500."""
+    cfg = tmp_path / "site.toml"
+    cfg.write_text("[analysis]\nspectral_radius_infinity = 0.0\n\n" + SOFT_SLAB)
+    out = tmp_path / "run"
+    assert main(["run", "--model", "3d", "--config", str(cfg), "--out", str(out), "--quiet", "--no-renders"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert (out / "result.nc").is_file()

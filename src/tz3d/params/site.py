@@ -109,6 +109,11 @@ class Analysis:
     lead_out_m: float = quantity(3.0, "m", "distance from the leading wheel to the far rail end at the end", low=0.3, high=100)
     newmark_beta: float = quantity(0.25, "-", "Newmark beta (0.25 = average acceleration)", low=0, high=0.5, low_open=True)
     newmark_gamma: float = quantity(0.5, "-", "Newmark gamma", low=0.5, high=1.0)
+    spectral_radius_infinity: float = quantity(
+        1.0, "-", "generalised-alpha (Chung and Hulbert): the spectral radius at infinite frequency, i.e. how much "
+        "of a mode far above 1 / time step survives a step. 1 = average acceleration (no numerical damping, "
+        "Newmark with the two keys above); below 1 the high modes that contact switching excites are damped and "
+        "beta, gamma follow from it (leave those two at 0.25, 0.5); 0.8-0.9 is usual", low=0.0, high=1.0)
     settlement_time_step_s: float = quantity(
         1e-3, "s", "time step of the pass-bys inside the settlement loop (peak forces converge to "
         "0.01 % at 1 ms, see docs/assumptions.md)", low=1e-6, high=0.01)

@@ -37,17 +37,60 @@ EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their co
 # (1 020 of 1 438 columns needed at the default mesh), and a block of 64 costs 14.5 ms per column
 # alone against 18.7 ms for the same columns computed when they open, inside the loop
 PREFETCH_REACH_M = 1.5
+
+
 @dataclass(frozen=True)
 class NewmarkConstants:
+    """Newmark's beta and gamma, and the generalised-alpha weights (Chung and Hulbert 1993):
+    equilibrium at t_{n+1-alpha_f} with the inertia at t_{n+1-alpha_m}; alpha_m = alpha_f = 0
+    is Newmark itself (average acceleration with beta 1/4, gamma 1/2)."""
+
     dt: float
     beta: float = 0.25
     gamma: float = 0.5
+    alpha_m: float = 0.0
+    alpha_f: float = 0.0
+
+    @classmethod
+    def generalized_alpha(cls, dt: float, rho_inf: float) -> NewmarkConstants:
+        """Second-order accurate, unconditionally stable, with the spectral radius ``rho_inf``
+        at infinite frequency (the high modes' damping per step); rho_inf = 1 is average
+        acceleration, without numerical dissipation."""
+        if not 0.0 <= rho_inf <= 1.0:
+            raise ValueError(f"rho_inf = {rho_inf!r}: the spectral radius at infinity lies in [0, 1]")
+        if rho_inf == 1.0:
+            return cls(dt)
+        am, af = (2 * rho_inf - 1) / (rho_inf + 1), rho_inf / (rho_inf + 1)
+        return cls(dt, 0.25 * (1 - am + af) ** 2, 0.5 - am + af, am, af)
 
     @property
     def a(self) -> tuple[float, ...]:
+        """The kinematic constants: a_{n+1} = a0 (u_{n+1} - u_n) - a2 v_n - a3 a_n, v_{n+1} = a1 (...) - a4 v_n - a5 a_n."""
         b, g, dt = self.beta, self.gamma, self.dt
         return (1 / (b * dt * dt), g / (b * dt), 1 / (b * dt), 1 / (2 * b) - 1, g / b - 1,
                 dt / 2 * (g / b - 2))
+
+    @property
+    def mass_weight(self) -> float:
+        """w = (1 - alpha_m) / (1 - alpha_f): the step's equation, divided by 1 - alpha_f, is
+        w M a_{n+1} + C v_{n+1} + K u_{n+1} + N_{n+1} = f_{n+1} + g_n."""
+        return (1.0 - self.alpha_m) / (1.0 - self.alpha_f)
+
+    @property
+    def am(self) -> tuple[float, ...]:
+        """The constants of the effective matrix and the predictor: a0, a2, a3 weighted by w on the mass."""
+        a0, a1, a2, a3, a4, a5 = self.a
+        w = self.mass_weight
+        return (w * a0, a1, w * a2, w * a3, a4, a5)
+
+    @property
+    def history(self) -> tuple[float, float] | None:
+        """(kappa, rho_f) of the history load g_n = kappa M a_n - rho_f g_{n-1} (from the step's
+        equation at n: g_0 = 0 from a state at rest), or None for Newmark (g = 0)."""
+        if self.alpha_m == self.alpha_f == 0.0:
+            return None
+        w = self.mass_weight
+        return (self.alpha_f * w - self.alpha_m) / (1.0 - self.alpha_f), self.alpha_f / (1.0 - self.alpha_f)
 
 
 @dataclass
@@ -185,7 +228,7 @@ SPLIT_INERTIA_DOFS = 20_000  # above this many dofs the predictor multiplies M a
 
 def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
                            x_lead_start: float, x_lead_end: float, dt: float, beta: float = 0.25,
-                           gamma: float = 0.5, observe=None, observe_acc=None,
+                           gamma: float = 0.5, rho_inf: float = 1.0, observe=None, observe_acc=None,
                            progress: Callable[[int, int], None] | None = None,
                            backend: str | None = None,
                            on_step: Callable[[int, np.ndarray], None] | None = None,
@@ -197,30 +240,41 @@ def simulate_passby_system(system: TrackSystem, vehicle: VehicleModel, irr: Irre
     in the compiled kernel (``newmark_kernel``: a banded system, every contact column computed
     at once, no ``on_step``), "python" in the interpreted loop, "auto" compiled where it applies
     (the 2D model). ``reuse`` (:class:`PassbyReuse`) keeps the set-up for the next pass-by over
-    the same matrices (the interpreted loop only).
+    the same matrices (the interpreted loop only). ``rho_inf`` < 1: generalised-alpha with that
+    spectral radius at infinity (its own beta and gamma); 1: Newmark with ``beta``, ``gamma``.
     """
     if backend is None:  # a beam model's matrices are narrow-banded after reordering; 3D: the system's solver
         backend = system.step_backend
     if loop not in LOOPS:
         raise ValueError(f"loop: {loop!r} is not one of {', '.join(LOOPS)}")
     with blas_beside(backend):
-        return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end, dt=dt, beta=beta,
-                          gamma=gamma, observe=observe, observe_acc=observe_acc, progress=progress,
-                          backend=backend, on_step=on_step, loop=loop, reuse=reuse)
+        return _integrate(system, vehicle, irr, x_lead_start=x_lead_start, x_lead_end=x_lead_end,
+                          nc=time_integration(dt, beta, gamma, rho_inf), observe=observe,
+                          observe_acc=observe_acc, progress=progress, backend=backend, on_step=on_step, loop=loop, reuse=reuse)
 
 
 LOOPS = ("auto", "compiled", "python")
 
 
+def time_integration(dt: float, beta: float, gamma: float, rho_inf: float) -> NewmarkConstants:
+    """Newmark (rho_inf = 1) with its beta and gamma, or generalised-alpha, whose rho_inf sets
+    beta and gamma (then they must be left at average acceleration's)."""
+    if rho_inf == 1.0:
+        return NewmarkConstants(dt, beta, gamma)
+    if (beta, gamma) != (0.25, 0.5):
+        raise ValueError(f"analysis.spectral_radius_infinity = {rho_inf:g} sets Newmark's beta and gamma itself; "
+                         f"leave analysis.newmark_beta and newmark_gamma at 0.25 and 0.5 (got {beta:g}, {gamma:g})")
+    return NewmarkConstants.generalized_alpha(dt, rho_inf)
+
+
 def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *, x_lead_start: float,
-               x_lead_end: float, dt: float, beta: float, gamma: float, observe, observe_acc,
+               x_lead_end: float, nc: NewmarkConstants, observe, observe_acc,
                progress: Callable[[int, int], None] | None, backend: str,
                on_step: Callable[[int, np.ndarray], None] | None, loop: str = "auto",
                reuse: PassbyReuse | None = None) -> PassbyHistory:
     """Set up (the factor, the columns, the wheels' path), run the steps (compiled or through
     :class:`Stepper`), observe."""
     t0 = _time.perf_counter()
-    nc = NewmarkConstants(dt, beta, gamma)
     uni = system.unilateral
     # the 2D model's steps run compiled (newmark_kernel), on one SuperLU factor for columns and steps
     compilable = system.banded and uni.size <= EAGER_CONTACT_COLUMNS and on_step is None
@@ -276,8 +330,10 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
     if chattering.size:
         names = ", ".join("the slab" if i == 0 else f"sleeper {i}" for i in sleepers[:12])
         cause = (f"{chattering.size} of {st.uni.size} contact elements ({names}) opened and closed in more than "
-                 f"{CHATTER_SHARE:.0%} of the last {steps} steps: contact chatter feeding the stiff modes that "
-                 f"average-acceleration Newmark does not damp (a softer or voided support, a larger time step)")
+                 f"{CHATTER_SHARE:.0%} of the last {steps} steps: contact chatter feeding stiff modes "
+                 + ("that average-acceleration Newmark does not damp (try analysis.spectral_radius_infinity < 1; "
+                    if st.nc.history is None else f"(with generalised-alpha at alpha_f = {st.nc.alpha_f:.3f}; ")
+                 + "a softer or voided support, a larger time step)")
     else:
         cause = ("no contact chatter was counted (the compiled 2D loop does not count it): a support or "
                  "pad far softer or stiffer than a track's, or a time step too large for the contact")
@@ -316,8 +372,8 @@ class Stepper:
     def __init__(self, system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, nc: NewmarkConstants,
                  held: dict, backend: str, compiled: bool, x_lead_start: float, x_lead_end: float) -> None:
         kept = kept_in(held)
-        self.nc, self.a = nc, nc.a
-        a0, a1, a2, a3, a4, a5 = self.a
+        self.nc, self.a, self.am = nc, nc.a, nc.am  # kinematics; effective matrix and predictor
+        a0, a1, a2, a3, a4, a5 = self.am
         n = self.n = system.n_dof
         K, M, C = system.K, system.M, system.C
         uni = self.uni = system.unilateral
@@ -351,6 +407,10 @@ class Stepper:
         self.active = np.flatnonzero(~self.closed0)  # elements whose correction is not zero: the open ones
         self.r_act = np.zeros(self.active.size)
         self.switches = np.zeros(uni.size, dtype=np.int64)  # per element: state changes since the last check
+        # generalised-alpha's history loads (None for Newmark); zero from the state at rest
+        self.g = None if nc.history is None else np.zeros(n)
+        self.gv = None if nc.history is None else np.zeros(8)
+        self.M_csr = None if nc.history is None else kept("csr", lambda: (M.tocsr(), C.tocsr()))[0]
         # prefetched: the sleepers along the wheels' path and the elements open from the start (a
         # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
         along = elements_along(system, self.wx.min() - PREFETCH_REACH_M, self.wx.max() + PREFETCH_REACH_M)
@@ -379,8 +439,9 @@ class Stepper:
 
     def _vehicle(self, vehicle: VehicleModel) -> None:
         """The vehicle's Newmark step is linear: q_new = q_lin - Kv_eff^-1 [I; 0] F."""
-        a0, a1, a2, a3, a4, a5 = self.a
-        Kv_inv = np.linalg.inv(vehicle.K + a0 * vehicle.M + a1 * vehicle.C)
+        a0, a1, a2, a3, a4, a5 = self.am
+        Kv_inv = self.Kv_inv = np.linalg.inv(vehicle.K + a0 * vehicle.M + a1 * vehicle.C)
+        self.Mv = vehicle.M
         self.Dv = Kv_inv[:4, :4]
         self.Kv_inv_w = Kv_inv[:, :4]
         self.Hv = Kv_inv @ np.hstack([a0 * vehicle.M + a1 * vehicle.C, a2 * vehicle.M + a4 * vehicle.C,
@@ -408,7 +469,7 @@ class Stepper:
         self.Nblk = np.zeros((4, 16))
 
     def _predictor(self, system: TrackSystem, compiled: bool, kept) -> None:
-        a0, a1, a2, a3, a4, a5 = self.a
+        a0, a1, a2, a3, a4, a5 = self.am
         M, C, K = system.M, system.C, system.K
         self.H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
             if self.n <= SPLIT_INERTIA_DOFS and not compiled else None
@@ -427,6 +488,8 @@ class Stepper:
         u_lin = self.predict()
         self.qz[:8], self.qz[8:16], self.qz[16:] = self.q, self.qd, self.qdd
         q_lin = self.qv_const + self.Hv @ self.qz
+        if self.g is not None:
+            q_lin += self.Kv_inv @ self.gv
         cflat, W, V, delta_lin = self.wheels(k, u_lin, q_lin)
         self.F, self.F_prev = 2 * self.F - self.F_prev, self.F  # linear extrapolation as the Newton start
         d_all = self.sweep(k, u_lin, W, V, delta_lin)
@@ -439,16 +502,17 @@ class Stepper:
         C = alpha M + beta K + D and beta K y = beta / c_k (K_eff y - (a0 + a1 alpha) M y - a1 D y),
         c_k = 1 + a1 beta, so that the solve returns the K_eff y part exactly and the step
         multiplies M and the sparse rest D only (default mesh: 12.8 -> 5.0 ms)."""
-        a0, a1, a2, a3, a4, a5 = self.a
+        a0, a1, a2, a3, a4, a5 = self.am
         u, v, acc = self.u, self.v, self.acc
+        f = self.f_ext if self.g is None else self.f_ext + self.g  # generalised-alpha: + the history load
         if self.H is not None:
-            return self.lu.solve(self.f_ext + self.H @ self.z)
+            return self.lu.solve(f + self.H @ self.z)
         if self.D is None:
-            return self.lu.solve(self.f_ext + self.Mr @ (a0 * u + a2 * v + a3 * acc)
+            return self.lu.solve(f + self.Mr @ (a0 * u + a2 * v + a3 * acc)
                                  + self.Cr @ (a1 * u + a4 * v + a5 * acc))
-        x, yd, y = predictor_vectors(u, v, acc, self.a, self.c_m, self.c_d)
+        x, yd, y = predictor_vectors(u, v, acc, self.am, self.c_m, self.c_d)
         rhs = self.mass(x)
-        rhs += self.f_ext
+        rhs += f
         rhs += self.D @ yd
         out = self.lu.solve(rhs)
         out += self.c_y * y
@@ -552,6 +616,15 @@ class Stepper:
         da_new = a0 * (d_all - self.d_cur) - a2 * self.dv_cur - a3 * self.da_cur
         self.dv_cur = self.dv_cur + dt * ((1 - gamma) * self.da_cur + gamma * da_new)
         self.d_cur, self.da_cur = d_all, da_new
+        if self.g is not None:
+            self.history_load()
+
+    def history_load(self) -> None:
+        """Generalised-alpha's load of the next step from this one: g = kappa M a - rho_f g, the
+        vehicle's likewise (NewmarkConstants.history)."""
+        kappa, rho_f = self.nc.history
+        self.g = kappa * (self.M_csr @ self.acc) - rho_f * self.g
+        self.gv = kappa * (self.Mv @ self.qdd) - rho_f * self.gv
 
 
 def contact_law(delta: np.ndarray, c_h: float, k_lin: float | None) -> tuple[np.ndarray, np.ndarray]:
@@ -628,7 +701,9 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
              np.zeros((st.n_steps + 1, 4)) if st.offsets is None else f64(st.offsets),
              a0, a1, a2, a3, a4, a5, st.nc.dt, st.nc.gamma, st.tol2, MAX_STATE_SWEEPS,
              i64(rec.obs_cols), i64(rec.acc_cols), rec.u_rec, rec.a_rec, rec.d_hist, rec.v_hist, rec.F_hist,
-             rec.q_hist)
+             rec.q_hist, st.am[0], st.am[2], st.am[3], *(st.nc.history or (0.0, 0.0)),
+             np.zeros(st.n) if st.g is None else st.g, np.zeros(8) if st.gv is None else st.gv,
+             f64(st.Kv_inv), f64(st.Mv))
     for k0 in range(0, st.n_steps, st.progress_every):
         k1 = min(k0 + st.progress_every, st.n_steps)
         failed = newmark_steps(k0, k1, st.z, st.q, st.qd, st.qdd, st.F, st.F_prev, st.d_cur, st.dv_cur, st.da_cur,

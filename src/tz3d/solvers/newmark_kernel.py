@@ -73,14 +73,15 @@ class CompiledFactor:
 
 @njit(cache=True)
 def predict(u, v, acc, a0, a1, a2, a3, a4, a5, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
-            lu, zm, zc, rhs, work, u_lin):
-    """Stepper.predict: K_eff u_lin = f_ext + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)."""
+            g, lu, zm, zc, rhs, work, u_lin):
+    """Stepper.predict: K_eff u_lin = f_ext + g + M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a)
+    (a0, a2, a3 weighted on the mass, g the generalised-alpha history load: NewmarkConstants.am)."""
     n = f_ext.size
     for i in range(n):
         zm[i] = a0 * u[i] + a2 * v[i] + a3 * acc[i]
         zc[i] = a1 * u[i] + a4 * v[i] + a5 * acc[i]
     for i in range(n):
-        s = f_ext[i]
+        s = f_ext[i] + g[i]
         for p in range(M_indptr[i], M_indptr[i + 1]):
             s += M_data[p] * zm[M_indices[p]]
         for p in range(C_indptr[i], C_indptr[i + 1]):
@@ -241,14 +242,17 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
                   Dv, Hv, qv_const, Kv_inv_w, c_h, k_lin,
                   vals_all, dofs_all, cols_all, offsets,
                   a0, a1, a2, a3, a4, a5, dt, gamma, tol2, max_sweeps,
-                  obs_cols, acc_cols, u_rec, a_rec, d_hist, v_hist, F_hist, q_hist):
+                  obs_cols, acc_cols, u_rec, a_rec, d_hist, v_hist, F_hist, q_hist,
+                  m0, m2, m3, kappa, rho_f, g, gv, Kv_inv, Mv):
     """Steps k0..k1-1 of ``newmark.Stepper`` (each step k + 1 from the state of step k), through
     the same four functions: predict, wheels, sweep (condense_open, wheel_newton), advance.
 
     M and C are CSR arrays. State (updated): z = [u; v; a] of the track, q, qd, qdd of the vehicle, the wheel forces F
     and the previous step's F_prev, the unilateral elements' d, d', d'' and their open set
-    ``open_`` (bool); ``counters[0]`` counts Newton iterations. Returns 0, or the step at which
-    Newton did not converge.
+    ``open_`` (bool); ``counters[0]`` counts Newton iterations. Generalised-alpha: m0, m2, m3
+    are a0, a2, a3 weighted on the mass for the predictor, and the history loads g (track) and
+    gv (vehicle) follow Stepper.history_load (kappa = rho_f = 0: Newmark, g stays 0). Returns
+    0, or the step at which Newton did not converge.
     """
     n = f_ext.size
     nb = kb.size
@@ -271,13 +275,16 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
     vel_const = np.empty(nb)
     d_all = np.empty(nb)
     closed = np.zeros(nb, dtype=np.bool_)
+    history = kappa != 0.0 or rho_f != 0.0
     for k in range(k0 + 1, k1 + 1):
-        predict(u, v, acc, a0, a1, a2, a3, a4, a5, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
-                lu, zm, zc, rhs, work, u_lin)
+        predict(u, v, acc, m0, a1, m2, m3, a4, a5, M_data, M_indices, M_indptr, C_data, C_indices, C_indptr, f_ext,
+                g, lu, zm, zc, rhs, work, u_lin)
         qz[:8] = q
         qz[8:16] = qd
         qz[16:] = qdd
         q_lin[:] = qv_const + Hv @ qz
+        if history:
+            q_lin += Kv_inv @ gv
         wheels(vals_all[k], dofs_all[k], cols_all[k], GRR, GBR_T, u_lin, q_lin, offsets[k], W, V, delta_lin)
         for a in range(4):
             f = F[a]
@@ -292,6 +299,15 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
             return k
         advance(u, v, acc, u_lin, u_new, vals_all[k], cols_all[k], F, GR_T, active, r_act, G_T, q, qd, qdd, q_lin,
                 Kv_inv_w, d_all, d_cur, dv_cur, da_cur, a0, a2, a3, dt, gamma)
+        if history:  # Stepper.history_load
+            for i in range(n):
+                s = 0.0
+                for p in range(M_indptr[i], M_indptr[i + 1]):
+                    s += M_data[p] * acc[M_indices[p]]
+                rhs[i] = s
+            for i in range(n):
+                g[i] = kappa * rhs[i] - rho_f * g[i]
+            gv[:] = kappa * (Mv @ qdd) - rho_f * gv
         for i in range(obs_cols.size):
             u_rec[k, i] = u[obs_cols[i]]
         for i in range(acc_cols.size):

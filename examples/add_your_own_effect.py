@@ -126,14 +126,17 @@ def main(fast: bool = False, out: Path = Path("out/examples/add_your_own_effect"
     # 2. with the kind of this file
     after = diagnose(site, bundle, kinds=tuple(shipped) + ("rail_pad_degradation",), fidelity=fidelity)
     write_diagnosis(after, bundle, out / "runs" / "diagnosis-with-kind")
-    first, _ = run_compare(site, bundle_path, out / "runs" / "r0-default", revision="default site")
+    compare_fidelity = {"fidelity": fidelity} if fast else {}  # the fast runs compare at the diagnosis's step
+    first, _ = run_compare(site, bundle_path, out / "runs" / "r0-default", revision="default site",
+                           **compare_fidelity)
     fixed, _ = run_compare(apply_diagnosis(site, after, bundle), bundle_path, out / "runs" / "r1-diagnosed",
-                           revision="+ rail_pad_degradation (diagnosed)")
+                           revision="+ rail_pad_degradation (diagnosed)", **compare_fidelity)
     # the noise-free fit: the model holding the true worn pads, its nuisance factors fitted as
     # the diagnosis fits them
     nuisance, _, _ = fit_baseline(site.with_effects(TRUTH), Objective(bundle, fidelity))
     true, _ = run_compare(with_factors(site, nuisance.factors()).with_effects(TRUTH), bundle_path,
-                          out / "runs" / "r2-true-pads", revision="+ the true worn pads (nuisance fitted)")
+                          out / "runs" / "r2-true-pads", revision="+ the true worn pads (nuisance fitted)",
+                          **compare_fidelity)
     best = after.fits[0]
     print(f"error: default {first.total:.2f} (nuisance fitted {before.baseline.error:.2f}), diagnosed "
           f"{fixed.total:.2f}, true pads {true.total:.2f}; "

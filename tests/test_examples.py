@@ -45,8 +45,17 @@ CHECKS = {
 }
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
-def test_example(path, tmp_path):
+# run from a file of their own (tests/test_example_plugin.py), so that pytest-xdist's workers,
+# which take a file each, share the examples' time
+SEPARATE = ("add_your_own_effect",)
+
+
+def run_example(path, tmp_path):
     result = load(path).main(fast=True, out=tmp_path)
-    assert CHECKS[path.stem](result)
+    assert CHECKS[path.stem](result), result
     assert list(tmp_path.rglob("*.png"))
+
+
+@pytest.mark.parametrize("path", [p for p in EXAMPLES if p.stem not in SEPARATE], ids=lambda p: p.stem)
+def test_example(path, tmp_path):
+    run_example(path, tmp_path)

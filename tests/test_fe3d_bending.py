@@ -96,8 +96,12 @@ def three_point_deflection(basis, K, L, P) -> tuple[float, float]:
     and the vertical deflection of the bottom line under it."""
     xq = basis.doflocs
     a = float(xq[1][np.argmin(np.abs(xq[1] - L / 2))])
-    def component(i):  # the dofs of displacement component i (Lagrange elements: exact for constants)
-        return np.isclose(basis.project(lambda x: np.stack([x[0] * 0 + (i == j) for j in range(3)])), 1.0)
+    def component(i):  # the dofs of displacement component i: skfem numbers them by entity, (3, n) each
+        mask = np.zeros(basis.N, dtype=bool)
+        for dofs in (basis.nodal_dofs, basis.edge_dofs, basis.facet_dofs, basis.interior_dofs):
+            if dofs.size:
+                mask[dofs[i]] = True
+        return mask
     cx, cy, cz = (component(i) for i in range(3))
     zmin, zmax, xmin = xq[2].min(), xq[2].max(), xq[0].min()
     bottom, top, mid = np.isclose(xq[2], zmin), np.isclose(xq[2], zmax), np.isclose(xq[1], a)

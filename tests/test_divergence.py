@@ -80,3 +80,18 @@ def test_the_soft_slab_passby_runs_with_generalised_alpha(tmp_path, capsys):
     assert main(["run", "--model", "3d", "--config", str(cfg), "--out", str(out), "--quiet", "--no-renders"]) == 0
     assert "warning" not in capsys.readouterr().err
     assert (out / "result.nc").is_file()
+
+
+def test_steps_with_an_unsettled_contact_state_are_counted_and_warned_of():
+    """The contact state is kept after MAX_STATE_SWEEPS when it cycles between neighbours; the
+    steps are counted in the result (the default pass-by: about 1 in 4 000) and more than 1 %
+    of them is a warning."""
+    from tz3d.reports.runs import plausibility
+    from tz3d.simulate import simulate_passby
+
+    site = default_site()
+    ds = simulate_passby(site)  # its own step, 0.5 ms
+    assert 0 <= ds.attrs["unsettled_contact_steps"] <= 0.01 * ds.attrs["steps"]
+    assert not any("did not settle" in w for w in plausibility(ds, site))
+    ds.attrs["unsettled_contact_steps"] = ds.attrs["steps"] // 10
+    assert any("did not settle within 12 sweeps" in w for w in plausibility(ds, site))

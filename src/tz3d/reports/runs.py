@@ -14,6 +14,7 @@ from tz3d.reports.plots import plot_profile, plot_receptances, plot_time_histori
 from tz3d.results import atomic_write_bytes, atomic_write_json, peak_summary, write_netcdf
 from tz3d.settlement import differential_settlement
 from tz3d.simulate import passby_span, train_induced
+from tz3d.solvers.newmark import MAX_STATE_SWEEPS
 
 
 def passby_summary(ds: xr.Dataset) -> dict:
@@ -26,6 +27,7 @@ def passby_summary(ds: xr.Dataset) -> dict:
 
 MAX_SLEEPER_DISPLACEMENT_M = 0.05  # a train-induced sleeper displacement past this is no track
 MAX_CONTACT_LOSS_S = 0.01  # a wheel off the rail for longer than this: the run is not a pass-by
+MAX_UNSETTLED_SHARE = 0.01  # steps whose contact state was kept unsettled (the default 2D pass-by: 1 of 4 404)
 
 
 def likely_cause(site) -> str:
@@ -50,12 +52,18 @@ def likely_cause(site) -> str:
 def plausibility(ds: xr.Dataset, site) -> list[str]:
     """Warnings for a pass-by that cannot describe a track: sleepers moving more than
     MAX_SLEEPER_DISPLACEMENT_M under the train, a wheel off the rail for longer than
-    MAX_CONTACT_LOSS_S; each names the likely cause."""
+    MAX_CONTACT_LOSS_S (each naming the likely cause), more than MAX_UNSETTLED_SHARE of the
+    steps with their contact state kept unsettled."""
     out = []
     disp = float(np.nanmax(np.abs(train_induced(ds, "sleeper_displacement").values)))
     if disp > MAX_SLEEPER_DISPLACEMENT_M:
         out.append(f"train-induced sleeper displacement up to {disp * 1e3:.1f} mm (plausible: below "
                    f"{MAX_SLEEPER_DISPLACEMENT_M * 1e3:.0f} mm); likely cause: {likely_cause(site)}")
+    unsettled, steps = int(ds.attrs.get("unsettled_contact_steps", 0)), int(ds.attrs.get("steps", 0)) or 1
+    if unsettled > MAX_UNSETTLED_SHARE * steps:  # one or two steps cycling between neighbouring states is usual
+        out.append(f"the contact state did not settle within {MAX_STATE_SWEEPS} sweeps in {unsettled} of "
+                   f"{steps} steps and was kept as it was (contact chatter; "
+                   "analysis.spectral_radius_infinity < 1 damps the modes that feed it)")
     dt = float(ds.attrs.get("dt_s", 0.0)) or 1.0
     for w in ds.wheel.values:
         off = ds.wheel_rail_force.sel(wheel=w).values <= 0

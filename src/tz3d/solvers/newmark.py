@@ -107,6 +107,7 @@ class PassbyHistory:
     newton_iterations: int
     wall_time_s: float
     step_loop_wall_time_s: float = float("nan")  # the time steps alone, without the set-up before them
+    unsettled_contact_steps: int = 0  # steps whose contact state still disagreed after MAX_STATE_SWEEPS (kept)
 
 
 def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps: int, beta: float = 0.25,
@@ -305,7 +306,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     obs, acc_hist = rec.observed()
     t_end = _time.perf_counter()
     return PassbyHistory(st.times, st.wx, obs, acc_hist, rec.d_hist, rec.v_hist, rec.F_hist, rec.q_hist,
-                         st.total_iter, t_end - t0, t_end - t_loop)
+                         st.total_iter, t_end - t0, t_end - t_loop, st.unsettled)
 
 
 class PassbyDiverged(RuntimeError):
@@ -421,6 +422,7 @@ class Stepper:
         self.cc.ensure(prefetch)  # kept columns: those this pass-by's prefetch adds (none when it has them all)
         self.GBR_T = self.GR_T[:, self.top] - np.where(self.bot >= 0, self.GR_T[:, np.maximum(self.bot, 0)], 0.0)
         self.total_iter = 0
+        self.unsettled = 0  # steps whose contact state did not settle within MAX_STATE_SWEEPS
         self.tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
         self.progress_every = 200 if system.banded else 5
 
@@ -555,7 +557,10 @@ class Stepper:
             closed_all = contact_closed(d_all, a1 * d_all + vel_const, kb, cb, gap)
             outside = np.ones(kb.size, dtype=bool)
             outside[active] = False
-            if (not closed_all[active].any() and bool(closed_all[outside].all())) or outer == MAX_STATE_SWEEPS - 1:
+            if not closed_all[active].any() and bool(closed_all[outside].all()):
+                break
+            if outer == MAX_STATE_SWEEPS - 1:
+                self.unsettled += 1  # kept as it is; counted, and reported with the result
                 break
             active = np.flatnonzero(~closed_all)
         if active.size or self.active.size:  # the elements that opened or closed in this step
@@ -685,7 +690,7 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
     a0, a1, a2, a3, a4, a5 = st.a
     st.F_prev, st.F, st.q = st.F_prev.astype(np.float64), st.F.astype(np.float64), st.q.astype(np.float64)
     open_ = ~st.closed0
-    counters = np.zeros(1, dtype=np.int64)
+    counters = np.zeros(2, dtype=np.int64)  # Newton iterations, steps whose contact state did not settle
 
     # one dtype and layout per argument, so that the kernel is compiled (and cached) once
     def f64(a):
@@ -714,4 +719,4 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
             raise error
         if progress is not None:
             progress(k1, st.n_steps)
-    st.total_iter = int(counters[0])
+    st.total_iter, st.unsettled = int(counters[0]), int(counters[1])

@@ -193,8 +193,11 @@ def sweep(open_, F, V, S_all, kb, cbd, gap, a1, c_h, k_lin, tol2, max_sweeps, d_
             closed[e] = (s > gap[e]) and (kb[e] * (s - gap[e]) + cbd[e] * vel > 0.0)
             if closed[e] == open_[e]:
                 state_ok = False
-        if state_ok or outer == max_sweeps - 1:
-            break  # after max_sweeps the state is kept (see newmark.Stepper.sweep)
+        if state_ok:
+            break
+        if outer == max_sweeps - 1:
+            counters[1] += 1  # kept as it is, and counted (see newmark.Stepper.sweep)
+            break
         for e in range(nb):
             open_[e] = not closed[e]
         active = np.flatnonzero(open_)
@@ -249,7 +252,8 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
 
     M and C are CSR arrays. State (updated): z = [u; v; a] of the track, q, qd, qdd of the vehicle, the wheel forces F
     and the previous step's F_prev, the unilateral elements' d, d', d'' and their open set
-    ``open_`` (bool); ``counters[0]`` counts Newton iterations. Generalised-alpha: m0, m2, m3
+    ``open_`` (bool); ``counters[0]`` counts Newton iterations, ``counters[1]`` the steps whose
+    contact state did not settle within ``max_sweeps``. Generalised-alpha: m0, m2, m3
     are a0, a2, a3 weighted on the mass for the predictor, and the history loads g (track) and
     gv (vehicle) follow Stepper.history_load (kappa = rho_f = 0: Newmark, g stays 0). Returns
     0, or the step at which Newton did not converge.

@@ -95,3 +95,20 @@ def test_steps_with_an_unsettled_contact_state_are_counted_and_warned_of():
     assert not any("did not settle" in w for w in plausibility(ds, site))
     ds.attrs["unsettled_contact_steps"] = ds.attrs["steps"] // 10
     assert any("did not settle within 12 sweeps" in w for w in plausibility(ds, site))
+
+
+def test_a_fit_candidate_whose_passby_diverges_is_a_bad_fit_not_a_crash(tmp_path, monkeypatch):
+    """In a calibration or a diagnosis a candidate whose pass-by diverges gets the largest misfit
+    (DIVERGED_RESIDUAL in every entry) instead of stopping the fit."""
+    from tz3d.compare.objective import DIVERGED_RESIDUAL, Objective
+    from tz3d.measurements import read_bundle
+    from tz3d.workflows.synth import default_channels, synthesize
+
+    def diverge(*args, **kwargs):
+        raise nm.PassbyDiverged("diverged", 5, 0.01, np.zeros(0, dtype=int))
+
+    channels = [c for c in default_channels() if c.kind == "time_history"][:2]
+    obj = Objective(read_bundle(synthesize(default_site(), [], tmp_path / "b", channels=channels, seed=1)))
+    monkeypatch.setattr("tz3d.compare.objective.predict", diverge)
+    r = obj.residual(default_site())
+    assert r.size == sum(c.x.size for c in obj.channels) and np.all(r == DIVERGED_RESIDUAL)

@@ -19,8 +19,10 @@ from tz3d.measurements import Bundle
 from tz3d.params import Site
 from tz3d.params.channels import channel_kind, kinds_where
 from tz3d.params.site import NUISANCE, SECTIONS
+from tz3d.solvers.newmark import PassbyDiverged
 
 FIT_KINDS = kinds_where(fitted=True)
+DIVERGED_RESIDUAL = 1e3  # per entry (in noise units): a candidate whose pass-by diverged
 NUISANCE_BOUNDS = (0.65, 1.5)  # nuisance factors: nominal parameters uncertain by about +-20 %
 NUISANCE_PRIOR_SIGMA = 0.12  # log-factor std of that uncertainty (uniform +-20 % has std 0.115)
 
@@ -74,7 +76,10 @@ class Objective:
 
     def residual(self, site: Site, fixed_shift: bool = False) -> np.ndarray:
         self.evaluations += 1
-        pred = predict(site, self.bundle, self.fidelity, self.model)
+        try:
+            pred = predict(site, self.bundle, self.fidelity, self.model)
+        except PassbyDiverged:  # a candidate no track could be: as far from the data as a fit can be
+            return np.full(sum(self._size(c) for c in self.channels), DIVERGED_RESIDUAL)
         parts = []
         for c in self.channels:
             if channel_kind(c.kind).spectral:

@@ -60,8 +60,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     try:
         ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
     except PassbyDiverged as exc:  # a wrong answer is not delivered as a result
-        raise RuntimeError(f"{exc} The site's parameter furthest from the default site's: {likely_cause(site)}") \
-            from exc
+        raise RuntimeError(f"{exc} Nothing was written. The site's parameter furthest from the default site's: "
+                           f"{likely_cause(site)}") from exc
     finally:
         bar.close()
     summary = write_passby(ds, Path(args.out), args.plots or entry.always_plots, site=site)

@@ -274,7 +274,7 @@ def register(kind: EffectKind) -> EffectKind:
     if not isinstance(kind, EffectKind):
         raise TypeError(f"register() takes an EffectKind, got {type(kind).__name__}")
     if _loading_from and kind.source == "tz3d":
-        kind = _with_source(kind, _loading_from[-1])
+        kind = replace(kind, source=_loading_from[-1])
     old = _REGISTRY.get(kind.name)
     if old is not None and old is not kind and (old.source != kind.source or kind.source == "tz3d"):
         raise ValueError(f"effect kind {kind.name!r} is registered twice ({old.source} and {kind.source})")
@@ -283,10 +283,6 @@ def register(kind: EffectKind) -> EffectKind:
     _REGISTRY[kind.name] = kind
     _ordered = None  # a kind registered later (a plug-in) joins the catalogue
     return kind
-
-
-def _with_source(kind: EffectKind, source: str) -> EffectKind:
-    return replace(kind, source=source)
 
 
 def load_effects_file(path: str | os.PathLike) -> list[str]:

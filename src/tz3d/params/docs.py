@@ -51,7 +51,7 @@ hold no per-kind code, so a kind of your own works like a built-in one:
 about 40 lines) and a script that runs the whole loop with it on a bundle of the independent
 form (pads 80 % softer at sleepers 10-13; sleeper displacement and rail moment at sleepers 2, 5,
 11 and 20, rail displacement at 5 and 11). Measured on 2026-12-20 with the test suite's
-settings (a 4 ms step, the shipped kinds `voided_sleepers` and `under_sleeper_pads`, 131 s):
+settings (a 4 ms step, the shipped kinds `voided_sleepers` and `under_sleeper_pads`, 131-148 s alone):
 
 - the catalogue as shipped: nothing significant. The "unexplained" report names three levels:
   the slab's layers (the slab receptances, misfit 299 noise variances: the independent form's

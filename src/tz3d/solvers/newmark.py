@@ -310,8 +310,8 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
 
 
 class PassbyDiverged(RuntimeError):
-    """A pass-by whose displacements grew past any track's: stopped, nothing written. Carries
-    the step, its time and the contact elements that chattered before it."""
+    """A pass-by whose displacements grew past any track's, stopped before it returns a result.
+    Carries the step, its time and the contact elements that chattered before it."""
 
     def __init__(self, message: str, step: int, time_s: float, chattering: np.ndarray) -> None:
         super().__init__(message)
@@ -340,7 +340,7 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
                  "pad far softer or stiffer than a track's, or a time step too large for the contact")
     return PassbyDiverged(f"the pass-by diverged at step {k} (t = {st.times[k]:.4f} s, the wheels at "
                           f"x = {st.wx[k].min():.2f}-{st.wx[k].max():.2f} m): a displacement reached {umax:.3g} m at "
-                          f"dof {where} (a track's stay below {DIVERGED_DISPLACEMENT_M:g} m); {cause}. Nothing was written.",
+                          f"dof {where} (a track's stay below {DIVERGED_DISPLACEMENT_M:g} m); {cause}.",
                           k, float(st.times[k]), chattering)
 
 
@@ -355,8 +355,9 @@ def kept_in(held: dict):
 
 class Stepper:
     """One pass-by's Newmark-Newton steps. Fixed over the pass-by (``__init__``): the factor of
-    K_eff = K + a0 M + a1 C, the columns of K_eff^-1 at the rail dofs and at the unilateral
-    elements, the vehicle's effective matrices and the wheels' path. Each step (:meth:`step`):
+    K_eff = K + w a0 M + a1 C (w = 1 but for generalised-alpha: NewmarkConstants.am), the
+    columns of K_eff^-1 at the rail dofs and at the unilateral elements, the vehicle's
+    effective matrices and the wheels' path. Each step (:meth:`step`):
 
     1. :meth:`predict`: the linear track's answer u_lin to the Newmark predictor;
     2. :meth:`wheels`: the rail under the wheels, per unit wheel force (W) and per unit
@@ -365,9 +366,10 @@ class Stepper:
        with the displacements it gives; for each state the open elements' corrections are
        eliminated (:meth:`condense_open`) and Newton runs on the four wheel forces
        (:meth:`wheel_newton`);
-    4. :meth:`advance`: u, v, a of the track, the vehicle and the unilateral elements.
+    4. :meth:`advance`: u, v, a of the track, the vehicle and the unilateral elements, and
+       with generalised-alpha the next step's history loads (:meth:`history_load`).
 
-    The compiled 2D kernel (``newmark_kernel.newmark_steps``) runs the same four functions.
+    The compiled 2D kernel (``newmark_kernel.newmark_steps``) runs the same functions.
     """
 
     def __init__(self, system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, nc: NewmarkConstants,

@@ -453,17 +453,22 @@ def test_centre_stresses_of_a_uniform_strain_and_their_compiled_maxima(small_3d)
     kin = centre_kinematics(system, geo)
     rng = np.random.default_rng(3)
     s0 = centre_stresses(kin, rng.normal(size=system.n_dof))
-    tracker = StressMaxima(*kin, s0)
-    p_am, q_am = np.zeros(geo.size), np.zeros(geo.size)
-    p_ref, q_ref = np.zeros(geo.size), np.zeros(geo.size)
+    s_ini = centre_stresses(kin, rng.normal(size=system.n_dof))
+    tracker = StressMaxima(*kin, s0, s_ini)
+    p_am, q_am, q_max = np.zeros(geo.size), np.zeros(geo.size), voigt_p_q(s_ini)[1]
+    p_ref, q_ref, qmax_ref = np.zeros(geo.size), np.zeros(geo.size), q_max.copy()
     for _ in range(3):
         u = rng.normal(size=system.n_dof)
-        tracker.update(u, p_am, q_am)
+        tracker.update(u, p_am, q_am, q_max)
         p, q = voigt_p_q(centre_stresses(kin, u) - s0)
         p_ref, q_ref = np.maximum(p_ref, p), np.maximum(q_ref, q)
+        qmax_ref = np.maximum(qmax_ref, voigt_p_q(centre_stresses(kin, u) - s0 + s_ini)[1])
     scale = np.abs(s0).max()
     assert np.allclose(p_am, p_ref, rtol=1e-10, atol=1e-12 * scale) and np.allclose(q_am, q_ref, rtol=1e-10, atol=1e-12 * scale)
+    assert np.allclose(q_max, qmax_ref, rtol=1e-10, atol=1e-12 * scale)
     assert (p_am > 0).any() and (q_am > 0).all()
+    # the combined state's q is not the sum of the parts' (the triangle inequality, strict here)
+    assert np.all(q_max <= voigt_p_q(s_ini)[1] + q_am + 1e-9 * scale) and np.any(q_max < voigt_p_q(s_ini)[1] + q_am)
 
 
 def test_the_mass_product_through_the_scalar_node_mass_equals_m_x(small_3d):

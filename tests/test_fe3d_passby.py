@@ -197,7 +197,8 @@ def test_the_initial_state_holds_each_layer_at_rest_with_jakys_k0(small):
     import dataclasses
 
     from tz3d.params.solid import MATERIALS
-    from tz3d.settlement.stress_based import jaky_k0, passby_digest
+    from tz3d import simulate
+    from tz3d.settlement.stress_based import at_rest_k0, jaky_k0, passby_digest
     from tz3d.simulate import compute_static
 
     assert jaky_k0(6 * 0.5 / 2.5) == pytest.approx(0.5)  # phi = 30 deg: m = 1.2, K0 = 1 - 1/2
@@ -218,13 +219,22 @@ def test_the_initial_state_holds_each_layer_at_rest_with_jakys_k0(small):
     assert passby_digest(site.replace(settlement3d={"soil_2_m": 1.4})) != passby_digest(site)
     assert passby_digest(site.replace(settlement3d={"soil_2_eps1p0": 0.002})) == passby_digest(site)
     assert passby_digest(elastic.replace(settlement3d={"soil_2_m": 1.4})) == passby_digest(elastic)
+    assert passby_digest(site.replace(settlement3d={"soil_2_ocr": 2.0})) != passby_digest(site)
+    # an overconsolidated layer holds more horizontal stress: K0 = (1 - sin phi) OCR^sin phi
+    assert at_rest_k0(1.2, 1.0) == pytest.approx(0.5) and at_rest_k0(1.2, 4.0) == pytest.approx(1.0)
+    over = site.replace(settlement3d={"soil_2_ocr": 3.0})
+    st = compute_static(over, "3d", system=simulate.assemble(over, "3d"))
+    far = (st.material.values == MATERIALS.index("soil_2")) & (st.element_y.values > 2.0)
+    k0 = at_rest_k0(m, 3.0)
+    assert float(np.median(st.q_ini.values[far] / st.p_ini.values[far])) == pytest.approx(
+        3 * abs(1 - k0) / (1 + 2 * k0), rel=0.05)
 
 
 def test_stress_based_settlement(small):
     from tz3d.settlement.stress_based import permanent_strain, settle_3d
 
-    # Eq. 14 by hand for one element
-    eps, den = permanent_strain(np.array([20e3]), np.array([30e3]), np.array([10e3]), np.array([8e3]), m=2.057,
+    # Eq. 14 by hand for one element (p_am, q_am, p_ini and q_max of the combined state)
+    eps, den = permanent_strain(np.array([20e3]), np.array([30e3]), np.array([10e3]), np.array([38e3]), m=2.057,
                                 s=1.726e3, eps1p0=0.004, b=0.2, a=0.65, cycles=[1.0, 1e9])
     d = 2.057 * (1 + 0.5) + 1.726e3 / 20e3 - 38e3 / 20e3
     assert den[0] == pytest.approx(d)

@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("skfem")
 
-from tz3d.params import Effect, default_site  # noqa: E402
+from tz3d.params import Effect, SiteError, default_site  # noqa: E402
 from tz3d.params.solid import SOURCE_3D  # noqa: E402
 from tz3d.settlement.loop3d import settle_3d_loop, step_length, strain_step  # noqa: E402
 from tz3d.settlement.stress_based import permanent_strain  # noqa: E402
@@ -35,16 +35,23 @@ def test_strain_law_continues_eq14_and_never_decreases():
     assert step_length(np.zeros(1), E, np.array([0.2]), W, 2 * E[0], 100.0) == 100.0  # never reaches the cap
 
 
-def test_default_cycle_count_shakes_down_by_2_mgt():
-    """Eq. 14's growth at the default site: half of the 12 MGT value is reached by 2 MGT."""
+def test_default_cycle_count_settles_fast_to_1_mgt_then_shakes_down():
+    """Eq. 14's growth at the default site, N counting vehicle passages (4 axles each) in
+    thousands: the trend the source measured, most of it by about 1 MGT and little after 2 MGT;
+    single passages would saturate within 0.003 MGT. A site file with the retired cycles_scale
+    is told what replaced it."""
     site = default_site()
     p3 = site.settlement3d
-    per_mgt = site.cycles_per_mgt / p3.cycles_scale
+    assert site.vehicle_passages_per_mgt == pytest.approx(1e9 / 31500 / 4)
+    per_mgt = site.vehicle_passages_per_mgt / p3.passage_unit
 
-    def growth(mgt):
-        return 1 - np.exp(-p3.ballast_b * per_mgt * mgt)
+    def growth(mgt, unit=1.0):
+        return 1 - np.exp(-p3.ballast_b * per_mgt * mgt / unit)
 
-    assert growth(2.0) >= 0.5 * growth(12.0)
+    assert 0.75 <= growth(1.0) / growth(12.0) <= 0.85 and growth(2.0) / growth(12.0) >= 0.95
+    assert growth(0.003, 1e-3) > 0.99  # in single passages
+    with pytest.raises(SiteError, match="cycles_scale.*passage_unit = 1250"):
+        site.replace(settlement3d={"cycles_scale": 5000.0})
 
 
 @pytest.fixture(scope="module")

@@ -42,6 +42,6 @@ MODEL_3D = register_model(ModelEntry(
     settlement_law="stress_based", calibration="exact_gradient", refits_ranking=True,
     nuisance_counterparts=COUNTERPARTS_3D, passby_frames=6, always_plots=True, renders=True,
     revision_label=" (3D)", static_fields=static_fields,
-    outputs=("sleeper_centre_displacement", "p_ini", "q_ini", "p_am", "q_am", "frames"),
+    outputs=("sleeper_centre_displacement", "p_ini", "q_ini", "p_am", "q_am", "q_max", "frames"),
     refuses="2D-model devices (ballast_shear_coupling): the continuum couples the sleepers already",
 ))

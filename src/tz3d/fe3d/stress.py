@@ -92,7 +92,10 @@ class StressTracker:
 
     p_am, q_am are the largest p and q of the stress increment sigma(t) - sigma_ini (the usual
     reading of Eq. 14's 'stresses induced by the passing train'); p_ini, q_ini are those of the
-    initial state (``initial_voigt``: the gravity state, by default with the layers' K0).
+    initial state (``initial_voigt``: the gravity state, by default with the layers' K0); q_max
+    is the largest q of the combined state sigma_ini + (sigma(t) - sigma_gravity), which is what
+    Eq. 14's distance to the limit line needs: q_ini + q_am adds two norms of tensors that are
+    not aligned, and overstates it.
     ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
     """
     def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:
@@ -102,9 +105,11 @@ class StressTracker:
         self.elements = np.flatnonzero(np.isin(solid.tmesh.material_of_element, geo))
         self.kinematics = centre_kinematics(system, self.elements)
         self.s0 = centre_stresses(self.kinematics, u_gravity)
-        self.p_ini, self.q_ini = voigt_p_q(initial_voigt(system, self.elements, self.s0))
+        self.s_ini = initial_voigt(system, self.elements, self.s0)
+        self.p_ini, self.q_ini = voigt_p_q(self.s_ini)
         self.p_am = np.zeros(self.elements.size)
         self.q_am = np.zeros(self.elements.size)
+        self.q_max = self.q_ini.copy()
         self.u_gravity = u_gravity
         self.frame_steps = set(int(k) for k in frame_steps)
         self.frames: dict[int, np.ndarray] = {}
@@ -113,8 +118,8 @@ class StressTracker:
     def __call__(self, k: int, u: np.ndarray) -> None:
         if self._maxima is None:  # compiled on first use (solvers/fused.py: voigt_p_q and the maxima in one pass)
 
-            self._maxima = StressMaxima(*self.kinematics, self.s0)
-        self._maxima.update(u, self.p_am, self.q_am)
+            self._maxima = StressMaxima(*self.kinematics, self.s0, self.s_ini)
+        self._maxima.update(u, self.p_am, self.q_am, self.q_max)
         if k in self.frame_steps:
             self.frames[k] = self.system.solid.nodal_field(u - self.u_gravity)
 
@@ -122,7 +127,7 @@ class StressTracker:
 class SolidPassbyObserver:
     """The 3D model's extra pass-by outputs (a :class:`tz3d.system.PassbyObserver`): the
     vertical displacement at each sleeper's centre, the geomaterial elements' stresses of the
-    settlement law (:class:`StressTracker`: p_ini, q_ini, p_am, q_am) and, with ``frames`` > 0,
+    settlement law (:class:`StressTracker`: p_ini, q_ini, p_am, q_am, q_max) and, with ``frames`` > 0,
     that many snapshots of the nodal displacement increment (renders)."""
     def __init__(self, system, u_gravity: np.ndarray, n_steps: int, frames: int = 0) -> None:
         solid = system.solid
@@ -149,6 +154,7 @@ class SolidPassbyObserver:
         data = {"sleeper_displacement_centre": (("time", "sleeper"), full),
                 "p_ini": (("element",), tracker.p_ini), "q_ini": (("element",), tracker.q_ini),
                 "p_am": (("element",), tracker.p_am), "q_am": (("element",), tracker.q_am),
+                "q_max": (("element",), tracker.q_max),
                 "material": (("element",), system.solid.tmesh.material_of_element[e].astype(np.int32))}
         coords = {"element": e, "element_x": ("element", c[:, 0]), "element_y": ("element", c[:, 1]),
                   "element_z": ("element", c[:, 2])}

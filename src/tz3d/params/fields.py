@@ -74,6 +74,9 @@ def build_section(cls: type, table: dict, where: str) -> Any:
         raise SiteError(f"{where} must be a table")
     known = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(table) - set(known))
+    retired = [k for k in unknown if k in getattr(cls, "RETIRED", {})]
+    if retired:
+        raise SiteError(f"{where}: key {retired[0]!r} was {cls.RETIRED[retired[0]]}")
     if unknown:
         raise SiteError(f"{where}: unknown key {unknown[0]!r}; allowed keys: {', '.join(known)}")
     kwargs = {}

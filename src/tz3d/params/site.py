@@ -21,6 +21,7 @@ from tz3d.params.solid import Materials3D, Settlement3D, Solid3D
 from tz3d.results.io import atomic_write_bytes
 
 G = 9.81
+AXLES_PER_VEHICLE = 4  # the modelled vehicle: two bogies of two wheelsets (vehicle/bogies.py)
 
 
 @dataclass(frozen=True)
@@ -179,6 +180,12 @@ class Site:
     def cycles_per_mgt(self) -> float:
         c = self.settlement.cycles_per_mgt
         return c if c > 0 else 1e9 / self.vehicle.axle_load_kg
+
+    @property
+    def vehicle_passages_per_mgt(self) -> float:
+        """Passages of the modelled vehicle (its AXLES_PER_VEHICLE axles) per MGT: the 3D
+        procedure's load cycles (one per vehicle passage, the source's Section 2.2.2)."""
+        return self.cycles_per_mgt / AXLES_PER_VEHICLE
 
     # --- transformations ----------------------------------------------------
     def replace(self, **sections: Any) -> Site:

@@ -7,6 +7,7 @@ here are chosen and explained in docs/assumptions.md ("3D model").
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
@@ -218,11 +219,22 @@ def _law(mat: str, key: str):
                     high=3.0 if key == "m" else None)
 
 
+def _ocr(mat: str):
+    """The overconsolidation ratio of one geomaterial's initial state."""
+    return quantity(1.0, "-", f"{mat.replace('_', ' ')}: overconsolidation ratio OCR of the initial state, "
+                    "K0 = (1 - sin phi) OCR^sin phi (Mayne and Kulhawy 1982; 1 = Jaky)", low=1.0, high=20.0)
+
+
 @dataclass(frozen=True)
 class Settlement3D:
     """Stress-based settlement model of the 3D model (Eqs. 14-15, Table 5), per geomaterial.
 
-    One field per geomaterial and constant: ``{geomaterial}_{m, s, eps1p0, b, a}``."""
+    One field per geomaterial and constant: ``{geomaterial}_{m, s, eps1p0, b, a}``, and the
+    overconsolidation ratio of its initial state, ``{geomaterial}_ocr``."""
+
+    RETIRED: ClassVar[dict[str, str]] = {
+        "cycles_scale": "replaced by passage_unit on 2026-12-23: N now counts vehicle passages (4 axles each), so "
+                        "cycles_scale = 5000 axle passages is passage_unit = 1250"}
 
     # ballast
     ballast_m: float = _law("ballast", "m")
@@ -230,6 +242,7 @@ class Settlement3D:
     ballast_eps1p0: float = _law("ballast", "eps1p0")
     ballast_b: float = _law("ballast", "b")
     ballast_a: float = _law("ballast", "a")
+    ballast_ocr: float = _ocr("ballast")
 
     # sub ballast
     sub_ballast_m: float = _law("sub_ballast", "m")
@@ -237,6 +250,7 @@ class Settlement3D:
     sub_ballast_eps1p0: float = _law("sub_ballast", "eps1p0")
     sub_ballast_b: float = _law("sub_ballast", "b")
     sub_ballast_a: float = _law("sub_ballast", "a")
+    sub_ballast_ocr: float = _ocr("sub_ballast")
 
     # soil 1
     soil_1_m: float = _law("soil_1", "m")
@@ -244,6 +258,7 @@ class Settlement3D:
     soil_1_eps1p0: float = _law("soil_1", "eps1p0")
     soil_1_b: float = _law("soil_1", "b")
     soil_1_a: float = _law("soil_1", "a")
+    soil_1_ocr: float = _ocr("soil_1")
 
     # soil 2
     soil_2_m: float = _law("soil_2", "m")
@@ -251,15 +266,17 @@ class Settlement3D:
     soil_2_eps1p0: float = _law("soil_2", "eps1p0")
     soil_2_b: float = _law("soil_2", "b")
     soil_2_a: float = _law("soil_2", "a")
+    soil_2_ocr: float = _ocr("soil_2")
 
     reference_pressure_pa: float = quantity(100e3, "Pa", "p_a in Eq. 14: 100 kPa, the atmospheric reference "
                                             "pressure (printed as 100 Pa)", low=0, low_open=True)
-    cycles_scale: float = quantity(5e3, "cycles", "N in exp(-B N) counts this many load cycles "
-                                   "(see docs/assumptions.md)", low=0, low_open=True)
+    passage_unit: float = quantity(1e3, "passages", "Eq. 14's N counts vehicle passages (one per pass-by, the "
+                                   "source's 3D procedure) in units of this many (see docs/assumptions.md)",
+                                   low=0, low_open=True)
     initial_stress_state: str = choice(
         "jaky_k0", ("jaky_k0", "elastic"), "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static "
-        "gravity analysis with each geomaterial's horizontal stresses at rest, K0 = 1 - sin phi (Jaky), phi from its "
-        "m (sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
+        "gravity analysis with each geomaterial's horizontal stresses at rest, K0 = (1 - sin phi) OCR^sin phi (Jaky, "
+        "and Mayne and Kulhawy for OCR > 1), phi from its m (sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
         "confined layer, the source's); see docs/assumptions.md")
     max_increment_m: float = quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement in one step "
                                       "(sets how many MGT a step covers)", low=0, high=0.05, low_open=True)
@@ -277,6 +294,13 @@ def jaky_k0(m):
     return 1.0 - 3.0 * np.asarray(m, dtype=float) / (6.0 + np.asarray(m, dtype=float))
 
 
+def at_rest_k0(m, ocr=1.0):
+    """K0 = (1 - sin phi) OCR^sin phi (Mayne and Kulhawy 1982), with sin phi from m as in
+    :func:`jaky_k0` (its value at OCR = 1)."""
+    sin_phi = 3.0 * np.asarray(m, dtype=float) / (6.0 + np.asarray(m, dtype=float))
+    return (1.0 - sin_phi) * np.asarray(ocr, dtype=float) ** sin_phi
+
+
 def at_rest_ratios(site) -> np.ndarray | None:
     """Per material (MATERIALS order) the K0 of the initial state, NaN where the elastic state
     stays (not a geomaterial); None with ``settlement3d.initial_stress_state = "elastic"``."""
@@ -284,5 +308,6 @@ def at_rest_ratios(site) -> np.ndarray | None:
         return None
     out = np.full(len(MATERIALS), np.nan)
     for name in GEOMATERIALS:
-        out[MATERIALS.index(name)] = jaky_k0(getattr(site.settlement3d, f"{name}_m"))
+        out[MATERIALS.index(name)] = at_rest_k0(getattr(site.settlement3d, f"{name}_m"),
+                                                getattr(site.settlement3d, f"{name}_ocr"))
     return out

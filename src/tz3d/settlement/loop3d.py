@@ -35,6 +35,7 @@ import numpy as np
 import xarray as xr
 
 from tz3d.params import Site, SiteError
+from tz3d.params.site import AXLES_PER_VEHICLE
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 from tz3d.results import annotate, atomic_write_bytes, run_metadata, write_netcdf
 from tz3d.settlement.stress_based import DENOMINATOR_FLOOR, column_operator, law_parameters, layer_shares, passby_strain
@@ -43,7 +44,7 @@ from tz3d.solvers.newmark import PassbyReuse
 
 MAX_STEPS_3D = 200
 # what the result keeps of the last pass-by, per geomaterial element (also in the checkpoint)
-ELEMENT_FIELDS = ("element", "element_x", "element_y", "element_z", "material", "p_am", "q_am", "p_ini", "q_ini")
+ELEMENT_FIELDS = ("element", "element_x", "element_y", "element_z", "material", "p_am", "q_am", "p_ini", "q_ini", "q_max")
 
 
 def strain_step(eps: np.ndarray, asymptote: np.ndarray, b: np.ndarray, dn: float) -> np.ndarray:
@@ -81,7 +82,7 @@ def settled_system(system, gap0: np.ndarray, settlement: np.ndarray):
 
 def loop_digest(site: Site, mesh_digest: str, dt: float | None) -> str:
     return hashlib.sha256(json.dumps({"site": site.digest(), "mesh": mesh_digest, "dt": dt,
-                                      "law": "strain-hardening/1"}).encode()).hexdigest()[:16]
+                                      "law": "strain-hardening/2 (q_max)"}).encode()).hexdigest()[:16]
 
 
 def _load(path: Path, digest: str) -> dict | None:
@@ -108,7 +109,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
     system = assemble(site, "3d", progress=log) if system is None else system
     tmesh = system.solid.tmesh
     p3 = site.settlement3d
-    scale = site.cycles_per_mgt / p3.cycles_scale  # scaled cycles (Eq. 14's N) per MGT
+    scale = site.vehicle_passages_per_mgt / p3.passage_unit  # Eq. 14's N per MGT
     target = traffic_mgt * scale
     digest = loop_digest(site, tmesh.digest, dt)
     ckpt = None if out is None else Path(out) / "checkpoint3d.npz"
@@ -179,10 +180,10 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
         {"settlement": (("traffic_mgt", "sleeper"), np.asarray(hist["settlement"])),
          "contact_gap": (("traffic_mgt", "sleeper"), np.asarray(hist["settlement"]) + _sleeper_gap(gap0, uni, n_sl)),
          "peak_sleeper_ballast_force": (("traffic_mgt", "sleeper"), peak),
-         "traffic_cycles": (("traffic_mgt",), cyc * p3.cycles_scale),
+         "traffic_cycles": (("traffic_mgt",), cyc * p3.passage_unit * AXLES_PER_VEHICLE),
          "layer_share": (("layer",), layer_share), "capped_share": (("layer",), capped_share),
          "permanent_strain": (("element",), eps),
-         **{k: (("element",), fields[k]) for k in ("p_am", "q_am", "p_ini", "q_ini", "material")}},
+         **{k: (("element",), fields[k]) for k in ("p_am", "q_am", "p_ini", "q_ini", "q_max", "material")}},
         coords={"traffic_mgt": mgt, "sleeper": sleepers, "layer": list(GEOMATERIALS),
                 "x": ("sleeper", [0.5 * (f.x0 + f.x1) for f in tmesh.geometry.sleepers]),
                 "element": fields["element"],
@@ -190,7 +191,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
     ds.attrs.update(run_metadata("3d", site.digest(), time.perf_counter() - t0, system.n_dof + 8,
                                  len(cyc) - 1, kind="settlement", law="stress-based (Eqs. 14-15), iterative (Fig. 4)",
                                  run_digest=digest, target_traffic_mgt=traffic_mgt, cycles_per_mgt=site.cycles_per_mgt,
-                                 cycles_scale=p3.cycles_scale, s_unit="kPa", max_increment_m=p3.max_increment_m,
+                                 passage_unit=p3.passage_unit, s_unit="kPa", max_increment_m=p3.max_increment_m,
                                  elements_at_limit=int(capped.sum()), passbys_this_run=passbys,
                                  passby_wall_times_s=json.dumps([round(float(v), 1) for v in hist["passby_s"]]),
                                  mesh_digest=tmesh.digest, materials=",".join(MATERIALS)))

@@ -3,14 +3,23 @@
 Per geomaterial element, from the train-induced stresses p_am, q_am (maxima over a pass-by of
 the increment over the gravity state) and the initial stresses p_ini, q_ini:
     eps1p(N) = eps1p0 (1 - exp(-B N)) (sqrt(p_am^2 + q_am^2) / p_a)^a
-               / (m (1 + p_ini / p_am) + s / p_am - (q_ini + q_am) / p_am)          (Eq. 14)
+               / (m (1 + p_ini / p_am) + s / p_am - q_max / p_am)                   (Eq. 14)
+
+The source writes q_ini + q_am where q_max stands here: the denominator is the distance
+(m p + s - q) / p_am of the most loaded state from the limit line q = s + m p. The deviatoric
+stress is a norm, and the norms of the initial and the train-induced deviators add only where
+the two are aligned; under a sleeper they are not (the gravity deviator is K0's, vertical, the
+train's turns with the wheel), so the sum overstated q and pushed elements onto the floor.
+q_max is the largest q of the combined tensor sigma_ini + (sigma(t) - sigma_gravity) over the
+pass-by (fe3d/stress.py), never more than q_ini + q_am.
 
 and the settlement under a sleeper is the sum of eps1p_e H_e over its column (Eq. 15).
 Unit choices (docs/assumptions.md): s is read in kPa (printed as Pa in the source, which would
-make it negligible beside stresses of kPa); N counts load cycles in units of
-``settlement3d.cycles_scale`` (5 000 by default, chosen by the shape of the tuned 2D curve; with
-N in single cycles and B = 0.2 the law would saturate within 20 axles); p_a is likewise read
-as 100 kPa. This module evaluates the law once from one pass-by (the source's estimate,
+make it negligible beside stresses of kPa); N counts vehicle passages, one load cycle per
+passage as in the source's 3D procedure (its Section 2.2.2), in units of
+``settlement3d.passage_unit`` (1 000 by default: the decade whose curve follows the trend the
+source measured, docs/assumptions.md; in single passages and B = 0.2 the law saturates within
+25 passages); p_a is likewise read as 100 kPa. This module evaluates the law once from one pass-by (the source's estimate,
 ``--single-pass``); the iterative loop of the source's Fig. 4 is ``settlement/loop3d.py``. Elements whose denominator falls
 below DENOMINATOR_FLOOR (stress state at or beyond the law's limit line, which a linear elastic
 analysis reaches under the sleeper edges) are capped there and counted (``elements_at_limit``).
@@ -26,7 +35,7 @@ import xarray as xr
 
 from tz3d.params import Site
 from tz3d.params.site import Settlement, Settlement3D
-from tz3d.params.solid import GEOMATERIALS, MATERIALS, at_rest_ratios, jaky_k0  # noqa: F401 (re-exported)
+from tz3d.params.solid import GEOMATERIALS, MATERIALS, at_rest_k0, at_rest_ratios, jaky_k0  # noqa: F401 (re-exported)
 from tz3d.results import write_netcdf
 from tz3d.results.schema import annotate, run_metadata
 from tz3d.simulate import assemble, simulate_passby
@@ -35,15 +44,16 @@ DENOMINATOR_FLOOR = 0.5  # see the module docstring and docs/assumptions.md
 S_UNIT_PA = 1e3  # Table 5's s is read in kPa
 
 
-def permanent_strain(p_am, q_am, p_ini, q_ini, *, m, s, eps1p0, b, a, cycles, p_a=100e3):
-    """Eq. 14: permanent vertical strain after ``cycles`` (already scaled) load cycles.
+def permanent_strain(p_am, q_am, p_ini, q_max, *, m, s, eps1p0, b, a, cycles, p_a=100e3):
+    """Eq. 14 (with q_max for q_ini + q_am, module docstring): permanent vertical strain after
+    ``cycles`` (already scaled) load cycles.
 
     Returns (strain (n_cycles, n_elements), denominator before capping). Stresses in Pa,
     compression positive; the law parameters are scalars or per element.
     """
     p_am = np.asarray(p_am, dtype=float)
     safe = np.where(p_am > 0, p_am, np.nan)
-    denom = m * (1 + p_ini / safe) + s / safe - (q_ini + q_am) / safe
+    denom = m * (1 + p_ini / safe) + s / safe - q_max / safe
     amplitude = (np.sqrt(p_am**2 + q_am**2) / p_a) ** a
     b = np.broadcast_to(np.asarray(b, dtype=float), p_am.shape)
     growth = 1 - np.exp(-np.multiply.outer(np.atleast_1d(np.asarray(cycles, dtype=float)), b))  # (n_cycles, ne)
@@ -64,10 +74,10 @@ def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def passby_strain(site: Site, passby: xr.Dataset, cycles) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 14 for every element of a 3D pass-by (its p_am, q_am, p_ini, q_ini and materials)
+    """Eq. 14 for every element of a 3D pass-by (its p_am, q_am, p_ini, q_max and materials)
     after ``cycles`` scaled cycles: (strain (n_cycles, ne), denominator before capping)."""
     par = law_parameters(site, passby.material.values)
-    return permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_ini.values,
+    return permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_max.values,
                             m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"], cycles=cycles,
                             p_a=site.settlement3d.reference_pressure_pa)
 
@@ -97,7 +107,7 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
     e = passby.element.values
     mat = passby.material.values
     p3 = site.settlement3d
-    eps, denom = passby_strain(site, passby, traffic_mgt * site.cycles_per_mgt / p3.cycles_scale)
+    eps, denom = passby_strain(site, passby, traffic_mgt * site.vehicle_passages_per_mgt / p3.passage_unit)
     W = column_operator(tmesh, e, tmesh.geometry.sleepers)
     settle = eps @ W.T  # (n_traffic, n_sleepers)
     sleepers = np.arange(1, W.shape[0] + 1)
@@ -108,13 +118,15 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
          "permanent_strain": (("element",), eps[-1]),
          "p_am": (("element",), passby.p_am.values), "q_am": (("element",), passby.q_am.values),
          "p_ini": (("element",), passby.p_ini.values), "q_ini": (("element",), passby.q_ini.values),
+         "q_max": (("element",), passby.q_max.values),
          "material": (("element",), mat)},
         coords={"traffic_mgt": traffic_mgt, "sleeper": sleepers, "layer": list(GEOMATERIALS),
                 "x": ("sleeper", [0.5 * (f.x0 + f.x1) for f in tmesh.geometry.sleepers]),
                 "element": e, **{k: ("element", passby[k].values) for k in ("element_x", "element_y", "element_z")}})
     ds.attrs.update(run_metadata("3d", site.digest(), time.perf_counter() - t0, int(passby.attrs["dofs"]),
                                  traffic_mgt.size, kind="settlement", law="stress-based (Eqs. 14-15)",
-                                 cycles_per_mgt=site.cycles_per_mgt, cycles_scale=p3.cycles_scale,
+                                 cycles_per_mgt=site.cycles_per_mgt,
+                                 vehicle_passages_per_mgt=site.vehicle_passages_per_mgt, passage_unit=p3.passage_unit,
                                  s_unit="kPa", elements_at_limit=int(np.sum(np.nan_to_num(denom, nan=1.0)
                                                                             < DENOMINATOR_FLOOR)),
                                  passby_wall_time_s=float(passby.attrs["wall_time_s"]),
@@ -140,13 +152,13 @@ def layer_shares(eps: np.ndarray, W: np.ndarray, material: np.ndarray, capped: n
 
 def passby_digest(site: Site) -> str:
     """Digest of what the pass-by depends on: not the settlement laws' parameters, except what
-    sets its initial stresses p_ini, q_ini (the initial state and the m that give the K0)."""
+    sets its initial stresses p_ini, q_ini (the initial state, the m and OCR that give the K0)."""
     import dataclasses
 
     p3 = site.settlement3d
     initial = {"initial_stress_state": p3.initial_stress_state}
     if p3.initial_stress_state != "elastic":
-        initial.update({f"{name}_m": getattr(p3, f"{name}_m") for name in GEOMATERIALS})
+        initial.update({f"{name}_{k}": getattr(p3, f"{name}_{k}") for name in GEOMATERIALS for k in ("m", "ocr")})
     return dataclasses.replace(site, settlement=Settlement(), settlement3d=Settlement3D(**initial)).digest()
 
 
@@ -160,11 +172,13 @@ def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, dt: float | N
     if ckpt is not None and ckpt.exists() and not restart:
         cached = xr.open_dataset(ckpt).load()
         if cached.attrs.get("passby_digest") == passby_digest(site) and cached.attrs.get(
-                "mesh_digest") == system.solid.tmesh.digest and (dt is None or cached.attrs.get("dt_s") == dt):
+                "mesh_digest") == system.solid.tmesh.digest and (dt is None or cached.attrs.get("dt_s") == dt) \
+                and "q_max" in cached:
             passby = cached
             log(f"resuming from the pass-by checkpoint {ckpt}")
         else:
-            raise ValueError(f"{ckpt} belongs to another site, mesh or time step; use --restart to discard it")
+            raise ValueError(f"{ckpt} belongs to another site, mesh or time step (or to a tz3d "
+                             "before q_max); use --restart to discard it")
     if passby is None:
         passby = simulate_passby(site, "3d", system=system, dt=dt, progress=progress)
         passby.attrs["mesh_digest"] = system.solid.tmesh.digest

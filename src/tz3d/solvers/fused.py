@@ -32,7 +32,7 @@ from numba import njit, prange
 
 
 @njit(parallel=True, cache=True)
-def _stress_maxima(dofs, grads, lam, mu, u, s0, p_am, q_am):  # pragma: no cover - compiled
+def _stress_maxima(dofs, grads, lam, mu, u, s0, s_ini, p_am, q_am, q_max):  # pragma: no cover - compiled
     for e in prange(p_am.size):
         # grad u at the centre, h_ij = sum_k u_(k,i) d(phi_k)/dx_j, in scalars (no array per element)
         h00 = h01 = h02 = h10 = h11 = h12 = h20 = h21 = h22 = 0.0
@@ -69,6 +69,18 @@ def _stress_maxima(dofs, grads, lam, mu, u, s0, p_am, q_am):  # pragma: no cover
             p_am[e] = p
         if q > q_am[e]:
             q_am[e] = q
+        # the combined state: the initial stresses plus the increment (q is not additive)
+        xx += s_ini[e, 0]
+        yy += s_ini[e, 1]
+        zz += s_ini[e, 2]
+        xy += s_ini[e, 3]
+        yz += s_ini[e, 4]
+        zx += s_ini[e, 5]
+        mean = (xx + yy + zz) / 3.0
+        dev = (xx - mean) ** 2 + (yy - mean) ** 2 + (zz - mean) ** 2 + 2.0 * (xy**2 + yz**2 + zx**2)
+        q = np.sqrt(1.5 * dev)
+        if q > q_max[e]:
+            q_max[e] = q
 
 
 TILE = 2048  # entries of the state per inner pass: each row is then read in runs of 16 KB
@@ -130,20 +142,23 @@ def predictor_vectors(u: np.ndarray, v: np.ndarray, acc: np.ndarray, a: tuple[fl
 
 class StressMaxima:
     """Running maxima of p and q of the centre stresses less ``s0`` (``fe3d.stress.voigt_p_q``),
-    updated in place in ``p_am`` and ``q_am``; from each element's dofs, shape-function
+    updated in place in ``p_am`` and ``q_am``, and of q of that increment plus the initial
+    stresses ``s_ini`` (the combined state), in ``q_max``; from each element's dofs, shape-function
     gradients and Lame parameters (``fe3d.stress.centre_kinematics``): 35 064 elements read
     13 MB a step, against the 60 MB of a stress operator's 5.0 M entries."""
 
-    def __init__(self, dofs: np.ndarray, grads: np.ndarray, lam: np.ndarray, mu: np.ndarray, s0: np.ndarray) -> None:
+    def __init__(self, dofs: np.ndarray, grads: np.ndarray, lam: np.ndarray, mu: np.ndarray, s0: np.ndarray,
+                 s_ini: np.ndarray) -> None:
         self.dofs = np.ascontiguousarray(dofs, dtype=np.int32)
         self.grads = np.ascontiguousarray(grads, dtype=float)
         self.lam = np.ascontiguousarray(lam, dtype=float)
         self.mu = np.ascontiguousarray(mu, dtype=float)
         self.s0 = np.ascontiguousarray(s0, dtype=float)
+        self.s_ini = np.ascontiguousarray(s_ini, dtype=float)
 
-    def update(self, u: np.ndarray, p_am: np.ndarray, q_am: np.ndarray) -> None:
+    def update(self, u: np.ndarray, p_am: np.ndarray, q_am: np.ndarray, q_max: np.ndarray) -> None:
         _stress_maxima(self.dofs, self.grads, self.lam, self.mu, np.ascontiguousarray(u, dtype=float), self.s0,
-                       p_am, q_am)
+                       self.s_ini, p_am, q_am, q_max)
 
 
 

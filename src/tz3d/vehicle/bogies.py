@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tz3d.params import G, Site
+from tz3d.params.site import AXLES_PER_VEHICLE
 from tz3d.vehicle.contact import hertz_penetration
 
 
@@ -28,7 +29,7 @@ class VehicleModel:
     wheel_load_n: float
     hertz_constant: float
     speed: float
-    n_wheels: int = 4
+    n_wheels: int = AXLES_PER_VEHICLE
     linear_contact_stiffness: float = 0.0  # > 0: linearised contact F = k <d>+ instead of Hertz
 
     def contact_penetration(self, force: np.ndarray) -> np.ndarray:

@@ -217,3 +217,49 @@ def test_places_the_data_cannot_tell_apart():
                    200.0, 3, 0.0)
     assert places_alike(sc)["x_m"] == [3.5, 6.0]
     assert places_alike(sc, within=0.1) == {}  # one place alone
+
+
+def test_a_periodic_gain_counts_in_its_frequency_band():
+    """A polygonal wheel's signature is spread over the record but narrow in frequency: a
+    100 Hz tone of energy 0.3 over a smooth model-form residual (misfit 2, below 20 Hz). Over
+    the whole record or in any time window its fit earns little; in its band (16 equal bands of
+    the spectrum, Parseval) it earns the band's gain over the band's level. Shaving 20 % off
+    the form error is still counted once, in its own band, and stays below the threshold."""
+    t = np.arange(2000) * 1e-3  # 1 kHz, 2 s
+    rng = np.random.default_rng(5)
+    form = np.sin(2 * np.pi * 3 * t) + 0.6 * np.sin(2 * np.pi * 11 * t + 1.0)
+    form *= math.sqrt(2.0 / np.mean(form ** 2))
+    tone = np.sin(2 * np.pi * 100 * t) * np.hanning(t.size) ** 0.25
+    tone *= math.sqrt(0.3 / np.mean(tone ** 2))
+    noise = rng.normal(size=t.size)
+    assert np.sum(ev.band_energy(noise)) == pytest.approx(np.sum(noise ** 2), rel=1e-12)
+    base, found, shaved = _cells_fit(form + tone + noise), _cells_fit(form + noise), _cells_fit(0.8 * form + tone + noise)
+    assert np.mean([v for k, v in base.per_cell.items() if "|f" in k]) == pytest.approx(base.J, rel=1e-12)
+    assert np.mean([v for k, v in base.per_cell.items() if "|f" not in k]) == pytest.approx(base.J, rel=1e-12)
+    fits = [found, shaved]
+    levels = ev.discrepancy_levels(base.per_channel, fits)
+    cells = ev.cell_levels(base, fits)
+    time_only = {k: v for k, v in cells.items() if "|f" not in k}
+    assert ev.evidence(base, found, levels) < 0.5 and ev.evidence(base, found, levels, time_only) < 1.0
+    assert ev.evidence(base, found, levels, cells) > 2.0
+    assert ev.evidence(base, shaved, levels, cells) < 1.0
+
+
+def test_spread_thresholds_follow_from_the_no_effect_records():
+    """diagnose.SPREAD_EVIDENCE is spread_thresholds_from_nulls of the 20 no-effect diagnoses
+    with their time windows and frequency bands (docs/acceptance/2026-12-23-bands: the records
+    of 2026-12-17 re-evaluated at their fitted values), MIN_EVIDENCE still follows from them,
+    and a kind not calibrated gets the largest threshold."""
+    import json
+    from pathlib import Path
+
+    from tz3d.compare import diagnose as D
+    from tz3d.workflows.acceptance import CASES, NULL_CALIBRATION, spread_thresholds_from_nulls, threshold_from_nulls
+
+    folder = Path(__file__).parents[1] / "docs" / "acceptance" / "2026-12-23-bands"
+    nulls = [c.name for c in CASES + NULL_CALIBRATION if not c.effects]
+    recs = [json.loads((folder / f"{n}.json").read_text()) for n in nulls]
+    assert len(recs) == 20 and all(any("|f" in k for k in r["diagnosis"]["baseline"]["per_cell"]) for r in recs)
+    assert D.SPREAD_EVIDENCE == spread_thresholds_from_nulls(recs)
+    assert D.MIN_EVIDENCE == threshold_from_nulls(recs)
+    assert D.spread_threshold("stiffness_transition_wedge") == max(D.SPREAD_EVIDENCE.values())

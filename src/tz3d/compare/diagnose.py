@@ -48,6 +48,24 @@ NUISANCE_INTERVAL_PREFIX = "factor "  # a refitted nuisance factor's name in Fit
 MIN_EVIDENCE = 1.0  # evidence (compare/evidence.py) a significant effect must reach (from the calibration nulls) ...
 MIN_CHANNEL_SHARE = 0.5  # ... removing at least this share of one channel's misfit above its discrepancy level
 HINT_EVIDENCE = 0.5 * MIN_EVIDENCE  # a candidate below significance with this evidence (and the share) is a hint
+# An effect spread thin over many channels (a polygonal wheel, felt a little in every moment
+# channel) removes half of no channel's excess. It is significant all the same when its evidence
+# clears what its own kind reaches on no-effect bundles: SPREAD_MARGIN times the kind's largest
+# evidence on the spread-calibration nulls, rounded up to SPREAD_STEP, at least MIN_EVIDENCE
+# (workflows/acceptance.py::spread_thresholds_from_nulls on the 20 no-effect records of
+# docs/acceptance/2026-12-23-bands; tests/test_evidence.py holds this table to it). Frozen on
+# 2026-12-23 before its measurement set (acceptance.SPREAD_MEASUREMENT) was diagnosed
+# (docs/diagnosis.md).
+SPREAD_MARGIN = 1.5
+SPREAD_STEP = 0.25
+SPREAD_MIN_NULLS = 10  # a kind fitted on fewer calibration nulls (a new kind, a user's) gets the largest threshold
+SPREAD_EVIDENCE = {
+    "voided_sleepers": 2.5,
+    "under_sleeper_pads": 4.25,
+    "rail_irregularity": 1.0,
+    "wheel_out_of_roundness": 1.0,
+    "support_stiffness_variation": 2.75,
+}
 NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
 DIAGNOSIS_FIDELITY = Fidelity(dt=2e-3, max_frequencies=80, settlement=False)
@@ -84,6 +102,7 @@ class Fit:
     pinned: dict = field(default_factory=dict)  # per key: False when the interval spans the bounds
     best_share: tuple[str, float] = ("", 0.0)  # the channel whose excess misfit it removes most, and the share
     hint: bool = False  # below significance, but the best candidate removes half of one channel's excess
+    spread: bool = False  # significant by the spread-out path (spread_threshold), not by one channel's share
     per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window of a time history ("id|w")
     places_alike: dict = field(default_factory=dict)  # the places the data cannot tell from the best (places_alike)
 
@@ -482,6 +501,12 @@ def fit_intervals(obj: Objective, jac: np.ndarray, r: np.ndarray, prop: Proposal
     return intervals, pinned
 
 
+def spread_threshold(kind: str) -> float:
+    """The evidence an effect of ``kind`` needs when no channel's excess is half removed
+    (SPREAD_EVIDENCE; the largest of the table for a kind not calibrated)."""
+    return SPREAD_EVIDENCE.get(kind, max(SPREAD_EVIDENCE.values()))
+
+
 def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     """Errors, evidence, significance and the channels each fit explains; ranked best first.
 
@@ -490,6 +515,8 @@ def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     effect parameter; compare/evidence.py) reaches MIN_EVIDENCE, and in at least one channel
     the fit removes MIN_CHANNEL_SHARE of the misfit above that channel's discrepancy level: an
     effect must explain something, not shave a little off every channel's model-form error.
+    Or, spread out: the evidence reaches the kind's spread_threshold, above what the kind's
+    shaving reaches on no-effect bundles.
     """
     levels = ev.discrepancy_levels(baseline.per_channel, fits)
     windows = ev.cell_levels(baseline, fits)
@@ -499,7 +526,9 @@ def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
         shares = {c: (j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
                   if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR}
         f.best_share = max(shares.items(), key=lambda cs: cs[1], default=("", 0.0))
-        f.significant = bool(np.isfinite(f.J) and f.evidence >= MIN_EVIDENCE and f.best_share[1] >= MIN_CHANNEL_SHARE)
+        local = f.best_share[1] >= MIN_CHANNEL_SHARE
+        f.spread = bool(np.isfinite(f.J) and not local and f.evidence >= max(MIN_EVIDENCE, spread_threshold(f.kind)))
+        f.significant = bool(np.isfinite(f.J) and f.evidence >= MIN_EVIDENCE and local) or f.spread
         gains = ev.channel_gains(baseline.per_channel, f.per_channel, levels) if np.isfinite(f.J) else {}
         f.explains = sorted(c for c, g in gains.items()
                             if g >= 0.5 and f.per_channel[c] < 0.6 * baseline.per_channel[c])
@@ -558,7 +587,7 @@ class Diagnosis:
         return {"baseline_error": self.baseline.error,
                 "effects": [{"kind": f.kind, "parameters": f.parameters, "error": f.error,
                              "evidence": f.evidence, "significant": f.significant, "explains": f.explains,
-                             "intervals": f.intervals, "pinned": f.pinned,
+                             "spread": f.spread, "intervals": f.intervals, "pinned": f.pinned,
                              "alternative_to": f.alternative_to, "given": f.given,
                              "places_alike": f.places_alike} for f in self.fits],
                 "selected": [f.kind for f in self.selected],

@@ -10,12 +10,15 @@ in each channel in units of that level, each channel counted as one observation:
 
     E = sum_c e_c  +  (prior_baseline - prior_effect)  -  PENALTY_PER_PARAMETER * n_parameters
     e_c = (J_c,baseline - J_c,effect) / D_c                          (the whole record), or
-    e_c = max_w g_c,w + sum_(v != w) min(0, g_c,v)    (its best time window), if larger,
+    e_c = max_w g_c,w + sum_(v != w) min(0, g_c,v)    (its best time window), or
+    e_c = max_b g_c,b + sum_(a != b) min(0, g_c,a)    (its best frequency band), the largest,
 
 with g_c,w = (J_c,w,baseline - J_c,w,effect) / D_c,w the gain in time window w of a time
-history (EVIDENCE_WINDOWS equal windows, each with its own level, found like D_c). A channel
-that no catalogue effect improves (D_c ~ J_c,baseline) adds almost nothing, so it cannot
-dilute the evidence of the channels an effect does explain.
+history (EVIDENCE_WINDOWS equal windows, each with its own level, found like D_c), and g_c,b
+the same in frequency band b of its residual (EVIDENCE_BANDS equal bands of the residual's
+spectrum up to the Nyquist frequency, by Parseval). A channel that no catalogue effect
+improves (D_c ~ J_c,baseline) adds almost nothing, so it cannot dilute the evidence of the
+channels an effect does explain.
 
 Why a window: a local defect (a void next to a sensor) changes a time history only while the
 wheels are near it. Counted over the whole record its gain is weighed against the model-form
@@ -25,6 +28,11 @@ channel's level (docs/diagnosis.md). The channel is still one observation (its b
 charged with what the fit loses in its other windows), so an effect that shaves a little off
 the form error everywhere is counted once, not once per window; the look-elsewhere of
 choosing the best of eight windows is in the no-effect bundles that calibrate the threshold.
+
+Why a band (2026-12-23): a periodic defect (a polygonal wheel) is local in frequency as a void
+is local in time. A 0.13 mm polygon of order 18 leaves 0.06-0.17 noise variances in each time
+history, spread over the record, but nearly all of it within 31 Hz of its 104 Hz, where the
+model-form error (quasi-static, below 20 Hz) is small.
 
 Uncertainty: the Gauss-Newton covariance of a fit, each channel counted as one observation at
 its discrepancy level (a model-form residual is smooth, far from white).
@@ -42,6 +50,8 @@ from tz3d.params.contract import LEVELS, PROPERTIES, kinds
 NOISE_FLOOR = 1.0  # J per channel of a model exact to the noise
 PENALTY_PER_PARAMETER = 0.25  # evidence charged per fitted effect parameter
 EVIDENCE_WINDOWS = 8  # equal time windows per time history
+EVIDENCE_BANDS = 16  # equal frequency bands per time history (31 Hz at 1 kHz sampling)
+BAND_TAG = "f"  # a band cell is "id|f<b>", a time window "id|<w>"
 Z95 = 1.96
 
 
@@ -55,11 +65,13 @@ def discrepancy_levels(baseline_per_channel: dict[str, float], fits, attr: str =
     return out
 
 
-def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS) -> dict[str, float]:
-    """Misfit per time window of a data residual ``r`` (entries of ``channels`` in order,
-    ``size(c)`` each, normalised so that a channel's entries sum to its J): each time history
-    gives ``windows`` cells "id|w", each the mean over its window, so that the channel's J is the
-    mean of its cells. Receptances have none (they count by the whole channel)."""
+def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS,
+                 bands: int = EVIDENCE_BANDS) -> dict[str, float]:
+    """Misfit per time window and per frequency band of a data residual ``r`` (entries of
+    ``channels`` in order, ``size(c)`` each, normalised so that a channel's entries sum to its
+    J): each time history gives ``windows`` cells "id|w" and ``bands`` cells "id|f<b>", so that
+    the channel's J is the mean of its windows' cells and the mean of its bands'. Receptances
+    have none (they count by the whole channel)."""
     out, k = {}, 0
     for c in channels:
         n = size(c)
@@ -68,7 +80,18 @@ def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS)
         if channel_kind(c.kind).time_aligned and n >= windows:
             for w, part in enumerate(np.array_split(rc * rc, windows)):
                 out[f"{c.id}|{w}"] = float(np.sum(part)) * windows
+        if channel_kind(c.kind).time_aligned and n >= 4 * bands:
+            for b, part in enumerate(np.array_split(band_energy(rc), bands)):
+                out[f"{c.id}|{BAND_TAG}{b}"] = float(np.sum(part)) * bands
     return out
+
+
+def band_energy(x: np.ndarray) -> np.ndarray:
+    """The energy of ``x`` per bin of its one-sided spectrum, summing to sum(x^2) (Parseval)."""
+    X = np.fft.rfft(x)
+    e = np.abs(X) ** 2 / x.size
+    e[1:(x.size + 1) // 2] *= 2  # each bin but DC (and Nyquist, for even n) stands for two
+    return e
 
 
 def cell_levels(baseline, fits) -> dict[str, float] | None:
@@ -90,16 +113,17 @@ def channel_gains(baseline_per_channel: dict[str, float], per_channel: dict[str,
 def channel_evidence(baseline, fit, levels: dict[str, float], windows: dict[str, float] | None = None
                      ) -> dict[str, float]:
     """e_c of the module docstring for every channel: the gain over the whole record or, for a
-    time history with window levels ``windows``, in its best window less its losses in the
-    others, whichever is larger."""
+    time history with cell levels ``windows``, in its best time window or its best frequency
+    band less its losses in the others, whichever is largest."""
     out = channel_gains(baseline.per_channel, fit.per_channel, levels)
     if windows is None:
         return out
-    by_channel: dict[str, list[float]] = {}
+    by_split: dict[tuple[str, bool], list[float]] = {}  # (channel, band?) -> gains of its cells
     for k, level in windows.items():
-        c = k.partition("|")[0]
-        by_channel.setdefault(c, []).append((baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k])) / level)
-    for c, g in by_channel.items():
+        c, _, cell = k.partition("|")
+        gain = (baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k])) / level
+        by_split.setdefault((c, cell.startswith(BAND_TAG)), []).append(gain)
+    for (c, _band), g in by_split.items():
         best = max(g)
         out[c] = max(out[c], best + sum(min(0.0, x) for x in g) - min(0.0, best))
     return out

@@ -6,6 +6,7 @@ import html
 from pathlib import Path
 
 from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
+from tz3d.compare.diagnose import SPREAD_EVIDENCE, spread_threshold
 from tz3d.fe3d.model import COUNTERPARTS_3D
 from tz3d.params.contract import get, kinds
 from tz3d.reports.compare_report import provenance
@@ -55,7 +56,8 @@ def describe_places(alike: dict) -> str:
 
 def ranking_row(k: int, f) -> str:
     fitted = describe_parameters(f.kind, f.parameters) if f.parameters else f.message
-    verdict = ("yes" if f.significant else "no") + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
+    verdict = ("yes" if f.significant else "no") + (" (spread over many channels)" if f.spread else "") \
+        + (f" (alternative to {f.alternative_to})" if f.alternative_to else "")
     if f.given:
         verdict += f" (fitted with {', '.join(f.given)} in the model)"
     if f.places_alike:
@@ -114,6 +116,7 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> No
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json() if d3 is None else d3.to_json())
     rows = "".join(ranking_row(k, f) for k, f in enumerate(diag.fits))
+    spread = ", ".join(f"{k} {v:g}" for k, v in SPREAD_EVIDENCE.items()) + f"; any other kind {spread_threshold(''):g}"
     sig = diag.selected
     alts = [f for f in diag.significant if f.alternative_to is not None]
     if sig:
@@ -146,9 +149,10 @@ channels are scored by <code>tz3d compare</code>, not fitted). Diagnosis time {d
 {section_3d(d3)}
 <h2>Unexplained</h2>{unexplained_section(diag)}
 <h2>Ranking</h2><p>Evidence: the misfit an effect removes in each channel (over the whole record, or in
-the time window of a time history where it gains most, less what it loses in the others), in units of the
-discrepancy level there (the misfit no explanation removes), summed; significant from {min_evidence:g} when
-it also removes half of one channel's misfit above its discrepancy level.</p>
+the time window or the frequency band of a time history where it gains most, less what it loses in the
+others), in units of the discrepancy level there (the misfit no explanation removes), summed; significant
+from {min_evidence:g} when it also removes half of one channel's misfit above its discrepancy level, or,
+spread over many channels, from what its kind reaches on no-effect data ({spread}).</p>
 <table><tr><th>#</th><th>effect</th><th>fitted</th><th>95 % intervals</th><th>error [x noise]</th>
 <th>evidence</th><th>significant</th><th>explains</th><th>model runs</th></tr>{rows}</table>
 <h2>Nuisance factors of the baseline fit</h2><table><tr><th>parameter</th><th>factor</th></tr>{nuis}</table>

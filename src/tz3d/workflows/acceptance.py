@@ -15,6 +15,7 @@ in a folder (an interrupted suite resumes where it stopped).
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -90,6 +91,25 @@ CASES = SINGLE + DOUBLE + NULL
 # no-effect bundles of their own seeds, used only to set the significance threshold
 # (diagnose.MIN_EVIDENCE, by threshold_from_nulls); NULL then measures the false-positive rate
 NULL_CALIBRATION = tuple(Case(f"cal-none-{k}", (), 200 + k) for k in range(1, 11))
+# Issue 32, item 1 (2026-12-23): effects spread thin over many channels. The rule (the
+# evidence's frequency bands, compare/evidence.py, and diagnose.SPREAD_EVIDENCE) was designed on
+# the 20 no-effect records of CASES and NULL_CALIBRATION and on SPREAD_DESIGN, and frozen with
+# SPREAD_MEASUREMENT (fresh seeds: ten no-effect bundles and three polygonal wheels of orders
+# 18-20 on a 0.92 m wheel, 0.11-0.15 mm) before any of those was diagnosed.
+OOR = "wheel_out_of_roundness"
+POLYGON_CIRCUMFERENCE_M = math.pi * 0.92  # a wagon wheel's tread; order n has the wavelength C / n
+SPREAD_DESIGN = (
+    Case("poly-d1", (_e(OOR, wheel=2, wavelength_m=0.1606, amplitude_m=0.00013, phase_rad=0.4),), 501),
+    Case("poly-d2", (_e(OOR, wheel=4, wavelength_m=0.1521, amplitude_m=0.00011, phase_rad=2.0),), 502),
+)
+SPREAD_MEASUREMENT = tuple(Case(f"none-f{k}", (), 400 + k) for k in range(1, 11)) + (
+    Case("poly-m1", (_e(OOR, wheel=1, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 18, 4), amplitude_m=0.00015,
+                        phase_rad=2.6),), 511),
+    Case("poly-m2", (_e(OOR, wheel=3, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 19, 4), amplitude_m=0.00012,
+                        phase_rad=5.0),), 512),
+    Case("poly-m3", (_e(OOR, wheel=4, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 20, 4), amplitude_m=0.00011,
+                        phase_rad=1.3),), 513),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -126,12 +146,27 @@ def threshold_from_nulls(records: list[dict]) -> float:
     largest null statistic rounded up to THRESHOLD_STEP, at least THRESHOLD_FLOOR. With n
     calibration bundles the chance that a new no-effect bundle exceeds the largest of them is
     1/(n + 1) (9 % for 10); the rounding adds a margin."""
-    import math
-
     stats = [null_statistic(r) for r in records]
     top = max([s for s in stats if np.isfinite(s)], default=-np.inf)
     return max(THRESHOLD_FLOOR, math.ceil(top / THRESHOLD_STEP) * THRESHOLD_STEP) if np.isfinite(top) \
         else THRESHOLD_FLOOR
+
+
+def spread_thresholds_from_nulls(records: list[dict]) -> dict[str, float]:
+    """diagnose.SPREAD_EVIDENCE from no-effect records: per kind fitted on at least
+    SPREAD_MIN_NULLS of them, SPREAD_MARGIN times its largest first-round evidence, rounded up
+    to SPREAD_STEP, at least MIN_EVIDENCE. Each kind's own largest, not the top-ranked fit's: a
+    kind that can bend to the model-form error everywhere (pads under every sleeper) reaches
+    far more than one that must match a phase over the whole record (a wheel defect)."""
+    from tz3d.compare.diagnose import MIN_EVIDENCE, SPREAD_MARGIN, SPREAD_MIN_NULLS, SPREAD_STEP
+
+    by_kind: dict[str, list[float]] = {}
+    for rec in records:
+        for f in first_round(rec)[1]:
+            if np.isfinite(f.J):
+                by_kind.setdefault(f.kind, []).append(float(f.evidence))
+    return {k: max(MIN_EVIDENCE, math.ceil(SPREAD_MARGIN * max(v) / SPREAD_STEP) * SPREAD_STEP)
+            for k, v in sorted(by_kind.items()) if len(v) >= SPREAD_MIN_NULLS}
 
 
 def magnitude(kind: str, p: dict) -> float:
@@ -194,18 +229,7 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     site = site_for_bundle(site0, bundle)
     obj = Objective(bundle, DIAGNOSIS_FIDELITY)
     d = record["diagnosis"]
-
-    def restored(x: dict):
-        f = restored_fit(x)
-        if np.isfinite(f.J) and not f.per_cell:
-            model = with_factors(site, f.nuisance)
-            if f.kind != "baseline":
-                model = model.with_effects(Effect(f.kind, _typed(f.kind, f.parameters)))
-            f.per_cell = obj.cells(obj.residual(model))
-        return f
-
-    base = restored(d["baseline"])
-    fits = [restored(x) for x in d["fits"] if not x.get("given")]
+    base, fits = restored_cells(record, site, obj)
     first_round = d["wall_time_s"] - sum(x.get("wall_time_s", 0.0) for x in d.get("later_rounds", []))
     ranked = judge(base, fits, obj.n_channels)
     if ranked and ranked[0].significant:  # later rounds start from the baseline fit's Jacobian
@@ -220,6 +244,32 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     rec = case_record(case, site0, path, diag, diag.wall_time_s)
     rec["rejudged_from"] = {"wall_time_s": record["wall_time_s"], "selected": record["selected"]}
     return rec
+
+
+def restored_cells(record: dict, site, obj: Objective, every: bool = False) -> tuple:
+    """A record's baseline and first-round fits with the cell misfits today's evidence needs
+    (its time windows and frequency bands), from one run of each at its recorded values: the
+    fits minimise the misfit and do not depend on the judgement. Only the fits recorded
+    without cells, or (``every``) all of them. Raises ValueError when a recomputed channel
+    misfit differs from the record's (the bundle is not the one diagnosed)."""
+    d = record["diagnosis"]
+
+    def restored(x: dict):
+        f = restored_fit(x)
+        if np.isfinite(f.J) and (every or not f.per_cell):
+            model = with_factors(site, f.nuisance)
+            if f.kind != "baseline":
+                model = model.with_effects(Effect(f.kind, _typed(f.kind, f.parameters)))
+            r = obj.residual(model)
+            f.per_cell = obj.cells(r)
+            j = {c.id: float(np.sum(r[obj.rows([c.id])] ** 2)) for c in obj.channels}
+            worst = max(abs(j[c] - f.per_channel[c]) / max(1.0, f.per_channel[c]) for c in f.per_channel)
+            if worst > 1e-3:
+                raise ValueError(f"{record['case']}: the {f.kind} fit's misfit is not the recorded one (relative "
+                                 f"difference {worst:.2g}); the bundle differs from the one diagnosed")
+        return f
+
+    return restored(d["baseline"]), [restored(x) for x in d["fits"] if not x.get("given")]
 
 
 def case_record(case: Case, site, path, diag, wall: float) -> dict:

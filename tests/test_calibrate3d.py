@@ -86,14 +86,46 @@ def test_calibration_recovers_three_perturbed_inputs(small, bundle):
     12 frequencies instead of 30 the fit stops in a local minimum, Phi 0.22)."""
     from tz3d.compare.calibrate3d import calibrate_3d
 
+    from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ
+
     truth = _truth(small)
-    out = calibrate_3d(small.replace(solid3d={"mesh_size_m": 0.6}), bundle, names=FIT)
+    out = calibrate_3d(small.replace(solid3d={"mesh_size_m": 0.6}), bundle, names=FIT, band=CALIBRATION_BAND_HZ)
+    assert out["band_beyond_mesh"] and out["resolved_hz"] < 100  # fitted as asked, and said to go beyond the mesh
     print({k: (v, out["parameters_before"][k]) for k, v in out["parameters"].items()}, out["iterations"],
           out["objective_before"], out["objective_after"])
     for name in FIT:
         section, key = name.split(".")
         assert out["parameters"][name] == pytest.approx(truth[section][key], rel=0.05), name
     assert out["objective_after"] < 1e-3 * out["objective_before"]
+
+
+def test_the_band_stops_where_the_mesh_stops_resolving(small):
+    """Issue 34, item 6: per layer c_s / (8 h), h the longest element edge under the track (and
+    beside it, the far field); the band is set by the coarsest element within a wavelength of
+    the ballast top. A calibration without a band fits from 20 Hz up to there, and refuses with
+    the layers named when nothing is left."""
+    from tz3d.compare.calibrate3d import mesh_band
+    from tz3d.fe3d import transition_mesh
+    from tz3d.fe3d.resolution import ELEMENTS_PER_WAVELENGTH, element_edges, resolved_band_hz, resolved_frequencies
+
+    site = small.replace(solid3d={"mesh_size_m": 0.6})
+    tmesh = transition_mesh(site)
+    res = resolved_frequencies(site, tmesh)
+    m = site.materials3d
+    c = math.sqrt(m.ballast_youngs_modulus_pa / (2 * (1 + m.ballast_poisson_ratio)) / m.ballast_density_kg_per_m3)
+    b = res["ballast"]
+    assert b["shear_wave_speed_m_per_s"] == pytest.approx(c)
+    assert b["resolved_hz"] == pytest.approx(c / (ELEMENTS_PER_WAVELENGTH * b["element_under_track_m"]))
+    assert b["element_far_field_m"] >= b["element_under_track_m"] and b["element_under_track_m"] <= element_edges(tmesh).max()
+    f = resolved_band_hz(site, tmesh)
+    assert f <= b["resolved_hz"] + 1e-9  # the ballast lies within a wavelength of its own top
+    assert f == pytest.approx(min(v["resolved_hz"] for v in res.values()))  # this mesh: its deepest layer decides
+    if f > 20.0:
+        assert mesh_band(site, tmesh, None) == ((20.0, min(500.0, f)), f)
+    else:
+        with pytest.raises(ValueError, match="resolves .* soil|resolves .* ballast"):
+            mesh_band(site, tmesh, None)
+    assert mesh_band(site, tmesh, (5.0, 300.0)) == ((5.0, 300.0), f)
 
 
 def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):

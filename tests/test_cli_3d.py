@@ -74,6 +74,9 @@ def test_receptance_3d_cli(tmp_path, small_site):
     assert m.size == 6 and np.all(np.isfinite(m.values)) and np.all(m.values > 1e-10)
     assert ds.attrs["model"] == "3d"
     assert (out / "receptance.png").exists()
+    # what the mesh resolves is reported with the result (issue 34, item 6)
+    summary = json.loads((out / "summary.json").read_text())
+    assert 0 < summary["resolved_hz"] == pytest.approx(ds.attrs["resolved_hz"]) and "ballast" in summary["resolution"]
 
 
 def test_compare_3d_cli(tmp_path, small_site):

@@ -190,9 +190,9 @@ def test_contact_opens_over_a_void_and_closes_without_tension(small):
     assert float(static.sel(sleeper=2)) < float(static.sel(sleeper=3)) + 0.5e-3
 
 
-def test_the_initial_state_holds_each_layer_at_rest_with_jakys_k0(small):
-    """Eq. 14's initial state: the gravity analysis with the horizontal stresses at K0 = 1 - sin phi
-    (phi from m), so that q_ini / p_ini = 3 (1 - K0) / (1 + 2 K0) in the confined soil far from the
+def test_the_initial_state_holds_each_layer_at_rest(small):
+    """Eq. 14's initial state: the gravity analysis with the horizontal stresses at
+    K0 = (1 - sin phi) OCR^sin phi (phi from m; jaky_k0: OCR 1), so that q_ini / p_ini = 3 (1 - K0) / (1 + 2 K0) in the confined soil far from the
     track; the elastic state instead has nu / (1 - nu). The pass-by checkpoint follows the choice."""
     import dataclasses
 
@@ -205,29 +205,30 @@ def test_the_initial_state_holds_each_layer_at_rest_with_jakys_k0(small):
     site, system = small
     m = site.settlement3d.soil_2_m
     ratios = {}
-    for name, sys_k in (("jaky_k0", system),
+    for name, sys_k in (("at_rest_k0", system),
                         ("elastic", dataclasses.replace(system, solid=dataclasses.replace(system.solid, initial_k0=None)))):
         st = compute_static(site, "3d", system=sys_k)
         far = (st.material.values == MATERIALS.index("soil_2")) & (st.element_y.values > 2.0)
         ratios[name] = float(np.median(st.q_ini.values[far] / st.p_ini.values[far]))
-    k0, k_el = jaky_k0(m), 0.25 / 0.75  # soil 2: nu = 0.25
-    assert ratios["jaky_k0"] == pytest.approx(3 * (1 - k0) / (1 + 2 * k0), rel=0.03)
+    k0, k_el = at_rest_k0(m, site.settlement3d.soil_2_ocr), 0.25 / 0.75  # soil 2: nu = 0.25
+    assert ratios["at_rest_k0"] == pytest.approx(3 * (1 - k0) / (1 + 2 * k0), rel=0.03)
     assert ratios["elastic"] == pytest.approx(3 * (1 - k_el) / (1 + 2 * k_el), rel=0.03)
-    assert ratios["jaky_k0"] < 0.8 * ratios["elastic"]  # soil 2's K0 0.46 against 1/3: off the limit line
+    assert ratios["at_rest_k0"] < 0.8 * ratios["elastic"]  # soil 2's K0 0.66 (OCR 2) against 1/3: off the limit line
     elastic = site.replace(settlement3d={"initial_stress_state": "elastic"})
     assert passby_digest(elastic) != passby_digest(site)
     assert passby_digest(site.replace(settlement3d={"soil_2_m": 1.4})) != passby_digest(site)
     assert passby_digest(site.replace(settlement3d={"soil_2_eps1p0": 0.002})) == passby_digest(site)
     assert passby_digest(elastic.replace(settlement3d={"soil_2_m": 1.4})) == passby_digest(elastic)
-    assert passby_digest(site.replace(settlement3d={"soil_2_ocr": 2.0})) != passby_digest(site)
+    assert passby_digest(site.replace(settlement3d={"soil_2_ocr": 3.0})) != passby_digest(site)
     # an overconsolidated layer holds more horizontal stress: K0 = (1 - sin phi) OCR^sin phi
     assert at_rest_k0(1.2, 1.0) == pytest.approx(0.5) and at_rest_k0(1.2, 4.0) == pytest.approx(1.0)
-    over = site.replace(settlement3d={"soil_2_ocr": 3.0})
-    st = compute_static(over, "3d", system=simulate.assemble(over, "3d"))
-    far = (st.material.values == MATERIALS.index("soil_2")) & (st.element_y.values > 2.0)
-    k0 = at_rest_k0(m, 3.0)
-    assert float(np.median(st.q_ini.values[far] / st.p_ini.values[far])) == pytest.approx(
-        3 * abs(1 - k0) / (1 + 2 * k0), rel=0.05)
+    for state, ocr in (({"soil_2_ocr": 3.0}, 3.0), ({"initial_stress_state": "jaky_k0"}, 1.0)):
+        other = site.replace(settlement3d=state)
+        st = compute_static(other, "3d", system=simulate.assemble(other, "3d"))
+        far = (st.material.values == MATERIALS.index("soil_2")) & (st.element_y.values > 2.0)
+        k0 = at_rest_k0(m, ocr)
+        assert float(np.median(st.q_ini.values[far] / st.p_ini.values[far])) == pytest.approx(
+            3 * abs(1 - k0) / (1 + 2 * k0), rel=0.05)
 
 
 def test_stress_based_settlement(small):
@@ -253,8 +254,16 @@ def test_stress_based_settlement(small):
     assert list(ds.layer.values) == ["ballast", "sub_ballast", "soil_1", "soil_2"]
     from tz3d.reports.runs import settlement_summary
 
-    layers = settlement_summary(ds)["layers"]
+    summary = settlement_summary(ds)
+    layers = summary["layers"]
     assert layers["ballast"]["share_from_capped_elements"] == pytest.approx(float(ds.capped_share.sel(layer="ballast")))
+    # the plastic zone (stress path at or beyond the limit line) is a subset of the capped elements
+    assert np.all(ds.plastic_share.values <= ds.capped_share.values + 1e-12)
+    zone = summary["plastic_zone"]
+    assert 0 <= zone["share_of_settlement"] <= summary["share_from_capped_elements"] + 1e-12
+    assert (zone["elements"] > 0) == (len(zone["x_m"]) == 2) and zone["elements"] <= ds.attrs["elements_at_limit"]
+    # q_max of the combined state never exceeds the sum of the norms the source adds
+    assert np.all(ds.q_max.values <= ds.q_ini.values + ds.q_am.values + 1e-6 * float(ds.q_ini.max()))
 
 
 @functools.cache

@@ -35,7 +35,7 @@ def test_roundtrip(tmp_path, site):
     ("[[effects]]\nkind = 'voided_sleepers'\nsleepers = [300]\ngaps_m = [0.001]\n", ["sleepers", "1..48"]),
     ("nonsense = = 1", ["not valid TOML"]),
     ("[settlement3d]\nsoil_2_m = 3.5\n", ["settlement3d.soil_2_m", "[0, 3]"]),  # sin phi = 3 m / (6 + m) <= 1
-    ("[settlement3d]\ninitial_stress_state = 'k0'\n", ["initial_stress_state", "jaky_k0, elastic"]),
+    ("[settlement3d]\ninitial_stress_state = 'k0'\n", ["initial_stress_state", "at_rest_k0, jaky_k0, elastic"]),
 ])
 def test_invalid_input_names_file_key_range(tmp_path, text, words):
     p = write(tmp_path, text)

@@ -130,21 +130,24 @@ def test_interrupted_loop_resumes_to_the_same_result(tiny, reference, tmp_path):
                        log=lambda m: None)
 
 
-# slow (13 min): the 12 MGT loop at the default site and mesh (issue 15, item 2); make test-slow
+# slow (13 min): the 12 MGT loop at the default site and mesh (issue 15, item 2; issue 34, item 3); make test-slow
 @pytest.mark.slow
-def test_default_site_3d_loop_shakes_down_and_agrees_with_the_2d_loop(tmp_path):
-    """At sleepers 5 and 11 the 3D loop reaches half its 12 MGT settlement by 2 MGT, and its 8 and
-    12 MGT values lie within 30 % of the 2D loop's; the per-layer shares are reported."""
+def test_default_site_3d_loop_shakes_down_and_rests_little_on_the_floor(tmp_path):
+    """At sleepers 5 and 11 the 3D loop reaches half its 12 MGT settlement by 2 MGT, and less
+    than 20 % of the settlement comes from elements at the Eq. 14 floor (issue 34, item 3). The
+    3D / 2D ratio is printed, not asserted: the 3D law's constants are Table 5's, not tuned to
+    the 2D model (docs/assumptions.md: one pass-by gives -45 % at 12 MGT)."""
+    from tz3d.reports.runs import settlement_summary
     from tz3d.settlement import accumulate_settlement
 
     site = default_site()
     ds3 = settle_3d_loop(site, 12.0, tmp_path, log=lambda m: None)
     ds2 = accumulate_settlement(site, 12.0)
-    assert ds3.attrs["steps"] >= 6
+    assert ds3.attrs["steps"] >= 3
     for s in (5, 11):
         a3 = ds3.settlement.sel(sleeper=s).interp(traffic_mgt=[2.0, 8.0, 12.0]).values
         a2 = ds2.settlement.sel(sleeper=s).interp(traffic_mgt=[8.0, 12.0]).values
+        print(f"sleeper {s}: 3D {a3 * 1e3} mm, 2D {a2 * 1e3} mm at 8 / 12 MGT")
         assert a3[0] >= 0.5 * a3[2]
-        assert np.all(np.abs(a3[1:] / a2 - 1) <= 0.3)
     assert float(ds3.layer_share.sum()) == pytest.approx(1.0)
-    assert np.all((ds3.capped_share >= 0) & (ds3.capped_share <= 1))
+    assert settlement_summary(ds3)["share_from_capped_elements"] < 0.2

@@ -92,6 +92,10 @@ def cmd_receptance(args: argparse.Namespace) -> int:
     bar.close()
     summary = write_receptance(ds, Path(args.out), args.plots or model_entry(args.model).always_plots)
     log(args, f"receptance at sleeper {args.at}: peaks {summary['point_peaks_hz']} Hz -> {args.out}/result.nc")
+    if "resolution" in ds.attrs:
+        above = ds.frequency.values > ds.attrs["resolved_hz"]
+        log(args, f"{ds.attrs['resolution']}" + (f"; {int(above.sum())} of {above.size} frequencies lie above it"
+                                                  if above.any() else ""))
     return 0
 
 
@@ -225,11 +229,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if model_entry(args.model).calibration == "exact_gradient":
         from tz3d.workflows.compare import calibrate_3d_to
 
-        if args.band[0] >= args.band[1]:
+        if args.band is not None and args.band[0] >= args.band[1]:
             raise ValueError(f"--band {args.band[0]:g} {args.band[1]:g}: the lower edge must lie below the upper")
         summary = calibrate_3d_to(site, args.data, Path(args.out), max_iterations=args.iterations,
                                   progress=None if args.quiet else print,
-                                  band=tuple(args.band))
+                                  band=None if args.band is None else tuple(args.band))
         log(args, f"3D receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
                   f"{summary['iterations']} iterations ({summary['factorisations']} factorisations, "
                   f"{summary['wall_time_s']:.0f} s) -> {args.out}/calibrated_site.toml")
@@ -484,8 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-evaluations", type=iteration_count, default=400, help="2D: Nelder-Mead model runs")
     p.add_argument("--iterations", type=iteration_count, default=12, help="3D: least-squares iterations (each a sweep of "
                                                                "30 frequencies per channel and its gradient)")
-    p.add_argument("--band", type=band_hz, nargs=2, default=[20.0, 500.0], metavar=("LO", "HI"),
-                   help="3D: the fitted band [Hz], from 0.1 to 5000 (default 20 500, a hammer test's; data from a "
+    p.add_argument("--band", type=band_hz, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="3D: the fitted band [Hz], from 0.1 to 5000 (default: from 20 Hz up to what the mesh resolves, "
+                        "at most 500; a band given is fitted as given, beyond the mesh if it says so; data from a "
                         "model may start lower)")
     commands["calibrate"] = cmd_calibrate
 

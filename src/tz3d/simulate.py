@@ -251,6 +251,8 @@ def compute_receptance(site: Site, at: int, model: str = "2d", *, system: TrackS
     ds.attrs.update(run_metadata(model, site.digest(), time.perf_counter() - t0, n, freqs.size,
                                  kind="receptance", at_sleeper=int(at), excitation=excitation,
                                  excitation_x_m=x_exc, site_name=site.name, **rom_attrs))
+    if (resolution := model_entry(model).resolution) is not None:  # beyond it, the mesh's own dispersion
+        ds.attrs["resolved_hz"], ds.attrs["resolution"] = resolution(site, system)
     return annotate(ds)
 
 

@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from tz3d.compare.metrics import extrema_weights
 from tz3d.fe3d import assemble_track_3d, transition_mesh
 from tz3d.fe3d.mesh import build_geometry
+from tz3d.fe3d.resolution import describe_resolution, resolved_band_hz, resolved_frequencies
 from tz3d.layout import build_layout
 from tz3d.measurements import Bundle
 from tz3d.params import Site
@@ -245,7 +246,7 @@ FINE_ITERATIONS = 4  # ... then at most this many evaluations on the target mesh
 def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = None,
                  max_iterations: int = 12, n_freq: int = CALIBRATION_FREQUENCIES_3D, progress=None,
                  coarse_mesh_size: float | None = COARSE_MESH_M, fine_iterations: int = FINE_ITERATIONS,
-                 band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
+                 band: tuple[float, float] | None = None) -> dict:
     """Fit the 3D inputs to the bundle's receptances; returns the summary (parameters and error
     before and after, iterations, runs, wall time) with the calibrated site under "site".
 
@@ -256,7 +257,10 @@ def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = 
     parameters move little between the meshes: the receptances differ by a few per cent). The
     summary's ``coarse`` entry records the first stage. ``band``: the fitted frequencies (Hz;
     the source's 20-500 Hz of a hammer test; data from a model, such as the 2D model's
-    receptances, may go lower, where the quasi-static stiffness shows)."""
+    receptances, may go lower, where the quasi-static stiffness shows). None: from 20 Hz up to
+    what each stage's mesh resolves (fe3d/resolution.py), and a ValueError naming the layers
+    when that is nothing; a band given is fitted as given, and the summary says when it goes
+    beyond the mesh (``band_beyond_mesh``)."""
     target = build_geometry(site).mesh_size
     if coarse_mesh_size is None or target >= coarse_mesh_size - 1e-9:
         return _calibrate_on_mesh(site, bundle, names, max_iterations, n_freq, progress, band=band)
@@ -283,14 +287,32 @@ def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = 
     return fine
 
 
+def mesh_band(site: Site, tmesh, band: tuple[float, float] | None) -> tuple[tuple[float, float], float]:
+    """The band a calibration on ``tmesh`` fits (``calibrate_3d``) and the highest frequency the
+    mesh resolves."""
+    resolved = resolved_band_hz(site, tmesh)
+    if band is not None:
+        return band, resolved
+    lo, hi = CALIBRATION_BAND_HZ[0], min(CALIBRATION_BAND_HZ[1], resolved)
+    if hi <= lo:
+        raise ValueError(f"calibrate --model 3d: the {describe_resolution(site, tmesh)}; nothing of the "
+                         f"{lo:g}-{CALIBRATION_BAND_HZ[1]:g} Hz band is resolved. Refine the mesh where it is coarsest "
+                         "(solid3d.mesh_size_m, solid3d.mesh_max_size_m for the deep and lateral elements) or give "
+                         "--band LO HI to fit beyond what the mesh resolves")
+    return (lo, hi), resolved
+
+
 def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None,
                        max_iterations: int, n_freq: int, progress, start: Site | None = None,
-                       band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
+                       band: tuple[float, float] | None = None) -> dict:
     """One least-squares fit on the site's mesh, from the parameters of ``start`` (default ``site``)."""
     from scipy.optimize import least_squares
 
     t0 = time.perf_counter()
     tmesh = transition_mesh(site)
+    band, resolved = mesh_band(site, tmesh, band)
+    if progress:
+        progress(f"calibrate 3D: {describe_resolution(site, tmesh)}; fitting {band[0]:g}-{band[1]:.0f} Hz")
     params = parameters_for(bundle, names)
     begin = site if start is None else start
     x0 = np.array([math.log(min(max(p.value(begin), p.lower), p.upper)) for p in params])
@@ -330,7 +352,9 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None
             "bounds": {p.name: [p.lower, p.upper] for p in params}, "at_bounds": at_bound,
             "iterations": int(res.nfev), "jacobians": int(res.njev), "factorisations": cal.factorisations,
             "assemblies": cal.assemblies, "frequencies": data.freqs.tolist(), "message": str(res.message),
-            "curves": curves, "band_hz": list(band), "wall_time_s": time.perf_counter() - t0}
+            "curves": curves, "band_hz": list(band), "resolved_hz": resolved,
+            "band_beyond_mesh": bool(band[1] > resolved * (1 + 1e-9)),
+            "resolution": resolved_frequencies(site, tmesh), "wall_time_s": time.perf_counter() - t0}
 
 
 __all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "parameters_for", "receptance_data"]

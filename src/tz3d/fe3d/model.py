@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tz3d.fe3d.assemble import assemble_track_3d
+from tz3d.fe3d.resolution import describe_resolution, resolved_band_hz
 from tz3d.fe3d.stress import static_fields
 from tz3d.params import Site
 from tz3d.params.models import ModelEntry, register_model
@@ -42,6 +43,8 @@ MODEL_3D = register_model(ModelEntry(
     settlement_law="stress_based", calibration="exact_gradient", refits_ranking=True,
     nuisance_counterparts=COUNTERPARTS_3D, passby_frames=6, always_plots=True, renders=True,
     revision_label=" (3D)", static_fields=static_fields,
+    resolution=lambda site, system: (resolved_band_hz(site, system.solid.tmesh),
+                                     describe_resolution(site, system.solid.tmesh)),
     outputs=("sleeper_centre_displacement", "p_ini", "q_ini", "p_am", "q_am", "q_max", "frames"),
     refuses="2D-model devices (ballast_shear_coupling): the continuum couples the sleepers already",
 ))

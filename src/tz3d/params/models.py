@@ -38,6 +38,8 @@ class ModelEntry:
     - ``static_fields(system, u)``: (variables, coordinates, attributes) the gravity state adds
       (the 3D model: every node's displacement, every element's p_ini, q_ini; None: nothing);
     - ``outputs``: result variables beyond the shared schema;
+    - ``resolution(site, system)``: the highest frequency the discretisation resolves (Hz) and
+      a line saying why (the 3D mesh: elements per shear wavelength; None: not limited);
     - ``refuses``: what it refuses, in words (the effects it does not model are refused by
       ``assemble`` with a message naming them).
     """
@@ -58,6 +60,7 @@ class ModelEntry:
     renders: bool = False
     revision_label: str = ""
     static_fields: Callable | None = None
+    resolution: Callable | None = None
     outputs: tuple[str, ...] = ()
     refuses: str = ""
     extra: dict = field(default_factory=dict)

@@ -219,10 +219,14 @@ def _law(mat: str, key: str):
                     high=3.0 if key == "m" else None)
 
 
+DEFAULT_OCR = 2.0  # compacted, century-preloaded layers of a heavy-haul line (docs/assumptions.md)
+
+
 def _ocr(mat: str):
     """The overconsolidation ratio of one geomaterial's initial state."""
-    return quantity(1.0, "-", f"{mat.replace('_', ' ')}: overconsolidation ratio OCR of the initial state, "
-                    "K0 = (1 - sin phi) OCR^sin phi (Mayne and Kulhawy 1982; 1 = Jaky)", low=1.0, high=20.0)
+    return quantity(DEFAULT_OCR, "-", f"{mat.replace('_', ' ')}: overconsolidation ratio OCR of the initial state, "
+                    "K0 = (1 - sin phi) OCR^sin phi (Mayne and Kulhawy 1982; 1 = Jaky, normally consolidated)",
+                    low=1.0, high=20.0)
 
 
 @dataclass(frozen=True)
@@ -274,10 +278,11 @@ class Settlement3D:
                                    "source's 3D procedure) in units of this many (see docs/assumptions.md)",
                                    low=0, low_open=True)
     initial_stress_state: str = choice(
-        "jaky_k0", ("jaky_k0", "elastic"), "the initial p_ini, q_ini of Eq. 14: jaky_k0 (the default) = the static "
-        "gravity analysis with each geomaterial's horizontal stresses at rest, K0 = (1 - sin phi) OCR^sin phi (Jaky, "
-        "and Mayne and Kulhawy for OCR > 1), phi from its m (sin phi = 3 m / (6 + m)); elastic = the static gravity analysis as it is (K0 = nu / (1 - nu) in a "
-        "confined layer, the source's); see docs/assumptions.md")
+        "at_rest_k0", ("at_rest_k0", "jaky_k0", "elastic"), "the initial p_ini, q_ini of Eq. 14: at_rest_k0 (the "
+        "default) = the static gravity analysis with each geomaterial's horizontal stresses at rest, K0 = (1 - sin phi) "
+        "OCR^sin phi (Mayne and Kulhawy), phi from its m (sin phi = 3 m / (6 + m)), OCR its {layer}_ocr; jaky_k0 = the "
+        "same normally consolidated (OCR 1, K0 = 1 - sin phi); elastic = the static gravity analysis as it is "
+        "(K0 = nu / (1 - nu) in a confined layer, the source's); see docs/assumptions.md")
     max_increment_m: float = quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement in one step "
                                       "(sets how many MGT a step covers)", low=0, high=0.05, low_open=True)
 
@@ -308,6 +313,6 @@ def at_rest_ratios(site) -> np.ndarray | None:
         return None
     out = np.full(len(MATERIALS), np.nan)
     for name in GEOMATERIALS:
-        out[MATERIALS.index(name)] = at_rest_k0(getattr(site.settlement3d, f"{name}_m"),
-                                                getattr(site.settlement3d, f"{name}_ocr"))
+        ocr = 1.0 if site.settlement3d.initial_stress_state == "jaky_k0" else getattr(site.settlement3d, f"{name}_ocr")
+        out[MATERIALS.index(name)] = at_rest_k0(getattr(site.settlement3d, f"{name}_m"), ocr)
     return out

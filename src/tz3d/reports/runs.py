@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +108,9 @@ def write_receptance(ds: xr.Dataset, out: Path, plots: bool) -> dict:
                "wall_time_s": ds.attrs["wall_time_s"], "dofs": ds.attrs["dofs"],
                "frequencies": int(f.size),
                "point_peaks_hz": receptance_peaks(f, ds.receptance_magnitude.sel(response="point").values)}
+    if "resolved_hz" in ds.attrs:  # the 3D mesh: peaks above this are the mesh's as much as the track's
+        summary["resolved_hz"] = float(ds.attrs["resolved_hz"])
+        summary["resolution"] = ds.attrs["resolution"]
     atomic_write_json(out / "summary.json", summary)
     if plots:
         curves = [(f"{r} ({ds.attrs['model']})", f, ds.receptance_magnitude.sel(response=r).values)
@@ -130,8 +135,16 @@ def settlement_summary(ds: xr.Dataset) -> dict:
             out[f"settlement_sleeper_{s}_m"] = float(last.settlement.sel(sleeper=s))
     if "capped_share" in ds:  # 3D: how much of each layer's settlement rests on the denominator floor
         out["elements_at_limit"] = int(ds.attrs.get("elements_at_limit", 0))
+        out["share_from_capped_elements"] = float((ds.layer_share * ds.capped_share).sum())
+        if "plastic_share" in ds:  # ... and on the plastic zone, where the elastic stresses cross the limit line
+            out["plastic_zone"] = {"elements": int(ds.attrs["plastic_elements"]),
+                                   "elements_under_gravity": int(ds.attrs["plastic_elements_under_gravity"]),
+                                   "x_m": json.loads(ds.attrs["plastic_zone_x_m"]),
+                                   "share_of_settlement": float((ds.layer_share * ds.plastic_share).sum())}
         out["layers"] = {str(k): {"share": float(ds.layer_share.sel(layer=k)),
-                                  "share_from_capped_elements": float(ds.capped_share.sel(layer=k))}
+                                  "share_from_capped_elements": float(ds.capped_share.sel(layer=k)),
+                                  **({"share_from_plastic_zone": float(ds.plastic_share.sel(layer=k))}
+                                     if "plastic_share" in ds else {})}
                          for k in ds.layer.values}
     return out
 

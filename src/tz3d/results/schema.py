@@ -75,6 +75,8 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "permanent_strain": ("-", "permanent vertical strain eps1p per element (Eq. 14)"),
     "layer_share": ("-", "3D: share of the settlement (summed over the sleepers) from each geomaterial layer"),
     "capped_share": ("-", "3D: share of a layer's settlement from its elements at the Eq. 14 denominator floor"),
+    "plastic_share": ("-", "3D: share of a layer's settlement from its plastic zone (stress path at or beyond the "
+                           "limit line q = s + m p in the pass-by)"),
     "contact_gap": ("m", "3D loop: sleeper-ballast contact gap under each sleeper (prescribed void + settlement)"),
     "peak_sleeper_ballast_force": ("N", "3D loop: largest sleeper-ballast force of the step's pass-by "
                                         "(NaN at the last traffic level: no pass-by there)"),

@@ -38,7 +38,7 @@ from tz3d.params import Site, SiteError
 from tz3d.params.site import AXLES_PER_VEHICLE
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 from tz3d.results import annotate, atomic_write_bytes, run_metadata, write_netcdf
-from tz3d.settlement.stress_based import DENOMINATOR_FLOOR, column_operator, law_parameters, layer_shares, passby_strain
+from tz3d.settlement.stress_based import column_operator, law_parameters, limit_state, passby_strain
 from tz3d.simulate import assemble, simulate_passby
 from tz3d.solvers.newmark import PassbyReuse
 
@@ -169,9 +169,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
         raise SiteError("the 3D settlement loop made no step")
     if W is None:
         W = column_operator(tmesh, fields["element"], tmesh.geometry.sleepers)
-    capped = fields["denominator"] < DENOMINATOR_FLOOR
-    mat_last = fields["material"]
-    layer_share, capped_share = layer_shares(eps, W, mat_last, capped)
+    limit_data, limit_attrs = limit_state(site, fields, eps, W, fields["denominator"])
     cyc = np.asarray(hist["cycles"])
     peak = np.vstack([*hist["peak_force"], np.full(n_sl, np.nan)])  # no pass-by at the final state
     mgt = cyc / scale
@@ -181,7 +179,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
          "contact_gap": (("traffic_mgt", "sleeper"), np.asarray(hist["settlement"]) + _sleeper_gap(gap0, uni, n_sl)),
          "peak_sleeper_ballast_force": (("traffic_mgt", "sleeper"), peak),
          "traffic_cycles": (("traffic_mgt",), cyc * p3.passage_unit * AXLES_PER_VEHICLE),
-         "layer_share": (("layer",), layer_share), "capped_share": (("layer",), capped_share),
+         **limit_data,
          "permanent_strain": (("element",), eps),
          **{k: (("element",), fields[k]) for k in ("p_am", "q_am", "p_ini", "q_ini", "q_max", "material")}},
         coords={"traffic_mgt": mgt, "sleeper": sleepers, "layer": list(GEOMATERIALS),
@@ -192,7 +190,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
                                  len(cyc) - 1, kind="settlement", law="stress-based (Eqs. 14-15), iterative (Fig. 4)",
                                  run_digest=digest, target_traffic_mgt=traffic_mgt, cycles_per_mgt=site.cycles_per_mgt,
                                  passage_unit=p3.passage_unit, s_unit="kPa", max_increment_m=p3.max_increment_m,
-                                 elements_at_limit=int(capped.sum()), passbys_this_run=passbys,
+                                 **limit_attrs, passbys_this_run=passbys,
                                  passby_wall_times_s=json.dumps([round(float(v), 1) for v in hist["passby_s"]]),
                                  mesh_digest=tmesh.digest, materials=",".join(MATERIALS)))
     ds = annotate(ds)

@@ -27,6 +27,7 @@ analysis reaches under the sleeper edges) are capped there and counted (``elemen
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -111,10 +112,9 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
     W = column_operator(tmesh, e, tmesh.geometry.sleepers)
     settle = eps @ W.T  # (n_traffic, n_sleepers)
     sleepers = np.arange(1, W.shape[0] + 1)
-    layer_share, capped_share = layer_shares(eps[-1], W, mat, np.nan_to_num(denom, nan=1.0) < DENOMINATOR_FLOOR)
+    limit_data, limit_attrs = limit_state(site, passby, eps[-1], W, denom)
     ds = xr.Dataset(
-        {"settlement": (("traffic_mgt", "sleeper"), settle),
-         "layer_share": (("layer",), layer_share), "capped_share": (("layer",), capped_share),
+        {"settlement": (("traffic_mgt", "sleeper"), settle), **limit_data,
          "permanent_strain": (("element",), eps[-1]),
          "p_am": (("element",), passby.p_am.values), "q_am": (("element",), passby.q_am.values),
          "p_ini": (("element",), passby.p_ini.values), "q_ini": (("element",), passby.q_ini.values),
@@ -127,27 +127,51 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
                                  traffic_mgt.size, kind="settlement", law="stress-based (Eqs. 14-15)",
                                  cycles_per_mgt=site.cycles_per_mgt,
                                  vehicle_passages_per_mgt=site.vehicle_passages_per_mgt, passage_unit=p3.passage_unit,
-                                 s_unit="kPa", elements_at_limit=int(np.sum(np.nan_to_num(denom, nan=1.0)
-                                                                            < DENOMINATOR_FLOOR)),
+                                 s_unit="kPa", **limit_attrs,
                                  passby_wall_time_s=float(passby.attrs["wall_time_s"]),
                                  mesh_digest=tmesh.digest))
     return annotate(ds)
 
 
-def layer_shares(eps: np.ndarray, W: np.ndarray, material: np.ndarray, capped: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per geomaterial layer: its share of the settlement summed over the sleepers, and the share
-    of that settlement that comes from its elements at the denominator floor (a result that
-    rests on them rests on the cap, not on Eq. 14)."""
+def layer_shares(eps: np.ndarray, W: np.ndarray, material: np.ndarray, *masks: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per geomaterial layer: its share of the settlement summed over the sleepers, then for
+    each element mask the share of that layer's settlement from the elements in it (the
+    elements at the denominator floor: a result that rests on them rests on the cap, not on
+    Eq. 14; the plastic zone)."""
     per_element = eps * W.sum(axis=0)  # each element's contribution, summed over the sleepers
     total = per_element.sum()
-    layer, capped_of_layer = [], []
+    layer, of_layer = [], [[] for _ in masks]
     for name in GEOMATERIALS:
         sel = material == MATERIALS.index(name)
         amount = per_element[sel].sum()
         layer.append(amount / total if total > 0 else 0.0)
-        capped_of_layer.append(per_element[sel & capped].sum() / amount if amount > 0 else 0.0)
-    return np.array(layer), np.array(capped_of_layer)
+        for out, mask in zip(of_layer, masks, strict=True):
+            out.append(per_element[sel & mask].sum() / amount if amount > 0 else 0.0)
+    return np.array(layer), *(np.array(x) for x in of_layer)
+
+
+def limit_state(site: Site, fields, eps: np.ndarray, W: np.ndarray, denom: np.ndarray) -> tuple[dict, dict]:
+    """What of the settlement rests on the law's limit line, per layer: the data variables
+    layer_share, capped_share (elements at DENOMINATOR_FLOOR) and plastic_share (the plastic
+    zone: elements whose stress path over the pass-by reaches or crosses the limit line
+    q = s + m p, denominator <= 0, where a linear elastic analysis no longer holds), and the
+    attributes that say how many elements and where (``fields``: the pass-by's element fields
+    or a dict of them)."""
+    mat = np.asarray(fields["material"])
+    den = np.nan_to_num(denom, nan=1.0)
+    capped, plastic = den < DENOMINATOR_FLOOR, den <= 0.0
+    par = law_parameters(site, mat)
+    p_ini, q_ini = np.asarray(fields["p_ini"]), np.asarray(fields["q_ini"])
+    at_rest_beyond = (par["m"] * p_ini + par["s"] - q_ini <= 0) & np.isin(mat, [MATERIALS.index(g) for g in GEOMATERIALS])
+    layer, capped_share, plastic_share = layer_shares(eps, W, mat, capped, plastic)
+    x = np.asarray(fields["element_x"])
+    data = {"layer_share": (("layer",), layer), "capped_share": (("layer",), capped_share),
+            "plastic_share": (("layer",), plastic_share)}
+    attrs = {"elements_at_limit": int(capped.sum()), "plastic_elements": int(plastic.sum()),
+             "plastic_elements_under_gravity": int(at_rest_beyond.sum()),
+             "plastic_zone_x_m": json.dumps([round(float(x[plastic].min()), 2), round(float(x[plastic].max()), 2)]
+                                            if plastic.any() else [])}
+    return data, attrs
 
 
 def passby_digest(site: Site) -> str:

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from tz3d.compare.breakdown import breakdown
-from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ, calibrate_3d
+from tz3d.compare.calibrate3d import calibrate_3d
 from tz3d.compare.metrics import Comparison, compare_prediction, extrema_weights
 from tz3d.compare.predict import PREDICTION_CONVENTION, Fidelity, Prediction, predict, site_for_bundle
 from tz3d.layout import build_layout
@@ -159,7 +159,7 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
 
 
 def calibrate_3d_to(site: Site, bundle_path, out, *, max_iterations: int = 12,
-                    progress=None, band: tuple[float, float] = CALIBRATION_BAND_HZ) -> dict:
+                    progress=None, band: tuple[float, float] | None = None) -> dict:
     """``tz3d calibrate --model 3d``: calibrate and write calibrated_site.toml, calibration.json
     and calibration.png (data, model before and after) into ``out`` (each file atomically)."""
     bundle = read_bundle(bundle_path)

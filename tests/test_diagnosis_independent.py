@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, judge_case, run_suite, table
+from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, judge_case, run_suite, table
 
 pytestmark = pytest.mark.slow
 
@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 @functools.cache
 def records(which: str) -> list[dict]:
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
-    cases = {"single": SINGLE, "double": DOUBLE, "null": NULL}[which]
+    cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -61,3 +61,15 @@ def test_the_threshold_is_that_of_the_calibration_nulls():
 
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
     assert threshold_from_nulls(run_suite(folder, NULL_CALIBRATION)) == D.MIN_EVIDENCE
+
+
+def test_polygonal_wheels_spread_over_every_channel_are_found_and_significant():
+    """Issue 32, item 1, on the set frozen with the rule (acceptance.SPREAD_MEASUREMENT): three
+    polygonal wheels of 0.11-0.15 mm (orders 18-20, about 9 % of the moment peak) selected first,
+    on the right wheel; at most one false positive in its ten fresh no-effect bundles."""
+    recs = records("spread")
+    for r in recs:
+        j = judge_case(r)
+        if r["truth"]:
+            assert j["truths"][0]["found"] and j["truths"][0]["located"], table([r])
+    assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)

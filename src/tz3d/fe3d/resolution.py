@@ -41,13 +41,19 @@ def element_edges(tmesh) -> np.ndarray:
     return (pts.max(axis=1) - pts.min(axis=1)).max(axis=0)
 
 
+def under_track(tmesh) -> np.ndarray:
+    """The elements whose centre lies within the sleepers' lateral extent (all without sleepers)."""
+    centre_y = tmesh.mesh.p[1, tmesh.mesh.t].mean(axis=0)
+    if not tmesh.geometry.sleepers:
+        return np.ones(centre_y.size, dtype=bool)
+    return centre_y <= max(f.y1 for f in tmesh.geometry.sleepers) + 1e-9
+
+
 def resolved_frequencies(site: Site, tmesh) -> dict[str, dict[str, float]]:
     """Per geomaterial layer: its shear-wave speed, its longest element edge under the track and
     beside it, and the highest frequency each resolves (module docstring)."""
     h = element_edges(tmesh)
-    centre_y = tmesh.mesh.p[1, tmesh.mesh.t].mean(axis=0)
-    near = centre_y <= max(f.y1 for f in tmesh.geometry.sleepers) + 1e-9 if tmesh.geometry.sleepers else \
-        np.ones(h.size, dtype=bool)
+    near = under_track(tmesh)
     out = {}
     for layer in GEOMATERIALS:
         sel = tmesh.material_of_element == MATERIALS.index(layer)
@@ -67,13 +73,11 @@ def resolved_band_hz(site: Site, tmesh) -> float:
     docstring): the least c_s / (ELEMENTS_PER_WAVELENGTH h) of the geomaterial elements under
     the sleepers whose top lies less than ELEMENTS_PER_WAVELENGTH h below the ballast top."""
     h = element_edges(tmesh)
-    pts = tmesh.mesh.p[:, tmesh.mesh.t]
-    top, centre_y = pts[2].min(axis=0), pts[1].mean(axis=0)
-    near = centre_y <= max(f.y1 for f in tmesh.geometry.sleepers) + 1e-9 if tmesh.geometry.sleepers else True
+    top = tmesh.mesh.p[2, tmesh.mesh.t].min(axis=0)
+    reached = under_track(tmesh) & (top < ELEMENTS_PER_WAVELENGTH * h)
     limits = []
     for layer in GEOMATERIALS:
-        sel = (tmesh.material_of_element == MATERIALS.index(layer)) & near
-        sel &= top < ELEMENTS_PER_WAVELENGTH * h
+        sel = (tmesh.material_of_element == MATERIALS.index(layer)) & reached
         if sel.any():
             limits.append(shear_wave_speed(site, layer) / (ELEMENTS_PER_WAVELENGTH * float(h[sel].max())))
     return min(limits)

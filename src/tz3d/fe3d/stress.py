@@ -94,8 +94,8 @@ class StressTracker:
     reading of Eq. 14's 'stresses induced by the passing train'); p_ini, q_ini are those of the
     initial state (``initial_voigt``: the gravity state, by default with the layers' K0); q_max
     is the largest q of the combined state sigma_ini + (sigma(t) - sigma_gravity), which is what
-    Eq. 14's distance to the limit line needs: q_ini + q_am adds two norms of tensors that are
-    not aligned, and overstates it.
+    Eq. 14's distance to the limit line needs: q_ini + q_am adds the norms of two deviators,
+    which overstates it wherever they are not aligned.
     ``frame_steps`` keeps the nodal displacement increment at a few steps for renders.
     """
     def __init__(self, system, u_gravity: np.ndarray, frame_steps=()) -> None:

@@ -8,10 +8,12 @@ the increment over the gravity state) and the initial stresses p_ini, q_ini:
 The source writes q_ini + q_am where q_max stands here: the denominator is the distance
 (m p + s - q) / p_am of the most loaded state from the limit line q = s + m p. The deviatoric
 stress is a norm, and the norms of the initial and the train-induced deviators add only where
-the two are aligned; under a sleeper they are not (the gravity deviator is K0's, vertical, the
-train's turns with the wheel), so the sum overstated q and pushed elements onto the floor.
-q_max is the largest q of the combined tensor sigma_ini + (sigma(t) - sigma_gravity) over the
-pass-by (fe3d/stress.py), never more than q_ini + q_am.
+the two are aligned: the sum overstates q wherever the train's deviator turns away from the
+gravity state's (beside the sleepers, and as the wheel approaches and leaves). Under the track
+both are nearly vertical, so it changes little there (docs/assumptions.md: 64 % of the
+settlement at the floor against 65 %; what moves it is the initial K0). q_max is the largest q
+of the combined tensor sigma_ini + (sigma(t) - sigma_gravity) over the pass-by
+(fe3d/stress.py), never more than q_ini + q_am.
 
 and the settlement under a sleeper is the sum of eps1p_e H_e over its column (Eq. 15).
 Unit choices (docs/assumptions.md): s is read in kPa (printed as Pa in the source, which would

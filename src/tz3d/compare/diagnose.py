@@ -53,15 +53,16 @@ HINT_EVIDENCE = 0.5 * MIN_EVIDENCE  # a candidate below significance with this e
 # clears what its own kind reaches on no-effect bundles: SPREAD_MARGIN times the kind's largest
 # evidence on the spread-calibration nulls, rounded up to SPREAD_STEP, at least MIN_EVIDENCE
 # (workflows/acceptance.py::spread_thresholds_from_nulls on the 20 no-effect records of
-# docs/acceptance/2026-12-23-bands; tests/test_evidence.py holds this table to it). Frozen on
-# 2026-12-23 before its measurement set (acceptance.SPREAD_MEASUREMENT) was diagnosed
-# (docs/diagnosis.md).
+# docs/acceptance/2026-12-23-bands; tests/test_evidence.py holds this table to it). First frozen
+# on 2026-12-23 (beb4d33) before SPREAD_MEASUREMENT was diagnosed; changed the same day after a
+# seen case (a void took worn pads' place through the bands) so that only a periodic kind counts
+# by its frequency band, and frozen again before SPREAD_MEASUREMENT_2 (docs/diagnosis.md).
 SPREAD_MARGIN = 1.5
 SPREAD_STEP = 0.25
 SPREAD_MIN_NULLS = 10  # a kind fitted on fewer calibration nulls (a new kind, a user's) gets the largest threshold
 SPREAD_EVIDENCE = {
     "voided_sleepers": 2.5,
-    "under_sleeper_pads": 4.25,
+    "under_sleeper_pads": 3.75,
     "rail_irregularity": 1.0,
     "wheel_out_of_roundness": 1.0,
     "support_stiffness_variation": 2.75,
@@ -519,10 +520,13 @@ def judge(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
     shaving reaches on no-effect bundles.
     """
     levels = ev.discrepancy_levels(baseline.per_channel, fits)
-    windows = ev.cell_levels(baseline, fits)
+    cells = ev.cell_levels(baseline, fits)
+    windows = None if cells is None else {k: v for k, v in cells.items() if not ev.is_band(k)}
+    every = registered_kinds()
     for f in fits:
         f.error = math.sqrt(f.J_data / n_channels) if np.isfinite(f.J) else float("inf")
-        f.evidence = ev.evidence(baseline, f, levels, windows)
+        periodic = f.kind in every and every[f.kind].periodic  # only a periodic signature counts by its band
+        f.evidence = ev.evidence(baseline, f, levels, cells if periodic else windows)
         shares = {c: (j0 - f.per_channel[c]) / (j0 - levels[c]) for c, j0 in baseline.per_channel.items()
                   if c in f.per_channel and j0 - levels[c] > NOISE_FLOOR}
         f.best_share = max(shares.items(), key=lambda cs: cs[1], default=("", 0.0))

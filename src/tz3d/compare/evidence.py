@@ -86,6 +86,11 @@ def cell_misfits(channels, r: np.ndarray, size, windows: int = EVIDENCE_WINDOWS,
     return out
 
 
+def is_band(cell: str) -> bool:
+    """Whether a cell key ("id|f<b>" or "id|<w>") is a frequency band's."""
+    return cell.partition("|")[2].startswith(BAND_TAG)
+
+
 def band_energy(x: np.ndarray) -> np.ndarray:
     """The energy of ``x`` per bin of its one-sided spectrum, summing to sum(x^2) (Parseval)."""
     X = np.fft.rfft(x)
@@ -120,9 +125,9 @@ def channel_evidence(baseline, fit, levels: dict[str, float], windows: dict[str,
         return out
     by_split: dict[tuple[str, bool], list[float]] = {}  # (channel, band?) -> gains of its cells
     for k, level in windows.items():
-        c, _, cell = k.partition("|")
+        c = k.partition("|")[0]
         gain = (baseline.per_cell[k] - fit.per_cell.get(k, baseline.per_cell[k])) / level
-        by_split.setdefault((c, cell.startswith(BAND_TAG)), []).append(gain)
+        by_split.setdefault((c, is_band(k)), []).append(gain)
     for (c, _band), g in by_split.items():
         best = max(g)
         out[c] = max(out[c], best + sum(min(0.0, x) for x in g) - min(0.0, best))

@@ -229,6 +229,7 @@ class EffectKind:
     scan: Callable | None = None  # (ScreenContext) -> [(J, nuisance moves, Proposal)]: a kind's own screening
     refine_n: int = 2  # screened proposals refined
     repeatable: bool = False  # local: may occur twice (a second void elsewhere)
+    periodic: bool = False  # its signature is periodic: a time history may count by its best frequency band
     cost_rank: int = 99  # lower: costlier, scheduled first on Dask
     screened_by_default: bool = True  # in diagnose() without --kinds
     near: Callable[[dict, dict, float], bool] = lambda fitted, truth, spacing: True  # acceptance: at the truth's place

@@ -110,6 +110,14 @@ SPREAD_MEASUREMENT = tuple(Case(f"none-f{k}", (), 400 + k) for k in range(1, 11)
     Case("poly-m3", (_e(OOR, wheel=4, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 20, 4), amplitude_m=0.00011,
                         phase_rad=1.3),), 513),
 )
+# the rule changed after a seen case (only a periodic kind counts by its frequency band,
+# docs/diagnosis.md) and was frozen again with this fresh set, before it was diagnosed
+SPREAD_MEASUREMENT_2 = tuple(Case(f"none-g{k}", (), 450 + k) for k in range(1, 6)) + (
+    Case("poly-n1", (_e(OOR, wheel=2, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 19, 4), amplitude_m=0.00013,
+                        phase_rad=3.3),), 521),
+    Case("poly-n2", (_e(OOR, wheel=1, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 20, 4), amplitude_m=0.00012,
+                        phase_rad=0.7),), 522),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

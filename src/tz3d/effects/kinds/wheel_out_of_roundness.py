@@ -103,6 +103,6 @@ KIND = register(EffectKind(
     location=lambda p: f"wheel {p['wheel']}, {p['wavelength_m']:.3f} m",
     irregularity=irregularity, level="vehicle",
     in_3d="the wheel-rail contact penetration, as in 2D (the vehicle and contact code is shared)",
-    channels=("time_history",), scan=scan, cost_rank=1,
+    channels=("time_history",), scan=scan, cost_rank=1, periodic=True,
     near=lambda f, t, L: f["wheel"] == t["wheel"],
 ))

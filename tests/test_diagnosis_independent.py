@@ -12,7 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, judge_case, run_suite, table
+from tz3d.workflows.acceptance import (DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, SPREAD_MEASUREMENT_2, judge_case,
+                                      run_suite, table)
 
 pytestmark = pytest.mark.slow
 
@@ -20,7 +21,8 @@ pytestmark = pytest.mark.slow
 @functools.cache
 def records(which: str) -> list[dict]:
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
-    cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT}[which]
+    cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
+             "spread2": SPREAD_MEASUREMENT_2}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -63,11 +65,13 @@ def test_the_threshold_is_that_of_the_calibration_nulls():
     assert threshold_from_nulls(run_suite(folder, NULL_CALIBRATION)) == D.MIN_EVIDENCE
 
 
-def test_polygonal_wheels_spread_over_every_channel_are_found_and_significant():
-    """Issue 32, item 1, on the set frozen with the rule (acceptance.SPREAD_MEASUREMENT): three
-    polygonal wheels of 0.11-0.15 mm (orders 18-20, about 9 % of the moment peak) selected first,
-    on the right wheel; at most one false positive in its ten fresh no-effect bundles."""
-    recs = records("spread")
+@pytest.mark.parametrize("which", ["spread", "spread2"])
+def test_polygonal_wheels_spread_over_every_channel_are_found_and_significant(which):
+    """Issue 32, item 1, on the sets frozen with the rule (acceptance.SPREAD_MEASUREMENT and,
+    after the rule's change, SPREAD_MEASUREMENT_2): polygonal wheels of 0.11-0.15 mm (orders
+    18-20, about 9 % of the moment peak) selected first, on the right wheel; at most one false
+    positive among the no-effect bundles of the set."""
+    recs = records(which)
     for r in recs:
         j = judge_case(r)
         if r["truth"]:

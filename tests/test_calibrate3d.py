@@ -84,9 +84,7 @@ def test_calibration_recovers_three_perturbed_inputs(small, bundle):
     """Three inputs perturbed by -30 / +30 / -30 % from the nominal start come back within 5 %
     (a test of the optimiser and its gradient: the data are this model's own, by design; with
     12 frequencies instead of 30 the fit stops in a local minimum, Phi 0.22)."""
-    from tz3d.compare.calibrate3d import calibrate_3d
-
-    from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ
+    from tz3d.compare.calibrate3d import CALIBRATION_BAND_HZ, calibrate_3d
 
     truth = _truth(small)
     out = calibrate_3d(small.replace(solid3d={"mesh_size_m": 0.6}), bundle, names=FIT, band=CALIBRATION_BAND_HZ)

@@ -12,8 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.workflows.acceptance import (DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, SPREAD_MEASUREMENT_2, judge_case,
-                                      run_suite, table)
+from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, SPREAD_MEASUREMENT_2, judge_case, run_suite, table
 
 pytestmark = pytest.mark.slow
 

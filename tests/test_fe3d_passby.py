@@ -192,12 +192,13 @@ def test_contact_opens_over_a_void_and_closes_without_tension(small):
 
 def test_the_initial_state_holds_each_layer_at_rest(small):
     """Eq. 14's initial state: the gravity analysis with the horizontal stresses at
-    K0 = (1 - sin phi) OCR^sin phi (phi from m; jaky_k0: OCR 1), so that q_ini / p_ini = 3 (1 - K0) / (1 + 2 K0) in the confined soil far from the
-    track; the elastic state instead has nu / (1 - nu). The pass-by checkpoint follows the choice."""
+    K0 = (1 - sin phi) OCR^sin phi (phi from m; jaky_k0: OCR 1), so that
+    q_ini / p_ini = 3 (1 - K0) / (1 + 2 K0) in the confined soil far from the track; the elastic
+    state instead has nu / (1 - nu). The pass-by checkpoint follows the choice."""
     import dataclasses
 
-    from tz3d.params.solid import MATERIALS
     from tz3d import simulate
+    from tz3d.params.solid import MATERIALS
     from tz3d.settlement.stress_based import at_rest_k0, jaky_k0, passby_digest
     from tz3d.simulate import compute_static
 

@@ -11,7 +11,8 @@ in each channel in units of that level, each channel counted as one observation:
     E = sum_c e_c  +  (prior_baseline - prior_effect)  -  PENALTY_PER_PARAMETER * n_parameters
     e_c = (J_c,baseline - J_c,effect) / D_c                          (the whole record), or
     e_c = max_w g_c,w + sum_(v != w) min(0, g_c,v)    (its best time window), or
-    e_c = max_b g_c,b + sum_(a != b) min(0, g_c,a)    (its best frequency band), the largest,
+    e_c = max_b g_c,b + sum_(a != b) min(0, g_c,a)    (its best frequency band; a periodic
+                                                      kind only), the largest,
 
 with g_c,w = (J_c,w,baseline - J_c,w,effect) / D_c,w the gain in time window w of a time
 history (EVIDENCE_WINDOWS equal windows, each with its own level, found like D_c), and g_c,b
@@ -32,7 +33,9 @@ choosing the best of eight windows is in the no-effect bundles that calibrate th
 Why a band (2026-12-23): a periodic defect (a polygonal wheel) is local in frequency as a void
 is local in time. A 0.13 mm polygon of order 18 leaves 0.06-0.17 noise variances in each time
 history, spread over the record, but nearly all of it within 31 Hz of its 104 Hz, where the
-model-form error (quasi-static, below 20 Hz) is small.
+model-form error (quasi-static, below 20 Hz) is small. Only a kind whose signature is periodic
+(EffectKind.periodic) is given its bands (diagnose.judge passes the cells): counted by bands
+too, a void took worn rail pads' place in the plug-in example.
 
 Uncertainty: the Gauss-Newton covariance of a fit, each channel counted as one observation at
 its discrepancy level (a model-form residual is smooth, far from white).

@@ -25,6 +25,10 @@ import numpy as np
 from tz3d.compare.diagnose import (
     DIAGNOSIS_FIDELITY,
     MIN_CHANNEL_SHARE,
+    MIN_EVIDENCE,
+    SPREAD_MARGIN,
+    SPREAD_MIN_NULLS,
+    SPREAD_STEP,
     Fit,
     _typed,
     apply_diagnosis,
@@ -92,7 +96,8 @@ CASES = SINGLE + DOUBLE + NULL
 # (diagnose.MIN_EVIDENCE, by threshold_from_nulls); NULL then measures the false-positive rate
 NULL_CALIBRATION = tuple(Case(f"cal-none-{k}", (), 200 + k) for k in range(1, 11))
 # Issue 32, item 1 (2026-12-23): effects spread thin over many channels. The rule (the
-# evidence's frequency bands, compare/evidence.py, and diagnose.SPREAD_EVIDENCE) was designed on
+# evidence's frequency bands, then for every kind, compare/evidence.py, and
+# diagnose.SPREAD_EVIDENCE) was designed on
 # the 20 no-effect records of CASES and NULL_CALIBRATION and on SPREAD_DESIGN, and frozen with
 # SPREAD_MEASUREMENT (fresh seeds: ten no-effect bundles and three polygonal wheels of orders
 # 18-20 on a 0.92 m wheel, 0.11-0.15 mm) before any of those was diagnosed.
@@ -166,8 +171,6 @@ def spread_thresholds_from_nulls(records: list[dict]) -> dict[str, float]:
     to SPREAD_STEP, at least MIN_EVIDENCE. Each kind's own largest, not the top-ranked fit's: a
     kind that can bend to the model-form error everywhere (pads under every sleeper) reaches
     far more than one that must match a phase over the whole record (a wheel defect)."""
-    from tz3d.compare.diagnose import MIN_EVIDENCE, SPREAD_MARGIN, SPREAD_MIN_NULLS, SPREAD_STEP
-
     by_kind: dict[str, list[float]] = {}
     for rec in records:
         for f in first_round(rec)[1]:

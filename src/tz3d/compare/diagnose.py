@@ -219,13 +219,30 @@ def periodic_wavelengths(obj: Objective, site: Site, r: np.ndarray, n: int = 3) 
     return [v / p for p in peaks]
 
 
+def _combinations(basis: np.ndarray, r0: np.ndarray, jac: np.ndarray, log_factors: np.ndarray):
+    """A screener of linear combinations of ``basis``'s columns: ``screen(w, bounds)`` gives
+    what ``_screen_columns(basis @ w[:, None], r0, ...)`` gives, from one QR of [basis, jac,
+    r0]: every fit lies in their span, so it is solved on R's rows (thousands of fits of a
+    few hundred columns' combinations in seconds)."""
+    nb, nj = basis.shape[1], jac.shape[1]
+    R = np.linalg.qr(np.column_stack([basis, jac, r0]), mode="r")
+    Rb, Rj, Rr = R[:, :nb], R[:, nb:nb + nj], R[:, -1]
+
+    def screen(w: np.ndarray, bounds: tuple[float, float]):
+        return _screen_columns((Rb @ w)[:, None], Rr, Rj, log_factors, bounds)
+
+    return screen
+
+
 @dataclass(frozen=True)
 class ScreenContext:
     """What a kind's own screening (its registry entry's ``scan``) works with: the screening
     objective and the baseline model, the bundle, the baseline residual, ``columns(cols, r0,
     bounds)`` (the least misfit of r0 plus a bounded combination of response columns, the
-    nuisance factors profiled: J, coefficients, nuisance moves), the prior's share of J and
-    the number of nuisance factors."""
+    nuisance factors profiled: J, coefficients, nuisance moves), ``combinations(basis)`` (a
+    screener ``screen(w, bounds)`` of the single column ``basis @ w`` against r_base, the
+    same fit solved in the span of the basis), the prior's share of J and the number of
+    nuisance factors."""
     obj: Objective
     site: Site
     bundle: Bundle
@@ -233,6 +250,7 @@ class ScreenContext:
     columns: object
     prior0: float
     n_nuisance: int
+    combinations: object = None
 
     def periodic_wavelengths(self) -> list[float]:
         return periodic_wavelengths(self.obj, self.site, self.r_base)
@@ -251,7 +269,7 @@ class Screening:
     empty: Fit | None = None  # the kind cannot be fitted here (already in the model, invisible)
 
 
-SCREEN_CHUNK = 48  # proposals per screening task of a kind proposed by a list (rail dips: about 150)
+SCREEN_CHUNK = 48  # proposals per screening task of a kind proposed by a list (a user's kind may propose many)
 
 
 def _screen_setup(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacobian: np.ndarray,
@@ -285,7 +303,7 @@ def screen_kind(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jacob
             return _screen_columns(cols, r0, jac, lf0, bounds)
 
         ctx = ScreenContext(scr, base_site, bundle, r_base, columns, float(np.sum(prior_residual(lf0) ** 2)),
-                            lf0.size)
+                            lf0.size, lambda basis: _combinations(basis, r_base, jac, lf0))
         scanned = entry.scan(ctx)
         props = [p for _, _, p in scanned]
         screened = [(J, p.theta0, moves, k) for k, (J, moves, p) in enumerate(scanned)]
@@ -309,6 +327,8 @@ def chosen_proposals(sc: Screening, n_refine: int = 2) -> list[tuple]:
     extents, a dip's lengths), or others close to it when it has no family."""
     props, screened = sc.props, sc.screened
     n_refine = max(n_refine, get(sc.kind).refine_n)  # e.g. a spot's extents: three
+    if (distinct := get(sc.kind).distinct) is not None:
+        return distinct_modes(sc, n_refine, distinct)
     chosen = [screened[0]]
     family = props[screened[0][3]].family
     for cand in screened[1:]:
@@ -318,6 +338,32 @@ def chosen_proposals(sc: Screening, n_refine: int = 2) -> list[tuple]:
         close = cand[0] <= screened[0][0] + 0.2 * (sc.J_ref - screened[0][0]) + 1.0
         if same_family or (close and family is None):
             chosen.append(cand)  # another variant at the same place (e.g. the spot's extent)
+    return chosen
+
+
+MODE_GAIN_SHARE = 0.5  # a further mode is refined when its screening gain is at least this share of the best's
+
+
+def distinct_modes(sc: Screening, n: int, distinct) -> list[tuple]:
+    """The best screened proposal and, in order, the next ones that are a different mode from
+    every one chosen (the kind's ``distinct``: for a dip, the other sign or another place) and
+    gain at least MODE_GAIN_SHARE of the best's screening gain; at most ``n``. A refinement
+    from one mode ends in that mode: a dip centred past a sensor was refined into a bump
+    0.44 m away, the nearest minimum of the screening's best."""
+    def params(cand):
+        prop = sc.props[cand[3]]
+        return prop.build(np.clip(cand[1], prop.lower, prop.upper)).parameters
+
+    best = sc.screened[0]
+    chosen, chosen_params = [best], [params(best)]
+    floor = sc.J_ref - MODE_GAIN_SHARE * (sc.J_ref - best[0])
+    for cand in sc.screened[1:]:
+        if len(chosen) >= n or cand[0] > floor:
+            break
+        p = params(cand)
+        if all(distinct(p, q) for q in chosen_params):
+            chosen.append(cand)
+            chosen_params.append(p)
     return chosen
 
 
@@ -366,6 +412,9 @@ def refine_proposal(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, j
     return fit
 
 
+PLACES_LISTED = 12  # places_alike lists the labels of at most this many (the best first)
+
+
 def places_alike(sc: Screening, within: float = MIN_EVIDENCE) -> dict:
     """Where the data cannot tell the places of a local kind apart: the screened proposals
     whose screening misfit lies within ``within`` (noise variances, summed over channels) of
@@ -380,7 +429,7 @@ def places_alike(sc: Screening, within: float = MIN_EVIDENCE) -> dict:
     labels = list(dict.fromkeys(prop.label for prop, _ in near))
     if len(labels) < 2:
         return {}
-    out: dict = {"labels": labels, "within": float(within)}
+    out: dict = {"labels": labels[:PLACES_LISTED], "n_places": len(labels), "within": float(within)}
     effects = [prop.build(np.clip(theta, prop.lower, prop.upper)).parameters for prop, theta in near]
     if all("sleepers" in e for e in effects):
         out["sleepers"] = sorted({int(i) for e in effects for i in e["sleepers"]})
@@ -420,7 +469,7 @@ def fit_candidate(kind: str, site: Site, bundle: Bundle, baseline: Nuisance, jac
     """Fit one effect kind (with nuisance) to the bundle, in this process; ``jacobian`` is the
     baseline fit's; ``gated``: refine only past the screening gate (:func:`gated_out`).
     (fit_kinds does the same for several kinds with its steps spread over Dask.)"""
-    sc = screen_kind(kind, site, bundle, baseline, jacobian, fidelity)
+    sc = merge_screenings([screen_kind(kind, site, bundle, baseline, jacobian, fidelity)])  # sorted, best first
     if sc.empty is not None:
         return sc.empty
     if gated and (out := gated_out(sc)) is not None:

@@ -228,6 +228,9 @@ class EffectKind:
     propose: Callable | None = None  # (site, bundle) -> [Proposal]: screened one by one
     scan: Callable | None = None  # (ScreenContext) -> [(J, nuisance moves, Proposal)]: a kind's own screening
     refine_n: int = 2  # screened proposals refined
+    # (parameters, parameters) -> bool: two screened proposals are different modes of the misfit;
+    # given, the refinement starts from the best of up to refine_n modes, not the best's neighbours
+    distinct: Callable[[dict, dict], bool] | None = None
     repeatable: bool = False  # local: may occur twice (a second void elsewhere)
     periodic: bool = False  # its signature is periodic: a time history may count by its best frequency band
     cost_rank: int = 99  # lower: costlier, scheduled first on Dask

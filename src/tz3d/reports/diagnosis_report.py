@@ -51,7 +51,8 @@ def describe_places(alike: dict) -> str:
         where = f"x {alike['x_m'][0]:.2f}-{alike['x_m'][1]:.2f} m"
     else:
         where = "; ".join(alike["labels"])
-    return f"{where} ({len(alike['labels'])} places within {alike['within']:g} noise variances)"
+    n = alike.get("n_places", len(alike["labels"]))
+    return f"{where} ({n} places within {alike['within']:g} noise variances)"
 
 
 def ranking_row(k: int, f) -> str:

@@ -21,7 +21,7 @@ def test_a_dip_between_grid_points_keeps_ninety_percent_of_its_best_gain():
     lengths = np.array(R.DIP_LENGTHS_M)
     assert lengths[0] == pytest.approx(0.3) and lengths[-1] == pytest.approx(3.0)
     kept = []
-    for a, b in zip(lengths[:-1], lengths[1:]):
+    for a, b in zip(lengths[:-1], lengths[1:], strict=True):
         truth = R.dip_profile(x, 1.5 + R.DIP_CENTRE_STEP_M / 2, np.sqrt(a * b))
         best = 0.0
         for length in (a, b):

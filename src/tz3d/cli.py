@@ -15,6 +15,8 @@ from tz3d.params.models import model as model_entry
 from tz3d.params.models import model_names
 from tz3d.workflows.progress import Progress
 
+SYNTH_FORMS = ("same", "independent", "timoshenko", "3d")  # workflows.synth.FORMS (not imported: start-up time)
+
 
 def log(args: argparse.Namespace, msg: str) -> None:
     if not getattr(args, "quiet", False):
@@ -468,9 +470,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=noise_level, default=0.03,
                    help="noise level: fraction of each channel's range, in [0, 0.5] (default 0.03)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--form", choices=["same", "independent", "3d"], default="same",
+    p.add_argument("--form", choices=SYNTH_FORMS, default="same",
                    help="generating model: tz3d's own 2D model with white noise, one that differs in form "
                         "(finer rail, clamped ends, Rayleigh damping, unfitted parameters +-10 %%, non-white noise), "
+                        "'timoshenko': that one with a Timoshenko rail and a continuous top slab, "
                         "or the 3D model (solid3d.mesh_size_m) with that noise")
     p.add_argument("--force", action="store_true", help="replace an existing bundle folder")
     p.add_argument("--no-settlement", action="store_true", help="leave out the settlement channels (fast)")

@@ -90,6 +90,7 @@ class Rail:
     w_dof: np.ndarray
     theta_dof: np.ndarray
     bending_stiffness: float
+    shear_stiffness: float | None = None  # kappa G A of Timoshenko elements (the synthetic generator's other form)
 
     def shape(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Hermite shape functions at points x: (dofs (n,4), values (n,4)); fixed dofs get value 0."""
@@ -112,10 +113,15 @@ class Rail:
     def moment_matrix(self, x: np.ndarray, n_dof: int) -> sp.csr_matrix:
         """Rows giving the bending moment M = -EI w'' at points x (mean of both sides at a node).
 
-        Positive M is sagging (rail foot in tension) with w positive downward.
+        Positive M is sagging (rail foot in tension) with w positive downward. For Timoshenko
+        elements (shear parameter phi = 12 EI / (kappa G A h^2)) the moment is the element's end
+        moments interpolated linearly, -EI / (1 + phi) / h^2 times the coefficients below: with
+        phi = 0 exactly the Euler-Bernoulli curvature.
         """
         x = np.atleast_1d(np.asarray(x, dtype=float))
         h = self.node_x[1] - self.node_x[0]
+        phi = 0.0 if self.shear_stiffness is None else 12 * self.bending_stiffness / (self.shear_stiffness * h**2)
+        ei = self.bending_stiffness / (1 + phi)
         rows, cols, vals = [], [], []
         for r, xr in enumerate(x):
             s = (xr - self.node_x[0]) / h
@@ -126,13 +132,13 @@ class Rail:
                 e = int(np.floor(s))
                 parts = [(e, s - e)]
             for e, xi in parts:
-                c = (-6 + 12 * xi, h * (-4 + 6 * xi), 6 - 12 * xi, h * (-2 + 6 * xi))  # h^2 w''
+                c = (-6 + 12 * xi, h * (-4 - phi + 6 * xi), 6 - 12 * xi, h * (-2 + phi + 6 * xi))  # h^2 w''
                 d = (self.w_dof[e], self.theta_dof[e], self.w_dof[e + 1], self.theta_dof[e + 1])
                 for dof, coef in zip(d, c, strict=True):
                     if dof >= 0:
                         rows.append(r)
                         cols.append(dof)
-                        vals.append(-self.bending_stiffness * coef / h**2 / len(parts))
+                        vals.append(-ei * coef / h**2 / len(parts))
         return sp.csr_matrix((vals, (rows, cols)), shape=(x.size, n_dof))
 
 

@@ -74,20 +74,26 @@ def properties_2d(site: Site) -> Track2D:
     return table
 
 
-def assemble_track_2d(site: Site) -> TrackSystem:
-    """Build K, M, C, gravity load, rail, unilateral elements and probes of the 2D model."""
+def assemble_track_2d(site: Site, *, rail_shear_stiffness_n: float | None = None,
+                      continuous_top_slab: bool = False) -> TrackSystem:
+    """Build K, M, C, gravity load, rail, unilateral elements and probes of the 2D model.
+
+    The keywords make a model of another form, for the synthetic generator only (``synth
+    --form timoshenko``): a Timoshenko rail of that kappa G A, and the slab's top blocks joined
+    into one continuous beam; the model that fits data never uses them."""
     lay = build_layout(site)
     t = Triplets()
     h = lay.element_length
 
-    rw, rth = t.rail(site, lay, G)
+    rw, rth = t.rail(site, lay, G, rail_shear_stiffness_n)
 
     props = properties_2d(site)
     sl = props.sleeper
     ns = site.n_sleepers
     sleeper_dof = _ballasted_side(t, rw[lay.node_at(lay.sleeper_x[lay.sleeper > 0])], props)
     contact_top, ballast_dof = sleeper_dof["contact_top"], sleeper_dof["ballast"]
-    seat_block_dof = _slab_side(t, rw, lay, props, h, site.slab) if site.n_railseats > 0 else np.zeros(0, dtype=int)
+    seat_block_dof = _slab_side(t, rw, lay, props, h, site.slab, continuous_top_slab) if site.n_railseats > 0 \
+        else np.zeros(0, dtype=int)
 
     # rail ends (at midspan): slope fixed (symmetry), w too if clamped; reduce to free dofs
     n_full = t.n
@@ -104,7 +110,7 @@ def assemble_track_2d(site: Site) -> TrackSystem:
 
     uni = Unilateral(dof_top=index[contact_top], dof_bottom=index[ballast_dof], stiffness=sl["k_b"],
                      damping=sl["c_b"], gap=sl["gap"], sleeper=np.arange(1, ns + 1))
-    rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2)
+    rail = Rail(lay.node_x, index[rw], index[rth], site.rail.bending_stiffness_n_m2, rail_shear_stiffness_n)
     # lay.sleeper ascends (-Nr..-1, 1..Ns), and so do seat_x and seat_block_dof
     support_dof = np.concatenate([index[seat_block_dof], index[sleeper_dof["sleeper"]]])
     probes = Probes(
@@ -140,11 +146,13 @@ def _ballasted_side(t: Triplets, rail_w: np.ndarray, props: Track2D) -> dict[str
     return {"sleeper": sleeper_dof, "contact_top": contact_top, "ballast": ballast_dof}
 
 
-def _slab_side(t: Triplets, rw: np.ndarray, lay, props: Track2D, h: float, widths) -> np.ndarray:
+def _slab_side(t: Triplets, rw: np.ndarray, lay, props: Track2D, h: float, widths,
+               continuous: bool = False) -> np.ndarray:
     """The 3MB slab: rail pads at the rail seats onto non-interacting top-block beams, block
     pads node by node onto a continuous base-slab beam, a Winkler bed under the base slab.
     Returns the top-block deflection dof under each rail seat; ``widths``: the site's slab
-    section (the top-block and base-slab widths that turn bed moduli into springs)."""
+    section (the top-block and base-slab widths that turn bed moduli into springs);
+    ``continuous``: the top blocks joined into one beam (:func:`_continuous_top_slab`)."""
     blocks = props.block
     n_blocks = len(blocks["ei"])
     n_base = len(props.base["ei"])
@@ -156,17 +164,44 @@ def _slab_side(t: Triplets, rw: np.ndarray, lay, props: Track2D, h: float, width
     trib[[0, -1]] = h / 2
     t.spring(base[:, 0], np.full(slab_nodes.size, -1), props.bed["k_f"] * widths.base_slab_width_m * trib,
              props.bed["c_f"] * trib)
-    block_w_at_node = {}
-    for blk in range(n_blocks):
+    top = _continuous_top_slab if continuous else _top_blocks
+    block_w_at_node = top(t, base[:, 0], blocks, el_per_block, h, widths.top_block_width_m)
+    seat_nodes = lay.node_at(lay.sleeper_x[lay.sleeper < 0])
+    seat_block_dof = np.array([block_w_at_node[int(n)] for n in seat_nodes])
+    t.spring(rw[seat_nodes], seat_block_dof, props.railseat["k_rp"], props.railseat["c_rp"])
+    return seat_block_dof
+
+
+def _top_blocks(t: Triplets, base_w: np.ndarray, blocks: dict, el_per_block: int, h: float,
+                width: float) -> dict[int, int]:
+    """The non-interacting top blocks, each a beam on its block pads (tributary lengths) onto the
+    base slab. Returns the block deflection dof at each slab node (the first block's where two
+    blocks meet)."""
+    block_w_at_node: dict[int, int] = {}
+    for blk in range(len(blocks["ei"])):
         nodes = blk * el_per_block + np.arange(el_per_block + 1)
         d = t.new_dofs(2 * nodes.size).reshape(-1, 2)
         t.beam_chain(d[:, 0], d[:, 1], blocks["ei"][blk], blocks["m"][blk], h, G)
         tb = np.full(nodes.size, h)
         tb[[0, -1]] = h / 2
-        t.spring(d[:, 0], base[nodes, 0], blocks["k_bp"][blk] * widths.top_block_width_m * tb, blocks["c_bp"][blk] * tb)
+        t.spring(d[:, 0], base_w[nodes], blocks["k_bp"][blk] * width * tb, blocks["c_bp"][blk] * tb)
         for k, n in enumerate(nodes):
-            block_w_at_node.setdefault(int(n), d[k, 0])
-    seat_nodes = lay.node_at(lay.sleeper_x[lay.sleeper < 0])
-    seat_block_dof = np.array([block_w_at_node[int(n)] for n in seat_nodes])
-    t.spring(rw[seat_nodes], seat_block_dof, props.railseat["k_rp"], props.railseat["c_rp"])
-    return seat_block_dof
+            block_w_at_node.setdefault(int(n), int(d[k, 0]))
+    return block_w_at_node
+
+
+def _continuous_top_slab(t: Triplets, base_w: np.ndarray, blocks: dict, el_per_block: int, h: float,
+                         width: float) -> dict[int, int]:
+    """A continuous top slab instead of non-interacting blocks: one beam over every slab node
+    with each block's bending stiffness and mass on its elements, and its block pads lumped to
+    the nodes by tributary length. Returns the top slab's deflection dof at each slab node."""
+    n_el = base_w.size - 1
+    nodes = t.new_dofs(2 * base_w.size).reshape(-1, 2)
+    per_el = {key: np.repeat(blocks[key], el_per_block)[:n_el] for key in ("ei", "m", "k_bp", "c_bp")}
+    t.beam_chain(nodes[:, 0], nodes[:, 1], per_el["ei"], per_el["m"], h, G)
+    k_node, c_node = np.zeros(base_w.size), np.zeros(base_w.size)
+    for out, key in ((k_node, "k_bp"), (c_node, "c_bp")):
+        out[:-1] += per_el[key] * h / 2
+        out[1:] += per_el[key] * h / 2
+    t.spring(nodes[:, 0], base_w, k_node * width, c_node)
+    return {i: int(d) for i, d in enumerate(nodes[:, 0])}

@@ -1,5 +1,6 @@
-"""Element matrices of the 2D model (Euler-Bernoulli beams, discrete spring-dampers), and the
-parts both assemblers share: the rail beam, its end conditions and the reduction to free dofs."""
+"""Element matrices of the 2D model (Euler-Bernoulli beams, discrete spring-dampers; Timoshenko
+beams for the synthetic generator's other form), and the parts both assemblers share: the rail
+beam, its end conditions and the reduction to free dofs."""
 
 from __future__ import annotations
 
@@ -13,6 +14,19 @@ def beam_stiffness(ei: float, h: float) -> np.ndarray:
         [6 * h, 4 * h**2, -6 * h, 2 * h**2],
         [-12, -6 * h, 12, -6 * h],
         [6 * h, 2 * h**2, -6 * h, 4 * h**2],
+    ])
+
+
+def timoshenko_stiffness(ei: float, shear_stiffness: float, h: float) -> np.ndarray:
+    """Timoshenko element stiffness for dofs (w1, theta1, w2, theta2), shear parameter
+    phi = 12 EI / (kappa G A h^2) (the exact two-node element of a shear-flexible beam, e.g.
+    Przemieniecki, Theory of Matrix Structural Analysis, 1968); phi = 0 is beam_stiffness."""
+    phi = 12 * ei / (shear_stiffness * h**2)
+    return ei / ((1 + phi) * h**3) * np.array([
+        [12, 6 * h, -12, 6 * h],
+        [6 * h, (4 + phi) * h**2, -6 * h, (2 - phi) * h**2],
+        [-12, -6 * h, 12, -6 * h],
+        [6 * h, (2 - phi) * h**2, -6 * h, (4 + phi) * h**2],
     ])
 
 
@@ -46,15 +60,25 @@ class Triplets:
         self.n += count
         return out
 
-    def beam_chain(self, w: np.ndarray, th: np.ndarray, ei, m, h: float, g: float) -> None:
+    def beam_chain(self, w: np.ndarray, th: np.ndarray, ei, m, h: float, g: float,
+                   shear_stiffness: float | None = None) -> None:
         """A chain of beam elements of length h over consecutive nodes; ``ei`` and ``m`` one value
-        for all or one per element."""
+        for all or one per element; Timoshenko elements of that kappa G A when ``shear_stiffness``
+        is given (with the Hermite beams' consistent mass: a rail's rotary inertia is negligible)."""
         d = np.stack([w[:-1], th[:-1], w[1:], th[1:]], axis=1)  # (elements, 4), element by element
         if d.size == 0:
             return
         rows = np.repeat(d, 4, axis=1).ravel()  # the entries in the order of one block per element
         cols = np.tile(d, (1, 4)).ravel()
         n_el = d.shape[0]
+        if shear_stiffness is not None:
+            ei = np.broadcast_to(np.asarray(ei, dtype=float), (n_el,))
+            m = np.broadcast_to(np.asarray(m, dtype=float), (n_el,))
+            self.k.append((rows, cols, np.concatenate([timoshenko_stiffness(e, shear_stiffness, h).ravel()
+                                                       for e in ei])))
+            self.m.append((rows, cols, np.outer(m, beam_mass(1.0, h).ravel()).ravel()))
+            self.load.append((d.ravel(), np.outer(m, beam_gravity(1.0, h, g)).ravel()))
+            return
         if np.ndim(ei) == 0 and np.ndim(m) == 0:
             ke, me, fe = beam_stiffness(ei, h), beam_mass(m, h), beam_gravity(m, h, g)
             self.k.append((rows, cols, np.tile(ke.ravel(), n_el)))
@@ -85,12 +109,12 @@ class Triplets:
         self.m.append((a, a, m))
         self.load.append((a, m * g))
 
-    def rail(self, site, lay, g: float) -> tuple[np.ndarray, np.ndarray]:
+    def rail(self, site, lay, g: float, shear_stiffness: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The rail: an Euler-Bernoulli beam chain over the layout's rail nodes (the same in both
-        models). Returns its deflection and slope dofs."""
+        models; Timoshenko with ``shear_stiffness``). Returns its deflection and slope dofs."""
         dofs = self.new_dofs(2 * lay.n_nodes).reshape(lay.n_nodes, 2)
         self.beam_chain(dofs[:, 0], dofs[:, 1], site.rail.bending_stiffness_n_m2, site.rail.mass_per_length_kg_per_m,
-                        lay.element_length, g)
+                        lay.element_length, g, shear_stiffness)
         return dofs[:, 0], dofs[:, 1]
 
     def load_vector(self, f: np.ndarray | None = None) -> np.ndarray:

@@ -123,6 +123,22 @@ SPREAD_MEASUREMENT_2 = tuple(Case(f"none-g{k}", (), 450 + k) for k in range(1, 6
     Case("poly-n2", (_e(OOR, wheel=1, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 20, 4), amplitude_m=0.00012,
                         phase_rad=0.7),), 522),
 )
+# Issue 32, item 2 (2026-12-24): dips between the sensors. The dip screening (every dip of
+# 0.3-3 m anywhere in the sensed span, from basis runs) and the refinement from several modes
+# (diagnose.distinct_modes) were designed on seen cases (dip-6.47, dip-2.95,
+# soft-10-12+dip-4.1 and two design bundles of 2026-12-24); the thresholds recomputed on the 20
+# no-effect records with the dip kind refitted; then frozen with this fresh set (sensors at
+# x 0.9, 2.7, 6.3 and 11.7 m), before any of it was diagnosed. Magnitudes chosen visible
+# (``visibility``: at least 1.7 noise variances in one channel, nominal model).
+DIP_MEASUREMENT = tuple(Case(f"none-h{k}", (), 610 + k) for k in range(1, 4)) + (
+    Case("dip-m1", (_e("rail_irregularity", center_x_m=1.8, length_m=0.5, depth_m=0.0025),), 601),
+    Case("bump-m2", (_e("rail_irregularity", center_x_m=4.5, length_m=0.45, depth_m=-0.003),), 602),
+    Case("bump-m3", (_e("rail_irregularity", center_x_m=9.0, length_m=0.6, depth_m=-0.004),), 603),
+    Case("dip-m4", (_e("rail_irregularity", center_x_m=3.6, length_m=0.8, depth_m=0.003),), 604),
+    Case("dip-m5", (_e("rail_irregularity", center_x_m=7.8, length_m=1.0, depth_m=0.0035),), 605),
+    Case("void-s5+bump-m6", (_e("voided_sleepers", sleepers=(5,), gaps_m=(0.0013,)),
+                             _e("rail_irregularity", center_x_m=9.3, length_m=0.6, depth_m=-0.004)), 606),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

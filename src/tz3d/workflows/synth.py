@@ -3,7 +3,7 @@ does (no "inverse crime"): nominal parameters perturbed within their uncertainty
 step, an arbitrary time origin, spread bands and noise. The hidden effects and the
 perturbations go to ``truth.toml`` (for tests only).
 
-Two forms of the generating model:
+The forms of the generating model:
 
 - ``form="same"``: tz3d's 2D model itself, white noise (quick checks of the machinery);
 - ``form="independent"`` (the acceptance suite): a 2D model that differs in *form* from the one
@@ -14,6 +14,9 @@ Two forms of the generating model:
   coloured noise, a slow drift, a sensor zero offset and a few outliers in time histories;
   frequency-correlated errors, more scatter where the coherence is low, and outliers in
   receptances;
+- ``form="timoshenko"``: the independent form with a model that differs further: a Timoshenko
+  rail (shear-flexible, kappa G A of a UIC60 rail) and the slab's top blocks joined into one
+  continuous slab beam;
 - ``form="3d"``: the 3D solid-FE model (mesh ``solid3d.mesh_size_m``, its own time step) with
   the independent form's noise: data for the 3D stage of a diagnosis (``diagnose --model 3d``)
   and a 2D diagnosis that must work across model forms (settlement channels, if asked for,
@@ -55,7 +58,9 @@ UNFITTED_SPREAD = 0.1
 INDEPENDENT_FORM = {"layout": {"elements_per_bay": 8, "rail_end_condition": "clamped"},
                     "analysis": {"newmark_beta": 0.3025, "newmark_gamma": 0.6}}
 RAYLEIGH_BETA_S = 2e-5  # stiffness-proportional damping added to C (zeta = pi f beta: 0.6 % at 100 Hz)
-FORMS = ("same", "independent", "3d")
+# the Timoshenko form's rail: kappa G A of a UIC60 rail (A 7.69e-3 m^2, G 80.8 GPa, kappa 0.4)
+RAIL_SHEAR_STIFFNESS_N = 0.4 * 80.8e9 * 7.69e-3
+FORMS = ("same", "independent", "timoshenko", "3d")
 
 
 @dataclass(frozen=True)
@@ -100,12 +105,14 @@ def perturbed(site: Site, rng: np.random.Generator, spread: float,
     return site.replace(**changes), factors
 
 
-def independent_system(site: Site):
+def independent_system(site: Site, timoshenko: bool = False):
     """The independent form's 2D track system: finer rail, clamped ends (from the site) and
-    stiffness-proportional Rayleigh damping added to the discrete dampers."""
+    stiffness-proportional Rayleigh damping added to the discrete dampers; ``timoshenko``: a
+    Timoshenko rail and a continuous top slab as well (the Timoshenko form)."""
     import dataclasses
 
-    system = assemble_track_2d(site)
+    system = assemble_track_2d(site, rail_shear_stiffness_n=RAIL_SHEAR_STIFFNESS_N if timoshenko else None,
+                               continuous_top_slab=timoshenko)
     return dataclasses.replace(system, C=(system.C + RAYLEIGH_BETA_S * system.K).tocsc())
 
 
@@ -168,12 +175,12 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     ``replace``, files of an earlier bundle there that this one does not write are removed."""
     if form not in FORMS:
         raise ValueError(f"form {form!r}: allowed {', '.join(FORMS)}")
-    independent = form in ("independent", "3d")  # the 3d form: the independent form's noise
+    independent = form != "same"  # the other forms: the independent form's noise
     rng = np.random.default_rng(seed)
     channels = default_channels() if channels is None else channels
     truth_site, factors = perturbed(site, rng, parameter_spread)
     unfitted: dict[str, float] = {}
-    if form == "independent":
+    if form in ("independent", "timoshenko"):
         truth_site, unfitted = perturbed(truth_site.replace(**INDEPENDENT_FORM), rng, UNFITTED_SPREAD, UNFITTED)
     truth_site = truth_site.with_effects(*effects)
     model = "3d" if form == "3d" else "2d"
@@ -182,7 +189,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
         dt = truth_site.solid3d.time_step_s  # the 3D model's own step; sampled at least that coarsely
         sample_dt = max(sample_dt, dt)
     else:
-        system = independent_system(truth_site) if independent else None
+        system = independent_system(truth_site, form == "timoshenko") if independent else None
     out = Path(out)
     files: dict[str, bytes] = {}
     tables = []

@@ -89,3 +89,28 @@ def test_modes_are_distinct_by_sign_or_place():
     assert R.distinct(a, {**a, "depth_m": -0.001})
     assert R.distinct(a, {**a, "center_x_m": 7.2, "length_m": 0.5, "depth_m": -0.002})
     assert isinstance(R.dip(1.0, 0.5, 1e-3), Effect)
+
+
+def test_the_thresholds_hold_with_the_dips_refitted_on_the_no_effect_records():
+    """The 20 no-effect records with the rail dip refitted by this screening (docs/acceptance/
+    2026-12-24-dips; everything else as recorded): the rules give today's MIN_EVIDENCE and
+    SPREAD_EVIDENCE (the dip's best evidence on them: 0.23), and on the three seen dip cases the
+    refit ends where the old screening's did."""
+    import json
+    from pathlib import Path
+
+    from tz3d.workflows.acceptance import CASES, NULL_CALIBRATION, first_round, spread_thresholds_from_nulls, \
+        threshold_from_nulls
+
+    folder = Path(__file__).parents[1] / "docs" / "acceptance" / "2026-12-24-dips"
+    nulls = [c.name for c in CASES + NULL_CALIBRATION if not c.effects]
+    recs = [json.loads((folder / f"{n}.json").read_text()) for n in nulls]
+    assert len(recs) == 20 and all(r["dip_refit"]["commit"] == "63893a5" for r in recs)
+    assert D.SPREAD_EVIDENCE == spread_thresholds_from_nulls(recs)
+    assert D.MIN_EVIDENCE == threshold_from_nulls(recs[10:]) == threshold_from_nulls(recs)
+    dip = [f for r in recs for f in first_round(r)[1] if f.kind == "rail_irregularity"]
+    assert len(dip) == 20 and max(f.evidence for f in dip) < 0.25
+    for name in ("dip-2.95", "dip-6.47", "soft-10-12+dip-4.1"):
+        rec = json.loads((folder / f"{name}.json").read_text())
+        new = next(f for f in rec["diagnosis"]["fits"] if f["kind"] == "rail_irregularity" and not f.get("given"))
+        assert new["J"] == pytest.approx(rec["dip_refit"]["old"]["J"], abs=0.01)

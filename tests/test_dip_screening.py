@@ -99,8 +99,7 @@ def test_the_thresholds_hold_with_the_dips_refitted_on_the_no_effect_records():
     import json
     from pathlib import Path
 
-    from tz3d.workflows.acceptance import CASES, NULL_CALIBRATION, first_round, spread_thresholds_from_nulls, \
-        threshold_from_nulls
+    from tz3d.workflows.acceptance import CASES, NULL_CALIBRATION, first_round, spread_thresholds_from_nulls, threshold_from_nulls
 
     folder = Path(__file__).parents[1] / "docs" / "acceptance" / "2026-12-24-dips"
     nulls = [c.name for c in CASES + NULL_CALIBRATION if not c.effects]

@@ -59,6 +59,7 @@ class Case:
     effects: tuple[tuple[str, dict], ...]
     seed: int
     site_changes: dict = field(default_factory=dict)
+    form: str = "independent"  # synthesize's generating form
 
 
 def _e(kind: str, **p) -> tuple[str, dict]:
@@ -138,6 +139,17 @@ DIP_MEASUREMENT = tuple(Case(f"none-h{k}", (), 610 + k) for k in range(1, 4)) + 
     Case("dip-m5", (_e("rail_irregularity", center_x_m=7.8, length_m=1.0, depth_m=0.0035),), 605),
     Case("void-s5+bump-m6", (_e("voided_sleepers", sleepers=(5,), gaps_m=(0.0013,)),
                              _e("rail_irregularity", center_x_m=9.3, length_m=0.6, depth_m=-0.004)), 606),
+)
+# Issue 32, item 6 (2026-12-24): data of a form that differs more, the Timoshenko form
+# (synthesize(form="timoshenko"): a Timoshenko rail and a continuous top slab besides the
+# independent form's differences). Frozen with the rules of DIP_MEASUREMENT, before any of
+# it was diagnosed; the 3D form is not in it (one 3D bundle costs a 3D pass-by and receptances).
+TIMOSHENKO_FORM = tuple(Case(f"none-t{k}", (), 700 + k, form="timoshenko") for k in range(1, 4)) + (
+    Case("poly-t1", (_e(OOR, wheel=2, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 19, 4), amplitude_m=0.00013,
+                        phase_rad=1.9),), 711, form="timoshenko"),
+    Case("bump-t2", (_e("rail_irregularity", center_x_m=4.2, length_m=0.5, depth_m=-0.003),), 712, form="timoshenko"),
+    Case("wedge-t3", (_e("stiffness_transition_wedge", factor=2.0, length_m=4.5),), 713, form="timoshenko"),
+    Case("soft-t4", (_e("support_stiffness_variation", sleepers=(13, 14, 15), factor=0.5),), 714, form="timoshenko"),
 )
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
@@ -231,7 +243,7 @@ def case_bundle(case: Case, folder: Path) -> tuple:
     if not (path / "bundle.toml").exists():
         channels = [c for c in default_channels() if channel_kind(c.kind).fitted]
         path = synthesize(site, [Effect(k, p) for k, p in case.effects], path, seed=case.seed, channels=channels,
-                          form="independent", noise=0.03)
+                          form=case.form, noise=0.03)
     return site, path
 
 

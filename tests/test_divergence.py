@@ -82,19 +82,21 @@ def test_the_soft_slab_passby_runs_with_generalised_alpha(tmp_path, capsys):
     assert (out / "result.nc").is_file()
 
 
-def test_steps_with_an_unsettled_contact_state_are_counted_and_warned_of():
-    """The contact state is kept after MAX_STATE_SWEEPS when it cycles between neighbours; the
-    steps are counted in the result (the default pass-by: about 1 in 4 000) and more than 1 %
-    of them is a warning."""
+def test_a_cycling_contact_state_is_held_at_the_gap_and_what_still_cycles_is_warned_of():
+    """Where the state cycles between neighbours (a gap closing with speed: the damper's jump),
+    the disagreeing elements are held at their gap: the default pass-by, which kept one such
+    state unsettled in 4 404 steps, now settles every step, with the element held at its gap in
+    one. A state that still does not settle is counted in the result, and more than 1 % of the
+    steps is a warning."""
     from tz3d.reports.runs import plausibility
     from tz3d.simulate import simulate_passby
 
     site = default_site()
     ds = simulate_passby(site)  # its own step, 0.5 ms
-    assert 0 <= ds.attrs["unsettled_contact_steps"] <= 0.01 * ds.attrs["steps"]
+    assert ds.attrs["unsettled_contact_steps"] == 0 and ds.attrs["held_contact_steps"] >= 1
     assert not any("did not settle" in w for w in plausibility(ds, site))
     ds.attrs["unsettled_contact_steps"] = ds.attrs["steps"] // 10
-    assert any("did not settle within 12 sweeps" in w for w in plausibility(ds, site))
+    assert any("did not settle within 24 sweeps" in w for w in plausibility(ds, site))
 
 
 def test_a_fit_candidate_whose_passby_diverges_is_a_bad_fit_not_a_crash(tmp_path, monkeypatch):

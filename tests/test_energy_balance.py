@@ -70,8 +70,9 @@ def balances():
 
 def test_input_work_is_stored_or_dissipated_within_one_percent(balances):
     """The voided sleepers open and close under every wheel (125 switches). Measured at 1 ms:
-    input 200.62 J, stored 86.59 J, dissipated 114.02 J, left over 0.0079 J (4e-5 of the input,
-    7e-5 of the dissipation; at 0.5 ms 0.0061 J, over the whole pass-by 0.012 J of 2 512.6 J)."""
+    input 200.62 J, stored 86.59 J, dissipated 114.02 J, left over 0.0080 J (4e-5 of the input,
+    7e-5 of the dissipation; at 0.5 ms 0.0061 J, over the whole pass-by 0.012 J of 2 512.6 J).
+    What an element held at its gap absorbs (Stepper.sweep: a plastic impact) is in it."""
     r = balances[1.0]
     assert r["switches"] > 50
     assert abs(r["residual"]) < 0.01 * abs(r["input"])
@@ -80,7 +81,7 @@ def test_input_work_is_stored_or_dissipated_within_one_percent(balances):
 
 def test_generalised_alpha_loses_a_little_more_and_never_gains(balances):
     """rho_inf = 0.8 dissipates the stiff modes numerically: the energy left over grows (measured
-    0.0079 -> 0.0131 J at 1 ms) and stays far below the dampers' share."""
+    0.0080 -> 0.0131 J at 1 ms) and stays far below the dampers' share."""
     newmark, alpha = balances[1.0], balances[0.8]
     assert alpha["residual"] > newmark["residual"] > 0
     assert alpha["residual"] < 1e-3 * alpha["dissipated"]

@@ -129,6 +129,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         dt_s=dt, travel_m=x_start - x_end, speed_m_per_s=site.vehicle.speed_m_per_s,
         axle_load_kg=site.vehicle.axle_load_kg, site_name=site.name,
         newton_iterations=h.newton_iterations, unsettled_contact_steps=h.unsettled_contact_steps,
+        held_contact_steps=h.held_contact_steps,
         solver_wall_time_s=h.wall_time_s,
         step_loop_wall_time_s=h.step_loop_wall_time_s,
         initial_state="static equilibrium under gravity with the vehicle at its start position",

@@ -28,7 +28,7 @@ def passby_summary(ds: xr.Dataset) -> dict:
 
 MAX_SLEEPER_DISPLACEMENT_M = 0.05  # a train-induced sleeper displacement past this is no track
 MAX_CONTACT_LOSS_S = 0.01  # a wheel off the rail for longer than this: the run is not a pass-by
-MAX_UNSETTLED_SHARE = 0.01  # steps whose contact state was kept unsettled (the default 2D pass-by: 1 of 4 404)
+MAX_UNSETTLED_SHARE = 0.01  # steps whose contact state was kept unsettled (none in the default 2D pass-by)
 
 
 def likely_cause(site) -> str:
@@ -62,7 +62,7 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
                    f"{MAX_SLEEPER_DISPLACEMENT_M * 1e3:.0f} mm); likely cause: {likely_cause(site)}")
     unsettled, steps = int(ds.attrs.get("unsettled_contact_steps", 0)), int(ds.attrs.get("steps", 0)) or 1
     if unsettled > MAX_UNSETTLED_SHARE * steps:  # one or two steps cycling between neighbouring states is usual
-        out.append(f"the contact state did not settle within {MAX_STATE_SWEEPS} sweeps in {unsettled} of "
+        out.append(f"the contact state did not settle within {2 * MAX_STATE_SWEEPS} sweeps in {unsettled} of "
                    f"{steps} steps and was kept as it was (contact chatter; "
                    "analysis.spectral_radius_infinity < 1 damps the modes that feed it)")
     dt = float(ds.attrs.get("dt_s", 0.0)) or 1.0

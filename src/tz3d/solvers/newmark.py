@@ -28,7 +28,7 @@ from tz3d.solvers.static import rail_point_load, solve_static
 from tz3d.system import TrackSystem
 from tz3d.vehicle import Irregularity, VehicleModel
 
-MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before the state is kept
+MAX_STATE_SWEEPS = 12  # contact-state sweeps per step before cycling elements are held at their gap (as many again)
 DIVERGED_DISPLACEMENT_M = 0.5  # a track displacement past this (ten times the plausibility warning's): diverged
 CHATTER_SHARE = 0.5  # an element that opened or closed in more than this share of the recent steps chatters
 EAGER_CONTACT_COLUMNS = 400  # up to this many unilateral elements, all their columns are computed at once
@@ -107,7 +107,8 @@ class PassbyHistory:
     newton_iterations: int
     wall_time_s: float
     step_loop_wall_time_s: float = float("nan")  # the time steps alone, without the set-up before them
-    unsettled_contact_steps: int = 0  # steps whose contact state still disagreed after MAX_STATE_SWEEPS (kept)
+    unsettled_contact_steps: int = 0  # steps whose contact state still disagreed after 2 MAX_STATE_SWEEPS (kept)
+    held_contact_steps: int = 0  # steps with an element held at its gap (Stepper.sweep)
 
 
 def free_vibration_energy(system: TrackSystem, u0: np.ndarray, dt: float, steps: int, beta: float = 0.25,
@@ -306,7 +307,7 @@ def _integrate(system: TrackSystem, vehicle: VehicleModel, irr: Irregularity, *,
     obs, acc_hist = rec.observed()
     t_end = _time.perf_counter()
     return PassbyHistory(st.times, st.wx, obs, acc_hist, rec.d_hist, rec.v_hist, rec.F_hist, rec.q_hist,
-                         st.total_iter, t_end - t0, t_end - t_loop, st.unsettled)
+                         st.total_iter, t_end - t0, t_end - t_loop, st.unsettled, st.held_steps)
 
 
 class PassbyDiverged(RuntimeError):
@@ -363,9 +364,9 @@ class Stepper:
     2. :meth:`wheels`: the rail under the wheels, per unit wheel force (W) and per unit
        contact correction (V), and the wheel-rail penetration of the linear state;
     3. :meth:`sweep`: the contact state of the unilateral elements, swept until it agrees
-       with the displacements it gives; for each state the open elements' corrections are
-       eliminated (:meth:`condense_open`) and Newton runs on the four wheel forces
-       (:meth:`wheel_newton`);
+       with the displacements it gives (elements that cycle held at their gap); for each state
+       the open and held elements' corrections are eliminated (:meth:`condense_open`) and
+       Newton runs on the four wheel forces (:meth:`wheel_newton`);
     4. :meth:`advance`: u, v, a of the track, the vehicle and the unilateral elements, and
        with generalised-alpha the next step's history loads (:meth:`history_load`).
 
@@ -425,6 +426,7 @@ class Stepper:
         self.GBR_T = self.GR_T[:, self.top] - np.where(self.bot >= 0, self.GR_T[:, np.maximum(self.bot, 0)], 0.0)
         self.total_iter = 0
         self.unsettled = 0  # steps whose contact state did not settle within MAX_STATE_SWEEPS
+        self.held_steps = 0  # steps with an element held at its gap (Stepper.sweep)
         self.tol2 = (1e-9 * vehicle.wheel_load_n) ** 2
         self.progress_every = 200 if system.banded else 5
 
@@ -538,17 +540,23 @@ class Stepper:
 
     def sweep(self, k: int, u_lin: np.ndarray, W: np.ndarray, V: np.ndarray, delta_lin: np.ndarray) -> np.ndarray:
         """The contact state of the unilateral elements, swept until the displacements it gives
-        agree with it (at most MAX_STATE_SWEEPS: the damper makes the force jump where a gap
-        closes with speed, and the state can then cycle between two neighbours; the last is
-        kept). Sets F, the open set and its corrections; returns every element's d = B^T u_new."""
+        agree with it. Where a gap closes with speed the damper makes the force jump (c d' > 0
+        at d = gap), and the state can cycle between two neighbours: closed, the damper pushes
+        the element open; open, it closes again. No state of the law is consistent then, and
+        the solution lies on the gap. After MAX_STATE_SWEEPS the elements that disagree are
+        held there for the step (d = gap, the force whatever stops them: a plastic impact),
+        and released if that force pulls. Another MAX_STATE_SWEEPS without agreement is
+        counted (``unsettled``) and the last state kept. Sets F, the open (and held) set and
+        its corrections; returns every element's d = B^T u_new."""
         a1 = self.a[1]
         kb, cb, gap = self.kb, self.cb, self.gap
         d_lin = u_lin[self.top] - u_lin[self.bot] if self.all_bot else self.BT @ u_lin
         vel_const = -a1 * self.d_cur - self.a[4] * self.dv_cur - self.a[5] * self.da_cur  # d' = a1 d + vel_const
         A_DW = self.Dv + W
         active = self.active
-        for outer in range(MAX_STATE_SWEEPS):
-            dl, A_eff, r0, R1 = self.condense_open(active, V, d_lin, vel_const, delta_lin, A_DW)
+        held = np.zeros(kb.size, dtype=bool)  # elements held at their gap in this step (see below)
+        for outer in range(2 * MAX_STATE_SWEEPS):
+            dl, A_eff, r0, R1 = self.condense_open(active, V, d_lin, vel_const, delta_lin, A_DW, held[active])
             self.F = self.wheel_newton(k, dl, A_eff, self.F)
             if active.size:
                 r_act = r0 + R1 @ self.F
@@ -557,24 +565,38 @@ class Stepper:
                 r_act = np.zeros(0)
                 d_all = d_lin + V.T @ self.F
             closed_all = contact_closed(d_all, a1 * d_all + vel_const, kb, cb, gap)
-            outside = np.ones(kb.size, dtype=bool)
-            outside[active] = False
-            if not closed_all[active].any() and bool(closed_all[outside].all()):
+            is_open = np.zeros(kb.size, dtype=bool)
+            is_open[active] = True
+            is_open &= ~held
+            # a held element carries c d' + r (its correction r keeps d at the gap): compressive, or it opens
+            push = np.zeros(kb.size)
+            push[active] = cb[active] * (a1 * d_all[active] + vel_const[active]) + r_act
+            free = ~held
+            if not (closed_all & is_open).any() and bool(closed_all[free & ~is_open].all()) \
+                    and bool((push[held] >= 0).all()):
                 break
-            if outer == MAX_STATE_SWEEPS - 1:
+            if outer == 2 * MAX_STATE_SWEEPS - 1:
                 self.unsettled += 1  # kept as it is; counted, and reported with the result
                 break
-            active = np.flatnonzero(~closed_all)
+            if outer == MAX_STATE_SWEEPS - 1:
+                # the state cycles: an element closing with speed is pushed open by its damper's
+                # jump (c d' > 0 at d = gap) and closes again. The solution lies on the gap: such
+                # elements are held there for this step (the impact's force whatever stops them)
+                held |= closed_all == is_open
+            held &= push >= 0  # a held element pulled on opens
+            active = np.flatnonzero(~closed_all | held)
         if active.size or self.active.size:  # the elements that opened or closed in this step
             self.switches[np.setxor1d(active, self.active, assume_unique=True)] += 1
         self.active, self.r_act = active, r_act
+        self.held_steps += bool(held.any())
         return d_all
 
     def condense_open(self, active: np.ndarray, V: np.ndarray, d_lin: np.ndarray, vel_const: np.ndarray,
-                      delta_lin: np.ndarray, A_DW: np.ndarray):
+                      delta_lin: np.ndarray, A_DW: np.ndarray, held: np.ndarray | None = None):
         """For a fixed state the open elements' corrections are linear in the wheel forces,
         r_A = r0 + R1 F (open: r = D d + e, D = -(k + c a1), e = -c v0 + k gap, the load k gap of
-        f_ext taken back; closed: r = 0), and are eliminated exactly: the wheels then see the
+        f_ext taken back; ``held`` (over ``active``): d = gap, i.e. (S r)_i = d_lin,i - gap_i +
+        (V^T F)_i; closed: r = 0), and are eliminated exactly: the wheels then see the
         penetration dl - A_eff F."""
         if not active.size:
             return delta_lin, A_DW, None, None
@@ -587,6 +609,10 @@ class Stepper:
         rhs_r = np.empty((active.size, 5))
         rhs_r[:, 0] = Dg * d_lin[active] + e
         rhs_r[:, 1:] = Dg[:, None] * Va.T
+        if held is not None and held.any():  # held at the gap: d = gap, i.e. (S r)_j = d_lin_j - gap_j + (V^T F)_j
+            Mx[held] = Saa[held]
+            rhs_r[held, 0] = d_lin[active[held]] - ga[held]
+            rhs_r[held, 1:] = Va[:, held].T
         sol = lapack.dgesv(Mx, rhs_r)[2]
         r0, R1 = sol[:, 0], sol[:, 1:]
         return delta_lin + Va @ r0, A_DW - Va @ R1, r0, R1
@@ -692,7 +718,7 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
     a0, a1, a2, a3, a4, a5 = st.a
     st.F_prev, st.F, st.q = st.F_prev.astype(np.float64), st.F.astype(np.float64), st.q.astype(np.float64)
     open_ = ~st.closed0
-    counters = np.zeros(2, dtype=np.int64)  # Newton iterations, steps whose contact state did not settle
+    counters = np.zeros(3, dtype=np.int64)  # Newton iterations, steps whose contact state did not settle, held
 
     # one dtype and layout per argument, so that the kernel is compiled (and cached) once
     def f64(a):
@@ -721,4 +747,4 @@ def run_compiled(st: Stepper, rec: Recorder, progress: Callable[[int, int], None
             raise error
         if progress is not None:
             progress(k1, st.n_steps)
-    st.total_iter, st.unsettled = int(counters[0]), int(counters[1])
+    st.total_iter, st.unsettled, st.held_steps = int(counters[0]), int(counters[1]), int(counters[2])

@@ -115,9 +115,9 @@ def wheels(vals, dofs, cols, GRR, GBR_T, u_lin, q_lin, offset, W, V, delta_lin):
 
 
 @njit(cache=True)
-def condense_open(active, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin, A_DW):
-    """Stepper.condense_open: the open elements' corrections r = r0 + R1 F eliminated; returns
-    (dl, A_eff, r0, R1)."""
+def condense_open(active, held, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin, A_DW):
+    """Stepper.condense_open: the open (and held) elements' corrections r = r0 + R1 F
+    eliminated; ``held`` over every element; returns (dl, A_eff, r0, R1)."""
     na = active.size
     if na == 0:
         return delta_lin.copy(), A_DW.copy(), np.zeros(0), np.zeros((0, 4))
@@ -126,9 +126,16 @@ def condense_open(active, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_li
     rhs_r = np.empty((na, 5))
     for i in range(na):
         ei = active[i]
-        Dg = -(kb[ei] + cbd[ei] * a1)
         for a in range(4):
             Va[a, i] = V[a, ei]
+        if held[ei]:  # held at its gap: (S r)_i = d_lin_i - gap_i + (V^T F)_i
+            for j in range(na):
+                Mx[i, j] = S_all[ei, active[j]]
+            rhs_r[i, 0] = d_lin[ei] - gap[ei]
+            for a in range(4):
+                rhs_r[i, 1 + a] = V[a, ei]
+            continue
+        Dg = -(kb[ei] + cbd[ei] * a1)
         for j in range(na):
             Mx[i, j] = Dg * S_all[ei, active[j]]
         Mx[i, i] += 1.0
@@ -169,18 +176,24 @@ def wheel_newton(dl, A_eff, F, c_h, k_lin, tol2, counters):
 @njit(cache=True)
 def sweep(open_, F, V, S_all, kb, cbd, gap, a1, c_h, k_lin, tol2, max_sweeps, d_lin, vel_const, delta_lin, A_DW,
           d_all, closed, counters):
-    """Stepper.sweep: the contact state swept until it agrees with the displacements it gives;
-    F, ``open_`` and d_all updated in place; returns (converged, active, r_act)."""
+    """Stepper.sweep: the contact state swept until it agrees with the displacements it gives,
+    elements that cycle held at their gap after ``max_sweeps``; F, ``open_`` (open or held)
+    and d_all updated in place; returns (converged, active, r_act)."""
     nb = kb.size
     active = np.flatnonzero(open_)
+    held = np.zeros(nb, dtype=np.bool_)
+    push = np.zeros(nb)
     r_act = np.zeros(0)
-    for outer in range(max_sweeps):
+    for outer in range(2 * max_sweeps):
         na = active.size
-        dl, A_eff, r0, R1 = condense_open(active, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin, A_DW)
+        dl, A_eff, r0, R1 = condense_open(active, held, V, S_all, kb, cbd, gap, a1, d_lin, vel_const, delta_lin,
+                                          A_DW)
         if not wheel_newton(dl, A_eff, F, c_h, k_lin, tol2, counters):
             return False, active, r_act
         if na:
             r_act = r0 + R1 @ F
+        for e in range(nb):
+            push[e] = 0.0
         state_ok = True
         for e in range(nb):  # contact_closed
             s = d_lin[e]
@@ -191,16 +204,31 @@ def sweep(open_, F, V, S_all, kb, cbd, gap, a1, c_h, k_lin, tol2, max_sweeps, d_
             d_all[e] = s
             vel = a1 * s + vel_const[e]
             closed[e] = (s > gap[e]) and (kb[e] * (s - gap[e]) + cbd[e] * vel > 0.0)
-            if closed[e] == open_[e]:
+            if not held[e] and closed[e] == open_[e]:
+                state_ok = False
+        for i in range(na):  # a held element carries c d' + r: compressive, or it opens
+            ei = active[i]
+            push[ei] = cbd[ei] * (a1 * d_all[ei] + vel_const[ei]) + r_act[i]
+            if held[ei] and push[ei] < 0.0:
                 state_ok = False
         if state_ok:
             break
-        if outer == max_sweeps - 1:
+        if outer == 2 * max_sweeps - 1:
             counters[1] += 1  # kept as it is, and counted (see newmark.Stepper.sweep)
             break
+        if outer == max_sweeps - 1:  # the state cycles: hold the disagreeing elements at their gap
+            for e in range(nb):
+                if not held[e] and closed[e] == open_[e]:
+                    held[e] = True
         for e in range(nb):
-            open_[e] = not closed[e]
+            if held[e] and push[e] < 0.0:
+                held[e] = False
+            open_[e] = (not closed[e]) or held[e]
         active = np.flatnonzero(open_)
+    for e in range(nb):
+        if held[e]:
+            counters[2] += 1  # a step with an element held at its gap
+            break
     return True, active, r_act
 
 
@@ -253,7 +281,8 @@ def newmark_steps(k0, k1, z, q, qd, qdd, F, F_prev, d_cur, dv_cur, da_cur, open_
     M and C are CSR arrays. State (updated): z = [u; v; a] of the track, q, qd, qdd of the vehicle, the wheel forces F
     and the previous step's F_prev, the unilateral elements' d, d', d'' and their open set
     ``open_`` (bool); ``counters[0]`` counts Newton iterations, ``counters[1]`` the steps whose
-    contact state did not settle within ``max_sweeps``. Generalised-alpha: m0, m2, m3
+    contact state did not settle within 2 ``max_sweeps``, ``counters[2]`` those with an element
+    held at its gap. Generalised-alpha: m0, m2, m3
     are a0, a2, a3 weighted on the mass for the predictor, and the history loads g (track) and
     gv (vehicle) follow Stepper.history_load (kappa = rho_f = 0: Newmark, g stays 0). Returns
     0, or the step at which Newton did not converge.

@@ -12,7 +12,18 @@ from pathlib import Path
 
 import pytest
 
-from tz3d.workflows.acceptance import DOUBLE, NULL, SINGLE, SPREAD_MEASUREMENT, SPREAD_MEASUREMENT_2, judge_case, run_suite, table
+from tz3d.workflows.acceptance import (
+    DIP_MEASUREMENT,
+    DOUBLE,
+    NULL,
+    SINGLE,
+    SPREAD_MEASUREMENT,
+    SPREAD_MEASUREMENT_2,
+    TIMOSHENKO_FORM,
+    judge_case,
+    run_suite,
+    table,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -21,7 +32,7 @@ pytestmark = pytest.mark.slow
 def records(which: str) -> list[dict]:
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
-             "spread2": SPREAD_MEASUREMENT_2}[which]
+             "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -76,3 +87,36 @@ def test_polygonal_wheels_spread_over_every_channel_are_found_and_significant(wh
         if r["truth"]:
             assert j["truths"][0]["found"] and j["truths"][0]["located"], table([r])
     assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
+
+
+def test_dips_between_the_sensors_are_found_and_located():
+    """Issue 32, item 2, on the set frozen with the dip screening (acceptance.DIP_MEASUREMENT):
+    dips and bumps between or past the sensors found first and located in at least 4 of 5
+    (measured 2026-12-24: 5 of 5), at most one false positive in the set's three no-effect
+    bundles (0)."""
+    recs = records("dips")
+    single = [r for r in recs if len(r["truth"]) == 1]
+    hits = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) for r in single]
+    assert sum(hits) >= 4, table(single)
+    assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
+
+
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-24 on DIP_MEASUREMENT: the bump 2.4 m from sensor 20 is "
+                   "found (x 9.29 m, -4.3 mm), the 1.3 mm void at sensor 5 comes out as a one-sleeper soft spot "
+                   "there (x 0.44, evidence 31.84 against the void's 31.39)")
+def test_a_bump_far_from_the_sensors_beside_a_void_finds_both():
+    """Issue 32, item 2: the void with a bump 2.4 m from the nearest sensor, both found."""
+    for r in records("dips"):
+        if len(r["truth"]) == 2:
+            assert all(t["found"] and t["located"] for t in judge_case(r)["truths"]), table([r])
+
+
+def test_on_data_of_the_timoshenko_form():
+    """Issue 32, item 6 (acceptance.TIMOSHENKO_FORM: a Timoshenko rail and a continuous top
+    slab in the generating model): single effects found first and located in at least 3 of 4,
+    at most one false positive in three no-effect bundles."""
+    recs = records("timoshenko")
+    hits = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) for r in recs if r["truth"]]
+    assert sum(hits) >= 3, table(recs)
+    assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
+

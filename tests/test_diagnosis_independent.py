@@ -101,9 +101,9 @@ def test_dips_between_the_sensors_are_found_and_located():
     assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
 
 
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-24 on DIP_MEASUREMENT: the bump 2.4 m from sensor 20 is "
+@pytest.mark.xfail(strict=False, reason="measured 2026-12-24 on DIP_MEASUREMENT: the bump 2.4 m from sensor 20 is "
                    "found (x 9.29 m, -4.3 mm), the 1.3 mm void at sensor 5 comes out as a one-sleeper soft spot "
-                   "there (x 0.44, evidence 31.84 against the void's 31.39)")
+                   "there (x 0.44, evidence 31.84 against the void's 31.39); a near tie, so not strict")
 def test_a_bump_far_from_the_sensors_beside_a_void_finds_both():
     """Issue 32, item 2: the void with a bump 2.4 m from the nearest sensor, both found."""
     for r in records("dips"):

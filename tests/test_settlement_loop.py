@@ -30,12 +30,17 @@ def test_monotone_with_shakedown(calibrated):
     early = float(s.interp(traffic_mgt=1.0)) / 1.0
     late = float(s.interp(traffic_mgt=12.0) - s.interp(traffic_mgt=8.0)) / 4.0
     assert late < 0.1 * early
-    # where every max force is below the threshold nothing settles any more
-    last = ds.isel(traffic_mgt=-1)
-    quiet = (last.max_sleeper_ballast_force.max("wheel") < last.threshold_force).values
-    prev = ds.isel(traffic_mgt=-2)
-    assert quiet.any()
-    np.testing.assert_array_equal(last.ballast_settlement.values[quiet], prev.ballast_settlement.values[quiet])
+    # where every max force is below the threshold, nothing settles in the next traffic step (the
+    # rate of step i -> i + 1 comes from the forces at i; looked for over the whole loop: near
+    # 12 MGT the margins are within 0.3 kN of 100 kN forces, and whether a sleeper is quiet at
+    # one given step turns on the adaptive steps)
+    n_quiet = 0
+    for i in range(ds.traffic_mgt.size - 1):
+        now, after = ds.isel(traffic_mgt=i), ds.isel(traffic_mgt=i + 1)
+        quiet = (now.max_sleeper_ballast_force.max("wheel") < now.threshold_force).values
+        n_quiet += int(quiet.sum())
+        np.testing.assert_array_equal(after.ballast_settlement.values[quiet], now.ballast_settlement.values[quiet])
+    assert n_quiet > 0
 
 
 def test_local_maximum_near_the_transition(calibrated):

@@ -79,8 +79,11 @@ A kind gives:
   2D-model device, with the reason);
 - how the diagnosis looks for it: `propose(site, bundle)` (proposals screened one by one,
   linear in a magnitude where possible; `tz3d.effects.proposals` has the helpers) or
-  `scan(ctx)` (its own screening from response columns), `channels` (a kind a hammer test
-  cannot see is screened on time histories only), `refine_n`, `repeatable` (may occur twice),
+  `scan(ctx)` (its own screening from response columns: `ctx.columns` fits a few columns,
+  `ctx.combinations(basis)` thousands of combinations of one basis, as the rail dip does),
+  `channels` (a kind a hammer test cannot see is screened on time histories only), `refine_n`,
+  `distinct(a, b)` (two screened parameter sets are different modes: the refinement then starts
+  from up to `refine_n` modes, not the best's neighbours), `repeatable` (may occur twice),
   `cost_rank` (Dask scheduling), `screened_by_default`, and `near` (at the truth's place, for
   the acceptance tables).
 

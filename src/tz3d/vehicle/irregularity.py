@@ -14,6 +14,12 @@ from tz3d.params import Site
 from tz3d.params.contract import get
 
 
+def dip_profile(x: np.ndarray, center: float, length: float) -> np.ndarray:
+    """A unit cosine dip: 1/2 (1 + cos 2 pi s) within |s| < 1/2, s = (x - center) / length."""
+    s = (np.asarray(x, dtype=float) - center) / length
+    return np.where(np.abs(s) < 0.5, 0.5 * (1 + np.cos(2 * np.pi * s)), 0.0)
+
+
 @dataclass(frozen=True)
 class Irregularity:
     rail_dips: tuple[tuple[float, float, float], ...] = ()  # (center_x, length, depth)
@@ -24,9 +30,7 @@ class Irregularity:
         """Rail level dip [m, downward] at positions x (cosine-shaped)."""
         out = np.zeros_like(np.asarray(x, dtype=float))
         for xc, length, depth in self.rail_dips:
-            s = (x - xc) / length
-            inside = np.abs(s) < 0.5
-            out = out + np.where(inside, 0.5 * depth * (1 + np.cos(2 * np.pi * s)), 0.0)
+            out = out + depth * dip_profile(x, xc, length)
         return out
 
     def wheel(self, rolled: float) -> np.ndarray:

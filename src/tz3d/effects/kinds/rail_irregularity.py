@@ -8,6 +8,7 @@ from tz3d.effects.proposals import Proposal, sensor_sleepers
 from tz3d.layout import build_layout
 from tz3d.params import Effect
 from tz3d.params.contract import EffectKind, KeySpec, register
+from tz3d.vehicle.irregularity import dip_profile
 
 # the screened dips: every centre DIP_CENTRE_STEP_M apart over the sensed span, lengths from
 # 0.3 to 3 m (both signs: the depth is a free linear coefficient)
@@ -26,12 +27,6 @@ DIP_UNIT_M = 1e-3  # a screened dip's coefficient is its depth in mm
 
 def irregularity(p: dict) -> tuple[str, tuple]:
     return "rail_dips", (p["center_x_m"], p["length_m"], p["depth_m"])
-
-
-def dip_profile(x: np.ndarray, center: float, length: float) -> np.ndarray:
-    """A unit cosine dip (vehicle/irregularity.py's shape)."""
-    s = (np.asarray(x, dtype=float) - center) / length
-    return np.where(np.abs(s) < 0.5, 0.5 * (1 + np.cos(2 * np.pi * s)), 0.0)
 
 
 def dip(center: float, length: float, depth: float) -> Effect:
@@ -69,7 +64,7 @@ def dip_proposal(center: float, length: float, depth_mm: float) -> Proposal:
     reach = max(0.3, length / 4)
     lo, hi = DIP_LENGTH_BOUNDS_M
     return Proposal(f"x {center:.2f} m, {length:.2f} m long",
-                    lambda th: dip(th[0], th[1], th[2] * 1e-3), th0,
+                    lambda th: dip(th[0], th[1], th[2] * DIP_UNIT_M), th0,
                     np.array([center - reach, lo, -10.0]), np.array([center + reach, hi, 10.0]))
 
 

@@ -124,8 +124,9 @@ def main(fast: bool = False, out: Path = Path("out/examples/add_your_own_effect"
         print(f"  unexplained, {u['text']}")
 
     # 2. with the kind of this file (the baseline and the shipped kinds' fits are reused from 1.)
+    # (fast: the best single explanation only, without the later rounds' search for a second effect)
     after = diagnose(site, bundle, kinds=tuple(shipped) + ("rail_pad_degradation",), fidelity=fidelity,
-                     reuse=before)
+                     reuse=before, max_effects=1 if fast else 3)
     write_diagnosis(after, bundle, out / "runs" / "diagnosis-with-kind")
     compare_fidelity = {"fidelity": fidelity} if fast else {}  # the fast runs compare at the diagnosis's step
     first, _ = run_compare(site, bundle_path, out / "runs" / "r0-default", revision="default site",

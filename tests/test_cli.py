@@ -146,3 +146,21 @@ def test_progress_is_plain_lines_when_stderr_is_not_a_terminal():
     quiet = io.StringIO()
     Progress(True, "x", stream=quiet)(5, 10)
     assert quiet.getvalue() == ""
+
+
+def test_max_effects_is_bounded_by_the_diagnosis_limit(tmp_path, capsys):
+    """--max-effects is checked before any work, against the diagnosis's own limit (the CLI keeps
+    a copy of it out of its imports for start-up time)."""
+    import pytest
+
+    from tz3d.cli import MAX_EFFECTS
+    from tz3d.compare import diagnose
+
+    assert MAX_EFFECTS == diagnose.MAX_EFFECTS
+    for bad in ("0", str(MAX_EFFECTS + 1)):
+        with pytest.raises(SystemExit):
+            main(["diagnose", "--data", str(tmp_path), "--out", str(tmp_path / "d"), "--max-effects", bad])
+        err = capsys.readouterr().err
+        assert f"{bad} is outside the allowed range 1 to {MAX_EFFECTS} of --max-effects" in err
+    with pytest.raises(ValueError, match="max_effects = 0: allowed 1..3"):
+        diagnose.diagnose(None, tmp_path, max_effects=0)

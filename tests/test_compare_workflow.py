@@ -77,7 +77,7 @@ def test_compare_report_and_history(void_bundle, tmp_path):
 
 def diagnose_cli(bundle, out, kinds, capsys):
     assert main(["diagnose", "--data", str(bundle), "--out", str(out), "--apply", "--json", "--quiet",
-                 "--kinds", kinds, "--dt", "0.008"]) == 0
+                 "--kinds", kinds, "--dt", "0.008", "--max-effects", "1"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert set(printed) == {"baseline_error", "effects", "selected", "hints", "unexplained", "unexplained_levels"}
     assert (out / "report.html").stat().st_size > 1000

@@ -16,6 +16,7 @@ from tz3d.params.models import model_names
 from tz3d.workflows.progress import Progress
 
 SYNTH_FORMS = ("same", "independent", "timoshenko", "3d")  # workflows.synth.FORMS (not imported: start-up time)
+MAX_EFFECTS = 3  # compare.diagnose.MAX_EFFECTS (not imported: start-up time)
 
 
 def log(args: argparse.Namespace, msg: str) -> None:
@@ -149,7 +150,7 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
     site = site_of(args)
     run = run_diagnose(site, args.data, Path(args.out), model=args.model,
                        kinds=tuple(args.kinds.split(",")) if args.kinds else None, scheduler=args.scheduler,
-                       dt=args.dt, apply=args.apply)
+                       dt=args.dt, apply=args.apply, max_effects=args.max_effects)
     diag = run.diagnosis
     if run.site_path is not None:
         log(args, f"updated site with {run.applied} effect(s) -> {run.site_path}")
@@ -387,6 +388,7 @@ def bounded(kind: type, low: float, high: float, unit: str = "", name: str = "")
 
 iteration_count = bounded(int, 1, 10_000)  # --iterations, --max-evaluations
 noise_level = bounded(float, 0.0, 0.5)  # --noise: a fraction of each channel's range
+max_effects_count = bounded(int, 1, MAX_EFFECTS, name="--max-effects")
 band_hz = bounded(float, 0.1, 5000.0, "Hz", "--band")  # --band: the fitted frequencies
 
 
@@ -469,6 +471,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="Dask scheduler address (default: a local cluster)")
     p.add_argument("--dt", type=declared("analysis", "time_step_s"), default=None,
                    help="pass-by time step of the fits [s] (default 0.002; 0.004 is twice as fast and coarser)")
+    p.add_argument("--max-effects", type=max_effects_count, default=MAX_EFFECTS,
+                   help=f"stop after this many significant effects, 1..{MAX_EFFECTS} (default {MAX_EFFECTS}; 1 skips "
+                        "the search for a second effect)")
     commands["diagnose"] = cmd_diagnose
 
     p = sub.add_parser("synth", help="synthetic bundle with hidden effects and realistic noise")

@@ -661,8 +661,12 @@ class Diagnosis:
 
 def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None = None,
              fidelity: Fidelity = DIAGNOSIS_FIDELITY, scheduler: str | None = None,
-             parallel: bool = True, reuse: Diagnosis | None = None) -> Diagnosis:
+             parallel: bool = True, reuse: Diagnosis | None = None,
+             max_effects: int = MAX_EFFECTS) -> Diagnosis:
     """Fit every effect kind (or ``kinds``) and judge which are significant.
+
+    ``max_effects``: the forward selection stops after this many accepted effects (1: only
+    the best single explanation, without the later rounds' search for a second one).
 
     ``reuse``: an earlier diagnosis of the same site, bundle (values included) and fidelity,
     made in this process; its baseline fit and the first-round fits of the kinds it fitted
@@ -670,6 +674,8 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
     fits only that kind and the rounds after. Given for other inputs it is ignored, and the
     log says so."""
     t0 = time.perf_counter()
+    if not 1 <= max_effects <= MAX_EFFECTS:
+        raise ValueError(f"max_effects = {max_effects!r}: allowed 1..{MAX_EFFECTS}")
     bundle = read_bundle(bundle) if not isinstance(bundle, Bundle) else bundle
     site = site_for_bundle(site, bundle)
     obj = Objective(bundle, fidelity)
@@ -702,7 +708,7 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
             log(f"diagnose: {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
         first = {**kept, **new}
         fits = [copy.deepcopy(first[k]) for k in kinds]  # judged below; the kept ones stay as fitted
-        diag = forward_selection(site, bundle, obj, base, fits, jac, fidelity, client)
+        diag = forward_selection(site, bundle, obj, base, fits, jac, fidelity, client, max_effects)
     # the fits in ``first`` are never judged (the selection got copies), so they are kept as they are
     diag.reusable = (key, nuis, copy.deepcopy(base), jac, first)
     what_remains(site, bundle, diag)
@@ -711,10 +717,10 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
 
 
 def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fits: list[Fit], jac: np.ndarray,
-                      fidelity: Fidelity, client=None) -> Diagnosis:
+                      fidelity: Fidelity, client=None, max_effects: int = MAX_EFFECTS) -> Diagnosis:
     """Judge the first round's ``fits`` against the baseline, then add effects one at a time
     (docs/diagnosis.md, step 5): the best significant one, then the best significant fit made
-    with those before it in the model, at most MAX_EFFECTS. The first round's fits do not
+    with those before it in the model, at most ``max_effects``. The first round's fits do not
     depend on the judgement, so a record's first round can be judged again by this alone
     (acceptance.rejudge_case)."""
     ranked = judge(base, fits, obj.n_channels)
@@ -723,7 +729,7 @@ def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fit
     groups = {c.id: c.quantity for c in obj.channels if channel_kind(c.kind).time_aligned}
     promising = promising_kinds(base, ranked, accepted, groups)
     later: list[Fit] = []
-    while accepted and len(accepted) < MAX_EFFECTS and (promising or get(accepted[-1].kind).repeatable):
+    while accepted and len(accepted) < max_effects and (promising or get(accepted[-1].kind).repeatable):
         nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
         if nxt is None:
             break

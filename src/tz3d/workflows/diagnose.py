@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, Diagnosis, apply_diagnosis, diagnose
+from tz3d.compare.diagnose import DIAGNOSIS_FIDELITY, MAX_EFFECTS, Diagnosis, apply_diagnosis, diagnose
 from tz3d.compare.diagnose3d import apply_diagnosis_3d, diagnose_3d
 from tz3d.measurements import read_bundle
 from tz3d.params import Site, save_site
@@ -31,10 +31,11 @@ class DiagnoseRun:
 
 
 def run_diagnose(site: Site, bundle_path: str | Path, out: Path, *, model: str = "2d", kinds=None,
-                 scheduler: str | None = None, dt: float | None = None, apply: bool = False) -> DiagnoseRun:
+                 scheduler: str | None = None, dt: float | None = None, apply: bool = False,
+                 max_effects: int = MAX_EFFECTS) -> DiagnoseRun:
     bundle = read_bundle(bundle_path)
     fidelity = DIAGNOSIS_FIDELITY if dt is None else dataclasses.replace(DIAGNOSIS_FIDELITY, dt=dt)
-    diag = diagnose(site, bundle, kinds=kinds, scheduler=scheduler, fidelity=fidelity)
+    diag = diagnose(site, bundle, kinds=kinds, scheduler=scheduler, fidelity=fidelity, max_effects=max_effects)
     d3 = None
     if model_entry(model).refits_ranking:  # the 2D ranking's best candidates refitted in this model
         d3 = diagnose_3d(site, bundle, diag)

@@ -11,7 +11,7 @@ OUT    ?= out
 TEST_WORKERS ?= 2
 TEST_ENV := OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1
 
-.PHONY: demo test test-slow bench lint clean petsc
+.PHONY: demo test test-slow bench bench-stem lint clean petsc
 
 $(STAMP): pyproject.toml scripts/system-deps.sh scripts/apt-missing.sh
 	bash scripts/system-deps.sh
@@ -40,6 +40,18 @@ test-slow: $(STAMP) $(PETSC)
 
 bench: $(STAMP) $(PETSC)
 	$(BIN)/python benchmarks/run.py
+
+# tz3d against STEM (Kratos GeoMechanics), an independent 3D code, in a venv of its own: STEM is a
+# benchmark's tool, never a tz3d dependency (benchmarks/stem/compare_stem.py; docs/model3d.md)
+STEM_VENV := .venv-stem
+$(STEM_VENV)/.stem-installed: benchmarks/stem/requirements.txt
+	test -x $(STEM_VENV)/bin/python || $(PYTHON) -m venv $(STEM_VENV)
+	$(STEM_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(STEM_VENV)/bin/python -m pip install --quiet -r benchmarks/stem/requirements.txt
+	touch $@
+
+bench-stem: $(STAMP) $(STEM_VENV)/.stem-installed
+	TZ3D_STEM_PYTHON=$(STEM_VENV)/bin/python $(BIN)/python benchmarks/stem/compare_stem.py --out $(OUT)/stem
 
 lint: $(STAMP)
 	$(BIN)/ruff check src tests examples benchmarks

@@ -15,6 +15,7 @@ import pytest
 from tz3d.workflows.acceptance import (
     DIP_MEASUREMENT,
     DOUBLE,
+    FAR_AND_FOREIGN,
     NULL,
     SINGLE,
     SPREAD_MEASUREMENT,
@@ -34,7 +35,7 @@ def records(which: str) -> list[dict]:
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
              "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM,
-             "3d": THREED_FORM}[which]
+             "3d": THREED_FORM, "far": FAR_AND_FOREIGN}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -136,3 +137,18 @@ def test_on_data_of_the_3d_form():
     hits = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) for r in recs if r["truth"]]
     assert sum(hits) >= 4, table(recs)
     assert sum(judge_case(r)["false_positive"] for r in recs) <= 1, table(recs)
+
+
+def test_far_voids_worn_pads_and_two_effects_on_the_timoshenko_form():
+    """Issue 32, items 2, 4 and 6 (acceptance.FAR_AND_FOREIGN, frozen before it was diagnosed):
+    no false positive in the two no-effect bundles; the worn pads (outside the shipped
+    catalogue) attributed to no catalogue kind in both cases; the void with the dip between the
+    sensors both found; a void 1.8 m from the nearest sensors found alone and beside a soft spot
+    (its signature about 0.9 noise variances in each of two channels: the bar the issue sets)."""
+    recs = records("far")
+    judged = {r["case"]: judge_case(r) for r in recs}
+    assert not any(j["false_positive"] for j in judged.values()), table(recs)
+    foreign = [j for j in judged.values() if j["out_of_catalogue"]]
+    assert len(foreign) == 2 and not any(j["misattributed"] for j in foreign), table(recs)
+    for name in ("void-u5+dip-u5", "void-u1", "soft-u2+void-u2"):
+        assert all(t["found"] and t["located"] for t in judged[name]["truths"]), table(recs)

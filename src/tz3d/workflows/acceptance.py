@@ -45,7 +45,8 @@ from tz3d.compare.predict import Fidelity, model_time_history, site_for_bundle
 from tz3d.measurements import Channel, read_bundle
 from tz3d.params import Effect, default_site
 from tz3d.params.channels import channel_kind
-from tz3d.params.contract import get
+from tz3d.params.contract import get, use_effects_files
+from tz3d.params.contract import kinds as registered_kinds
 from tz3d.results import atomic_write_json
 from tz3d.simulate import simulate_passby
 from tz3d.workflows.synth import default_channels, synthesize
@@ -60,6 +61,9 @@ class Case:
     seed: int
     site_changes: dict = field(default_factory=dict)
     form: str = "independent"  # synthesize's generating form
+    # a user's effect file whose kinds make the data (an effect outside the shipped catalogue);
+    # the diagnosis screens the shipped catalogue alone, so such a truth must stay unattributed
+    effects_file: str = ""
 
 
 def _e(kind: str, **p) -> tuple[str, dict]:
@@ -166,6 +170,28 @@ THREED_FORM = tuple(Case(f"none-d{k}", (), 800 + k, COARSE_3D, form="3d") for k 
     Case("void-d4", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),), 814, COARSE_3D, form="3d"),
     Case("wedge-d5", (_e("stiffness_transition_wedge", factor=2.0, length_m=4.5),), 815, COARSE_3D, form="3d"),
 )
+# Issue 32, items 2, 4 and 6 (2026-12-24): voids 2-3 m from the nearest sensor, alone and beside
+# another effect, worn rail pads (the plug-in example's kind, outside the shipped catalogue: not
+# to be attributed to a catalogue kind), and two effects at once, on data of the Timoshenko
+# form. Frozen with the rules of DIP_MEASUREMENT (no diagnosis rule changed since) before any of
+# it was diagnosed; the void gaps chosen visible (``visibility``, computed before freezing:
+# recorded in docs/diagnosis.md). Sensors at sleepers 2, 5, 11 and 20 (x 0.9-11.7 m).
+PLUG_IN_EXAMPLE = str(Path(__file__).resolve().parents[3] / "examples" / "add_your_own_effect.py")
+FAR_AND_FOREIGN = tuple(Case(f"none-u{k}", (), 900 + k, form="timoshenko") for k in range(1, 3)) + (
+    # 1.8 m from sensors 5 and 11 (a void 2.4 m or more from every sensor leaves under 0.2 noise
+    # variances in any channel at any gap, seen before freezing: no rule can find it)
+    Case("void-u1", (_e("voided_sleepers", sleepers=(8,), gaps_m=(0.0030,)),), 911, form="timoshenko"),
+    # 1.8 m from sensor 11, beside a soft spot at sensor 20
+    Case("soft-u2+void-u2", (_e("support_stiffness_variation", sleepers=(19, 20, 21), factor=0.5),
+                             _e("voided_sleepers", sleepers=(14,), gaps_m=(0.0030,))), 912, form="timoshenko"),
+    Case("pads-u3", (_e("rail_pad_degradation", sleepers=(10, 11, 12, 13), factor=0.2),), 913, form="timoshenko",
+         effects_file=PLUG_IN_EXAMPLE),
+    Case("pads-u4", (_e("rail_pad_degradation", sleepers=(3, 4, 5), factor=0.25),), 914, form="timoshenko",
+         effects_file=PLUG_IN_EXAMPLE),
+    Case("void-u5+dip-u5", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),
+                            _e("rail_irregularity", center_x_m=4.5, length_m=0.6, depth_m=0.0035)), 915,
+         form="timoshenko"),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -250,9 +276,16 @@ def visibility(case: Case) -> dict[str, float]:
     return out
 
 
+def shipped_kinds() -> tuple[str, ...]:
+    """The catalogue as shipped: the kinds tz3d screens by default (a user's loaded file aside)."""
+    return tuple(k for k, kind in registered_kinds().items() if kind.source == "tz3d" and kind.screened_by_default)
+
+
 def case_bundle(case: Case, folder: Path) -> tuple:
     """The case's site and its bundle (made by the independent form, once: kept in
     ``folder/bundles``)."""
+    if case.effects_file:
+        use_effects_files([case.effects_file])
     site = default_site().replace(**case.site_changes) if case.site_changes else default_site()
     path = Path(folder) / "bundles" / case.name
     if not (path / "bundle.toml").exists():
@@ -266,7 +299,7 @@ def run_case(case: Case, folder: Path) -> dict:
     """Make the case's bundle, diagnose it, apply the selection and score before and after."""
     site, path = case_bundle(case, folder)
     t0 = time.perf_counter()
-    diag = diagnose(site, path)
+    diag = diagnose(site, path, kinds=shipped_kinds())
     return case_record(case, site, path, diag, time.perf_counter() - t0)
 
 
@@ -350,7 +383,11 @@ def judge_case(record: dict) -> dict:
     """Per truth: found (selected, first for a single effect), located, magnitude within the
     fitted interval; for a null case whether anything was selected (a false positive)."""
     sel = record["selected"]
-    out = {"false_positive": bool(sel) and not record["truth"], "truths": []}
+    shipped = shipped_kinds()
+    foreign = bool(record["truth"]) and all(t["kind"] not in shipped for t in record["truth"])
+    # an effect outside the catalogue: anything selected is a misattribution
+    out = {"false_positive": bool(sel) and not record["truth"], "misattributed": foreign and bool(sel),
+           "out_of_catalogue": foreign, "truths": []}
     for t in record["truth"]:
         kind, p = t["kind"], t["parameters"]
         same = [s for s in sel if s["kind"] == kind and located(kind, s["parameters"], p)]
@@ -411,6 +448,9 @@ def table(records: list[dict]) -> str:
                                                                                    t["parameters"])]
             loc = _location(hit[0]["parameters"], t["kind"]) if hit else "-"
             verdict = "yes" if e["found"] else "no"
+            if j["out_of_catalogue"]:  # outside the catalogue: found means attributed to nothing
+                picked = ", ".join(s["kind"] for s in rec["selected"])
+                verdict = f"**misattributed** to {picked}" if picked else "attributed to no kind (correct)"
             top = rec["ranking"][0] if rec["ranking"] else None
             if not e["found"] and top and top[0] == t["kind"] and not top[2] and len(rec["truth"]) == 1:
                 verdict = f"no: ranked first, evidence {top[1]:.2f} ({top[3]})"

@@ -149,10 +149,13 @@ def run_tz3d(site, spec: dict) -> dict:
                                x_lead_end=x_end, dt=site.solid3d.time_step_s, beta=a.newmark_beta,
                                gamma=a.newmark_gamma, rho_inf=a.spectral_radius_infinity, observe=observe)
     t_run = time.perf_counter() - t1
+    import resource
+
+    peak_gb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux
     disp = h.observed - (observe @ u_g)[None, :]
     return {"time_s": h.time.tolist(), "displacement_m": {pt["name"]: disp[:, k].tolist()
                                                           for k, pt in enumerate(spec["points"])},
-            "node_xyz": where, "dofs": system.n_dof, "assembly_s": t_asm, "run_s": t_run,
+            "node_xyz": where, "dofs": system.n_dof, "assembly_s": t_asm, "run_s": t_run, "peak_rss_gb": peak_gb,
             "steps": int(h.time.size - 1), "wheel_rail_force_n": [float(h.wheel_rail_force.min()),
                                                                   float(h.wheel_rail_force.max())]}
 
@@ -184,6 +187,14 @@ def read_stem(work: Path) -> dict:
     out["peak_rss_gb"] = next((int(line.split()[1]) / 1e6 for line in text.splitlines()
                                if line.startswith("MAXRSS_KB")), float("nan"))
     out["dofs"] = stem_dofs(work)
+    # Kratos's own log: the linear solves of each step (two per step: its linear-elastic Newton
+    # strategy checks the first); what the run spends besides them is meshing, input and the
+    # first step's factorisation
+    solves = [float(line.rsplit(":", 1)[1]) for line in text.splitlines() if "System solve time:" in line]
+    steps = sum(1 for line in text.splitlines() if line.startswith("GeoMechanics Analysis: TIME"))
+    if solves and steps:
+        out["solves_per_step_ms"] = 1e3 * sum(solves) / steps
+        out["steps"] = steps
     return out
 
 
@@ -269,9 +280,10 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"{name:12s} {1e3 * r['peak_tz3d_m']:13.3f} {1e3 * r['peak_stem_m']:13.3f} "
               f"{100 * r['peak_difference']:+9.1f}% {100 * r['shape_rms_difference']:9.1f}%")
     print(f"tz3d: {tz['dofs']} dofs, {tz['steps']} steps, assembly {tz['assembly_s']:.1f} s, pass-by {tz['run_s']:.1f} s"
-          f" ({1e3 * tz['run_s'] / max(tz['steps'], 1):.0f} ms/step)")
+          f" ({1e3 * tz['run_s'] / max(tz['steps'], 1):.0f} ms/step), peak {tz['peak_rss_gb']:.2f} GB")
     nan = float("nan")
-    print(f"STEM: {st.get('dofs')} dofs, run {st.get('run_s', nan):.1f} s, peak {st.get('peak_rss_gb', nan):.2f} GB")
+    print(f"STEM: {st.get('dofs')} dofs, run {st.get('run_s', nan):.1f} s ({st.get('solves_per_step_ms', nan):.0f} ms "
+          f"of solves per step), peak {st.get('peak_rss_gb', nan):.2f} GB")
     return result
 
 

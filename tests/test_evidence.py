@@ -100,6 +100,28 @@ def test_intervals_spanning_the_bounds_are_not_pinned():
     assert iv["k_n_per_m"][0] < 1e8 < iv["k_n_per_m"][1] and pinned == {"k_n_per_m": True}
 
 
+def test_a_parameter_the_data_do_not_see_is_not_pinned():
+    """A saturated void (its sleeper hangs free at every gap near the fit) gives a Jacobian column
+    of zeros. The pseudo-inverse gave it zero variance: a zero-width interval, reported as
+    pinned (void-u1 of acceptance.FAR_AND_FOREIGN, 2026-12-24). Now it spans its bounds; the
+    parameter the data see keeps its variance."""
+    rng = np.random.default_rng(0)
+    jac = np.column_stack([rng.standard_normal(50), np.zeros(50)])
+    r = rng.standard_normal(50)
+    cov = ev.gauss_newton_covariance(jac, r, [np.arange(50)])
+    assert np.isinf(cov[1, 1]) and cov[0, 1] == 0.0
+    assert cov[0, 0] == pytest.approx(float(r @ r) / float(jac[:, 0] @ jac[:, 0]))
+    from tz3d.params import Effect
+
+    def build(th):
+        return Effect("voided_sleepers", {"sleepers": (8,), "gaps_m": (math.exp(th[0]),)})
+
+    sigma = np.sqrt(np.diag(cov))[1:]
+    iv, pinned = ev.parameter_intervals(build, np.array([math.log(3.4e-3)]), sigma, np.array([math.log(1e-4)]),
+                                        np.array([math.log(1e-2)]))
+    assert iv["gaps_m"] == pytest.approx([1e-4, 1e-2]) and pinned == {"gaps_m": False}
+
+
 def test_one_channel_largely_explained_is_found_or_a_hint():
     """The void next to one sensor of the acceptance case void-s21 (per-channel misfits as
     measured): it removes all of disp-s20's excess, 1 <= E < 2: significant at the calibrated

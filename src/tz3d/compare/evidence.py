@@ -154,12 +154,22 @@ def gauss_newton_covariance(jac: np.ndarray, r: np.ndarray, channel_rows: list[n
     sqrt(D)): a model-form residual is smooth, so its samples are not independent, and
     treating the 2 000 samples of a time history as independent noise gave intervals that
     missed the truth by 4-6 of their half-widths on independent-form data (docs/diagnosis.md).
+    A direction the data do not see (a curvature below 1e-12 of the largest: a void whose sleeper
+    hangs free at every gap near the fit, a Jacobian column of zeros) gets an infinite variance
+    in every parameter it involves, not the zero a pseudo-inverse gives it: such a parameter's
+    interval then spans its bounds and it is reported as not pinned.
     """
     Jw = np.array(jac, dtype=float, copy=True)
     for rows in channel_rows:
         rc = r[rows]
         Jw[rows] /= math.sqrt(max(NOISE_FLOOR, float(rc @ rc)))
-    return np.linalg.pinv(Jw.T @ Jw, rcond=1e-12, hermitian=True)
+    lam, V = np.linalg.eigh(Jw.T @ Jw)
+    seen = lam > 1e-12 * max(float(lam.max(initial=0.0)), 1e-300)
+    cov = (V[:, seen] / lam[seen]) @ V[:, seen].T
+    unseen = np.any(np.abs(V[:, ~seen]) > 1e-6, axis=1)  # parameters with a share in an unseen direction
+    cov[unseen, :] = cov[:, unseen] = 0.0
+    cov[unseen, unseen] = np.inf
+    return cov
 
 
 UNPINNED_SHARE = 0.9  # an interval covering this share of its fitting bounds says the data cannot pin it down

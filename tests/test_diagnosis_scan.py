@@ -183,7 +183,7 @@ def test_a_repeated_diagnosis_reuses_the_baseline_and_the_kinds_fitted_before(mo
         calls["kinds"].append(kinds)
         return [_fit(k, {}, 20.0 + i, {"a": 20.0 + i}, 1.0) for i, k in enumerate(kinds)]
 
-    def fake_selection(site, bundle, obj, base, fits, jac, fidelity, client=None):
+    def fake_selection(site, bundle, obj, base, fits, jac, fidelity, client=None, max_effects=D.MAX_EFFECTS):
         fits[0].significant = True  # judgement mutates the fits: the kept copies must not see it
         return D.Diagnosis(base, fits, obj.n_channels, 0.0, fidelity)
 

@@ -170,8 +170,8 @@ THREED_FORM = tuple(Case(f"none-d{k}", (), 800 + k, COARSE_3D, form="3d") for k 
     Case("void-d4", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),), 814, COARSE_3D, form="3d"),
     Case("wedge-d5", (_e("stiffness_transition_wedge", factor=2.0, length_m=4.5),), 815, COARSE_3D, form="3d"),
 )
-# Issue 32, items 2, 4 and 6 (2026-12-24): voids 2-3 m from the nearest sensor, alone and beside
-# another effect, worn rail pads (the plug-in example's kind, outside the shipped catalogue: not
+# Issue 32, items 2, 4 and 6 (2026-12-24): voids far from the sensors (1.8 m: farther, none can
+# be seen, below), alone and beside another effect, worn rail pads (the plug-in example's kind, outside the shipped catalogue: not
 # to be attributed to a catalogue kind), and two effects at once, on data of the Timoshenko
 # form. Frozen with the rules of DIP_MEASUREMENT (no diagnosis rule changed since) before any of
 # it was diagnosed; the void gaps chosen visible (``visibility``, computed before freezing:

@@ -21,6 +21,7 @@ from tz3d.workflows.acceptance import (
     SPREAD_MEASUREMENT,
     SPREAD_MEASUREMENT_2,
     THREED_FORM,
+    THREED_FORM_TWO,
     TIMOSHENKO_FORM,
     judge_case,
     run_suite,
@@ -35,7 +36,8 @@ def records(which: str) -> list[dict]:
     folder = Path(os.environ.get("TZ3D_ACCEPTANCE_DIR") or tempfile.mkdtemp(prefix="tz3d-acceptance-"))
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
              "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM,
-             "3d": THREED_FORM, "far": FAR_AND_FOREIGN}[which]
+             "3d": THREED_FORM, "far": FAR_AND_FOREIGN,
+             "3d-two": THREED_FORM_TWO}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -164,3 +166,11 @@ def test_both_effects_of_the_two_effect_cases_on_the_timoshenko_form():
     for r in recs:
         if len(r["truth"]) == 2:
             assert all(t["found"] and t["located"] for t in judge_case(r)["truths"]), table([r])
+
+
+def test_two_effects_on_data_of_the_3d_form():
+    """Issue 32, item 6 (acceptance.THREED_FORM_TWO, frozen before it was diagnosed): a void at
+    sensor 5 and a bump between sensors 11 and 20 in data of the 3D model, both found and
+    located."""
+    recs = records("3d-two")
+    assert all(t["found"] and t["located"] for r in recs for t in judge_case(r)["truths"]), table(recs)

@@ -170,6 +170,14 @@ THREED_FORM = tuple(Case(f"none-d{k}", (), 800 + k, COARSE_3D, form="3d") for k 
     Case("void-d4", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),), 814, COARSE_3D, form="3d"),
     Case("wedge-d5", (_e("stiffness_transition_wedge", factor=2.0, length_m=4.5),), 815, COARSE_3D, form="3d"),
 )
+# Issue 32, item 6 (2026-12-24, later): two effects at once in data of the 3D model, the two kinds
+# THREED_FORM found alone (a void at a sensor, a bump between sensors), at other places and
+# seeds. Frozen with the rules of DIP_MEASUREMENT before it was diagnosed.
+THREED_FORM_TWO = (
+    Case("void-d6+bump-d6", (_e("voided_sleepers", sleepers=(5,), gaps_m=(0.0015,)),
+                             _e("rail_irregularity", center_x_m=9.0, length_m=0.5, depth_m=-0.003)), 816, COARSE_3D,
+         form="3d"),
+)
 # Issue 32, items 2, 4 and 6 (2026-12-24): voids far from the sensors (1.8 m: farther, none can
 # be seen, below), alone and beside another effect, worn rail pads (the plug-in example's kind, outside the shipped catalogue: not
 # to be attributed to a catalogue kind), and two effects at once, on data of the Timoshenko

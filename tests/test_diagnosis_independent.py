@@ -168,9 +168,15 @@ def test_both_effects_of_the_two_effect_cases_on_the_timoshenko_form():
             assert all(t["found"] and t["located"] for t in judge_case(r)["truths"]), table([r])
 
 
+@pytest.mark.xfail(strict=False, reason="measured 2026-12-24 (docs/acceptance/2026-12-24-3d-form-two): the void found "
+                   "(sleeper 5, 1.32 mm); the -3 mm bump found at its place (x 9.26 m) but as a +3.88 mm dip")
 def test_two_effects_on_data_of_the_3d_form():
     """Issue 32, item 6 (acceptance.THREED_FORM_TWO, frozen before it was diagnosed): a void at
     sensor 5 and a bump between sensors 11 and 20 in data of the 3D model, both found and
-    located."""
+    located, each dip or bump with its sign (the frozen judge places a dip by its centre only)."""
     recs = records("3d-two")
     assert all(t["found"] and t["located"] for r in recs for t in judge_case(r)["truths"]), table(recs)
+    for r in recs:
+        for t, s in ((t, s) for t in r["truth"] for s in r["selected"] if s["kind"] == t["kind"]):
+            if t["kind"] == "rail_irregularity":
+                assert (s["parameters"]["depth_m"] > 0) == (t["parameters"]["depth_m"] > 0), table(recs)

@@ -33,7 +33,9 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-STEM_PYTHON = Path(os.environ.get("TZ3D_STEM_PYTHON", HERE.parents[1] / ".venv-stem" / "bin" / "python"))
+# absolute, not resolved: a venv's python is a symlink to the base interpreter, and STEM runs in
+# its own working directory
+STEM_PYTHON = Path(os.path.abspath(os.environ.get("TZ3D_STEM_PYTHON", HERE.parents[1] / ".venv-stem" / "bin" / "python")))
 GEOMATERIALS = ("ballast", "sub_ballast", "soil_1", "soil_2")
 # the pass-by sensors: the sleeper top at the track centre of the middle sleeper, and the ballast
 # surface beside the track at 2 and 4 m from the centre, in line with that sleeper
@@ -164,6 +166,7 @@ def run_stem(spec: dict, work: Path) -> dict:
     """STEM in its own venv, in a child process (its wall time and peak memory are its own)."""
     if not STEM_PYTHON.exists():
         raise SystemExit(f"no STEM venv at {STEM_PYTHON}: run `make bench-stem` (or set TZ3D_STEM_PYTHON)")
+    work = work.absolute()  # STEM's child process runs in it
     work.mkdir(parents=True, exist_ok=True)
     spec_path = work / "spec.json"
     spec_path.write_text(json.dumps(spec, indent=1))

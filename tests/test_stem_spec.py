@@ -19,7 +19,7 @@ def cmp():
     return mod
 
 
-def test_the_spec_is_the_site_in_stem_axes(cmp):
+def test_the_spec_is_the_site_in_stem_axes(cmp, tmp_path):
     from tz3d.vehicle import build_vehicle
 
     site = cmp.comparison_site(0.6, 40)
@@ -40,6 +40,10 @@ def test_the_spec_is_the_site_in_stem_axes(cmp):
     assert spec["end_time_s"] * veh.speed == pytest.approx(x_start - x_end)
     assert spec["points"][0]["stem_xyz"][2] == pytest.approx(spec["length_m"] - (sensed - 0.5) * 0.6)
     assert x_end < (sensed - 0.5) * 0.6 < x_start  # the whole vehicle passes the sensed sleeper
+    assert cmp.passes_the_sensor(site) and not cmp.passes_the_sensor(cmp.comparison_site(0.6, 20))
+    with pytest.raises(SystemExit, match="--sleepers 20: the vehicle would not pass the sensed sleeper"):
+        cmp.main(["--sleepers", "20", "--out", str(tmp_path / "stem")])
+    assert not (tmp_path / "stem").exists()  # refused before anything is written
 
 
 def test_agreement_measures_peak_and_shape(cmp):

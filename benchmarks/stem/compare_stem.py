@@ -68,6 +68,16 @@ def run_span(site) -> tuple[float, float, int]:
     return x_start, x_end, site.n_sleepers // 2 - 4
 
 
+def passes_the_sensor(site) -> bool:
+    """The whole vehicle passes the sensed sleeper after STEM's start-up transient."""
+    from tz3d.vehicle import build_vehicle
+
+    x_start, x_end, sensed = run_span(site)
+    veh = build_vehicle(site)
+    x_s = (sensed - 0.5) * site.layout.sleeper_spacing_m
+    return x_end + veh.offsets[-1] < x_s < x_start - SETTLE_S * veh.speed
+
+
 def stem_spec(site, stem_element_size: float, stem_order: int, threads: int) -> dict:
     """Everything STEM models, from the site (SI units; STEM's axes: x lateral, y up, z along)."""
     from tz3d.vehicle import build_vehicle
@@ -262,8 +272,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--reuse-stem", action="store_true", help="read STEM's histories of an earlier run in OUT")
     args = ap.parse_args(argv)
     out = args.out
-    out.mkdir(parents=True, exist_ok=True)
     site = comparison_site(args.mesh_size, args.sleepers)
+    if not passes_the_sensor(site):
+        least = next(n for n in range(args.sleepers, 1000) if passes_the_sensor(comparison_site(args.mesh_size, n)))
+        raise SystemExit(f"--sleepers {args.sleepers}: the vehicle would not pass the sensed sleeper "
+                         f"({site.n_sleepers // 2 - 4}) after STEM's start-up; allowed: {least} or more")
+    out.mkdir(parents=True, exist_ok=True)
     spec = stem_spec(site, args.stem_element_size, args.stem_order, args.threads)
     stem_dir = out / f"stem-h{args.stem_element_size:g}-p{args.stem_order}"
     st = read_stem(stem_dir) if args.reuse_stem else run_stem(spec, stem_dir)

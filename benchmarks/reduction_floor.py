@@ -23,15 +23,7 @@ import json
 import time
 
 import numpy as np
-
-
-def best(fn, repeat: int = 5) -> float:
-    out = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t)
-    return min(out)
+from run import timed  # benchmarks/run.py: the best of a few runs
 
 
 def main(argv=None) -> dict:
@@ -57,16 +49,16 @@ def main(argv=None) -> dict:
     lu = factorize_system(system, system.K + a0 * system.M + a1 * system.C)
     t_factor = time.perf_counter() - t
     b = np.random.default_rng(0).standard_normal(n)
-    t_solve = best(lambda: lu.solve(b))
+    t_solve, _ = timed(lambda: lu.solve(b), repeat=5)
     E = np.zeros((n, 64))
     E[interface[:64], np.arange(64)] = 1.0
-    t_block = best(lambda: lu.solve(E), repeat=2)
+    t_block, _ = timed(lambda: lu.solve(E), repeat=2)
     A = np.random.default_rng(1).standard_normal((r, r))
     x = np.random.default_rng(2).standard_normal(r)
-    t_dense = best(lambda: A @ x, repeat=20)
+    t_dense, _ = timed(lambda: A @ x, repeat=20)
     rows = min(n, 8192)
     V = np.random.default_rng(3).standard_normal((rows, r))
-    t_gemm_slice = best(lambda: V @ A, repeat=2)
+    t_gemm_slice, _ = timed(lambda: V @ A, repeat=2)
     out = {"dofs": n, "contact_elements": int(uni.size), "interface_dofs": int(r), "factor_s": t_factor,
            "full_step_floor_ms": 1e3 * t_solve, "dense_product_ms": 1e3 * t_dense,
            "reduced_step_floor_ms": 3e3 * t_dense, "constraint_modes_s": t_block / 64 * r,

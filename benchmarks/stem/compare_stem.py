@@ -37,7 +37,7 @@ HERE = Path(__file__).resolve().parent
 # its own working directory
 STEM_PYTHON = Path(os.path.abspath(os.environ.get("TZ3D_STEM_PYTHON", HERE.parents[1] / ".venv-stem" / "bin" / "python")))
 GEOMATERIALS = ("ballast", "sub_ballast", "soil_1", "soil_2")
-# the pass-by sensors: the sleeper top at the track centre of the middle sleeper, and the ballast
+# the pass-by sensors: the sleeper top at the track centre of the sensed sleeper, and the ballast
 # surface beside the track at 2 and 4 m from the centre, in line with that sleeper
 POINTS = (("sleeper", 0.0), ("surface-2m", 2.0), ("surface-4m", 4.0))
 SETTLE_S = 0.15  # STEM's loads start at rest; its start-up transient is left out of the shape measure
@@ -61,7 +61,8 @@ def comparison_site(mesh_size: float, n_sleepers: int):
 
 
 def run_span(site) -> tuple[float, float, int]:
-    """Leading wheel's x at the start and end, and the sensed sleeper (the middle one)."""
+    """Leading wheel's x at the start and end, and the sensed sleeper: four short of the middle
+    (16 of 40), so that the vehicle, which starts at the far end, passes the whole of it."""
     from tz3d.simulate import passby_span
 
     x_start, x_end = passby_span(site)

@@ -290,7 +290,7 @@ def shipped_kinds() -> tuple[str, ...]:
 
 
 def case_bundle(case: Case, folder: Path) -> tuple:
-    """The case's site and its bundle (made by the independent form, once: kept in
+    """The case's site and its bundle (made by the case's generating form, once: kept in
     ``folder/bundles``)."""
     if case.effects_file:
         use_effects_files([case.effects_file])

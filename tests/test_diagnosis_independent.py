@@ -17,6 +17,7 @@ from tz3d.workflows.acceptance import (
     DOUBLE,
     FAR_AND_FOREIGN,
     NULL,
+    SECOND_EFFECTS,
     SINGLE,
     SPREAD_MEASUREMENT,
     SPREAD_MEASUREMENT_2,
@@ -37,7 +38,7 @@ def records(which: str) -> list[dict]:
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
              "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM,
              "3d": THREED_FORM, "far": FAR_AND_FOREIGN,
-             "3d-two": THREED_FORM_TWO}[which]
+             "3d-two": THREED_FORM_TWO, "second": SECOND_EFFECTS}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -180,3 +181,17 @@ def test_two_effects_on_data_of_the_3d_form():
         for t, s in ((t, s) for t in r["truth"] for s in r["selected"] if s["kind"] == t["kind"]):
             if t["kind"] == "rail_irregularity":
                 assert (s["parameters"]["depth_m"] > 0) == (t["parameters"]["depth_m"] > 0), table(recs)
+
+
+def test_second_effects_beside_a_first():
+    """Issue 32, items 2 and 7 (acceptance.SECOND_EFFECTS, frozen with the two selection rules
+    before it was diagnosed): in at least 4 of the 6 two-effect bundles both effects are found
+    and located (a dip as a dip, a bump as a bump); both single effects are found, located and
+    alone."""
+    recs = records("second")
+    both = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) for r in recs if len(r["truth"]) == 2]
+    assert sum(both) >= 4, table(recs)
+    for r in recs:
+        if len(r["truth"]) == 1:
+            t = judge_case(r)["truths"][0]
+            assert t["found"] and t["located"] and len(r["selected"]) == 1, table([r])

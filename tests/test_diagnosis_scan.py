@@ -205,3 +205,98 @@ def test_a_repeated_diagnosis_reuses_the_baseline_and_the_kinds_fitted_before(mo
     D.diagnose(default_site(), bundle, kinds=("voided_sleepers",), parallel=False, reuse=first,
                fidelity=dataclasses.replace(D.DIAGNOSIS_FIDELITY, dt=4e-3))
     assert calls["baseline"] == 3
+
+
+def test_every_local_kind_of_the_first_round_is_screened_again_past_the_gate(monkeypatch):
+    """A second local effect beside an accepted one of another kind (a void 1.8 m from a sensor
+    beside a soft spot): the first round's void went to the spot's sleeper and gained nothing
+    elsewhere, so it is not promising; it is screened again all the same, refined past the gate."""
+    from tz3d.compare import diagnose as D
+
+    spot = _fit("support_stiffness_variation", {"sleepers": [19, 20, 21], "factor": 0.5}, 20.0, {"a": 1.0, "b": 9.0}, 1.0)
+    void = _fit("voided_sleepers", {"sleepers": [20], "gaps_m": [0.002]}, 21.0, {"a": 1.2, "b": 9.0}, 1.0)
+    pads = _fit("under_sleeper_pads", {"k_n_per_m": 4e7, "c_ns_per_m": 3e4}, 28.0, {"a": 8.0, "b": 9.0}, 1.0)
+    off = _fit("voided_sleepers", {}, float("inf"), {}, 1.0)
+    assert D.local_kinds([spot, void, pads]) == ("support_stiffness_variation", "voided_sleepers")
+    assert D.local_kinds([off, pads]) == ()  # a kind that could not be fitted is not screened again
+    calls = []
+
+    def fake_fit(kind, model, bundle, nuis, jac, fidelity, gated=False):
+        calls.append((kind, gated))
+        return _fit(kind, {"sleepers": [14], "gaps_m": [0.003]}, 12.0, {"a": 1.0, "b": 1.5}, 1.0)
+
+    monkeypatch.setattr(D, "fit_candidate", fake_fit)
+    D.next_effect(default_site(), None, [spot], (), None, None, 2, local=D.local_kinds([spot, void, pads]))
+    assert calls == [("support_stiffness_variation", True), ("voided_sleepers", True)]
+
+
+def _judged_first_round():
+    """A baseline and a first round in which a one-sleeper soft spot and a void at the same
+    sensor tie (the void a little behind), both explaining channel a, and a dip explains b."""
+    from tz3d.compare import diagnose as D
+
+    base = _fit("baseline", {}, 64.0, {"a": 40.0, "b": 20.0, "c": 4.0}, 1.0)
+    spot = _fit("support_stiffness_variation", {"sleepers": [5], "factor": 0.4}, 33.8, {"a": 10.0, "b": 20.0, "c": 3.8},
+                1.0)
+    void = _fit("voided_sleepers", {"sleepers": [5], "gaps_m": [0.0013]}, 34.0, {"a": 10.2, "b": 20.0, "c": 3.8}, 1.0)
+    dip = _fit("rail_irregularity", {"center_x_m": 4.4, "length_m": 0.7, "depth_m": 0.003}, 49.0,
+               {"a": 40.0, "b": 5.0, "c": 4.0}, 1.0, n_parameters=3)
+    return D, base, D.judge(base, [spot, void, dip], 3)
+
+
+def test_the_first_effects_near_tie_is_selected_again_and_the_better_chain_kept(monkeypatch):
+    """The first round ranks the spot first and the void within TIE_EVIDENCE behind it, both
+    explaining channel a; a dip (channel b) is accepted second. Selected again from the void,
+    the dip fits better: that chain is kept, the spot becomes the void's alternative, and
+    Diagnosis.tie_check says so. Fits faked: this checks the rule, not the physics."""
+    import types
+
+    D, base, ranked = _judged_first_round()
+    spot, void = ranked[0], ranked[1]
+    assert (spot.kind, void.kind) == ("support_stiffness_variation", "voided_sleepers")
+    assert void.significant and void.alternative_to == spot.kind and spot.evidence - void.evidence < D.TIE_EVIDENCE
+    assert D.tied_alternative(ranked, [spot]) is None  # one effect: the data chose
+
+    def fake_fit(kind, model, bundle, nuis, jac, fidelity, gated=False):
+        first = model.effects[0].kind
+        if kind != "rail_irregularity":
+            return _fit(kind, {}, float("inf"), {}, 1.0)
+        better = 1.5 if first == "voided_sleepers" else 3.0  # with the void in the model the dip fits better
+        return _fit(kind, {"center_x_m": 4.5, "length_m": 0.6, "depth_m": 0.0035}, 10.0 + better,
+                    {"a": 4.0 + better, "b": 2.0, "c": 3.8}, 1.0, n_parameters=3)
+
+    monkeypatch.setattr(D, "fit_candidate", fake_fit)
+    obj = types.SimpleNamespace(n_channels=3, channels=[])
+    fits = [copy_fit(f) for f in ranked]
+    diag = D.forward_selection(default_site(), None, obj, base, fits, None, None)
+    assert [f.kind for f in diag.selected] == ["voided_sleepers", "rail_irregularity"]
+    tie = diag.tie_check
+    assert tie["kept"] == "tie" and tie["first"] == "support_stiffness_variation" and tie["tie"] == "voided_sleepers"
+    assert tie["chain_evidence"][1] > tie["chain_evidence"][0]
+    spot_now = next(f for f in diag.fits if f.kind == "support_stiffness_variation")
+    assert spot_now.alternative_to == "voided_sleepers" and diag.selected[0].alternative_to is None
+    assert diag.to_json()["tie_check"] == tie
+    from tz3d.reports.diagnosis_report import tie_sentence
+
+    line = tie_sentence(tie)
+    assert "voided_sleepers + rail_irregularity reached evidence" in line and "voided_sleepers is kept" in line
+
+    # the other way round: with the spot in the model the dip fits better, and the first chain stays
+    def fake_fit_spot(kind, model, bundle, nuis, jac, fidelity, gated=False):
+        out = fake_fit(kind, model, bundle, nuis, jac, fidelity, gated)
+        if kind == "rail_irregularity" and model.effects[0].kind == "support_stiffness_variation":
+            out.J, out.J_data, out.per_channel["a"] = 10.5, 10.5, 4.5
+        return out
+
+    monkeypatch.setattr(D, "fit_candidate", fake_fit_spot)
+    diag = D.forward_selection(default_site(), None, obj, base, [copy_fit(f) for f in ranked], None, None)
+    assert [f.kind for f in diag.selected] == ["support_stiffness_variation", "rail_irregularity"]
+    assert diag.tie_check["kept"] == "first"
+
+
+def copy_fit(f):
+    import copy
+
+    g = copy.deepcopy(f)
+    g.significant, g.alternative_to, g.evidence = False, None, float("nan")
+    return g

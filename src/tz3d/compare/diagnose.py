@@ -12,8 +12,10 @@ significant ones.
    explanation removes: model-form error), after a penalty per fitted parameter
    (compare/evidence.py, docs/diagnosis.md).
 4. Forward selection: with the best significant effect in the model, the kinds that showed
-   evidence are refitted (local kinds again too: a second void elsewhere), and the best is the
-   next effect if significant against that model.
+   evidence are refitted (every local kind again too, past a screening gate: a second void
+   elsewhere), and the best is the next effect if significant against that model. When the
+   first effect had a near tie in the first round and a second effect was accepted, the
+   selection runs again from the tie, and the chain with the greater evidence is kept.
 5. What stays unexplained after the selected effects: channel, band or window, size, and the
    physics outside the catalogue that could lie behind it.
 """
@@ -617,6 +619,7 @@ class Diagnosis:
     unexplained: list[dict] = field(default_factory=list)  # what no selected effect explains
     unexplained_levels: list[dict] = field(default_factory=list)  # the same grouped by structural level
     later_rounds: list[Fit] = field(default_factory=list)  # every fit of the forward selection's later rounds
+    tie_check: dict | None = None  # the first effect's near tie selected again (forward_selection), if it had one
     # what a later diagnosis of the same inputs may reuse (diagnose(reuse=)): their key, the
     # baseline's nuisance fit and Jacobian, and each kind's first-round fit, before judgement
     reusable: tuple | None = field(default=None, repr=False)
@@ -656,6 +659,7 @@ class Diagnosis:
                 "baseline": asdict(self.baseline),
                 "fits": [asdict(f) for f in self.fits],
                 "later_rounds": [asdict(f) for f in self.later_rounds],
+                "tie_check": self.tie_check,
                 "n_channels": self.n_channels, "wall_time_s": self.wall_time_s}
 
 
@@ -720,24 +724,86 @@ def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fit
                       fidelity: Fidelity, client=None, max_effects: int = MAX_EFFECTS) -> Diagnosis:
     """Judge the first round's ``fits`` against the baseline, then add effects one at a time
     (docs/diagnosis.md, step 5): the best significant one, then the best significant fit made
-    with those before it in the model, at most ``max_effects``. The first round's fits do not
-    depend on the judgement, so a record's first round can be judged again by this alone
-    (acceptance.rejudge_case)."""
+    with those before it in the model, at most ``max_effects``. If the first effect had a near
+    tie (tied_alternative) and a second was accepted, the later rounds run again from the tie,
+    refitting the kinds the first chain accepted after it; the chain whose last fit has the
+    greater evidence against the baseline is kept (``Diagnosis.tie_check`` says which). The
+    first round's fits do not depend on the judgement, so a record's first round can be judged
+    again by this alone (acceptance.rejudge_case)."""
     ranked = judge(base, fits, obj.n_channels)
     accepted = [f for f in ranked[:1] if f.significant]
-    # refitted with the accepted effects: the kinds that showed evidence on their own
+    # refitted with the accepted effects: the kinds that showed evidence on their own, and every
+    # local kind of the first round again, past the screening gate (a second void elsewhere)
     groups = {c.id: c.quantity for c in obj.channels if channel_kind(c.kind).time_aligned}
     promising = promising_kinds(base, ranked, accepted, groups)
+    local = local_kinds(ranked)
     later: list[Fit] = []
-    while accepted and len(accepted) < max_effects and (promising or get(accepted[-1].kind).repeatable):
-        nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, obj.n_channels, client, later)
-        if nxt is None:
-            break
-        accepted.append(nxt)
+    accepted = selection_chain(site, bundle, accepted, promising, local, jac, fidelity, obj.n_channels, client, later,
+                               max_effects)
+    tie = tied_alternative(ranked, accepted)
+    swap = None
+    if tie is not None:  # the first effect had a near tie: select again from it, keep the better chain
+        other = selection_chain(site, bundle, [tie], tuple(f.kind for f in accepted[1:]), (), jac, fidelity,
+                                obj.n_channels, client, later, len(accepted))
+        ends = [copy.copy(accepted[-1]), copy.copy(other[-1])]  # copies: judged against the baseline afresh
+        judge(base, ends, obj.n_channels)
+        e_kept, e_tie = ends[0].evidence, ends[1].evidence
+        won = len(other) == len(accepted) and e_tie > e_kept
+        swap = {"first": accepted[0].kind, "tie": tie.kind, "evidence_first_round": [accepted[0].evidence, tie.evidence],
+                "chain_evidence": [e_kept, e_tie], "kept": "tie" if won else "first",
+                "chains": [[f.kind for f in accepted], [f.kind for f in other]]}
+        log(f"diagnose: the first effect's near tie {tie.kind} selected again: chain evidence {e_tie:.2f} against "
+            f"{e_kept:.2f}; {'it replaces' if won else 'it does not replace'} {accepted[0].kind}")
+        if won:
+            tie.alternative_to, accepted[0].alternative_to = None, tie.kind
+            accepted = other
     rest = [f for f in ranked if all(f is not a for a in accepted)]
     diag = Diagnosis(base, accepted + rest, obj.n_channels, 0.0, fidelity)
     diag.later_rounds = later
+    diag.tie_check = swap
     return diag
+
+
+def selection_chain(site: Site, bundle: Bundle, accepted: list[Fit], promising: tuple[str, ...],
+                    local: tuple[str, ...], jac: np.ndarray, fidelity: Fidelity, n_channels: int, client,
+                    later: list[Fit], max_effects: int) -> list[Fit]:
+    """The forward selection's later rounds from ``accepted`` (the first effect): next_effect until
+    it finds nothing significant or ``max_effects`` are in the model; every fit of every round is
+    added to ``later``."""
+    accepted = list(accepted)
+    while accepted and len(accepted) < max_effects and (promising or local or get(accepted[-1].kind).repeatable):
+        nxt = next_effect(site, bundle, accepted, promising, jac, fidelity, n_channels, client, later, local)
+        if nxt is None:
+            break
+        accepted.append(nxt)
+    return accepted
+
+
+def local_kinds(fits: list[Fit]) -> tuple[str, ...]:
+    """The first round's repeatable (local) kinds that were fitted: each may occur a second time
+    elsewhere, so each is screened again in every later round (refined past the screening gate)."""
+    every = registered_kinds()
+    return tuple(f.kind for f in fits if f.kind in every and every[f.kind].repeatable and np.isfinite(f.J))
+
+
+TIE_EVIDENCE = MIN_EVIDENCE  # a first-round fit this close in evidence to the first effect is its near tie
+
+
+def tied_alternative(ranked: list[Fit], accepted: list[Fit]) -> Fit | None:
+    """The first round's near tie of the first accepted effect, when a later effect was accepted
+    too: a significant fit of another kind, an alternative to it (explaining the same channels),
+    within TIE_EVIDENCE of its evidence. With one effect the data chose between the two; with two
+    the first was chosen while the second's signature was still in the residual (a void at a
+    sensor taken for a one-sleeper soft spot while a dip nearby was unexplained)."""
+    if len(accepted) < 2:
+        return None
+    first = accepted[0]
+    for f in ranked:
+        if f is first or f.kind == first.kind or not f.significant or f.alternative_to != first.kind:
+            continue
+        if first.evidence - f.evidence < TIE_EVIDENCE:
+            return f
+    return None
 
 
 def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
@@ -803,7 +869,8 @@ def promising_kinds(baseline: Fit, fits: list[Fit], accepted: list[Fit],
 
 
 def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[str, ...], jacobian: np.ndarray,
-                fidelity: Fidelity, n_channels: int, client=None, record: list | None = None) -> Fit | None:
+                fidelity: Fidelity, n_channels: int, client=None, record: list | None = None,
+                local: tuple[str, ...] = ()) -> Fit | None:
     """Forward selection: with the accepted effects (and their nuisance values) in the model,
     refit ``kinds`` (the other kinds, and the local kinds again: a second void or spot
     elsewhere); the best is the next effect if it is significant against that model. The last
@@ -816,7 +883,8 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
         return None
     given = [f.kind for f in accepted]
     todo = [k for k in kinds if k not in given or get(k).repeatable]
-    gated = () if not get(last.kind).repeatable or last.kind in todo else (last.kind,)
+    again = [last.kind] if get(last.kind).repeatable else []
+    gated = tuple(dict.fromkeys(k for k in again + list(local) if k not in todo))
     todo += list(gated)
     if not todo:
         return None

@@ -113,6 +113,17 @@ def section_3d(d3) -> str:
             f"<th>3D runs</th><th>time</th></tr>{rows}</table>")
 
 
+def tie_sentence(tie: dict) -> str:
+    """The report's line on the first effect's near tie (Diagnosis.tie_check)."""
+    gap = tie["evidence_first_round"][0] - tie["evidence_first_round"][1]
+    kept = tie["tie"] if tie["kept"] == "tie" else tie["first"]
+    return (f"<p><i>Near tie checked:</i> the first round put {html.escape(tie['tie'])} within {gap:.2f} evidence "
+            f"units of {html.escape(tie['first'])}. Selected again from it, the chain "
+            f"{html.escape(' + '.join(tie['chains'][1]))} reached evidence {tie['chain_evidence'][1]:.2f}, against "
+            f"{tie['chain_evidence'][0]:.2f} for {html.escape(' + '.join(tie['chains'][0]))}; {html.escape(kept)} is "
+            "kept.</p>")
+
+
 def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json() if d3 is None else d3.to_json())
@@ -127,6 +138,8 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> No
             f"explains the same channels as {html.escape(f.alternative_to)} almost as well (error {f.error:.2f}); "
             "the data favour the latter, a measurement at the neighbouring sleepers would separate them.</p>"
             for f in alts)
+        if diag.tie_check is not None:
+            words += tie_sentence(diag.tie_check)
     else:
         words = ("<p><b>No effect is significant.</b> After the uncertain nominal parameters were fitted, no "
                  "effect of the catalogue removes enough misfit above the noise to be told apart from it: "

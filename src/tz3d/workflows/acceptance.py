@@ -200,6 +200,42 @@ FAR_AND_FOREIGN = tuple(Case(f"none-u{k}", (), 900 + k, form="timoshenko") for k
                             _e("rail_irregularity", center_x_m=4.5, length_m=0.6, depth_m=0.0035)), 915,
          form="timoshenko"),
 )
+# Issue 32, items 2 and 7 (2026-12-24, later): second effects. Two selection rules were designed
+# on seen cases (soft-u2+void-u2, void-u5+dip-u5, void-s5+bump-m6, void-d6+bump-d6): every local
+# kind screened again in the later rounds, and the first effect's near tie selected again
+# (compare/diagnose.py::forward_selection). Frozen with them, and with the judge asking a dip
+# for a dip and a bump for a bump, before any of this set was diagnosed. Timoshenko form but
+# the last (3D, 0.6 m). Sensors at sleepers 2, 5, 11 and 20 (x 0.9, 2.7, 6.3, 11.7 m); a
+# 3 mm void 1.8 m from a sensor leaves about 0.9 noise variances in its moment channel
+# (FAR_AND_FOREIGN); each other effect at least 2 in one channel (``visibility``, computed
+# before freezing: the dip of w1 moved from 9.9 m, 0.7 m, 3 mm (0.9) to 9.6 m, 0.5 m, 3.5 mm
+# (2.4), the spot of w7 from x 0.5 (1.7) to x 0.4 (2.9)). No null: neither rule acts before a
+# first effect is accepted.
+SECOND_EFFECTS = (
+    # a void at a sensor beside a dip or bump between sensors (the near tie with a one-sleeper spot)
+    Case("void-w1+dip-w1", (_e("voided_sleepers", sleepers=(20,), gaps_m=(0.0014,)),
+                            _e("rail_irregularity", center_x_m=9.6, length_m=0.5, depth_m=0.0035)), 1001,
+         form="timoshenko"),
+    Case("void-w2+bump-w2", (_e("voided_sleepers", sleepers=(2,), gaps_m=(0.0015,)),
+                             _e("rail_irregularity", center_x_m=4.8, length_m=0.5, depth_m=-0.003)), 1002,
+         form="timoshenko"),
+    # a soft spot at a sensor beside a void 1.8 m from a sensor
+    Case("soft-w3+void-w3", (_e("support_stiffness_variation", sleepers=(10, 11, 12), factor=0.5),
+                             _e("voided_sleepers", sleepers=(17,), gaps_m=(0.0030,))), 1003, form="timoshenko"),
+    Case("soft-w4+void-w4", (_e("support_stiffness_variation", sleepers=(4, 5, 6), factor=0.5),
+                             _e("voided_sleepers", sleepers=(8,), gaps_m=(0.0030,))), 1004, form="timoshenko"),
+    # the tie the other way round: a one-sleeper soft spot at a sensor, beside a dip
+    Case("spot-w5+dip-w5", (_e("support_stiffness_variation", sleepers=(11,), factor=0.4),
+                            _e("rail_irregularity", center_x_m=3.9, length_m=0.6, depth_m=0.003)), 1005,
+         form="timoshenko"),
+    # single effects, which must not gain a second one
+    Case("void-w6", (_e("voided_sleepers", sleepers=(17,), gaps_m=(0.0030,)),), 1006, form="timoshenko"),
+    Case("soft-w7", (_e("support_stiffness_variation", sleepers=(7, 8, 9), factor=0.4),), 1007, form="timoshenko"),
+    # data of the 3D model: a void at a sensor beside a dip between sensors
+    Case("void-d8+dip-d8", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),
+                            _e("rail_irregularity", center_x_m=3.9, length_m=0.6, depth_m=0.003)), 1008, COARSE_3D,
+         form="3d"),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

@@ -506,3 +506,86 @@ def table(records: list[dict]) -> str:
 def _location(p: dict, kind: str) -> str:
     return get(kind).location(p)
 
+
+
+@dataclass(frozen=True)
+class MeasuredSet:
+    """A set frozen with its rules before it was diagnosed, and diagnosed once (issue 32, item 7)."""
+
+    name: str
+    cases: tuple[Case, ...]
+    records: str  # its records' folder under docs/acceptance
+    frozen: str  # the commit that froze the rules and the set
+    alone: bool  # diagnosed alone on the machine (else the times shared the two cores)
+
+
+MEASURED = (
+    MeasuredSet("SPREAD_MEASUREMENT", SPREAD_MEASUREMENT, "2026-12-23-spread", "beb4d33", False),
+    MeasuredSet("SPREAD_MEASUREMENT_2", SPREAD_MEASUREMENT_2, "2026-12-23-spread-2", "d69f9d8", False),
+    MeasuredSet("DIP_MEASUREMENT", DIP_MEASUREMENT, "2026-12-24-dip-measurement", "d607536", False),
+    MeasuredSet("TIMOSHENKO_FORM", TIMOSHENKO_FORM, "2026-12-24-timoshenko", "48e2d81", True),
+    MeasuredSet("THREED_FORM", THREED_FORM, "2026-12-24-3d-form", "1775a2b", False),
+    MeasuredSet("THREED_FORM_TWO", THREED_FORM_TWO, "2026-12-24-3d-form-two", "cd2f15a", True),
+    MeasuredSet("FAR_AND_FOREIGN", FAR_AND_FOREIGN, "2026-12-24-far-and-foreign", "e56af54", True),
+    MeasuredSet("SECOND_EFFECTS", SECOND_EFFECTS, "2026-12-24-second", "2de80de", True),
+)
+ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
+
+
+def case_class(case: Case) -> str:
+    """single, two, null or foreign (an effect outside the shipped catalogue)."""
+    shipped = shipped_kinds() if case.effects_file else None
+    if not case.effects:
+        return "null"
+    if shipped is not None and all(k not in shipped for k, _ in case.effects):
+        return "foreign"
+    return "single" if len(case.effects) == 1 else "two"
+
+
+def case_passed(record: dict) -> bool:
+    """Today's judge on a record: a null or a foreign effect with nothing selected, every truth
+    found and located otherwise (a dip as a dip, a bump as a bump)."""
+    j = judge_case(record)
+    if not record["truth"] or j["out_of_catalogue"]:
+        return not record["selected"]
+    return all(t["found"] and t["located"] for t in j["truths"])
+
+
+def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCEPTANCE_RECORDS) -> dict:
+    """Item 7's counts over every measured set whose records are present, per class and form
+    (2d: the independent and Timoshenko forms; 3d), with the wall times; each set judged by
+    today's judge."""
+    out: dict = {"sets": [], "classes": {}}
+    for ms in sets:
+        folder = Path(root) / ms.records
+        recs = {c.name: folder / f"{c.name}.json" for c in ms.cases}
+        if not all(p.exists() for p in recs.values()):
+            continue
+        out["sets"].append(ms.name)
+        for case in ms.cases:
+            rec = json.loads(recs[case.name].read_text())
+            form = "3d" if case.form == "3d" else "2d"
+            entry = out["classes"].setdefault(case_class(case), {}).setdefault(form, {"n": 0, "passed": 0,
+                                                                                       "times_s": [], "failed": []})
+            entry["n"] += 1
+            ok = case_passed(rec)
+            entry["passed"] += ok
+            entry["times_s"].append(float(rec["wall_time_s"]))
+            if not ok:
+                entry["failed"].append(f"{ms.name}:{case.name}")
+    return out
+
+
+def summary_table(summary: dict) -> str:
+    """measured_summary as the Markdown table of docs/diagnosis.md."""
+    what = {"single": "single effects found (first, significant) and located",
+            "two": "two-effect bundles, both found and located",
+            "null": "no-effect bundles without a false positive",
+            "foreign": "out-of-catalogue effects attributed to no kind"}
+    rows = ["| class | form | passed | time (median, max) | missed |", "| --- | --- | --- | --- | --- |"]
+    for cls in ("single", "two", "null", "foreign"):
+        for form, e in sorted(summary["classes"].get(cls, {}).items()):
+            t = np.asarray(e["times_s"])
+            rows.append(f"| {what[cls]} | {form} | {e['passed']} of {e['n']} | {np.median(t):.0f} s, {t.max():.0f} s | "
+                        f"{', '.join(e['failed']) or '-'} |")
+    return "\n".join(rows)

@@ -1,0 +1,24 @@
+"""The measured acceptance table (issue 32, item 7) from the committed records: cheap, no diagnosis."""
+
+from tz3d.workflows.acceptance import MEASURED, case_class, measured_summary, summary_table
+
+
+def test_the_summary_counts_each_class_and_form_from_the_records():
+    sets = tuple(m for m in MEASURED if m.name in ("DIP_MEASUREMENT", "THREED_FORM", "FAR_AND_FOREIGN"))
+    s = measured_summary(sets)
+    assert s["sets"] == ["DIP_MEASUREMENT", "THREED_FORM", "FAR_AND_FOREIGN"]
+    c = s["classes"]
+    assert (c["null"]["2d"]["n"], c["null"]["2d"]["passed"]) == (5, 5)
+    assert (c["null"]["3d"]["n"], c["null"]["3d"]["passed"]) == (2, 1) and c["null"]["3d"]["failed"] == [
+        "THREED_FORM:none-d2"]
+    assert (c["single"]["2d"]["n"], c["single"]["2d"]["passed"]) == (6, 6)  # five dips and the far void
+    assert (c["single"]["3d"]["n"], c["single"]["3d"]["passed"]) == (5, 2)
+    assert (c["foreign"]["2d"]["n"], c["foreign"]["2d"]["passed"]) == (2, 2)
+    assert c["two"]["2d"]["n"] == 3 and c["two"]["2d"]["passed"] == 0  # as recorded, before the second-effect rules
+    assert "| two-effect bundles, both found and located | 2d | 0 of 3 |" in summary_table(s)
+
+
+def test_case_classes():
+    far = {c.name: c for c in next(m for m in MEASURED if m.name == "FAR_AND_FOREIGN").cases}
+    assert [case_class(far[n]) for n in ("none-u1", "void-u1", "pads-u3", "void-u5+dip-u5")] == [
+        "null", "single", "foreign", "two"]

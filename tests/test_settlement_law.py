@@ -133,3 +133,35 @@ def test_layer_shares_and_the_capped_part():
     total = 1e-4 + 3e-4 + 4e-4
     assert layer[:2] == pytest.approx([4e-4 / total, 4e-4 / total]) and layer[2:].sum() == 0
     assert capped[0] == pytest.approx(0.75) and capped[1] == 0.0
+
+
+def test_the_nonlocal_average_keeps_fields_and_layers_and_does_not_follow_the_mesh():
+    """Eq. 14's stresses averaged over the internal length (stress_based.nonlocal_average): a
+    constant stays, layers do not mix, length 0 gives the local values. A stress concentration
+    like the one under a rigid sleeper's edge, 1/sqrt(distance), sampled at the edge element of
+    grids of 0.15 m down to 0.019 m: the local value grows by sqrt(2) with every halving, without
+    bound; the averaged one converges like sqrt(h), to the integral's value Gamma(1/4) / sqrt(pi length)."""
+    from tz3d.settlement.stress_based import nonlocal_average
+
+    x = np.arange(0.0, 6.0, 0.3) + 0.15
+    c = np.column_stack([x, np.zeros_like(x), np.zeros_like(x)])
+    vol = np.full(x.size, 0.3)
+    groups = (x > 3.0).astype(int)
+    out = nonlocal_average(np.where(groups == 1, 5.0, 2.0), c, vol, groups, 0.25)
+    assert np.allclose(out, np.where(groups == 1, 5.0, 2.0))
+    assert np.array_equal(nonlocal_average(x, c, vol, groups, 0.0)[0], x)
+
+    def edge(h):
+        xs = np.arange(h / 2, 3.0, h)
+        cs = np.column_stack([xs, np.zeros_like(xs), np.zeros_like(xs)])
+        raw = 1.0 / np.sqrt(xs)
+        return raw[0], nonlocal_average(raw, cs, np.full(xs.size, h), np.zeros(xs.size, int), 0.25)[0, 0]
+
+    from scipy.special import gamma
+
+    raw, avg = np.array([edge(h) for h in (0.15, 0.075, 0.0375, 0.01875)]).T
+    assert np.allclose(raw[1:] / raw[:-1], np.sqrt(2.0))
+    steps = np.diff(avg)
+    assert np.all(steps > 0) and np.all(steps[1:] / steps[:-1] < 0.8)  # like sqrt(h): a convergent series
+    r = 2 ** -0.5
+    assert avg[-1] + steps[-1] * r / (1 - r) == pytest.approx(gamma(0.25) / np.sqrt(np.pi * 0.25), rel=0.03)

@@ -144,7 +144,7 @@ def default_loops(tmp_path_factory):
 def test_default_site_3d_loop_shakes_down(default_loops):
     """At sleepers 5 and 11 the 3D loop reaches half its 12 MGT settlement by 2 MGT. The 3D / 2D
     ratio is printed, not asserted: the 3D law's constants are Table 5's, not tuned to the 2D
-    model (2026-12-23: 3.65 / 3.48 mm against 5.56 / 5.29 mm at 12 MGT, -34 %)."""
+    model (2026-12-24, nonlocal stresses: 3.13 / 2.88 mm against 5.56 / 5.29 mm at 12 MGT)."""
     ds3, ds2 = default_loops
     assert ds3.attrs["steps"] >= 3
     for s in (5, 11):
@@ -156,11 +156,10 @@ def test_default_site_3d_loop_shakes_down(default_loops):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 34, item 3 not met at the default mesh: 50 % of the 12 MGT loop's "
-                                       "settlement comes from elements at the Eq. 14 floor, the ballast under the "
-                                       "sleeper edges (8 % at 0.6 m, one pass-by; docs/assumptions.md)")
 def test_default_site_3d_loop_rests_little_on_the_floor(default_loops):
-    """Less than 20 % of the settlement from elements at the Eq. 14 floor (issue 34, item 3)."""
+    """Less than 20 % of the settlement from elements at the Eq. 14 floor (issue 34, item 3):
+    9.8 % on 2026-12-24 with the nonlocal stresses (settlement3d.nonlocal_length_m = 0.25 m),
+    50.7 % before, with each element's own (docs/assumptions.md)."""
     from tz3d.reports.runs import settlement_summary
 
     assert settlement_summary(default_loops[0])["share_from_capped_elements"] < 0.2

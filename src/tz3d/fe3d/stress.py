@@ -87,6 +87,14 @@ def element_centres(system) -> np.ndarray:
     return mesh.p[:, mesh.t].mean(axis=1).T
 
 
+def element_volumes(system) -> np.ndarray:
+    """Each element's volume, as its bounding box's (the hexahedra of the layers are boxes; the
+    settlement's column sums, Eq. 15, read them the same way)."""
+    mesh = system.solid.mesh
+    pts = mesh.p[:, mesh.t]
+    return np.prod(pts.max(axis=1) - pts.min(axis=1), axis=0)
+
+
 class StressTracker:
     """Running maxima over a pass-by of the train-induced stresses of the geomaterial elements.
 
@@ -152,6 +160,7 @@ class SolidPassbyObserver:
         e = tracker.elements
         c = element_centres(system)[e]
         data = {"sleeper_displacement_centre": (("time", "sleeper"), full),
+                "element_volume": (("element",), element_volumes(system)[e]),
                 "p_ini": (("element",), tracker.p_ini), "q_ini": (("element",), tracker.q_ini),
                 "p_am": (("element",), tracker.p_am), "q_am": (("element",), tracker.q_am),
                 "q_max": (("element",), tracker.q_max),

@@ -297,6 +297,12 @@ class Settlement3D:
         "OCR^sin phi (Mayne and Kulhawy), phi from its m (sin phi = 3 m / (6 + m)), OCR its {layer}_ocr; jaky_k0 = the "
         "same normally consolidated (OCR 1, K0 = 1 - sin phi); elastic = the static gravity analysis as it is "
         "(K0 = nu / (1 - nu) in a confined layer, the source's); see docs/assumptions.md")
+    nonlocal_length_m: float = quantity(
+        0.25, "m", "Eq. 14's stresses p_am, q_am and q_max averaged over each element's neighbours in its own layer "
+        "with the weight exp(-(r / length)^2) by volume: the granular continuum's internal length, about six grain "
+        "diameters of ballast (d50 about 40 mm), so that the settlement does not follow the elastic stress "
+        "concentration under the rigid sleeper's edges as the mesh is refined; 0 = each element's own stresses (the "
+        "source's); see docs/assumptions.md", low=0, high=2.0)
     max_increment_m: float = quantity(1e-3, "m", "iterative 3D loop: cap on any sleeper's settlement in one step "
                                       "(sets how many MGT a step covers)", low=0, high=0.05, low_open=True)
 

@@ -71,6 +71,7 @@ QUANTITIES: dict[str, tuple[str, str]] = {
     "p_am": ("Pa", "train-induced mean stress: maximum over the pass-by of p(sigma - sigma_ini)"),
     "q_am": ("Pa", "train-induced deviatoric stress: maximum over the pass-by of q(sigma - sigma_ini)"),
     "q_max": ("Pa", "deviatoric stress of the combined state: maximum over the pass-by of q(sigma_ini + sigma - sigma_gravity)"),
+    "element_volume": ("m^3", "element volume (its bounding box: the nonlocal average's weight)"),
     "displacement_frames": ("m", "3D: nodal displacement increment over the gravity state at a few instants"),
     "permanent_strain": ("-", "permanent vertical strain eps1p per element (Eq. 14)"),
     "layer_share": ("-", "3D: share of the settlement (summed over the sleepers) from each geomaterial layer"),

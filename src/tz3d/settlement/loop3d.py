@@ -190,6 +190,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
                                  len(cyc) - 1, kind="settlement", law="stress-based (Eqs. 14-15), iterative (Fig. 4)",
                                  run_digest=digest, target_traffic_mgt=traffic_mgt, cycles_per_mgt=site.cycles_per_mgt,
                                  passage_unit=p3.passage_unit, s_unit="kPa", max_increment_m=p3.max_increment_m,
+                                 nonlocal_length_m=p3.nonlocal_length_m,
                                  **limit_attrs, passbys_this_run=passbys,
                                  passby_wall_times_s=json.dumps([round(float(v), 1) for v in hist["passby_s"]]),
                                  mesh_digest=tmesh.digest, materials=",".join(MATERIALS)))

@@ -16,6 +16,9 @@ of the combined tensor sigma_ini + (sigma(t) - sigma_gravity) over the pass-by
 (fe3d/stress.py), never more than q_ini + q_am.
 
 and the settlement under a sleeper is the sum of eps1p_e H_e over its column (Eq. 15).
+p_am, q_am and q_max enter Eq. 14 averaged over ``settlement3d.nonlocal_length_m`` within each
+layer (:func:`nonlocal_average`: a granular layer's internal length, so that the law does not
+follow the elastic stress concentration under the rigid sleeper's edges; docs/assumptions.md).
 Unit choices (docs/assumptions.md): s is read in kPa (printed as Pa in the source, which would
 make it negligible beside stresses of kPa); N counts vehicle passages, one load cycle per
 passage as in the source's 3D procedure (its Section 2.2.2), in units of
@@ -76,11 +79,58 @@ def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
     return out
 
 
+NONLOCAL_REACH = 2.0  # the average's neighbours lie within this many lengths (the weight beyond: under 2 %)
+
+
+def nonlocal_average(values: np.ndarray, centres: np.ndarray, volumes: np.ndarray, groups: np.ndarray,
+                     length: float) -> np.ndarray:
+    """Each element's value averaged over the elements of its own group (layer) with the weight
+    volume * exp(-(r / length)^2), r the distance between centres: the nonlocal stress of a
+    granular continuum with an internal length. ``values`` (n_fields, ne); ``length`` 0 gives
+    them back unchanged."""
+    values = np.atleast_2d(np.asarray(values, dtype=float))
+    if length <= 0:
+        return values
+    from scipy.spatial import cKDTree
+
+    out = np.empty_like(values)
+    for g in np.unique(groups):
+        idx = np.flatnonzero(groups == g)
+        tree = cKDTree(centres[idx])
+        W = tree.sparse_distance_matrix(tree, NONLOCAL_REACH * length, output_type="coo_matrix")
+        other = W.row != W.col  # the element itself once, whether or not the pairs hold it
+        rows = np.concatenate([W.row[other], np.arange(idx.size)])
+        cols = np.concatenate([W.col[other], np.arange(idx.size)])
+        r = np.concatenate([W.data[other], np.zeros(idx.size)])
+        w = volumes[idx][cols] * np.exp(-((r / length) ** 2))
+        den = np.bincount(rows, w, idx.size)
+        for k in range(values.shape[0]):
+            out[k, idx] = np.bincount(rows, w * values[k, idx][cols], idx.size) / den
+    return out
+
+
+def law_stresses(site: Site, passby) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. 14's train-induced stresses p_am, q_am and q_max of a 3D pass-by, each averaged over
+    ``settlement3d.nonlocal_length_m`` within its layer (:func:`nonlocal_average`); a pass-by
+    without element volumes (written before 2026-12-24) is averaged by count."""
+    names = ("p_am", "q_am", "q_max")
+    raw = np.stack([np.asarray(passby[k]) for k in names])
+    length = site.settlement3d.nonlocal_length_m
+    if length <= 0:
+        return raw[0], raw[1], raw[2]
+    centres = np.column_stack([np.asarray(passby[k]) for k in ("element_x", "element_y", "element_z")])
+    vol = np.asarray(passby["element_volume"]) if "element_volume" in passby else np.ones(raw.shape[1])
+    avg = nonlocal_average(raw, centres, vol, np.asarray(passby["material"]), length)
+    return avg[0], avg[1], avg[2]
+
+
 def passby_strain(site: Site, passby: xr.Dataset, cycles) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 14 for every element of a 3D pass-by (its p_am, q_am, p_ini, q_max and materials)
-    after ``cycles`` scaled cycles: (strain (n_cycles, ne), denominator before capping)."""
+    """Eq. 14 for every element of a 3D pass-by (its p_am, q_am, q_max averaged over the
+    nonlocal length, p_ini and materials) after ``cycles`` scaled cycles: (strain (n_cycles,
+    ne), denominator before capping)."""
     par = law_parameters(site, passby.material.values)
-    return permanent_strain(passby.p_am.values, passby.q_am.values, passby.p_ini.values, passby.q_max.values,
+    p_am, q_am, q_max = law_stresses(site, passby)
+    return permanent_strain(p_am, q_am, passby.p_ini.values, q_max,
                             m=par["m"], s=par["s"], eps1p0=par["eps1p0"], b=par["b"], a=par["a"], cycles=cycles,
                             p_a=site.settlement3d.reference_pressure_pa)
 
@@ -129,7 +179,7 @@ def settlement_3d(site: Site, passby: xr.Dataset, tmesh, traffic_mgt: np.ndarray
                                  traffic_mgt.size, kind="settlement", law="stress-based (Eqs. 14-15)",
                                  cycles_per_mgt=site.cycles_per_mgt,
                                  vehicle_passages_per_mgt=site.vehicle_passages_per_mgt, passage_unit=p3.passage_unit,
-                                 s_unit="kPa", **limit_attrs,
+                                 s_unit="kPa", nonlocal_length_m=p3.nonlocal_length_m, **limit_attrs,
                                  passby_wall_time_s=float(passby.attrs["wall_time_s"]),
                                  mesh_digest=tmesh.digest))
     return annotate(ds)

@@ -874,7 +874,8 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     """Forward selection: with the accepted effects (and their nuisance values) in the model,
     refit ``kinds`` (the other kinds, and the local kinds again: a second void or spot
     elsewhere); the best is the next effect if it is significant against that model. The last
-    accepted kind, when local, is always screened again, and refined past the screening gate
+    accepted kind, when local, and the first round's ``local`` kinds are always screened again,
+    and refined past the screening gate
     (:func:`gated_out`): a second void next to a sensor leaves no channel misfit that tells it
     from model-form error (docs/diagnosis.md). Nothing is refitted when the accepted effects
     leave less than MIN_EVIDENCE above the noise."""

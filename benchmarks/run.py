@@ -76,6 +76,23 @@ def bench_diagnosis(two: bool = False) -> list[tuple[str, float, str, str]]:
              f"{runs} model runs; selected: {', '.join(f.kind for f in diag.selected) or 'none'}")]
 
 
+def bench_acceptance() -> list[tuple[str, float, str, str]]:
+    """Issue 32, item 7, from the committed records of every measured acceptance set (frozen
+    before it was diagnosed, diagnosed once; docs/diagnosis.md): per class and form the count
+    that passed today's judge and the longest diagnosis. Reads records, runs no diagnosis: the
+    sets themselves run in make test-slow (tests/test_diagnosis_independent.py)."""
+    from tz3d.workflows.acceptance import measured_summary
+
+    target = {"single": ("< 300 s; 9 of 10", "single effects"), "two": ("< 480 s; 3 of 4", "two effects, both"),
+              "null": ("1 of 10 false", "no-effect bundles"), "foreign": ("none misattributed", "outside the catalogue")}
+    rows = []
+    for cls, forms in measured_summary()["classes"].items():
+        for form, e in sorted(forms.items()):
+            rows.append((f"acceptance records: {target[cls][1]}, {form} form", max(e["times_s"]), target[cls][0],
+                         f"{e['passed']} of {e['n']} passed"))
+    return rows
+
+
 def bench_diagnosis3d() -> list[tuple[str, float, str, str]]:
     """``tz3d diagnose --model 3d --apply`` at the default mesh (issue 14, item 3): a bundle made
     by the 3D model in another form than the one that fits it (a fixed bottom, the 2D nuisance
@@ -834,7 +851,7 @@ def bench_settlement3d() -> list[tuple[str, float, str, str]]:
 
 CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
-         "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True),
+         "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "acceptance": bench_acceptance,
          "diagnosis3d": bench_diagnosis3d, "fe3d": bench_fe3d,
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
          "validate3d": bench_validate3d,

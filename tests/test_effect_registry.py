@@ -143,7 +143,7 @@ def test_the_2d_diagnosis_finds_a_transition_wedge_in_data_it_did_not_make(tmp_p
                       channels=[c for c in default_channels() if c.kind != "settlement"], form="independent",
                       noise=0.03)
     diag = diagnose(default_site(), path, kinds=("stiffness_transition_wedge", "support_stiffness_variation",
-                                                 "under_sleeper_pads"), parallel=False)
+                                                 "under_sleeper_pads"), parallel=False, max_effects=1)
     assert diag.selected, [(f.kind, round(f.evidence, 2)) for f in diag.fits]
     best = diag.selected[0]
     assert best.kind == "stiffness_transition_wedge", [(f.kind, round(f.evidence, 2)) for f in diag.fits]

@@ -157,6 +157,19 @@ def test_the_nonlocal_average_keeps_fields_and_layers_and_does_not_follow_the_me
         raw = 1.0 / np.sqrt(xs)
         return raw[0], nonlocal_average(raw, cs, np.full(xs.size, h), np.zeros(xs.size, int), 0.25)[0, 0]
 
+    # chunked (the memory bound of fine meshes) as in one block
+    import tz3d.settlement.stress_based as sb
+
+    rng = np.random.default_rng(1)
+    cloud, vols, grp, f = rng.uniform(0, 3, (3000, 3)), rng.uniform(0.5, 1.5, 3000), rng.integers(0, 3, 3000), \
+        rng.normal(size=(2, 3000))
+    whole = nonlocal_average(f, cloud, vols, grp, 0.25)
+    chunk, sb.NONLOCAL_CHUNK = sb.NONLOCAL_CHUNK, 333
+    try:
+        assert np.allclose(nonlocal_average(f, cloud, vols, grp, 0.25), whole, rtol=1e-13, atol=0)
+    finally:
+        sb.NONLOCAL_CHUNK = chunk
+
     from scipy.special import gamma
 
     raw, avg = np.array([edge(h) for h in (0.15, 0.075, 0.0375, 0.01875)]).T

@@ -80,6 +80,7 @@ def law_parameters(site: Site, material: np.ndarray) -> dict[str, np.ndarray]:
 
 
 NONLOCAL_REACH = 2.0  # the average's neighbours lie within this many lengths (the weight beyond: under 2 %)
+NONLOCAL_CHUNK = 20_000  # elements whose neighbour pairs are held at once (bounds the memory on fine meshes)
 
 
 def nonlocal_average(values: np.ndarray, centres: np.ndarray, volumes: np.ndarray, groups: np.ndarray,
@@ -97,15 +98,18 @@ def nonlocal_average(values: np.ndarray, centres: np.ndarray, volumes: np.ndarra
     for g in np.unique(groups):
         idx = np.flatnonzero(groups == g)
         tree = cKDTree(centres[idx])
-        W = tree.sparse_distance_matrix(tree, NONLOCAL_REACH * length, output_type="coo_matrix")
-        other = W.row != W.col  # the element itself once, whether or not the pairs hold it
-        rows = np.concatenate([W.row[other], np.arange(idx.size)])
-        cols = np.concatenate([W.col[other], np.arange(idx.size)])
-        r = np.concatenate([W.data[other], np.zeros(idx.size)])
-        w = volumes[idx][cols] * np.exp(-((r / length) ** 2))
-        den = np.bincount(rows, w, idx.size)
-        for k in range(values.shape[0]):
-            out[k, idx] = np.bincount(rows, w * values[k, idx][cols], idx.size) / den
+        for lo in range(0, idx.size, NONLOCAL_CHUNK):  # the pairs of a chunk of elements at a time
+            rows_of = np.arange(lo, min(lo + NONLOCAL_CHUNK, idx.size))
+            W = cKDTree(centres[idx[rows_of]]).sparse_distance_matrix(tree, NONLOCAL_REACH * length,
+                                                                       output_type="coo_matrix")
+            other = rows_of[W.row] != W.col  # the element itself once, whether or not the pairs hold it
+            rows = np.concatenate([W.row[other], np.arange(rows_of.size)])
+            cols = np.concatenate([W.col[other], rows_of])
+            r = np.concatenate([W.data[other], np.zeros(rows_of.size)])
+            w = volumes[idx][cols] * np.exp(-((r / length) ** 2))
+            den = np.bincount(rows, w, rows_of.size)
+            for k in range(values.shape[0]):
+                out[k, idx[rows_of]] = np.bincount(rows, w * values[k, idx][cols], rows_of.size) / den
     return out
 
 

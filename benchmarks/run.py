@@ -81,14 +81,14 @@ def bench_acceptance() -> list[tuple[str, float, str, str]]:
     before it was diagnosed, diagnosed once; docs/diagnosis.md): per class and form the count
     that passed today's judge and the longest diagnosis. Reads records, runs no diagnosis: the
     sets themselves run in make test-slow (tests/test_diagnosis_independent.py)."""
-    from tz3d.workflows.acceptance import measured_summary
+    from tz3d.workflows.acceptance import CASE_CLASSES, measured_summary
 
-    target = {"single": ("< 300 s; 9 of 10", "single effects"), "two": ("< 480 s; 3 of 4", "two effects, both"),
-              "null": ("1 of 10 false", "no-effect bundles"), "foreign": ("none misattributed", "outside the catalogue")}
+    target = {"single": "< 300 s; 9 of 10", "two": "< 480 s; 3 of 4", "null": "at most 1 of 10 wrong",
+              "foreign": "none misattributed"}  # issue 32, item 7
     rows = []
     for cls, forms in measured_summary()["classes"].items():
         for form, e in sorted(forms.items()):
-            rows.append((f"acceptance records: {target[cls][1]}, {form} form", max(e["times_s"]), target[cls][0],
+            rows.append((f"acceptance records: {CASE_CLASSES[cls]}, {form} form", max(e["times_s"]), target[cls],
                          f"{e['passed']} of {e['n']} passed"))
     return rows
 

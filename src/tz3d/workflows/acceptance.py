@@ -532,12 +532,17 @@ MEASURED = (
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 
 
+CASE_CLASSES = {"single": "single effects found (first, significant) and located",
+                "two": "two-effect bundles, both found and located",
+                "null": "no-effect bundles without a false positive",
+                "foreign": "out-of-catalogue effects attributed to no kind"}
+
+
 def case_class(case: Case) -> str:
-    """single, two, null or foreign (an effect outside the shipped catalogue)."""
-    shipped = shipped_kinds() if case.effects_file else None
+    """A key of CASE_CLASSES: foreign is an effect outside the shipped catalogue (judge_case's rule)."""
     if not case.effects:
         return "null"
-    if shipped is not None and all(k not in shipped for k, _ in case.effects):
+    if all(k not in shipped_kinds() for k, _ in case.effects):
         return "foreign"
     return "single" if len(case.effects) == 1 else "two"
 
@@ -578,14 +583,10 @@ def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCE
 
 def summary_table(summary: dict) -> str:
     """measured_summary as the Markdown table of docs/diagnosis.md."""
-    what = {"single": "single effects found (first, significant) and located",
-            "two": "two-effect bundles, both found and located",
-            "null": "no-effect bundles without a false positive",
-            "foreign": "out-of-catalogue effects attributed to no kind"}
     rows = ["| class | form | passed | time (median, max) | missed |", "| --- | --- | --- | --- | --- |"]
-    for cls in ("single", "two", "null", "foreign"):
+    for cls, label in CASE_CLASSES.items():
         for form, e in sorted(summary["classes"].get(cls, {}).items()):
             t = np.asarray(e["times_s"])
-            rows.append(f"| {what[cls]} | {form} | {e['passed']} of {e['n']} | {np.median(t):.0f} s, {t.max():.0f} s | "
+            rows.append(f"| {label} | {form} | {e['passed']} of {e['n']} | {np.median(t):.0f} s, {t.max():.0f} s | "
                         f"{', '.join(e['failed']) or '-'} |")
     return "\n".join(rows)

@@ -591,6 +591,10 @@ def bench_validate3d() -> list[tuple[str, float, str, str]]:
                        + (" NOT PINNED" if k in summary["not_pinned"] else "") for k, v in summary["parameters"].items())
     order = "; ".join(f"{i['lower']} < {i['upper']} ({'demanded' if i['demanded_by_data'] else 'not demanded'} by the "
                       f"data)" for i in summary["layer_order_inverted"]) or "kept"
+    if (untied := summary.get("layer_order_untied")) is not None:
+        order += " by tying " + "; ".join(
+            f"{i['lower']} to {i['upper']} (untied: {i['lower_pa'] / 1e6:.0f} < {i['upper_pa'] / 1e6:.0f} MPa, not demanded)"
+            for i in untied["layer_order_inverted"]) + f", Phi {untied['objective_after']:.3g} untied"
     valid = "; ".join(f"{cid}: {scores['default'][cid][0]:.2f} -> {scores['calibrated'][cid][0]:.2f} noise units"
                       + (f" (peak {scores['default'][cid][1]:+.1%} -> {scores['calibrated'][cid][1]:+.1%})"
                          if scores["default"][cid][1] is not None else "") for cid in scores["default"])

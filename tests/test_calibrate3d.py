@@ -194,3 +194,50 @@ def test_the_soil_moduli_are_fitted_only_when_named(bundle):
     assert default and not default & soil
     named = parameters_for(bundle, (*sorted(default), *sorted(soil)))
     assert {p.name for p in named} == default | soil
+
+
+def test_an_inverted_layer_order_the_data_do_not_demand_is_fitted_again_with_the_layers_tied(small, bundle,
+                                                                                           monkeypatch):
+    """Issue 34, item 4: the source's layer order is kept unless the data demand otherwise. A
+    fit that leaves soil 2 softer than soil 1 with overlapping intervals runs again with the two
+    tied (one modulus for both, set on both inputs); the first fit stays in the summary. A
+    demanded inversion (intervals apart) is kept as fitted. tie_layers ties a chain of
+    inversions to its top layer."""
+    from tz3d.compare import calibrate3d as c3
+    from tz3d.compare.calibrate3d import Parameter, site_with, tie_layers
+
+    soil = ("materials3d.soil_1_youngs_modulus_pa", "materials3d.soil_2_youngs_modulus_pa")
+    calls = []
+
+    def fake_fit(site, bundle, params, tmesh, data, state, begin, max_iterations, progress, demanded=False):
+        calls.append([(p.name, p.tied) for p in params])
+        fitted = {n: 300e6 if len(calls) == 1 else 260e6 for p in params for n in (p.name, *p.tied)}
+        if len(calls) == 1:
+            fitted[soil[1]] = 200e6
+        intervals = ({soil[0]: [250e6, 350e6], soil[1]: [150e6, 260e6]} if not demanded else
+                     {soil[0]: [290e6, 310e6], soil[1]: [190e6, 210e6]})
+        return {"site": site_with(site, params, np.log([fitted[p.name] for p in params])), "objective_before": 2.0,
+                "objective_after": 1.0 if len(calls) == 1 else 1.1, "parameters_before": {}, "parameters": fitted,
+                "intervals": intervals, "not_pinned": [], "layer_order_inverted": c3.layer_order(fitted, intervals),
+                "iterations": 3, "jacobians": 3, "factorisations": 10, "assemblies": 4, "curves": {}}
+
+    site = small.replace(solid3d={"mesh_size_m": 0.6})
+    monkeypatch.setattr(c3, "_fit", fake_fit)
+    out = c3._calibrate_on_mesh(site, bundle, soil, 4, 4, None, band=(20.0, 500.0))
+    assert calls == [[(soil[0], ()), (soil[1], ())], [(soil[0], (soil[1],))]]
+    assert out["layer_order_untied"]["parameters"][soil[1]] == 200e6 and out["layer_order_inverted"] == []
+    assert out["parameters"][soil[0]] == out["parameters"][soil[1]] == 260e6
+    assert out["site"].materials3d.soil_2_youngs_modulus_pa == out["site"].materials3d.soil_1_youngs_modulus_pa
+    assert out["iterations"] == 6 and out["objective_before"] == 2.0
+
+    calls.clear()
+    monkeypatch.setattr(c3, "_fit", lambda *a: fake_fit(*a, demanded=True))
+    out = c3._calibrate_on_mesh(site, bundle, soil, 4, 4, None, band=(20.0, 500.0))
+    assert len(calls) == 1 and out["layer_order_inverted"][0]["demanded_by_data"] and "layer_order_untied" not in out
+
+    names = ("ballast", "sub_ballast", "soil_1")
+    params = [Parameter("materials3d", f"{m}_youngs_modulus_pa", 1e6, 1e9) for m in names]
+    inv = [{"upper": "ballast", "lower": "sub_ballast"}, {"upper": "sub_ballast", "lower": "soil_1"}]
+    (top,) = tie_layers(params, inv)
+    assert top.name == "materials3d.ballast_youngs_modulus_pa"
+    assert set(top.tied) == {"materials3d.sub_ballast_youngs_modulus_pa", "materials3d.soil_1_youngs_modulus_pa"}

@@ -243,11 +243,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         for name, (lo, hi) in summary["intervals"].items():
             flag = "  NOT PINNED by these data" if name in summary["not_pinned"] else ""
             log(args, f"  {name} = {summary['parameters'][name]:.4g} (95 %: {lo:.4g} - {hi:.4g}){flag}")
+        if (untied := summary.get("layer_order_untied")) is not None:
+            for inv in untied["layer_order_inverted"]:
+                log(args, f"  layer order kept: the first fit had {inv['lower']} ({inv['lower_pa'] / 1e6:.0f} MPa) softer "
+                          f"than {inv['upper']} ({inv['upper_pa'] / 1e6:.0f} MPa), which the data do not demand (the "
+                          f"intervals overlap); fitted again with the two tied (Phi {untied['objective_after']:.3g} "
+                          f"untied, {summary['objective_after']:.3g} tied)")
         for inv in summary["layer_order_inverted"]:
             log(args, f"  warning: {inv['lower']} ({inv['lower_pa'] / 1e6:.0f} MPa) came out softer than {inv['upper']} "
                       f"above it ({inv['upper_pa'] / 1e6:.0f} MPa), against the source's order; "
                       + ("the data demand it (the intervals do not overlap)" if inv["demanded_by_data"] else
-                         "the data do not demand it (the intervals overlap): fix one of them or fit fewer"))
+                         "the data do not demand it (the intervals overlap) even with the layers above tied"))
         return 0
     _new, summary = calibrate(site, args.data, Path(args.out), max_evaluations=args.max_evaluations)
     log(args, f"receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "

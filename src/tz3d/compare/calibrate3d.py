@@ -75,6 +75,7 @@ class Parameter:
     key: str
     lower: float
     upper: float
+    tied: tuple[str, ...] = ()  # further inputs ("section.key") set to the same value (tie_layers)
 
     @property
     def name(self) -> str:
@@ -82,6 +83,10 @@ class Parameter:
 
     def value(self, site: Site) -> float:
         return float(getattr(getattr(site, self.section), self.key))
+
+    def keys(self) -> tuple[tuple[str, str], ...]:
+        """(section, key) of every input this parameter sets: its own, then the tied ones."""
+        return ((self.section, self.key), *(tuple(t.split(".")) for t in self.tied))
 
 
 def parameters_for(bundle: Bundle, names: tuple[str, ...] | None = None) -> list[Parameter]:
@@ -113,7 +118,8 @@ def site_with(site: Site, params: list[Parameter], x: np.ndarray) -> Site:
     """The site with parameter k set to exp(x[k])."""
     changes: dict[str, dict] = {}
     for p, v in zip(params, x, strict=True):
-        changes.setdefault(p.section, {})[p.key] = float(math.exp(v))
+        for section, key in p.keys():
+            changes.setdefault(section, {})[key] = float(math.exp(v))
     return site.replace(**changes)
 
 
@@ -347,24 +353,68 @@ def layer_order(parameters: dict[str, float], intervals: dict[str, list[float]])
     return out
 
 
+def tie_layers(params: list[Parameter], inversions: list[dict]) -> list[Parameter]:
+    """``params`` with each lower layer of ``inversions`` (layer_order's) tied to the layer above
+    it: one modulus for both, the boundary of the source's order (a least-squares optimum outside
+    the ordered set lies on it). The lower layer's parameter goes; the upper one sets both."""
+    name = {m: f"materials3d.{m}_youngs_modulus_pa" for m in LAYER_ORDER}
+    into = {name[i["lower"]]: name[i["upper"]] for i in inversions}
+    for low in list(into):  # a chain (three layers inverted in a row): tie all to the top one
+        while into[low] in into:
+            into[low] = into[into[low]]
+    out = []
+    for p in params:
+        if p.name in into:
+            continue
+        extra = tuple(t for q in params if into.get(q.name) == p.name for t in (q.name, *q.tied))
+        out.append(dataclasses.replace(p, tied=p.tied + extra) if extra else p)
+    return out
+
+
 def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None,
                        max_iterations: int, n_freq: int, progress, start: Site | None = None,
                        band: tuple[float, float] | None = None) -> dict:
-    """One least-squares fit on the site's mesh, from the parameters of ``start`` (default ``site``)."""
-    from scipy.optimize import least_squares
-
+    """One least-squares fit on the site's mesh, from the parameters of ``start`` (default
+    ``site``). Where it inverts the source's layer order and the data do not demand it (the
+    two intervals overlap), the order is kept: the fit runs again with those layers tied
+    (tie_layers), from its optimum, and the summary's ``layer_order_untied`` keeps the first fit."""
     t0 = time.perf_counter()
     tmesh = transition_mesh(site)
     band, resolved = mesh_band(site, tmesh, band)
     if progress:
         progress(f"calibrate 3D: {describe_resolution(site, tmesh)}; fitting {band[0]:g}-{band[1]:.0f} Hz")
     params = parameters_for(bundle, names)
-    begin = site if start is None else start
+    state = solve_static(assemble_track_3d(site, tmesh=tmesh))
+    data = receptance_data(site, bundle, n_freq, band)
+    out = _fit(site, bundle, params, tmesh, data, state, site if start is None else start, max_iterations, progress)
+    loose = [i for i in out["layer_order_inverted"] if not i["demanded_by_data"]]
+    if loose:
+        if progress:
+            progress("calibrate 3D: " + "; ".join(f"{i['lower']} fitted softer than {i['upper']}" for i in loose)
+                     + ", which the data do not demand: fitting again with the order kept (the layers tied)")
+        kept = _fit(site, bundle, tie_layers(params, loose), tmesh, data, state, out["site"], max_iterations, progress)
+        kept["layer_order_untied"] = {k: out[k] for k in ("objective_after", "parameters", "intervals",
+                                                          "not_pinned", "layer_order_inverted", "iterations")}
+        kept["objective_before"], kept["parameters_before"] = out["objective_before"], out["parameters_before"]
+        for cid, c in kept["curves"].items():
+            c["before"] = out["curves"][cid]["before"]
+        for k in ("iterations", "jacobians", "factorisations", "assemblies"):
+            kept[k] += out[k]
+        out = kept
+    out.update(mesh_size_m=tmesh.geometry.mesh_size, band_hz=list(band), resolved_hz=resolved,
+               band_beyond_mesh=bool(band[1] > resolved * (1 + 1e-9)), resolution=resolved_frequencies(site, tmesh),
+               wall_time_s=time.perf_counter() - t0)
+    return out
+
+
+def _fit(site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: ReceptanceData, state, begin: Site,
+         max_iterations: int, progress) -> dict:
+    """Bounded least squares of ``params`` from their values in ``begin``; the summary's fit part."""
+    from scipy.optimize import least_squares
+
     x0 = np.array([math.log(min(max(p.value(begin), p.lower), p.upper)) for p in params])
     lo = np.array([math.log(p.lower) for p in params])
     hi = np.array([math.log(p.upper) for p in params])
-    state = solve_static(assemble_track_3d(site, tmesh=tmesh))
-    data = receptance_data(site, bundle, n_freq, band)
     cal = Calibration3D(site, bundle, params, tmesh, data, state)
     calls = {"n": 0}
     first: dict = {}
@@ -391,18 +441,23 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None
     at_bound = [p.name for p, v in zip(params, res.x, strict=True) if min(v - math.log(p.lower),
                                                                            math.log(p.upper) - v) < 1e-3]
     intervals, loose = fitted_intervals(res.jac, r1, data, params, res.x, lo, hi)
-    fitted = {p.name: float(math.exp(v)) for p, v in zip(params, res.x, strict=True)}
-    return {"site": new, "model": "3d", "mesh_size_m": tmesh.geometry.mesh_size,
-            "objective_before": float(r0 @ r0), "objective_after": float(r1 @ r1),
-            "parameters_before": {p.name: p.value(site) for p in params},
-            "parameters": fitted, "intervals": intervals, "not_pinned": loose,
-            "layer_order_inverted": layer_order(fitted, intervals),
-            "bounds": {p.name: [p.lower, p.upper] for p in params}, "at_bounds": at_bound,
+    fitted, bounds, before = {}, {}, {}
+    for p, v in zip(params, res.x, strict=True):  # a tied input is reported with the value it shares
+        for name in (p.name, *p.tied):
+            fitted[name], bounds[name] = float(math.exp(v)), [p.lower, p.upper]
+            intervals[name] = intervals[p.name]
+            section, key = name.split(".")
+            before[name] = float(getattr(getattr(site, section), key))
+            if p.name in loose and name not in loose:
+                loose.append(name)
+    return {"site": new, "model": "3d", "objective_before": float(r0 @ r0), "objective_after": float(r1 @ r1),
+            "parameters_before": before, "parameters": fitted, "intervals": intervals, "not_pinned": loose,
+            "layer_order_inverted": layer_order(fitted, intervals), "tied": {p.name: list(p.tied) for p in params
+                                                                             if p.tied},
+            "bounds": bounds, "at_bounds": at_bound,
             "iterations": int(res.nfev), "jacobians": int(res.njev), "factorisations": cal.factorisations,
             "assemblies": cal.assemblies, "frequencies": data.freqs.tolist(), "message": str(res.message),
-            "curves": curves, "band_hz": list(band), "resolved_hz": resolved,
-            "band_beyond_mesh": bool(band[1] > resolved * (1 + 1e-9)),
-            "resolution": resolved_frequencies(site, tmesh), "wall_time_s": time.perf_counter() - t0}
+            "curves": curves}
 
 
-__all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "parameters_for", "receptance_data"]
+__all__ = ["CALIBRATION_3D", "Calibration3D", "calibrate_3d", "parameters_for", "receptance_data", "tie_layers"]

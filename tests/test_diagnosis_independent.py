@@ -17,6 +17,7 @@ from tz3d.workflows.acceptance import (
     DOUBLE,
     FAR_AND_FOREIGN,
     NULL,
+    REFINEMENT_CHOICE,
     SECOND_EFFECTS,
     SINGLE,
     SPREAD_MEASUREMENT,
@@ -38,7 +39,7 @@ def records(which: str) -> list[dict]:
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
              "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM,
              "3d": THREED_FORM, "far": FAR_AND_FOREIGN,
-             "3d-two": THREED_FORM_TWO, "second": SECOND_EFFECTS}[which]
+             "3d-two": THREED_FORM_TWO, "second": SECOND_EFFECTS, "refinement": REFINEMENT_CHOICE}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -199,3 +200,17 @@ def test_second_effects_beside_a_first():
         if len(r["truth"]) == 1:
             t = judge_case(r)["truths"][0]
             assert t["found"] and t["located"] and len(r["selected"]) == 1, table([r])
+
+
+def test_refinement_chosen_by_evidence_on_a_fresh_set():
+    """Issue 32, item 7 (acceptance.REFINEMENT_CHOICE, frozen with choose_refinements before it
+    was diagnosed): at least 6 of its 7 single effects found and located (item 7 asks 9 of 10
+    over every set), nothing selected on its two no-effect bundles, and both effects of its
+    two-effect bundle found and located."""
+    recs = records("refinement")
+    singles = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) and len(r["selected"]) == 1
+               for r in recs if len(r["truth"]) == 1]
+    assert len(singles) == 7 and sum(singles) >= 6, table(recs)
+    assert all(not r["selected"] for r in recs if not r["truth"]), table(recs)
+    (two,) = [r for r in recs if len(r["truth"]) == 2]
+    assert all(t["found"] and t["located"] for t in judge_case(two)["truths"]), table([two])

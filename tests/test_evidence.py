@@ -285,3 +285,45 @@ def test_spread_thresholds_follow_from_the_no_effect_records():
     assert D.SPREAD_EVIDENCE == spread_thresholds_from_nulls(recs)
     assert D.MIN_EVIDENCE == threshold_from_nulls(recs)
     assert D.spread_threshold("stiffness_transition_wedge") == max(D.SPREAD_EVIDENCE.values())
+
+
+def test_a_kind_keeps_its_refinement_of_most_evidence_not_of_least_misfit():
+    """soft-w7 (docs/acceptance/2026-12-24-second): the spot kind's refinement at sleeper 1
+    (next to the transition) had the least misfit, bought in the slab receptances' model-form
+    error while the sleeper displacements got worse (per-channel misfits as recorded), and
+    negative evidence. A refinement at the true place (7-9) with a little more misfit removes
+    it where the sensors see the spot: choose_refinements keeps that one, whichever is in
+    front, the other stays among the kind's refinements, and a record's round trip keeps
+    the choice."""
+    from dataclasses import asdict
+
+    from tz3d.compare.diagnose import Fit, choose_refinements, judge_round
+    from tz3d.workflows.acceptance import restored_fit
+
+    def make(kind, per_channel, location=""):
+        J = sum(per_channel.values())
+        return Fit(kind, {}, J, per_channel, {}, 1, 0, 0.0, location=location, J_data=J)
+
+    base = make("baseline", {"disp-s2": 2.44, "disp-s5": 2.07, "disp-s11": 2.35, "disp-s20": 2.25, "moment-s5": 5.11,
+                             "moment-s11": 4.08, "rec-slab-cross": 188.36, "rec-slab-point": 146.40})
+    edge = make("support_stiffness_variation", {"disp-s2": 9.91, "disp-s5": 4.82, "disp-s11": 2.06, "disp-s20": 3.06,
+                                                "moment-s5": 6.57, "moment-s11": 4.13, "rec-slab-cross": 171.46,
+                                                "rec-slab-point": 135.06}, "sleepers 1-1")
+    place = make("support_stiffness_variation", {"disp-s2": 2.40, "disp-s5": 1.95, "disp-s11": 2.20, "disp-s20": 2.25,
+                                                 "moment-s5": 2.30, "moment-s11": 2.10, "rec-slab-cross": 188.30,
+                                                 "rec-slab-point": 146.45}, "sleepers 7-9")
+    void = make("voided_sleepers", {"disp-s2": 2.34, "disp-s5": 1.94, "disp-s11": 2.14, "disp-s20": 2.15,
+                                    "moment-s5": 2.20, "moment-s11": 1.89, "rec-slab-cross": 188.24,
+                                    "rec-slab-point": 146.51}, "sleeper 8")
+    assert edge.J < place.J
+    edge.refinements = [place]
+    fits = [edge, void]
+    choose_refinements(base, fits)
+    assert fits[0] is place and place.refinements == [edge] and edge.refinements == []
+    again = [restored_fit(asdict(place)), void]  # a record's fit, judged again
+    ranked = judge_round(base, again, 8)
+    assert again[0].location == "sleepers 7-9" and [f.location for f in again[0].refinements] == ["sleepers 1-1"]
+    assert ranked[0].evidence > 0 and any(f.location == "sleepers 7-9" for f in ranked)
+    alone = [make("support_stiffness_variation", edge.per_channel, "sleepers 1-1")]  # no other refinement: kept
+    choose_refinements(base, alone)
+    assert alone[0].location == "sleepers 1-1"

@@ -109,6 +109,7 @@ class Fit:
     spread: bool = False  # significant by the spread-out path (spread_threshold), not by one channel's share
     per_cell: dict[str, float] = field(default_factory=dict)  # misfit per time window of a time history ("id|w")
     places_alike: dict = field(default_factory=dict)  # the places the data cannot tell from the best (places_alike)
+    refinements: list = field(default_factory=list)  # the kind's other refined proposals (choose_refinements)
 
 
 class _NuisanceResidual:
@@ -443,14 +444,54 @@ def places_alike(sc: Screening, within: float = MIN_EVIDENCE) -> dict:
 
 
 def best_refinement(sc: Screening, fits: list[Fit]) -> Fit:
-    """The kind's fit: its best refined proposal, with the whole kind's runs and time, and the
-    places the screening could not tell apart from it."""
+    """The kind's fit: its refined proposal of least misfit, the others kept as its
+    ``refinements`` (choose_refinements may take one of them instead), each with the whole
+    kind's runs and time and the places the screening could not tell apart."""
+    alike = places_alike(sc)
+    evaluations = sc.evaluations + sum(f.evaluations for f in fits)
+    wall = sc.wall_time_s + sum(f.wall_time_s for f in fits)
+    for f in fits:
+        f.places_alike, f.evaluations, f.wall_time_s = alike, evaluations, wall
+        f.message = f"screened {len(sc.props)} proposals; {f.message}"
     best = min(fits, key=lambda f: f.J)  # the first of equals, as the refinements' order
-    best.places_alike = places_alike(sc)
-    best.message = f"screened {len(sc.props)} proposals; {best.message}"
-    best.evaluations = sc.evaluations + sum(f.evaluations for f in fits)
-    best.wall_time_s = sc.wall_time_s + sum(f.wall_time_s for f in fits)
+    best.refinements = [f for f in fits if f is not best]
     return best
+
+
+def choose_refinements(baseline: Fit, fits: list[Fit]) -> None:
+    """Each kind's fit becomes its refinement of greatest evidence (in place in ``fits``; ties:
+    the lower misfit), all judged against the discrepancy levels of the kinds' least-misfit
+    refinements, the levels the thresholds were calibrated with (so the choice is the same
+    whichever refinement is in front). A kind's refinements start at different places or
+    extents; the least misfit is not the most evidence where a refinement buys its misfit in a
+    channel of large model-form error: next to the transition a one-sleeper spot lowered the
+    slab receptances' 335 noise variances by 28 and lost 12 in the sleeper displacements
+    (evidence -5.2), while the spot's refinement at the true place had evidence (docs/diagnosis.md)."""
+    pools = [[f, *f.refinements] for f in fits]
+    least = [min(pool, key=lambda g: g.J) for pool in pools]
+    levels = ev.discrepancy_levels(baseline.per_channel, least)
+    cells = ev.cell_levels(baseline, least)
+    windows = None if cells is None else {k: v for k, v in cells.items() if not ev.is_band(k)}
+    every = registered_kinds()
+    for i, pool in enumerate(pools):
+        if len(pool) < 2:
+            continue
+        periodic = pool[0].kind in every and every[pool[0].kind].periodic
+        best = max(pool, key=lambda g: (ev.evidence(baseline, g, levels, cells if periodic else windows), -g.J))
+        if best is not fits[i]:
+            best.given = fits[i].given
+            log(f"diagnose: {best.kind}: {best.location} (J {best.J:.1f}) chosen by evidence over "
+                f"{fits[i].location} (J {fits[i].J:.1f})")
+        best.refinements = [g for g in pool if g is not best]
+        for g in best.refinements:
+            g.refinements = []
+        fits[i] = best
+
+
+def judge_round(baseline: Fit, fits: list[Fit], n_channels: int) -> list[Fit]:
+    """One round's fits judged: each kind's refinement chosen (choose_refinements), then judge."""
+    choose_refinements(baseline, fits)
+    return judge(baseline, fits, n_channels)
 
 
 def gated_out(sc: Screening) -> Fit | None:
@@ -730,7 +771,7 @@ def forward_selection(site: Site, bundle: Bundle, obj: Objective, base: Fit, fit
     greater evidence against the baseline is kept (``Diagnosis.tie_check`` says which). The
     first round's fits do not depend on the judgement, so a record's first round can be judged
     again by this alone (acceptance.rejudge_case)."""
-    ranked = judge(base, fits, obj.n_channels)
+    ranked = judge_round(base, fits, obj.n_channels)
     accepted = [f for f in ranked[:1] if f.significant]
     # refitted with the accepted effects: the kinds that showed evidence on their own, and every
     # local kind of the first round again, past the screening gate (a second void elsewhere)
@@ -897,7 +938,7 @@ def next_effect(site: Site, bundle: Bundle, accepted: list[Fit], kinds: tuple[st
     for f in fits:
         f.given = given
         log(f"diagnose: + {f.kind}: J {f.J:.1f} ({f.location}) in {f.evaluations} runs, {f.wall_time_s:.0f} s")
-    ranked = judge(last, fits, n_channels)
+    ranked = judge_round(last, fits, n_channels)
     if record is not None:  # every fit of the round, so that a rule can be re-judged from the record
         record.extend(ranked)
     best = ranked[0]

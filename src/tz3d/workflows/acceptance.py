@@ -35,7 +35,7 @@ from tz3d.compare.diagnose import (
     diagnose,
     fit_baseline,
     forward_selection,
-    judge,
+    judge_round,
     what_remains,
     with_factors,
 )
@@ -236,6 +236,29 @@ SECOND_EFFECTS = (
                             _e("rail_irregularity", center_x_m=3.9, length_m=0.6, depth_m=0.003)), 1008, COARSE_3D,
          form="3d"),
 )
+# Issue 32, item 7 (2026-12-24, third session of the day): a kind's refinement chosen by evidence
+# (compare/diagnose.py::choose_refinements), designed on the seen soft-w7 and soft-w4+void-w4.
+# Frozen with it before any of this set was diagnosed. Timoshenko form but none-r2 (independent);
+# single effects of every situation of items 1-3 (spots between sensors and next to the
+# transition, a polygonal wheel, a dip between sensors, a soft wedge), two nulls (choosing the
+# best of up to three refinements looks in more places) and one two-effect bundle. Magnitudes
+# chosen visible before freezing (``visibility``: at least 2.4 noise variances in one channel, the
+# polygon aside, 0.06-0.17 in each; first tries with less were moved: the spot of r3 from 14-16
+# x 0.4 (0.9), the hard spot of r4 from 7-8 x 2.5 (1.1), the dip of r7 from 8.7 m, 3 mm (1.6), the
+# spot of r9 from 15-17 x 0.45 (0.7)).
+REFINEMENT_CHOICE = (
+    Case("none-r1", (), 1101, form="timoshenko"),
+    Case("none-r2", (), 1102),
+    Case("soft-r3", (_e("support_stiffness_variation", sleepers=(13, 14, 15), factor=0.35),), 1103, form="timoshenko"),
+    Case("hard-r4", (_e("support_stiffness_variation", sleepers=(6, 7, 8), factor=4.0),), 1104, form="timoshenko"),
+    Case("soft-r5", (_e("support_stiffness_variation", sleepers=(2, 3, 4), factor=0.45),), 1105, form="timoshenko"),
+    Case("poly-r6", (_e(OOR, wheel=3, wavelength_m=round(POLYGON_CIRCUMFERENCE_M / 18, 4), amplitude_m=0.00013,
+                        phase_rad=4.1),), 1106, form="timoshenko"),
+    Case("dip-r7", (_e("rail_irregularity", center_x_m=8.4, length_m=0.7, depth_m=0.0035),), 1107, form="timoshenko"),
+    Case("wedge-r8", (_e("stiffness_transition_wedge", factor=0.5, length_m=3.0),), 1108, form="timoshenko"),
+    Case("soft-r9+void-r9", (_e("support_stiffness_variation", sleepers=(16, 17, 18), factor=0.4),
+                             _e("voided_sleepers", sleepers=(5,), gaps_m=(0.0015,))), 1109, form="timoshenko"),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -246,13 +269,14 @@ def first_round(record: dict):
     d = record["diagnosis"]
     base = restored_fit(d["baseline"])
     fits = [restored_fit(x) for x in d["fits"] if not x.get("given")]
-    return base, judge(base, fits, d["n_channels"])
+    return base, judge_round(base, fits, d["n_channels"])
 
 
 def restored_fit(x: dict):
     """A diagnose.Fit from its record (asdict), fields unknown to today's Fit left out."""
     f = Fit(**{k: v for k, v in x.items() if k in Fit.__dataclass_fields__})
     f.best_share = tuple(f.best_share) if f.best_share else ("", 0.0)
+    f.refinements = [restored_fit(g) for g in f.refinements]
     return f
 
 
@@ -362,7 +386,7 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     d = record["diagnosis"]
     base, fits = restored_cells(record, site, obj)
     first_round = d["wall_time_s"] - sum(x.get("wall_time_s", 0.0) for x in d.get("later_rounds", []))
-    ranked = judge(base, fits, obj.n_channels)
+    ranked = judge_round(base, fits, obj.n_channels)
     if ranked and ranked[0].significant:  # later rounds start from the baseline fit's Jacobian
         with dask_client(None) as client:
             _nuis, base, jac = fit_baseline(site, obj, client)

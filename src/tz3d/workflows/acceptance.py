@@ -552,6 +552,7 @@ MEASURED = (
     MeasuredSet("THREED_FORM_TWO", THREED_FORM_TWO, "2026-12-24-3d-form-two", "cd2f15a", True),
     MeasuredSet("FAR_AND_FOREIGN", FAR_AND_FOREIGN, "2026-12-24-far-and-foreign", "e56af54", True),
     MeasuredSet("SECOND_EFFECTS", SECOND_EFFECTS, "2026-12-24-second", "2de80de", True),
+    MeasuredSet("REFINEMENT_CHOICE", REFINEMENT_CHOICE, "2026-12-24-refinement", "59643e9", True),
 )
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 

@@ -237,7 +237,7 @@ SECOND_EFFECTS = (
          form="3d"),
 )
 # Issue 32, item 7 (2026-12-24, third session of the day): a kind's refinement chosen by evidence
-# (compare/diagnose.py::choose_refinements), designed on the seen soft-w7 and soft-w4+void-w4.
+# (compare/diagnose.py::choose_refinements), designed on the seen soft-w7, soft-w4+void-w4, soft-t4, none-t1.
 # Frozen with it before any of this set was diagnosed. Timoshenko form but none-r2 (independent);
 # single effects of every situation of items 1-3 (spots between sensors and next to the
 # transition, a polygonal wheel, a dip between sensors, a soft wedge), two nulls (choosing the

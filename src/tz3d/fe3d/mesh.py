@@ -168,6 +168,13 @@ class TransitionMesh:
     boundaries: dict  # name -> facet indices
 
 
+def element_extents(mesh) -> np.ndarray:
+    """(3, ne): each hexahedron's extent along x, y and z (the mesh is structured: its elements
+    are axis-aligned boxes)."""
+    pts = mesh.p[:, mesh.t]  # (3, 8, ne)
+    return pts.max(axis=1) - pts.min(axis=1)
+
+
 def read_mesh(path: Path):
     """Read a cached .msh with meshio into a scikit-fem MeshHex (physical groups kept)."""
     import logging

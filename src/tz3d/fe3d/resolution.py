@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from tz3d.fe3d.mesh import element_extents
 from tz3d.params import Site
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 
@@ -37,8 +38,7 @@ def shear_wave_speed(site: Site, layer: str) -> float:
 
 def element_edges(tmesh) -> np.ndarray:
     """Each hexahedron's longest edge (its extent along x, y or z; the mesh is structured)."""
-    pts = tmesh.mesh.p[:, tmesh.mesh.t]  # (3, 8, ne)
-    return (pts.max(axis=1) - pts.min(axis=1)).max(axis=0)
+    return element_extents(tmesh.mesh).max(axis=0)
 
 
 def under_track(tmesh) -> np.ndarray:

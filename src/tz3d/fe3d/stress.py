@@ -11,6 +11,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tz3d.fe3d.elasticity import lame
+from tz3d.fe3d.mesh import element_extents
 from tz3d.params.solid import GEOMATERIALS, MATERIALS
 from tz3d.solvers.fused import StressMaxima
 from tz3d.solvers.linear import solver_metadata
@@ -90,9 +91,7 @@ def element_centres(system) -> np.ndarray:
 def element_volumes(system) -> np.ndarray:
     """Each element's volume, as its bounding box's (the hexahedra of the layers are boxes; the
     settlement's column sums, Eq. 15, read them the same way)."""
-    mesh = system.solid.mesh
-    pts = mesh.p[:, mesh.t]
-    return np.prod(pts.max(axis=1) - pts.min(axis=1), axis=0)
+    return np.prod(element_extents(system.solid.mesh), axis=0)
 
 
 class StressTracker:

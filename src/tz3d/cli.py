@@ -144,6 +144,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 def cmd_diagnose(args: argparse.Namespace) -> int:
     import json
 
+    from tz3d.reports.diagnosis_report import undecided_sentence
     from tz3d.results.io import _jsonable
     from tz3d.workflows.diagnose import run_diagnose
 
@@ -161,6 +162,9 @@ def cmd_diagnose(args: argparse.Namespace) -> int:
         for f in diag.hints:
             log(args, f"below significance, worth a look: {f.kind} ({f.location}), evidence {f.evidence:.2f}, "
                       f"{f.best_share[1]:.0%} of {f.best_share[0]}'s excess misfit")
+        for u in diag.undecided:
+            if u["undecided"]:
+                log(args, f"undecided: {undecided_sentence(u)}")
         log(args, f"baseline error {diag.baseline.error:.2f}; selected: {sig} -> {args.out}/report.html")
     return 0
 

@@ -34,6 +34,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from tz3d.compare import evidence as ev
+from tz3d.compare.decide import decide_between
 from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, Nuisance, Objective, nuisance_keys, prior_residual
 from tz3d.compare.parallel import dask_client, forward_difference_jacobian
@@ -661,6 +662,7 @@ class Diagnosis:
     unexplained_levels: list[dict] = field(default_factory=list)  # the same grouped by structural level
     later_rounds: list[Fit] = field(default_factory=list)  # every fit of the forward selection's later rounds
     tie_check: dict | None = None  # the first effect's near tie selected again (forward_selection), if it had one
+    undecided: list[dict] = field(default_factory=list)  # each selected effect against its alternatives (decide.py)
     # what a later diagnosis of the same inputs may reuse (diagnose(reuse=)): their key, the
     # baseline's nuisance fit and Jacobian, and each kind's first-round fit, before judgement
     reusable: tuple | None = field(default=None, repr=False)
@@ -701,6 +703,7 @@ class Diagnosis:
                 "fits": [asdict(f) for f in self.fits],
                 "later_rounds": [asdict(f) for f in self.later_rounds],
                 "tie_check": self.tie_check,
+                "undecided": self.undecided,
                 "n_channels": self.n_channels, "wall_time_s": self.wall_time_s}
 
 
@@ -849,7 +852,8 @@ def tied_alternative(ranked: list[Fit], accepted: list[Fit]) -> Fit | None:
 
 def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
     """Fill ``diag.discrepancy`` and ``diag.unexplained`` from the model with the selected effects
-    (the baseline when none is): one more run, at the diagnosis fidelity."""
+    (the baseline when none is): one more run, at the diagnosis fidelity. Then
+    ``diag.undecided``: what_would_decide."""
     last = diag.selected[-1] if diag.selected else diag.baseline
     model = apply_diagnosis(site, diag, bundle) if diag.selected else with_factors(site, diag.baseline.nuisance)
     fitted = Objective(bundle, diag.fidelity)
@@ -861,6 +865,48 @@ def what_remains(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
                   if channel_kind(c.kind).spectral and "sleeper" in (c.excitation or {})}
     diag.unexplained = ev.unexplained(cmp, last.per_channel, excitation)
     diag.unexplained_levels = ev.structure_levels(diag.unexplained, {f.kind for f in diag.fits})
+    what_would_decide(site, bundle, diag)
+
+
+MAX_ALTERNATIVES = 3  # per selected effect, the best alternatives of other kinds weighed against it
+
+
+def alternatives(diag: Diagnosis) -> list[tuple[Fit, Fit]]:
+    """Each selected effect with the significant fits of other kinds made with the same effects
+    before it in the model (its round) that explain at least half the same channels (judge's
+    test for an alternative), whichever ranked first (a near tie's check may have kept the one
+    behind); at most MAX_ALTERNATIVES each, by evidence."""
+    pool = list({id(f): f for f in diag.fits + diag.later_rounds}.values())
+    out = []
+    for a in diag.selected:
+        alts = sorted((f for f in pool if f.kind != a.kind and f.significant and f.given == a.given and f.explains
+                       and len(set(f.explains) & set(a.explains)) >= 0.5 * len(f.explains)),
+                      key=lambda f: -f.evidence)
+        best: dict[str, Fit] = {}
+        for f in alts:
+            best.setdefault(f.kind, f)
+        out += [(a, f) for f in list(best.values())[:MAX_ALTERNATIVES]]
+    return out
+
+
+def fit_site(site: Site, diag: Diagnosis, f: Fit) -> Site:
+    """The model a fit was made with: the site with its nuisance values, the selected effects
+    it was given, and its own effect."""
+    given = [Effect(g.kind, _typed(g.kind, g.parameters)) for g in diag.selected[:len(f.given)]]
+    return with_factors(site, f.nuisance).with_effects(*given, Effect(f.kind, _typed(f.kind, f.parameters)))
+
+
+def what_would_decide(site: Site, bundle: Bundle, diag: Diagnosis) -> None:
+    """``diag.undecided``: each selected effect against its alternatives (decide.py), undecided
+    where the two differ by less than MIN_EVIDENCE on the bundle's channels, with the
+    measurements that would decide. Two runs per alternative, two more per undecided pair."""
+    pairs = [(a, fit_site(site, diag, a), b, fit_site(site, diag, b)) for a, b in alternatives(diag)]
+    levels = ev.discrepancy_levels(diag.baseline.per_channel, diag.fits)
+    diag.undecided = decide_between(site, bundle, levels, diag.fidelity, pairs, MIN_EVIDENCE)
+    for u in diag.undecided:
+        if u["undecided"]:
+            log(f"diagnose: {u['effect']} ({u['location']}) and {u['alternative']} ({u['alternative_location']}) "
+                f"differ by {u['separation']:.2f} evidence units on these channels: undecided")
 
 
 def peer_levels(levels: dict[str, float], groups: dict[str, str]) -> dict[str, float]:

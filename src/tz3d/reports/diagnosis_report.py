@@ -124,6 +124,30 @@ def tie_sentence(tie: dict) -> str:
             "kept.</p>")
 
 
+def describe_measurement(m: dict) -> str:
+    """A candidate measurement of decide.py in words."""
+    if m["quantity"] == "receptance":
+        return f"a hammer test over sleeper {m['sleeper']} (point receptance, unloaded track)"
+    return f"{m['quantity'].replace('_', ' ')} at sleeper {m['sleeper']} under the passing train"
+
+
+def undecided_sentence(u: dict) -> str:
+    """What the data cannot decide between (Diagnosis.undecided, one undecided pair), and what
+    would decide, in plain words."""
+    text = (f"{u['effect']} ({u['location']}) and {u['alternative']} ({u['alternative_location']}) cannot be told "
+            f"apart from these data: their predictions differ by {u['separation']:.2f} evidence units on the "
+            f"bundle's channels, under the {min_evidence:g} that significance asks, so the evidence gap between "
+            f"them ({u['evidence_gap']:+.2f}) is no more than model-form error.")
+    ms = [m for m in u["measurements"] if m["separation"] >= min_evidence]
+    if ms:
+        text += " What would decide: " + "; ".join(
+            f"{describe_measurement(m)} ({m['separation']:.1f} units)" for m in ms) + "."
+    else:
+        text += " No single added sensor of the bundle's kinds would decide either (best " \
+                f"{max((m['separation'] for m in u['measurements']), default=0.0):.2f} units)."
+    return text
+
+
 def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json() if d3 is None else d3.to_json())
@@ -133,11 +157,14 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> No
     alts = [f for f in diag.significant if f.alternative_to is not None]
     if sig:
         words = "".join(explanation(f, diag) for f in sig)
+        undecided = {(u["effect"], u["alternative"]) for u in diag.undecided if u["undecided"]}
         words += "".join(
             f"<p><i>Alternative:</i> {html.escape(f.kind)} ({html.escape(describe_parameters(f.kind, f.parameters))}) "
             f"explains the same channels as {html.escape(f.alternative_to)} almost as well (error {f.error:.2f}); "
-            "the data favour the latter, a measurement at the neighbouring sleepers would separate them.</p>"
-            for f in alts)
+            "the data favour the latter.</p>"
+            for f in alts if (f.alternative_to, f.kind) not in undecided)
+        words += "".join(f"<p><i>Undecided:</i> {html.escape(undecided_sentence(u))}</p>"
+                         for u in diag.undecided if u["undecided"])
         if diag.tie_check is not None:
             words += tie_sentence(diag.tie_check)
     else:

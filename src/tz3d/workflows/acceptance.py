@@ -29,6 +29,7 @@ from tz3d.compare.diagnose import (
     SPREAD_MARGIN,
     SPREAD_MIN_NULLS,
     SPREAD_STEP,
+    Diagnosis,
     Fit,
     _typed,
     apply_diagnosis,
@@ -37,6 +38,7 @@ from tz3d.compare.diagnose import (
     forward_selection,
     judge_round,
     what_remains,
+    what_would_decide,
     with_factors,
 )
 from tz3d.compare.objective import Objective, full_comparison
@@ -425,6 +427,25 @@ def restored_cells(record: dict, site, obj: Objective, every: bool = False) -> t
         return f
 
     return restored(d["baseline"]), [restored(x) for x in d["fits"] if not x.get("given")]
+
+
+def undecided_of_record(case: Case, record: dict, folder: Path) -> list[dict]:
+    """What decide.py says of a recorded diagnosis, from its fits as recorded (nothing refitted,
+    the judgement of its day kept): each selected effect against its alternatives, on the
+    case's bundle (made again in ``folder`` if absent). Raises ValueError when the record's
+    selection cannot be read back from its fits."""
+    site0, path = case_bundle(case, folder)
+    bundle = read_bundle(path)
+    site = site_for_bundle(site0, bundle)
+    d = record["diagnosis"]
+    diag = Diagnosis(restored_fit(d["baseline"]), [restored_fit(x) for x in d["fits"]], d["n_channels"],
+                     d["wall_time_s"], DIAGNOSIS_FIDELITY)
+    diag.later_rounds = [restored_fit(x) for x in d.get("later_rounds", [])]
+    if [f.kind for f in diag.selected] != [s["kind"] for s in record["selected"]]:
+        raise ValueError(f"{record['case']}: the selection {[s['kind'] for s in record['selected']]} is not read "
+                         f"back from the recorded fits ({[f.kind for f in diag.selected]})")
+    what_would_decide(site, bundle, diag)
+    return diag.undecided
 
 
 def case_record(case: Case, site, path, diag, wall: float) -> dict:

@@ -65,3 +65,22 @@ def test_voids_at_two_sensors_are_decided(case):
                           MIN_EVIDENCE)
     assert not u["undecided"] and u["separation"] > 5 * MIN_EVIDENCE and u["measurements"] == []
     assert max(u["per_channel"], key=u["per_channel"].get).endswith(("-s11", "-s5"))
+
+
+def test_a_measured_record_reads_back_its_undecided_void(tmp_path):
+    """scripts/acceptance_undecided.py's reading of void-u5+dip-u5 (FAR_AND_FOREIGN, its bundle
+    made again from the case's seed): the selected one-sleeper spot at 11 is undecided against
+    the void there (separation 0.37 in docs/diagnosis.md), and a hammer test over sleeper 11
+    decides (31.0)."""
+    import json
+
+    from tz3d.workflows.acceptance import ACCEPTANCE_RECORDS, FAR_AND_FOREIGN, undecided_of_record
+
+    case = next(c for c in FAR_AND_FOREIGN if c.name == "void-u5+dip-u5")
+    record = json.loads((ACCEPTANCE_RECORDS / "2026-12-24-far-and-foreign" / f"{case.name}.json").read_text())
+    (u,) = [u for u in undecided_of_record(case, record, tmp_path) if u["undecided"]]
+    assert (u["effect"], u["alternative"], u["alternative_location"]) == \
+        ("support_stiffness_variation", "voided_sleepers", "sleeper 11")
+    assert u["separation"] == pytest.approx(0.37, abs=0.01)
+    best = u["measurements"][0]
+    assert (best["quantity"], best["sleeper"]) == ("receptance", 11) and best["separation"] == pytest.approx(31.0, abs=0.1)

@@ -874,13 +874,15 @@ MAX_ALTERNATIVES = 3  # per selected effect, the best alternatives of other kind
 def alternatives(diag: Diagnosis) -> list[tuple[Fit, Fit]]:
     """Each selected effect with the significant fits of other kinds made with the same effects
     before it in the model (its round) that explain at least half the same channels (judge's
-    test for an alternative), whichever ranked first (a near tie's check may have kept the one
-    behind); at most MAX_ALTERNATIVES each, by evidence."""
+    test for an alternative), or where either explains no channel in particular (a fit
+    significant by its spread competes for the whole bundle), whichever ranked first (a near
+    tie's check may have kept the one behind); at most MAX_ALTERNATIVES each, by evidence."""
     pool = list({id(f): f for f in diag.fits + diag.later_rounds}.values())
     out = []
     for a in diag.selected:
-        alts = sorted((f for f in pool if f.kind != a.kind and f.significant and f.given == a.given and f.explains
-                       and len(set(f.explains) & set(a.explains)) >= 0.5 * len(f.explains)),
+        alts = sorted((f for f in pool if f.kind != a.kind and f.significant and f.given == a.given
+                       and (not f.explains or not a.explains
+                            or len(set(f.explains) & set(a.explains)) >= 0.5 * len(f.explains))),
                       key=lambda f: -f.evidence)
         best: dict[str, Fit] = {}
         for f in alts:

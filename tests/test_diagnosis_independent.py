@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from tz3d.workflows.acceptance import (
+    DECIDING_MEASUREMENT,
     DIP_MEASUREMENT,
     DOUBLE,
     FAR_AND_FOREIGN,
@@ -39,7 +40,8 @@ def records(which: str) -> list[dict]:
     cases = {"single": SINGLE, "double": DOUBLE, "null": NULL, "spread": SPREAD_MEASUREMENT,
              "spread2": SPREAD_MEASUREMENT_2, "dips": DIP_MEASUREMENT, "timoshenko": TIMOSHENKO_FORM,
              "3d": THREED_FORM, "far": FAR_AND_FOREIGN,
-             "3d-two": THREED_FORM_TWO, "second": SECOND_EFFECTS, "refinement": REFINEMENT_CHOICE}[which]
+             "3d-two": THREED_FORM_TWO, "second": SECOND_EFFECTS, "refinement": REFINEMENT_CHOICE,
+             "deciding": DECIDING_MEASUREMENT}[which]
     recs = run_suite(folder, cases)
     print(table(recs))  # shown by -rA
     return recs
@@ -218,3 +220,22 @@ def test_refinement_chosen_by_evidence_on_a_fresh_set():
     assert all(not r["selected"] for r in recs if not r["truth"]), table(recs)
     (two,) = [r for r in recs if len(r["truth"]) == 2]
     assert all(t["found"] and t["located"] for t in judge_case(two)["truths"]), table([two])
+
+
+def test_the_measurement_that_decides_decides():
+    """Issue 32, items 2 and 7 (acceptance.DECIDING_MEASUREMENT, frozen before it was
+    diagnosed): four two-effect bundles whose void under a sensor sleeper came out as a
+    one-sleeper soft spot, undecided, now with the hammer test over that sleeper that
+    compare/decide.py named. Both effects found and located in at least 3 of the 4; the spot of
+    soft-r3 still found; nothing selected in the no-effect bundle with a hammer test; and no
+    selected void or spot undecided against the other of the two kinds."""
+    recs = records("deciding")
+    two = [all(t["found"] and t["located"] for t in judge_case(r)["truths"]) for r in recs if len(r["truth"]) == 2]
+    assert len(two) == 4 and sum(two) >= 3, table(recs)
+    (spot,) = [r for r in recs if len(r["truth"]) == 1]
+    assert all(t["found"] and t["located"] for t in judge_case(spot)["truths"]), table([spot])
+    assert all(not r["selected"] for r in recs if not r["truth"]), table(recs)
+    pair = {"voided_sleepers", "support_stiffness_variation"}
+    for r in recs:
+        for u in r["diagnosis"]["undecided"]:
+            assert not (u["undecided"] and {u["effect"], u["alternative"]} == pair), (r["case"], u)

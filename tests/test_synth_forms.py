@@ -75,3 +75,24 @@ def test_the_timoshenko_form_differs_from_the_independent_one_by_its_form(tmp_pa
     assert np.max(np.abs(np.log10(ratio))) > 0.2  # measured 0.39 decades at 61 Hz (nominal site)
     m0, m1 = (np.max(np.abs(data[f]["moment-s11"][:, 1])) for f in ("independent", "timoshenko"))
     assert 0.005 < abs(m1 / m0 - 1) < 0.1  # measured -2.2 % (nominal site, noise-free)
+
+
+def test_a_measurement_added_later_leaves_the_bundle_of_the_same_seed_as_it_was(tmp_path):
+    """synthesize(added=...): the hammer test over sleeper 11 comes with noise of its own, drawn
+    after every other channel's, so the bundle's other files are those of the same seed without
+    it, byte for byte; the added receptance differs from the ballasted point receptance."""
+    from tz3d.measurements import read_bundle
+
+    chans = [c for c in synth.default_channels() if c.kind == "receptance" or c.id in ("disp-s11", "moment-s11")]
+    a = synth.synthesize(default_site(), [], tmp_path / "a", seed=7, channels=chans, form="independent")
+    b = synth.synthesize(default_site(), [], tmp_path / "b", seed=7, channels=chans, form="independent",
+                         added=[synth.hammer_test(11)])
+    for f in sorted(p.name for p in a.iterdir() if p.name != "bundle.toml"):
+        assert (a / f).read_bytes() == (b / f).read_bytes(), f
+    ch = {c.id: c for c in read_bundle(b).channels}
+    assert set(ch) == {c.id for c in chans} | {"rec-s11-point"}
+    assert ch["rec-s11-point"].excitation == {"sleeper": 11, "at": "railseat"}
+    assert not np.allclose(ch["rec-s11-point"].y, ch["rec-ballasted-point"].y, rtol=1e-3, atol=0.0)
+    with pytest.raises(ValueError, match="added channel 'settle-s5'"):
+        synth.synthesize(default_site(), [], tmp_path / "c", seed=7, channels=chans[:1],
+                         added=[c for c in synth.default_channels() if c.kind == "settlement"][:1])

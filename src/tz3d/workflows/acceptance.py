@@ -14,6 +14,7 @@ in a folder (an interrupted suite resumes where it stopped).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -51,7 +52,7 @@ from tz3d.params.contract import get, use_effects_files
 from tz3d.params.contract import kinds as registered_kinds
 from tz3d.results import atomic_write_json
 from tz3d.simulate import simulate_passby
-from tz3d.workflows.synth import default_channels, synthesize
+from tz3d.workflows.synth import default_channels, hammer_test, synthesize
 
 KW0 = {"ballasted": {"shear_stiffness_n_per_m": 0.0, "shear_damping_ns_per_m": 0.0}}
 
@@ -66,6 +67,9 @@ class Case:
     # a user's effect file whose kinds make the data (an effect outside the shipped catalogue);
     # the diagnosis screens the shipped catalogue alone, so such a truth must stay unattributed
     effects_file: str = ""
+    # sleepers over which a hammer test (synth.hammer_test) was measured later: the bundle of the
+    # same seed without them, value for value, plus those receptances (synthesize(added=...))
+    hammer_tests: tuple[int, ...] = ()
 
 
 def _e(kind: str, **p) -> tuple[str, dict]:
@@ -261,6 +265,34 @@ REFINEMENT_CHOICE = (
     Case("soft-r9+void-r9", (_e("support_stiffness_variation", sleepers=(16, 17, 18), factor=0.4),
                              _e("voided_sleepers", sleepers=(5,), gaps_m=(0.0015,))), 1109, form="timoshenko"),
 )
+
+
+def with_hammer_test(case: Case, sleeper: int, name: str = "") -> Case:
+    """The case's bundle with a hammer test over ``sleeper`` measured later (Case.hammer_tests):
+    the other channels value for value those of the case."""
+    return dataclasses.replace(case, name=name or f"{case.name}+h{sleeper}", hammer_tests=(*case.hammer_tests, sleeper))
+
+
+def _case(cases: tuple[Case, ...], name: str) -> Case:
+    return next(c for c in cases if c.name == name)
+
+
+# Issue 32, items 2 and 7 (2026-12-24, later still): the measurement that decides. In four
+# measured two-effect bundles a void under a sensor sleeper came out as a one-sleeper soft spot
+# there, and compare/decide.py (committed d2c619e, applied to the records at 3682f6e) called each
+# pair undecided (separation 0.31-0.79) and named a hammer test over that sleeper as what would
+# decide (20-73 evidence units). These are the same bundles, value for value, with that hammer
+# test added (synthesize(added=...)), and soft-r3, where the same tie came out right (0.17), and
+# a fresh no-effect bundle with a hammer test over sensor sleeper 11. Frozen before any of
+# them was diagnosed; no rule changed.
+DECIDING_MEASUREMENT = (
+    with_hammer_test(_case(DIP_MEASUREMENT, "void-s5+bump-m6"), 5),
+    with_hammer_test(_case(FAR_AND_FOREIGN, "void-u5+dip-u5"), 11),
+    with_hammer_test(_case(SECOND_EFFECTS, "void-w1+dip-w1"), 20),
+    with_hammer_test(_case(REFINEMENT_CHOICE, "soft-r9+void-r9"), 5),
+    with_hammer_test(_case(REFINEMENT_CHOICE, "soft-r3"), 13),
+    with_hammer_test(Case("none-x1", (), 1201, form="timoshenko"), 11),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -361,7 +393,7 @@ def case_bundle(case: Case, folder: Path) -> tuple:
     if not (path / "bundle.toml").exists():
         channels = [c for c in default_channels() if channel_kind(c.kind).fitted]
         path = synthesize(site, [Effect(k, p) for k, p in case.effects], path, seed=case.seed, channels=channels,
-                          form=case.form, noise=0.03)
+                          form=case.form, noise=0.03, added=[hammer_test(s) for s in case.hammer_tests])
     return site, path
 
 

@@ -90,6 +90,13 @@ def default_channels(sensor_sleepers=(2, 5, 11, 20), settlement_sleepers=(5, 11)
     return out
 
 
+def hammer_test(sleeper: int) -> ChannelSpec:
+    """A point receptance over a ballasted sleeper's rail seat (unloaded track): what
+    compare/decide.py names when it would separate two explanations there."""
+    point = {"sleeper": sleeper, "at": "railseat"}
+    return ChannelSpec(f"rec-s{sleeper}-point", "receptance", excitation=point, response=point)
+
+
 def perturbed(site: Site, rng: np.random.Generator, spread: float,
               keys: tuple[tuple[str, str], ...] = NUISANCE) -> tuple[Site, dict[str, float]]:
     """Nominal parameters times independent factors uniform in [1 - spread, 1 + spread]."""
@@ -170,9 +177,14 @@ def _csv(header: list[str], cols: list[np.ndarray]) -> bytes:
 def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0.03, seed: int = 0,
                channels: list[ChannelSpec] | None = None, parameter_spread: float = 0.2,
                dt: float = 2.5e-4, sample_dt: float = 1e-3, settlement_mgt=(0.5, 1, 2, 4, 8, 12),
-               name: str = "synthetic transition", form: str = "same", replace: bool = False) -> Path:
+               name: str = "synthetic transition", form: str = "same", replace: bool = False,
+               added: list[ChannelSpec] | None = None) -> Path:
     """Write a bundle folder ``out`` (bundle.toml, one CSV per channel, truth.toml); with
-    ``replace``, files of an earlier bundle there that this one does not write are removed."""
+    ``replace``, files of an earlier bundle there that this one does not write are removed.
+
+    ``added``: measurements made later at the same site (receptances or time histories of the
+    same passage), written after ``channels`` with noise drawn after theirs, so that the bundle
+    of ``channels`` is the one the same seed gives without them, value for value."""
     if form not in FORMS:
         raise ValueError(f"form {form!r}: allowed {', '.join(FORMS)}")
     independent = form != "same"  # the other forms: the independent form's noise
@@ -195,13 +207,14 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     tables = []
 
     # receptances: hammer tests on the unloaded track, 1-500 Hz, multiplicative noise
+    added = list(added or [])
     rec = [c for c in channels if c.kind == "receptance"]
     recs: dict[tuple, object] = {}
-    LOGGER.info(f"synth: {len(channels)} channels, {form} form; receptances ...")
+    LOGGER.info(f"synth: {len(channels) + len(added)} channels, {form} form; receptances ...")
     def transfer_of(c) -> tuple[int, str] | None:  # a response at another sleeper than the hammer's
         return None if c.response["sleeper"] == c.excitation["sleeper"] else (c.response["sleeper"], c.response["at"])
 
-    for c in rec:
+    def receptance_channel(c, rec) -> None:
         key = (c.excitation["sleeper"], c.excitation["at"])
         if key not in recs:
             transfer = tuple(sorted({t for r in rec if (r.excitation["sleeper"], r.excitation["at"]) == key
@@ -221,24 +234,34 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
         tables.append({"id": c.id, "kind": "receptance", "file": f"{c.id}.csv", "excitation": c.excitation,
                        "response": c.response, "valid_hz": [20.0, 500.0]})
 
+    for c in rec:
+        receptance_channel(c, rec)
+
     # time histories: one passage at a finer step, decimated, shifted origin, spread and noise
     th = [c for c in channels if c.kind == "time_history"]
-    if th:
-        LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th)} time histories ...")
+    th_added = [c for c in added if c.kind == "time_history"]
+    passage = {}
+    if th or th_added:
+        LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th) + len(th_added)} time histories ...")
         ds = simulate_passby(truth_site, model, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
         t = ds.time.values[::step]
-        origin = float(rng.uniform(-0.5, 0.5))
-        for c in th:
-            y = model_time_history(ds, c, _layout(truth_site))[::step]
-            span = float(np.ptp(y)) or 1.0
-            value = y + (field_like_time_noise(rng, t, span, noise) if independent
-                         else noise * span * rng.standard_normal(y.size))
-            spread = 0.05 * span + 0.05 * np.abs(y - y[0])  # wagon-to-wagon variability
-            files[f"{c.id}.csv"] = _csv(["time_s", "value", "low", "high"],
-                                        [t - origin, value, value - spread, value + spread])
-            tables.append({"id": c.id, "kind": "time_history", "quantity": c.quantity,
-                           "location": c.location, "file": f"{c.id}.csv"})
+        if th:
+            passage["origin"] = float(rng.uniform(-0.5, 0.5))
+
+    def time_history_channel(c) -> None:
+        y = model_time_history(ds, c, _layout(truth_site))[::step]
+        span = float(np.ptp(y)) or 1.0
+        value = y + (field_like_time_noise(rng, t, span, noise) if independent
+                     else noise * span * rng.standard_normal(y.size))
+        spread = 0.05 * span + 0.05 * np.abs(y - y[0])  # wagon-to-wagon variability
+        files[f"{c.id}.csv"] = _csv(["time_s", "value", "low", "high"],
+                                    [t - passage["origin"], value, value - spread, value + spread])
+        tables.append({"id": c.id, "kind": "time_history", "quantity": c.quantity,
+                       "location": c.location, "file": f"{c.id}.csv"})
+
+    for c in th:
+        time_history_channel(c)
 
     st = [c for c in channels if c.kind == "settlement"]
     if st:
@@ -250,6 +273,18 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
             y = y + noise * float(np.max(np.abs(y)) or 1e-3) * rng.standard_normal(y.size)
             files[f"{c.id}.csv"] = _csv(["traffic_mgt", "settlement_m"], [traffic, y])
             tables.append({"id": c.id, "kind": "settlement", "location": c.location, "file": f"{c.id}.csv"})
+
+    # measurements made later: after every channel above, so that their noise is drawn last
+    rec_added = [c for c in added if c.kind == "receptance"]
+    if th_added and not th:
+        passage["origin"] = float(rng.uniform(-0.5, 0.5))
+    for c in added:
+        if c.kind == "receptance":
+            receptance_channel(c, rec_added)
+        elif c.kind == "time_history":
+            time_history_channel(c)
+        else:
+            raise ValueError(f"added channel {c.id!r}: kind {c.kind!r}; allowed: receptance, time_history")
 
     manifest = {"schema": SCHEMA,
                 "site": {"name": name, "sleeper_spacing_m": site.layout.sleeper_spacing_m,

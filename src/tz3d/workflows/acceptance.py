@@ -606,6 +606,7 @@ MEASURED = (
     MeasuredSet("FAR_AND_FOREIGN", FAR_AND_FOREIGN, "2026-12-24-far-and-foreign", "e56af54", True),
     MeasuredSet("SECOND_EFFECTS", SECOND_EFFECTS, "2026-12-24-second", "2de80de", True),
     MeasuredSet("REFINEMENT_CHOICE", REFINEMENT_CHOICE, "2026-12-24-refinement", "59643e9", True),
+    MeasuredSet("DECIDING_MEASUREMENT", DECIDING_MEASUREMENT, "2026-12-24-deciding", "c0e9987", True),
 )
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 
@@ -636,7 +637,8 @@ def case_passed(record: dict) -> bool:
 
 def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCEPTANCE_RECORDS) -> dict:
     """Item 7's counts over every measured set whose records are present, per class and form
-    (2d: the independent and Timoshenko forms; 3d), with the wall times; each set judged by
+    (2d: the independent and Timoshenko forms; 3d; "+ hammer test" where the bundle holds one
+    the default sensors lack, Case.hammer_tests), with the wall times; each set judged by
     today's judge."""
     out: dict = {"sets": [], "classes": {}}
     for ms in sets:
@@ -647,7 +649,7 @@ def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCE
         out["sets"].append(ms.name)
         for case in ms.cases:
             rec = json.loads(recs[case.name].read_text())
-            form = "3d" if case.form == "3d" else "2d"
+            form = ("3d" if case.form == "3d" else "2d") + (" + hammer test" if case.hammer_tests else "")
             entry = out["classes"].setdefault(case_class(case), {}).setdefault(form, {"n": 0, "passed": 0,
                                                                                        "times_s": [], "failed": []})
             entry["n"] += 1

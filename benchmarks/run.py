@@ -543,7 +543,7 @@ VALIDATION_MESH_M = 0.6  # the calibration-apart-from-validation bench's mesh (a
 VALIDATION_BAND_HZ = (20.0, 200.0)
 
 
-def bench_validate3d() -> list[tuple[str, float, str, str]]:
+def bench_validate3d(mesh_size_m: float = VALIDATION_MESH_M) -> list[tuple[str, float, str, str]]:
     """Issue 34, item 4: calibration kept apart from validation. A bundle of the independent
     2D form (finer rail, clamped ends, perturbed unfitted parameters, coloured noise: not the
     3D model's own output) holds four receptances and the pass-by's sleeper displacements and
@@ -551,7 +551,8 @@ def bench_validate3d() -> list[tuple[str, float, str, str]]:
     the receptances only (20-200 Hz, beyond what the 0.6 m mesh resolves, which the summary
     says); the pass-by channels, which the fit never saw, then validate it, per channel,
     against the same for the default site's 3D section. Each fitted input's 95 % interval and
-    whether the data pin it are reported."""
+    whether the data pin it are reported. ``mesh_size_m``: the 3D model's mesh for the fit and
+    the validation (``validate3d_default_mesh``: the default site's 0.3 m)."""
     import dataclasses
     import tempfile
     from pathlib import Path
@@ -562,7 +563,7 @@ def bench_validate3d() -> list[tuple[str, float, str, str]]:
     from tz3d.measurements import read_bundle
     from tz3d.workflows.synth import ChannelSpec, default_channels, synthesize
 
-    site = default_site().replace(solid3d={"mesh_size_m": VALIDATION_MESH_M})
+    site = default_site().replace(solid3d={"mesh_size_m": mesh_size_m})
     channels = [c for c in default_channels(sensor_sleepers=(5, 11)) if c.kind != "settlement"]
     channels.append(ChannelSpec("rec-ballasted-transfer", "receptance", excitation={"sleeper": 25, "at": "midspan"},
                                 response={"sleeper": 28, "at": "railseat"}))
@@ -599,7 +600,7 @@ def bench_validate3d() -> list[tuple[str, float, str, str]]:
                       + (f" (peak {scores['default'][cid][1]:+.1%} -> {scores['calibrated'][cid][1]:+.1%})"
                          if scores["default"][cid][1] is not None else "") for cid in scores["default"])
     print(json.dumps({"validation": scores}, default=str), file=sys.stderr)
-    return [(f"3D calibration on an independent-form bundle's receptances, {VALIDATION_MESH_M:g} m mesh", t, "-",
+    return [(f"3D calibration on an independent-form bundle's receptances, {mesh_size_m:g} m mesh", t, "-",
              f"Phi {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in {summary['iterations']} "
              f"iterations (band {VALIDATION_BAND_HZ[0]:g}-{VALIDATION_BAND_HZ[1]:g} Hz; the mesh resolves "
              f"{summary['resolved_hz']:.0f} Hz); {fitted}; layer order {order}"),
@@ -859,6 +860,7 @@ CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_r
          "diagnosis3d": bench_diagnosis3d, "fe3d": bench_fe3d,
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
          "validate3d": bench_validate3d,
+         "validate3d_default_mesh": lambda: bench_validate3d(default_site().solid3d.mesh_size_m),
          "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d, "static1m": bench_static1m}
 
 

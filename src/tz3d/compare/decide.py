@@ -18,7 +18,10 @@ For an undecided pair the same separation is computed for measurements that the 
 each time-history quantity of the bundle at every sleeper of the sensed span, and a hammer
 point receptance over each such sleeper when the bundle holds receptances. Each candidate gets
 the median noise and discrepancy level of the bundle's channels of its quantity. For each
-quantity, the place that separates the two most is what would decide.
+quantity, the place that separates the two most is what would decide. Tried on four such
+bundles with the named hammer test added (acceptance.DECIDING_MEASUREMENT): the realised
+separations were 1.4-2.5 times below the forecast (the new channel's own discrepancy level is
+higher than the median it borrows), and still 8-36 times the threshold.
 """
 
 from __future__ import annotations
@@ -104,6 +107,8 @@ def measurement_separations(site_a: Site, site_b: Site, bundle: Bundle, obj: Obj
     noise = _candidate_noise(obj, levels)
     out = []
     for c in candidates:
+        if _quantity(c) not in noise:  # a quantity the fit does not use: no noise or level to borrow
+            continue
         sigma, level, shift = noise[_quantity(c)]
         if channel_kind(c.kind).spectral:
             d = np.log10(pa.y[c.id]) - np.log10(pb.y[c.id])

@@ -267,10 +267,10 @@ REFINEMENT_CHOICE = (
 )
 
 
-def with_hammer_test(case: Case, sleeper: int, name: str = "") -> Case:
+def with_hammer_test(case: Case, sleeper: int) -> Case:
     """The case's bundle with a hammer test over ``sleeper`` measured later (Case.hammer_tests):
     the other channels value for value those of the case."""
-    return dataclasses.replace(case, name=name or f"{case.name}+h{sleeper}", hammer_tests=(*case.hammer_tests, sleeper))
+    return dataclasses.replace(case, name=f"{case.name}+h{sleeper}", hammer_tests=(*case.hammer_tests, sleeper))
 
 
 def _case(cases: tuple[Case, ...], name: str) -> Case:

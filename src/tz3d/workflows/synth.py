@@ -240,14 +240,14 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
     # time histories: one passage at a finer step, decimated, shifted origin, spread and noise
     th = [c for c in channels if c.kind == "time_history"]
     th_added = [c for c in added if c.kind == "time_history"]
-    passage = {}
+    origin = None  # the record's time origin: drawn with the first time histories written
     if th or th_added:
         LOGGER.info(f"synth: pass-by at {dt * 1e3:g} ms for {len(th) + len(th_added)} time histories ...")
         ds = simulate_passby(truth_site, model, dt=dt, system=system)
         step = max(1, round(sample_dt / dt))
         t = ds.time.values[::step]
         if th:
-            passage["origin"] = float(rng.uniform(-0.5, 0.5))
+            origin = float(rng.uniform(-0.5, 0.5))
 
     def time_history_channel(c) -> None:
         y = model_time_history(ds, c, _layout(truth_site))[::step]
@@ -256,7 +256,7 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
                      else noise * span * rng.standard_normal(y.size))
         spread = 0.05 * span + 0.05 * np.abs(y - y[0])  # wagon-to-wagon variability
         files[f"{c.id}.csv"] = _csv(["time_s", "value", "low", "high"],
-                                    [t - passage["origin"], value, value - spread, value + spread])
+                                    [t - origin, value, value - spread, value + spread])
         tables.append({"id": c.id, "kind": "time_history", "quantity": c.quantity,
                        "location": c.location, "file": f"{c.id}.csv"})
 
@@ -276,8 +276,8 @@ def synthesize(site: Site, effects: list[Effect], out: Path, *, noise: float = 0
 
     # measurements made later: after every channel above, so that their noise is drawn last
     rec_added = [c for c in added if c.kind == "receptance"]
-    if th_added and not th:
-        passage["origin"] = float(rng.uniform(-0.5, 0.5))
+    if th_added and origin is None:
+        origin = float(rng.uniform(-0.5, 0.5))
     for c in added:
         if c.kind == "receptance":
             receptance_channel(c, rec_added)

@@ -46,7 +46,7 @@ soil_1_youngs_modulus_pa = 370e6
 soil_2_youngs_modulus_pa = 709e6
 
 [solid3d]
-under_sleeper_pad_stiffness_n_per_m = 84.7e6
+{rho}under_sleeper_pad_stiffness_n_per_m = 84.7e6
 slab_support_modulus_factor = 0.19
 bottom_boundary = "fixed"
 mesh_size_m = 0.6
@@ -58,28 +58,34 @@ def test_the_soft_slab_passby_that_diverged_stops_naming_the_chatter(tmp_path, c
     """The 3D case of docs/model3d.md ("Not calibrated: the slab support"): a calibration's
     ballasted side with its slab support at 0.19 exited 0 with sleeper displacements of 11.2 m.
     Measured 2026-12-20 (0.6 m mesh, 45 s): stopped at step 500, 81 of 1 116 contact elements
-    (the slab's and sleeper 6's) chattering."""
+    (the slab's and sleeper 6's) chattering. With average acceleration (rho_inf = 1, the 3D
+    default before 2026-12-24) it still diverges: that is what the error is tested on."""
     cfg = tmp_path / "site.toml"
-    cfg.write_text(SOFT_SLAB)
+    cfg.write_text(SOFT_SLAB.format(rho="spectral_radius_infinity = 1.0\n"))
     out = tmp_path / "run"
     assert main(["run", "--model", "3d", "--config", str(cfg), "--out", str(out), "--quiet", "--no-renders"]) == 2
     err = capsys.readouterr().err
     assert "the pass-by diverged at step" in err and "contact elements (the slab" in err and "chatter" in err, err
+    assert "solid3d.spectral_radius_infinity" in err, err
     assert not out.exists() or not any(out.iterdir())
 
 
 @pytest.mark.slow
-def test_the_soft_slab_passby_runs_with_generalised_alpha(tmp_path, capsys):
-    """The same pass-by with rho_inf = 0 (generalised-alpha, the stiff modes annihilated):
-    measured 2026-12-20, it runs through (43 s) with no plausibility warning, and so at 0.5
-    (peaks within 0.07 % of rho_inf = 0); at rho_inf = 0.8 it still diverged, at step 810
-    instead of 500."""
+def test_the_soft_slab_passby_runs_at_the_3d_default(tmp_path, capsys):
+    """The same pass-by at the 3D model's default, generalised-alpha with rho_inf = 0.5
+    (solid3d.spectral_radius_infinity): measured 2026-12-24 at 2 ms, it ran at 0.6, 0.5 and 0
+    and diverged at 1, 0.8 and 0.7 (docs/solvers.md). It runs through with no plausibility
+    warning, and its train-induced sleeper displacement stays a track's."""
+    import xarray as xr
+
     cfg = tmp_path / "site.toml"
-    cfg.write_text("[analysis]\nspectral_radius_infinity = 0.0\n\n" + SOFT_SLAB)
+    cfg.write_text(SOFT_SLAB.format(rho=""))
     out = tmp_path / "run"
     assert main(["run", "--model", "3d", "--config", str(cfg), "--out", str(out), "--quiet", "--no-renders"]) == 0
     assert "warning" not in capsys.readouterr().err
-    assert (out / "result.nc").is_file()
+    with xr.open_dataset(out / "result.nc") as ds:
+        d = ds.sleeper_displacement.values
+    assert np.nanmax(np.abs(d - d[0])) < 0.01
 
 
 def test_a_cycling_contact_state_is_held_at_the_gap_and_what_still_cycles_is_warned_of():

@@ -160,7 +160,7 @@ def run_tz3d(site, spec: dict) -> dict:
     t1 = time.perf_counter()
     h = simulate_passby_system(system, build_vehicle(site), build_irregularity(site), x_lead_start=x_start,
                                x_lead_end=x_end, dt=site.solid3d.time_step_s, beta=a.newmark_beta,
-                               gamma=a.newmark_gamma, rho_inf=a.spectral_radius_infinity, observe=observe)
+                               gamma=a.newmark_gamma, rho_inf=system.spectral_radius_infinity, observe=observe)
     t_run = time.perf_counter() - t1
     import resource
 

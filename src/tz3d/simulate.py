@@ -91,7 +91,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         observer = system.passby_observer(system, u_gravity, n_steps, frames)
         observe = sp.vstack([observe, observer.rows]).tocsr()
     h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
-                               beta=a.newmark_beta, gamma=a.newmark_gamma, rho_inf=a.spectral_radius_infinity,
+                               beta=a.newmark_beta, gamma=a.newmark_gamma, rho_inf=system.spectral_radius_infinity,
                                observe=observe,
                                observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
     o = h.observed

@@ -168,6 +168,7 @@ class TrackSystem:
     solver_options: dict = dataclasses.field(default_factory=dict)  # extra arguments of the backend
     banded: bool = False  # narrow-banded matrices (a beam model): banded solvers for time steps and sweeps
     time_step_s: float = 1e-3  # the model's pass-by time step unless a run asks for another
+    spectral_radius_infinity: float = 1.0  # generalised-alpha's rho_inf of the model's pass-by (1: average acceleration)
     # (system, u_gravity, n_steps, frames) -> PassbyObserver: the model's extra pass-by outputs
     passby_observer: Callable[..., PassbyObserver] | None = None
     # (alpha, beta) of the Rayleigh damping most of the model shares (3D: the largest material's),

@@ -503,6 +503,7 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid, H=H,
                        solver_options=options, time_step_s=site.solid3d.time_step_s,
+                       spectral_radius_infinity=site.solid3d.spectral_radius_infinity,
                        passby_observer=SolidPassbyObserver,
                        rayleigh=(largest["rayleigh_alpha_per_s"], largest["rayleigh_beta_s"]))
 

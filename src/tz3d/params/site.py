@@ -111,7 +111,8 @@ class Analysis:
     newmark_beta: float = quantity(0.25, "-", "Newmark beta (0.25 = average acceleration)", low=0, high=0.5, low_open=True)
     newmark_gamma: float = quantity(0.5, "-", "Newmark gamma", low=0.5, high=1.0)
     spectral_radius_infinity: float = quantity(
-        1.0, "-", "generalised-alpha (Chung and Hulbert): the spectral radius at infinite frequency, i.e. how much "
+        1.0, "-", "generalised-alpha (Chung and Hulbert) for the 2D pass-by (the 3D model's: "
+        "solid3d.spectral_radius_infinity): the spectral radius at infinite frequency, i.e. how much "
         "of a mode far above 1 / time step survives a step. 1 = average acceleration (no numerical damping, "
         "Newmark with the two keys above); below 1 the high modes that contact switching excites are damped and "
         "beta, gamma follow from it (leave those two at 0.25, 0.5); 0.8-0.9 is usual", low=0.0, high=1.0)

@@ -108,6 +108,13 @@ class Solid3D:
         "0 = off", low=0.0, high=0.2)
     time_step_s: float = quantity(2e-3, "s", "Newmark time step of the 3D pass-by (the source used 5 ms)",
                                   low=1e-5, high=0.01)
+    spectral_radius_infinity: float = quantity(
+        0.5, "-", "generalised-alpha's spectral radius at infinite frequency for the 3D pass-by (the 2D model's: "
+        "analysis.spectral_radius_infinity). Below 1 because the penalty contacts' own modes are not resolved by the "
+        "3D time step: at 1 (average acceleration) an element that closes by 0.1 mm can be thrown open by 4 mm in the "
+        "next step, and a soft slab support's pass-by diverged at 1, 0.8 and 0.7 and ran at 0.6, 0.5 and 0 "
+        "(docs/solvers.md). At 0.5 and the 2 ms step the numerical damping is 0.4 % at 50 Hz and 2 % at 100 Hz; "
+        "1 gives back the model before 2026-12-24", low=0.0, high=1.0)
     receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "
                                       "model from about 20 complex factorisations, checked by direct solves)",
                                       low=3, high=2000)

@@ -64,7 +64,8 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
     if unsettled > MAX_UNSETTLED_SHARE * steps:  # one or two steps cycling between neighbouring states is usual
         out.append(f"the contact state did not settle within {2 * MAX_STATE_SWEEPS} sweeps in {unsettled} of "
                    f"{steps} steps and was kept as it was (contact chatter; "
-                   "analysis.spectral_radius_infinity < 1 damps the modes that feed it)")
+                   "a spectral radius at infinity below 1 damps the modes that feed it: "
+                   "analysis.spectral_radius_infinity for the 2D model, solid3d.spectral_radius_infinity for the 3D)")
     dt = float(ds.attrs.get("dt_s", 0.0)) or 1.0
     for w in ds.wheel.values:
         off = ds.wheel_rail_force.sel(wheel=w).values <= 0

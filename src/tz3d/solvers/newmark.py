@@ -264,7 +264,8 @@ def time_integration(dt: float, beta: float, gamma: float, rho_inf: float) -> Ne
     if rho_inf == 1.0:
         return NewmarkConstants(dt, beta, gamma)
     if (beta, gamma) != (0.25, 0.5):
-        raise ValueError(f"analysis.spectral_radius_infinity = {rho_inf:g} sets Newmark's beta and gamma itself; "
+        raise ValueError(f"spectral_radius_infinity = {rho_inf:g} (analysis. for the 2D model, solid3d. for the 3D) "
+                         "sets Newmark's beta and gamma itself; "
                          f"leave analysis.newmark_beta and newmark_gamma at 0.25 and 0.5 (got {beta:g}, {gamma:g})")
     return NewmarkConstants.generalized_alpha(dt, rho_inf)
 
@@ -333,7 +334,8 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
         names = ", ".join("the slab" if i == 0 else f"sleeper {i}" for i in sleepers[:12])
         cause = (f"{chattering.size} of {st.uni.size} contact elements ({names}) opened and closed in more than "
                  f"{CHATTER_SHARE:.0%} of the last {steps} steps: contact chatter feeding stiff modes "
-                 + ("that average-acceleration Newmark does not damp (try analysis.spectral_radius_infinity < 1; "
+                 + ("that average-acceleration Newmark does not damp (try a spectral radius at infinity below 1: "
+                    "analysis.spectral_radius_infinity for the 2D model, solid3d.spectral_radius_infinity for the 3D; "
                     if st.nc.history is None else f"(with generalised-alpha at alpha_f = {st.nc.alpha_f:.3f}; ")
                  + "a softer or voided support, a larger time step)")
     else:
@@ -415,6 +417,8 @@ class Stepper:
         self.g = None if nc.history is None else np.zeros(n)
         self.gv = None if nc.history is None else np.zeros(8)
         self.M_csr = None if nc.history is None else kept("csr", lambda: (M.tocsr(), C.tocsr()))[0]
+        # the history's M a through the predictor's mass product where it has one (the 3D model's nodal mass)
+        self.history_mass = None if nc.history is None else self.mass if self.D is not None else self.M_csr.__matmul__
         # prefetched: the sleepers along the wheels' path and the elements open from the start (a
         # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
         along = elements_along(system, self.wx.min() - PREFETCH_REACH_M, self.wx.max() + PREFETCH_REACH_M)
@@ -656,7 +660,7 @@ class Stepper:
         """Generalised-alpha's load of the next step from this one: g = kappa M a - rho_f g, the
         vehicle's likewise (NewmarkConstants.history)."""
         kappa, rho_f = self.nc.history
-        self.g = kappa * (self.M_csr @ self.acc) - rho_f * self.g
+        self.g = kappa * self.history_mass(self.acc) - rho_f * self.g
         self.gv = kappa * (self.Mv @ self.qdd) - rho_f * self.gv
 
 

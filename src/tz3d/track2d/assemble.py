@@ -118,7 +118,8 @@ def assemble_track_2d(site: Site, *, rail_shear_stiffness_n: float | None = None
         rail_node=lay.node_at(lay.sleeper_x),
     )
     return TrackSystem("2d", matrix(t.k), matrix(t.m), matrix(t.c), f[free], rail, uni, probes, lay, banded=True,
-                       time_step_s=site.analysis.time_step_s)
+                       time_step_s=site.analysis.time_step_s,
+                       spectral_radius_infinity=site.analysis.spectral_radius_infinity)
 
 
 def _ballasted_side(t: Triplets, rail_w: np.ndarray, props: Track2D) -> dict[str, np.ndarray]:

@@ -39,6 +39,22 @@ def test_both_loops_check_and_the_python_loop_counts_the_chatter(monkeypatch, lo
     assert ("no contact chatter was counted" in str(err)) == (loop == "compiled" or err.chattering.size == 0)
 
 
+def test_the_error_names_the_spectral_radius_to_lower(monkeypatch):
+    """Average acceleration is told to try a spectral radius below 1 (naming both models' keys);
+    generalised-alpha is told which rho_inf did not damp enough."""
+    site = default_site().with_effects(Effect("voided_sleepers", {"sleepers": (11,), "gaps_m": (0.002,)}))
+    system = assemble(site, "2d")
+    x0, x1 = passby_span(site)
+    monkeypatch.setattr(nm, "DIVERGED_DISPLACEMENT_M", 1e-4)
+    monkeypatch.setattr(nm, "CHATTER_SHARE", -1.0)  # every element counts as chattering: the cause names them
+    for rho, says in ((1.0, "solid3d.spectral_radius_infinity for the 3D"),
+                      (0.5, "generalised-alpha at rho_inf = 0.5 does not damp enough")):
+        with pytest.raises(nm.PassbyDiverged) as info:
+            nm.simulate_passby_system(system, build_vehicle(site), Irregularity(), x_lead_start=x0,
+                                      x_lead_end=x1, dt=0.004, rho_inf=rho, loop="python")
+        assert says in str(info.value), str(info.value)
+
+
 SOFT_SLAB = """[materials3d]
 ballast_youngs_modulus_pa = 50.1e6
 sub_ballast_youngs_modulus_pa = 67.8e6

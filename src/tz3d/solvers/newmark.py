@@ -336,7 +336,9 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
                  f"{CHATTER_SHARE:.0%} of the last {steps} steps: contact chatter feeding stiff modes "
                  + ("that average-acceleration Newmark does not damp (try a spectral radius at infinity below 1: "
                     "analysis.spectral_radius_infinity for the 2D model, solid3d.spectral_radius_infinity for the 3D; "
-                    if st.nc.history is None else f"(with generalised-alpha at alpha_f = {st.nc.alpha_f:.3f}; ")
+                    if st.nc.history is None else f"that generalised-alpha at rho_inf = "
+                    f"{st.nc.alpha_f / (1 - st.nc.alpha_f):.2g} does not damp enough (try a lower spectral radius at "
+                    "infinity or a smaller time step; docs/solvers.md has a case that needed 0.6; ")
                  + "a softer or voided support, a larger time step)")
     else:
         cause = ("no contact chatter was counted (the compiled 2D loop does not count it): a support or "

@@ -85,3 +85,27 @@ def test_generalised_alpha_loses_a_little_more_and_never_gains(balances):
     newmark, alpha = balances[1.0], balances[0.8]
     assert alpha["residual"] > newmark["residual"] > 0
     assert alpha["residual"] < 1e-3 * alpha["dissipated"]
+
+
+@pytest.mark.slow
+def test_the_soft_slab_3d_passby_balances_at_the_3d_default(tmp_path):
+    """The 3D soft-slab pass-by of tests/test_divergence.py (0.6 m mesh), stepped at the 3D
+    default rho_inf = 0.5: the slab's contact elements switch all along, and what is left over
+    is a small loss (generalised-alpha's numerical dissipation), never a gain. Measured
+    2026-12-24 over 1 100 steps: input 1 116 J, stored 1 083 J, dissipated 32.1 J, left over
+    0.22 J (2e-4 of the input). At rho_inf = 1 the same sums show where the divergence comes
+    from: the energy the contact switching makes (the trapezoidal work against the change of
+    the elements' stored energy) was 0.57 J by step 350, 53.7 J by step 400 and 11 670 J by
+    step 450, equal to the balance's deficit each time (docs/solvers.md)."""
+    from tests.test_divergence import SOFT_SLAB
+    from tz3d.params import load_site
+
+    cfg = tmp_path / "site.toml"
+    cfg.write_text(SOFT_SLAB.format(rho=""))
+    site = load_site(cfg)
+    system, vehicle = assemble(site, "3d"), build_vehicle(site)
+    x0, x1 = passby_span(site)
+    r = energy_balance(system, vehicle, x0, x1, dt=system.time_step_s, rho_inf=system.spectral_radius_infinity)
+    assert system.spectral_radius_infinity == 0.5
+    assert r["switches"] > 1000
+    assert 0 < r["residual"] < 0.01 * abs(r["input"])

@@ -475,8 +475,7 @@ class Stepper:
         self.dofs_all = dofs_all.reshape(-1, 4, 4)
         self.vals_all = vals_all.reshape(-1, 4, 4)
         self.cols_all = self.col_of[self.dofs_all]
-        self.offsets = None if irr.is_zero else np.array([irr.penetration_offset(self.wx[k], vehicle.speed * self.times[k])
-                                                          for k in range(self.n_steps + 1)])
+        self.offsets = None if irr.is_zero else irr.penetration_offsets(self.wx, vehicle.speed * self.times)
         self.n_rows, self.n_cols = np.repeat(np.arange(4), 4), np.arange(16)
         self.Nblk = np.zeros((4, 16))
 

@@ -44,6 +44,15 @@ class Irregularity:
         """What irregularities add to the penetration z_w - w_rail."""
         return self.wheel(rolled) - self.rail(x)
 
+    def penetration_offsets(self, x: np.ndarray, rolled: np.ndarray) -> np.ndarray:
+        """``penetration_offset`` at every step at once: x (n_steps, n_wheels) the wheels'
+        positions, ``rolled`` (n_steps,) the distance rolled; the same terms in the same order."""
+        x = np.asarray(x, dtype=float)
+        wheel = np.zeros(x.shape)
+        for n, lam, amp, phase in self.wheel_oor:
+            wheel[:, n] += amp * np.cos(2 * np.pi * np.asarray(rolled, dtype=float) / lam + phase)
+        return wheel - self.rail(x)
+
     @property
     def is_zero(self) -> bool:
         return not self.rail_dips and not self.wheel_oor

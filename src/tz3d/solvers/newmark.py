@@ -339,7 +339,7 @@ def diverged(st: Stepper, k: int, steps: int) -> PassbyDiverged | None:
                     if st.nc.history is None else f"that generalised-alpha at rho_inf = "
                     f"{st.nc.alpha_f / (1 - st.nc.alpha_f):.2g} does not damp enough (try a lower spectral radius at "
                     "infinity or a smaller time step; docs/solvers.md has a case that needed 0.6; ")
-                 + "a softer or voided support, a larger time step)")
+                 + "likely causes: a softer or voided support, a larger time step)")
     else:
         cause = ("no contact chatter was counted (the compiled 2D loop does not count it): a support or "
                  "pad far softer or stiffer than a track's, or a time step too large for the contact")

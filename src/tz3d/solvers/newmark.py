@@ -418,9 +418,12 @@ class Stepper:
         # generalised-alpha's history loads (None for Newmark); zero from the state at rest
         self.g = None if nc.history is None else np.zeros(n)
         self.gv = None if nc.history is None else np.zeros(8)
-        self.M_csr = None if nc.history is None else kept("csr", lambda: (M.tocsr(), C.tocsr()))[0]
-        # the history's M a through the predictor's mass product where it has one (the 3D model's nodal mass)
-        self.history_mass = None if nc.history is None else self.mass if self.D is not None else self.M_csr.__matmul__
+        if nc.history is None:
+            self.history_mass = None
+        elif self.D is not None:  # the history's M a through the predictor's mass product (the 3D model's nodal mass)
+            self.history_mass = self.mass
+        else:
+            self.history_mass = kept("csr", lambda: (M.tocsr(), C.tocsr()))[0].__matmul__
         # prefetched: the sleepers along the wheels' path and the elements open from the start (a
         # lifted sleeper beyond the path's reach: 36 columns computed alone in the first step, 0.8 s)
         along = elements_along(system, self.wx.min() - PREFETCH_REACH_M, self.wx.max() + PREFETCH_REACH_M)

@@ -121,6 +121,24 @@ def test_a_cycling_contact_state_is_held_at_the_gap_and_what_still_cycles_is_war
     assert any("did not settle within 24 sweeps" in w for w in plausibility(ds, site))
 
 
+def test_sleepers_faster_than_a_track_are_warned_of_before_the_displacements_show_it():
+    """A run whose stiff modes grow can end before any displacement is implausible (at rho_inf
+    0.7 the soft-slab run's fastest dof had 7.4 m/s at 1.1 cm one step before it diverged): a
+    sleeper faster than 1 m/s is a warning. The default pass-by's sleepers stay near 0.05 m/s."""
+    from tz3d.reports.runs import plausibility
+    from tz3d.simulate import simulate_passby
+
+    site = default_site()
+    ds = simulate_passby(site, dt=0.004)
+    assert not any("sleeper velocity" in w for w in plausibility(ds, site))
+    t = ds.time.values
+    wobble = 5e-3 * np.cos(np.pi * np.arange(t.size))[:, None]  # 5 mm, period 2 steps: 2.5 m/s at 4 ms
+    ds["sleeper_displacement"] = ds.sleeper_displacement + wobble
+    warnings = plausibility(ds, site)
+    assert any(w.startswith("sleeper velocity up to 2.5") for w in warnings), warnings
+    assert not any("train-induced sleeper displacement" in w for w in warnings)
+
+
 def test_a_fit_candidate_whose_passby_diverges_is_a_bad_fit_not_a_crash(tmp_path, monkeypatch):
     """In a calibration or a diagnosis a candidate whose pass-by diverges gets the largest misfit
     (DIVERGED_RESIDUAL in every entry) instead of stopping the fit."""

@@ -29,6 +29,11 @@ def passby_summary(ds: xr.Dataset) -> dict:
 MAX_SLEEPER_DISPLACEMENT_M = 0.05  # a train-induced sleeper displacement past this is no track
 MAX_CONTACT_LOSS_S = 0.01  # a wheel off the rail for longer than this: the run is not a pass-by
 MAX_UNSETTLED_SHARE = 0.01  # steps whose contact state was kept unsettled (none in the default 2D pass-by)
+# a sleeper moving faster than this is no track under a train: measured 0.05-0.07 m/s in the 2D
+# pass-bys (default, voids of 2 and 5 mm), 0.074 m/s for the fastest dof of the 3D soft-slab pass-by
+# at rho_inf 0.6, against 7.4 m/s one step before the run at rho_inf 0.7 diverged (its largest
+# displacement then 1.1 cm)
+MAX_SLEEPER_VELOCITY_M_PER_S = 1.0
 
 
 def likely_cause(site) -> str:
@@ -53,13 +58,20 @@ def likely_cause(site) -> str:
 def plausibility(ds: xr.Dataset, site) -> list[str]:
     """Warnings for a pass-by that cannot describe a track: sleepers moving more than
     MAX_SLEEPER_DISPLACEMENT_M under the train, a wheel off the rail for longer than
-    MAX_CONTACT_LOSS_S (each naming the likely cause), more than MAX_UNSETTLED_SHARE of the
-    steps with their contact state kept unsettled."""
+    MAX_CONTACT_LOSS_S (each naming the likely cause), sleepers faster than
+    MAX_SLEEPER_VELOCITY_M_PER_S (stiff modes growing before the displacements show it), more
+    than MAX_UNSETTLED_SHARE of the steps with their contact state kept unsettled."""
     out = []
     disp = float(np.nanmax(np.abs(train_induced(ds, "sleeper_displacement").values)))
     if disp > MAX_SLEEPER_DISPLACEMENT_M:
         out.append(f"train-induced sleeper displacement up to {disp * 1e3:.1f} mm (plausible: below "
                    f"{MAX_SLEEPER_DISPLACEMENT_M * 1e3:.0f} mm); likely cause: {likely_cause(site)}")
+    d, t = ds.sleeper_displacement.values, ds.time.values
+    speed = float(np.nanmax(np.abs(np.diff(d, axis=0)) / np.diff(t)[:, None])) if t.size > 1 else 0.0
+    if speed > MAX_SLEEPER_VELOCITY_M_PER_S:
+        out.append(f"sleeper velocity up to {speed:.3g} m/s (plausible: below {MAX_SLEEPER_VELOCITY_M_PER_S:g} m/s): "
+                   "modes growing step by step, likely contact chatter; a spectral radius at infinity below 1 damps "
+                   "them (analysis.spectral_radius_infinity for the 2D model, solid3d.spectral_radius_infinity for the 3D)")
     unsettled, steps = int(ds.attrs.get("unsettled_contact_steps", 0)), int(ds.attrs.get("steps", 0)) or 1
     if unsettled > MAX_UNSETTLED_SHARE * steps:  # one or two steps cycling between neighbouring states is usual
         out.append(f"the contact state did not settle within {2 * MAX_STATE_SWEEPS} sweeps in {unsettled} of "

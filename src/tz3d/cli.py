@@ -36,9 +36,10 @@ def load_effect_files(args: argparse.Namespace) -> None:
 def site_of(args: argparse.Namespace):
     """The command's site: --config (or the default site) with the options that set a site
     quantity applied into it, once: --solver (solid3d.linear_solver), --mesh-size
-    (solid3d.mesh_size_m). Nothing below the command line takes them as arguments."""
+    (solid3d.mesh_size_m), --reduction (solid3d.reduction). Nothing below the command line takes them as arguments."""
     site = load_site(args.config)
-    overrides = {"linear_solver": getattr(args, "solver", None), "mesh_size_m": getattr(args, "mesh_size", None)}
+    overrides = {"linear_solver": getattr(args, "solver", None), "mesh_size_m": getattr(args, "mesh_size", None),
+                 "reduction": getattr(args, "reduction", None)}
     overrides = {k: v for k, v in overrides.items() if v is not None}
     return site.replace(solid3d=overrides) if overrides else site
 
@@ -406,6 +407,9 @@ def mesh_size_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-size", type=declared("solid3d", "mesh_size_m"), default=None, metavar="H",
                    help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
                         "the mesh make demo uses)")
+    p.add_argument("--reduction", choices=("none", "constraint_modes"), default=None,
+                   help="3D pass-bys: none (the full model) or constraint_modes (the reduced-order model that keeps "
+                        "the rail and every contact exact; default: solid3d.reduction)")
 
 
 def build_parser() -> argparse.ArgumentParser:

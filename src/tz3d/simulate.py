@@ -56,12 +56,26 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     displacement, the element stresses p_ini, q_ini, p_am, q_am of the geomaterials and, with
     ``frames`` > 0, that many snapshots of the nodal displacement increment (for renders).
     ``reuse`` (``newmark.PassbyReuse``) keeps the time integration's set-up for the next pass-by
-    over the same matrices (the 3D settlement loop).
+    over the same matrices (the 3D settlement loop). With solid3d.reduction the 3D pass-by runs
+    on the reduced-order model (fe3d/reduction.py), built once for the full ``system``.
     """
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
     vehicle = build_vehicle(site)
     irr = build_irregularity(site)
+    x_start, x_end = passby_span(site)
+    x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
+    a = site.analysis
+    dt = system.time_step_s if dt is None else dt
+
+    def integrate(s: TrackSystem, *, observe=None, observe_acc=None, progress=None, on_step=None, reuse=None):
+        return simulate_passby_system(s, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
+                                      beta=a.newmark_beta, gamma=a.newmark_gamma,
+                                      rho_inf=s.spectral_radius_infinity, observe=observe, observe_acc=observe_acc,
+                                      progress=progress, on_step=on_step, reuse=reuse)
+
+    if (reduce := model_entry(model).passby_system) is not None:  # the 3D model's reduced-order pass-by
+        system = reduce(site, system, integrate, dt)
     pr = system.probes
     n = system.n_dof
     ns = pr.sleeper.size
@@ -79,10 +93,6 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         rail.moment_matrix(mid, n),
         at_points,
     ]).tocsr()
-    x_start, x_end = passby_span(site)
-    x_end = x_end if x_lead_end is None else max(x_end, x_lead_end)
-    a = site.analysis
-    dt = system.time_step_s if dt is None else dt
     u_gravity = solve_static(system).u
     observer = None
     n_own = observe.shape[0]
@@ -90,10 +100,7 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         n_steps = int(np.ceil((x_start - x_end) / (site.vehicle.speed_m_per_s * dt) - 1e-9))
         observer = system.passby_observer(system, u_gravity, n_steps, frames)
         observe = sp.vstack([observe, observer.rows]).tocsr()
-    h = simulate_passby_system(system, vehicle, irr, x_lead_start=x_start, x_lead_end=x_end, dt=dt,
-                               beta=a.newmark_beta, gamma=a.newmark_gamma, rho_inf=system.spectral_radius_infinity,
-                               observe=observe,
-                               observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
+    h = integrate(system, observe=observe, observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
     o = h.observed
     parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
         ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",

@@ -177,6 +177,9 @@ class TrackSystem:
     # hysteretic damping of the harmonic solves, A(w) = K + i H + i w C - w^2 M (3D:
     # solid3d.soil_hysteretic_damping_ratio); None: none. The time domain never sees it
     H: sp.csc_matrix | None = None
+    # a reduced-order model's basis (fe3d.reduction.ReducedBasis: the full dofs from these
+    # coordinates); None for a full model
+    reduction: Any = None
 
     @property
     def step_backend(self) -> str:

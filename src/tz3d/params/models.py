@@ -40,6 +40,8 @@ class ModelEntry:
     - ``outputs``: result variables beyond the shared schema;
     - ``resolution(site, system)``: the highest frequency the discretisation resolves (Hz) and
       a line saying why (the 3D mesh: elements per shear wavelength; None: not limited);
+    - ``passby_system(site, system, progress)``: the system a pass-by runs on (the 3D model: its
+      reduced-order model when solid3d.reduction asks for it; None: the system itself);
     - ``refuses``: what it refuses, in words (the effects it does not model are refused by
       ``assemble`` with a message naming them).
     """
@@ -62,6 +64,7 @@ class ModelEntry:
     static_fields: Callable | None = None
     resolution: Callable | None = None
     outputs: tuple[str, ...] = ()
+    passby_system: Callable | None = None
     refuses: str = ""
     extra: dict = field(default_factory=dict)
 

@@ -115,6 +115,17 @@ class Solid3D:
         "next step, and a soft slab support's pass-by diverged at 1, 0.8 and 0.7 and ran at 0.6, 0.5 and 0 "
         "(docs/solvers.md). At 0.5 and the 2 ms step the numerical damping is 0.4 % at 50 Hz and 2 % at 100 Hz; "
         "1 gives back the model before 2026-12-24", low=0.0, high=1.0)
+    reduction: str = field(default="none", metadata={
+        "unit": "-", "doc": "the 3D pass-by's model: none (the full model, the reference) or constraint_modes (a "
+        "reduced-order model that keeps the rail and every contact element exact: the solid's static answers to "
+        "each contact element's relative displacement and each pad's seat, the gravity state, "
+        "solid3d.reduction_modes low modes, and the vectors an a-posteriori check against the full model's equations "
+        "adds on the pass-by itself; fe3d/reduction.py, docs/solvers.md). Receptances, static states and "
+        "calibrations use the full model; --reduction on the CLI",
+        "choices": ("none", "constraint_modes")})
+    reduction_modes: int = quantity(20, "-", "low modes of the solid in the reduced pass-by's basis "
+                                    "(solid3d.reduction = constraint_modes), beside its static modes", low=0,
+                                    high=2000)
     receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "
                                       "model from about 20 complex factorisations, checked by direct solves)",
                                       low=3, high=2000)

@@ -1,0 +1,361 @@
+"""A reduced-order 3D model for the pass-by that keeps every contact exact (issue 35).
+
+The full 3D TrackSystem's dofs split into the rail's (kept as they are: the wheels move along
+it) and the solid's (sleepers, slab, ballast, soils). The solid's displacement is sought in a
+basis ``u_S = V q`` whose first coordinates *are* the quantities the nonlinear steps touch:
+
+- the relative displacement d_j = u_top - u_bottom of every unilateral (contact) element,
+- the displacement of every solid dof the rail's pads act on, and of every probe dof.
+
+These constraints are the columns of a selector E (n_S x n_e), so ``E^T V = [I 0]``. The basis
+(``reduced_basis``) is
+
+1. the static modes Psi = K_SS^-1 E (E^T K_SS^-1 E)^-1: the solid's static answer to a unit
+   value of one constraint with the others zero (Craig-Bampton's constraint modes, for
+   constraints that are relative displacements as well as dofs);
+2. the gravity load's static answer with the constraints held at zero, so that the static
+   state (gravity, the contact state, the wheels standing) is exactly the full model's: every
+   static load enters through E or is this vector;
+3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed) with
+   their constraint values removed (phi - Psi E^T phi), so that the interface stays exact:
+   the dynamics of the interior the static modes miss.
+
+The reduced system is a TrackSystem like the full one (K_r = T^T K T, M_r, C_r for T =
+blockdiag(I_rail, V), the contact elements acting on their own coordinate against ground), so
+that the same Newmark-Newton solver runs on it and the contact stays exactly as in the full model.
+Only the interior's dynamics is approximated; ``residual_check`` measures it against the full
+model's equations of motion at sampled steps. The model's other outputs (sleeper centres, the
+settlement law's stresses, frames) are read from the full displacement ``T q``, expanded in
+blocks of steps (``ReducedObserver``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from tz3d.solvers.linear import factorize
+from tz3d.system import Probes, Rail, TrackSystem, Unilateral
+
+EXPAND_BLOCK = 64  # steps expanded to the full displacement at once for the full model's observer
+
+
+@dataclass(frozen=True)
+class ReducedBasis:
+    """T = blockdiag(I_rail, V) from the reduced coordinates to the full model's dofs.
+
+    ``rail``: the full dofs kept as they are (the rail's), first in the reduced numbering;
+    ``solid``: the full dofs represented by V; ``V`` (n_solid x r_solid); ``n_constraints``:
+    how many of V's columns are static modes (the exact coordinates), then the gravity vector,
+    the modes and the a-posteriori check's vectors; ``mode_hz``: the modes' frequencies; ``E``
+    and ``G`` = E^T K_SS^-1 E; ``where``: the contact elements' and the unit dofs' coordinates;
+    ``checks``: the a-posteriori estimate of each round (``enrich_for_passby``)."""
+
+    n_full: int
+    rail: np.ndarray
+    solid: np.ndarray
+    V: np.ndarray
+    n_constraints: int
+    mode_hz: np.ndarray
+    build_s: float
+    E: sp.csc_matrix
+    G: np.ndarray
+    where: dict
+    checks: tuple[float, ...] = ()
+
+    @property
+    def size(self) -> int:
+        return self.rail.size + self.V.shape[1]
+
+    def expand(self, q: np.ndarray) -> np.ndarray:
+        """The full model's displacement(s) T q; q (r,) or (r, k)."""
+        nr = self.rail.size
+        out = np.zeros((self.n_full,) + q.shape[1:])
+        out[self.rail] = q[:nr]
+        out[self.solid] = self.V @ q[nr:]
+        return out
+
+    def project_rows(self, A: sp.spmatrix) -> sp.csr_matrix:
+        """Rows of A over the full dofs as rows over the reduced coordinates: A T."""
+        A = sp.csr_matrix(A)
+        rail_part = A[:, self.rail]
+        solid_part = A[:, self.solid] @ self.V
+        return sp.hstack([rail_part, sp.csr_matrix(solid_part)]).tocsr()
+
+    def constraint_free(self, W: np.ndarray) -> np.ndarray:
+        """W with its constraint values removed (E^T W = 0), orthogonalised (conditioning only)
+        and scaled so that each coordinate is the largest displacement its vector makes (m)."""
+        Psi = self.V[:, :self.n_constraints]
+        W = W - Psi @ (self.E.T @ W)
+        W, _ = np.linalg.qr(W)
+        W -= Psi @ (self.E.T @ W)
+        return W / np.abs(W).max(axis=0)
+
+    def extended(self, vectors: np.ndarray, estimate: float, seconds: float) -> ReducedBasis:
+        """This basis with ``vectors`` (over the solid dofs) added, free of the constraints and
+        of the vectors it has."""
+        old = self.V[:, self.n_constraints:]
+        new = vectors - old @ np.linalg.lstsq(old, vectors, rcond=None)[0]
+        V = np.hstack([self.V, self.constraint_free(new)])
+        return dataclasses.replace(self, V=V, build_s=self.build_s + seconds, checks=(*self.checks, estimate))
+
+
+def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray) -> tuple[sp.csc_matrix, dict]:
+    """E (n_solid x n_e): the contact elements' relative displacements, then the solid dofs the
+    rail couples to (its pads' seat nodes) and the probes' dofs, as unit columns. Also where each
+    group's coordinates are: {"contact": (n_uni,), "dof": full dof -> coordinate}."""
+    n = system.n_dof
+    local = -np.ones(n, dtype=int)
+    local[solid] = np.arange(solid.size)
+    uni = system.unilateral
+    top, bot = local[uni.dof_top], np.where(uni.dof_bottom >= 0, local[np.maximum(uni.dof_bottom, 0)], -1)
+    if (top < 0).any() or ((uni.dof_bottom >= 0) & (bot < 0)).any():
+        raise ValueError("a contact element acts on a rail dof: the reduction keeps the rail as it is and needs "
+                         "every contact element inside the solid")
+    rail_rows = sp.csr_matrix(system.K)[rail] + sp.csr_matrix(system.M)[rail] + sp.csr_matrix(system.C)[rail]
+    coupled = np.unique(rail_rows.tocoo().col)
+    coupled = coupled[local[coupled] >= 0]  # the solid dofs the rail's rows reach: the pads' seat nodes
+    units = np.union1d(coupled, system.probes.sleeper_dof[system.probes.sleeper_dof >= 0])
+    m = uni.size
+    keep = bot >= 0
+    rows = np.concatenate([top, bot[keep], local[units]])
+    cols = np.concatenate([np.arange(m), np.arange(m)[keep], m + np.arange(units.size)])
+    vals = np.concatenate([np.ones(m), -np.ones(int(keep.sum())), np.ones(units.size)])
+    E = sp.csc_matrix((vals, (rows, cols)), shape=(solid.size, m + units.size))
+    dof_coord = {int(d): m + i for i, d in enumerate(units)}
+    return E, {"contact": np.arange(m), "dof": dof_coord}
+
+
+def reduced_basis(system: TrackSystem, n_modes: int, *, progress=None) -> tuple[ReducedBasis, object]:
+    """The basis of the module docstring for ``system`` (the full 3D model): static modes,
+    the gravity vector, ``n_modes`` low modes with their constraint values removed; with the
+    factor of K_SS (for the a-posteriori check's corrections)."""
+    t0 = time.perf_counter()
+    n = system.n_dof
+    rail = np.unique(np.concatenate([system.rail.w_dof, system.rail.theta_dof]))
+    rail = rail[rail >= 0]
+    solid = np.setdiff1d(np.arange(n), rail)
+    E, where = constraint_selector(system, rail, solid)
+    K_ss = sp.csc_matrix(system.K[solid][:, solid])
+    M_ss = sp.csc_matrix(system.M[solid][:, solid])
+    if progress:
+        progress(f"reduction: {E.shape[1]} exact coordinates, {n_modes} modes, {solid.size} solid dofs")
+    lu = factorize(K_ss, system.backend, **system.solver_options)
+    X = lu.solve(E.toarray())  # K_SS^-1 E
+    X = X.reshape(solid.size, -1)
+    G = E.T @ X  # the interface flexibility E^T K^-1 E, SPD
+    G = 0.5 * (G + G.T)
+    c = sla.cho_factor(G)
+    Psi = sla.cho_solve(c, X.T).T  # X G^-1: E^T Psi = I
+    del X
+    extra = [lu.solve(system.f_gravity[solid])[:, None]]
+    mode_hz = np.zeros(0)
+    if n_modes > 0:
+        op = spla.LinearOperator(K_ss.shape, matvec=lambda b: lu.solve(np.asarray(b).ravel()), dtype=float)
+        lam, phi = spla.eigsh(K_ss, k=n_modes, M=M_ss, sigma=0.0, which="LM", OPinv=op)
+        order = np.argsort(lam)
+        mode_hz = np.sqrt(np.maximum(lam[order], 0.0)) / (2 * np.pi)
+        extra.append(phi[:, order])
+    statics = ReducedBasis(n, rail, solid, Psi, E.shape[1], mode_hz, 0.0, E, G, where)
+    V = np.hstack([Psi, statics.constraint_free(np.hstack(extra))])
+    return dataclasses.replace(statics, V=V, build_s=time.perf_counter() - t0), lu
+
+
+def _coupled(A: sp.spmatrix, basis: ReducedBasis, solid_block: np.ndarray) -> sp.csc_matrix:
+    """T^T A T with T = blockdiag(I_rail, V), given its solid block V^T A_SS V: the rail's
+    blocks are sparse (the rail reaches the solid only at its pads' seats, exact coordinates)."""
+    A = sp.csr_matrix(A)
+    r, s, V = basis.rail, basis.solid, basis.V
+    rs = sp.csr_matrix(A[r][:, s] @ V)
+    sr = sp.csr_matrix((A[s][:, r].T @ V).T)
+    for block in (rs, sr):
+        block.data[np.abs(block.data) <= 1e-12 * max(np.abs(block.data).max(initial=0.0), 1e-300)] = 0.0
+        block.eliminate_zeros()
+    return sp.bmat([[A[r][:, r], rs], [sr, sp.csr_matrix(0.5 * (solid_block + solid_block.T))]], format="csc")
+
+
+def solid_blocks(system: TrackSystem, basis: ReducedBasis, G: np.ndarray) -> tuple[np.ndarray, ...]:
+    """V^T K V, V^T M V, V^T C V over the solid. K's: blockdiag(G^-1, W^T K W), since
+    Psi^T K Psi = G^-1 E^T K^-1 E G^-1 = G^-1 and Psi^T K W = G^-1 E^T W = 0. C's: with the
+    system's Rayleigh pair, C = alpha M + beta K + D and only D's rows (other materials, the
+    absorbing boundaries) are projected anew (newmark.rayleigh_rest)."""
+    from tz3d.solvers.newmark import rayleigh_rest
+
+    s, V, nc = basis.solid, basis.V, basis.n_constraints
+    K, M, C = (sp.csr_matrix(A[s][:, s]) for A in (system.K, system.M, system.C))
+    W = V[:, nc:]
+    Kr = np.zeros((V.shape[1], V.shape[1]))
+    Kr[:nc, :nc] = np.linalg.inv(G)
+    Kr[nc:, nc:] = W.T @ (K @ W)
+    Mr = V.T @ (M @ V)
+    D = rayleigh_rest(K, M, C, *system.rayleigh) if system.rayleigh else None
+    if D is None:
+        Cr = V.T @ (C @ V)
+    else:
+        alpha, beta = system.rayleigh
+        rows = np.unique(D.tocoo().row)
+        Vj = V[rows]
+        Cr = alpha * Mr + beta * Kr + Vj.T @ (D[rows][:, rows] @ Vj)
+    return Kr, Mr, Cr
+
+
+def reduce_system(system: TrackSystem, n_modes: int, *, progress=None) -> TrackSystem:
+    """The reduced TrackSystem of a full 3D one (module docstring) without the a-posteriori
+    check (``enrich_for_passby`` adds it); its ``reduction`` is the basis, its observer the full
+    model's fed with expanded displacements."""
+    return reduced_system(system, reduced_basis(system, n_modes, progress=progress)[0])
+
+
+def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
+    """The TrackSystem of ``system`` in the coordinates of ``basis``."""
+    nr = basis.rail.size
+    K, M, C = (_coupled(A, basis, block) for A, block in zip((system.K, system.M, system.C),
+                                                             solid_blocks(system, basis, basis.G), strict=True))
+    f = np.concatenate([system.f_gravity[basis.rail], basis.V.T @ system.f_gravity[basis.solid]])
+    rail_index = -np.ones(system.n_dof, dtype=int)
+    rail_index[basis.rail] = np.arange(nr)
+
+    def renumber(dofs):
+        dofs = np.asarray(dofs)
+        return np.where(dofs >= 0, rail_index[np.maximum(dofs, 0)], -1)
+
+    r = system.rail
+    rail = Rail(r.node_x, renumber(r.w_dof), renumber(r.theta_dof), r.bending_stiffness, r.shear_stiffness)
+    uni = system.unilateral
+    uni_r = Unilateral(dof_top=nr + basis.where["contact"], dof_bottom=-np.ones(uni.size, dtype=int),
+                       stiffness=uni.stiffness, damping=uni.damping, gap=uni.gap, sleeper=uni.sleeper)
+    pr = system.probes
+    probes = Probes(pr.sleeper, pr.sleeper_x, np.array([nr + basis.where["dof"][int(d)] for d in pr.sleeper_dof]),
+                    pr.rail_node)
+    full_observer = system.passby_observer
+
+    def observer(reduced, u_gravity, n_steps, frames=0):
+        return ReducedObserver(full_observer(system, basis.expand(u_gravity), n_steps, frames), basis)
+
+    return dataclasses.replace(
+        system, K=K, M=M, C=C, f_gravity=f, rail=rail, unilateral=uni_r, probes=probes, solid=None,
+        solver_options={}, backend="superlu" if system.backend == "petsc" else system.backend,
+        passby_observer=None if full_observer is None else observer, rayleigh=None, H=None, reduction=basis)
+
+
+CHECK_EVERY = 8  # the a-posteriori check samples every this many steps of the pass-by
+CHECK_TOLERANCE = 0.005  # enrich while the estimated error exceeds this share of the largest displacement
+CHECK_ROUNDS = 3  # at most this many enrichments
+CHECK_SINGULAR_SHARE = 1e-2  # enrichment vectors: the corrections' singular vectors above this share of the first
+
+
+def residual_check(system: TrackSystem, basis: ReducedBasis, lu, u_samples: np.ndarray,
+                   dt: float) -> tuple[float, np.ndarray]:
+    """The a-posteriori check of a reduced pass-by against the full model's equations of motion.
+
+    ``u_samples`` (r, 3 m): the reduced states at steps k - 1, then k, then k + 1 of m sampled
+    steps (``sampled_states``; the first step's k - 1 stands for the start). The full model's
+    residual R = f - M a - C v - K u over the solid dofs (v, a by central differences of T q),
+    without its part along E (the contact and pad forces, which the reduced model carries
+    exactly), gives the correction du = K_SS^-1 R the basis misses. Returns the estimate
+    max |du| / max |u_k - u_start| and the corrections (n_solid, m)."""
+    m = u_samples.shape[1] // 3
+    U = basis.expand(u_samples)
+    before, now, after = U[:, :m], U[:, m:2 * m], U[:, 2 * m:]
+    vel, acc = (after - before) / (2 * dt), (after - 2 * now + before) / dt**2
+    s, E = basis.solid, basis.E
+    R = (system.f_gravity[:, None] - system.M @ acc - system.C @ vel - system.K @ now)[s]
+    R -= E @ ((E.T @ R) / np.asarray((E.T @ E).diagonal())[:, None])
+    du = lu.solve(R).reshape(s.size, -1)
+    du -= basis.V[:, :basis.n_constraints] @ (E.T @ du)
+    moved = np.abs(now[s] - before[s, :1]).max()
+    return float(np.abs(du).max() / max(moved, 1e-300)), du
+
+
+def sampled_states(reduced: TrackSystem, run) -> np.ndarray:
+    """The reduced pass-by's states at steps k - 1, k, k + 1 for every CHECK_EVERY-th step k,
+    in the column order ``residual_check`` reads (``run(reduced, on_step)`` runs it)."""
+    states: dict[int, np.ndarray] = {}
+
+    def keep(k, u):
+        if k % CHECK_EVERY in (CHECK_EVERY - 1, 0, 1) and k >= CHECK_EVERY - 1:
+            states[k] = u.copy()
+
+    run(dataclasses.replace(reduced, passby_observer=None), keep)
+    centres = [k for k in sorted(states) if k % CHECK_EVERY == 0 and k - 1 in states and k + 1 in states]
+    return np.stack([states[k + o] for o in (-1, 0, 1) for k in centres], axis=1)
+
+
+def enrich_for_passby(system: TrackSystem, basis: ReducedBasis, lu, run, dt: float) -> TrackSystem:
+    """The reduced system, enriched until the a-posteriori check passes: ``run(reduced, on_step)``
+    runs the pass-by the reduced model is for; the check samples it (``residual_check``), and
+    while its estimate exceeds CHECK_TOLERANCE (at most CHECK_ROUNDS times) the corrections'
+    leading singular vectors join the basis and the pass-by runs again."""
+    for _ in range(CHECK_ROUNDS + 1):
+        reduced = reduced_system(system, basis)
+        t0 = time.perf_counter()
+        estimate, du = residual_check(system, basis, lu, sampled_states(reduced, run), dt)
+        if estimate <= CHECK_TOLERANCE or len(basis.checks) >= CHECK_ROUNDS:
+            return reduced_system(system, dataclasses.replace(basis, checks=(*basis.checks, estimate)))
+        vectors, sv, _ = np.linalg.svd(du, full_matrices=False)
+        basis = basis.extended(vectors[:, sv > CHECK_SINGULAR_SHARE * sv[0]], estimate, time.perf_counter() - t0)
+    raise AssertionError("unreachable")
+
+
+class ReducedObserver:
+    """The full model's pass-by observer fed with the full displacement T q, expanded in blocks
+    of EXPAND_BLOCK steps (one matrix product each rather than one per step)."""
+
+    def __init__(self, full, basis: ReducedBasis) -> None:
+        self.full, self.basis = full, basis
+        self.rows = basis.project_rows(full.rows)
+        self.attrs = {**full.attrs, "reduction": "constraint_modes (fe3d/reduction.py)",
+                      "reduced_coordinates": basis.size, "reduced_modes": int(basis.mode_hz.size),
+                      "reduced_exact_coordinates": basis.n_constraints + basis.rail.size,
+                      "reduction_build_s": basis.build_s,
+                      "reduction_check_estimates": np.asarray(basis.checks, dtype=float)}
+        self._steps: list[int] = []
+        self._q: list[np.ndarray] = []
+
+    def __call__(self, k: int, u: np.ndarray) -> None:
+        self._steps.append(k)
+        self._q.append(u.copy())
+        if len(self._steps) >= EXPAND_BLOCK:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self._steps:
+            return
+        U = np.ascontiguousarray(self.basis.expand(np.stack(self._q, axis=1)).T)
+        for k, u in zip(self._steps, U, strict=True):
+            self.full(k, u)
+        self._steps, self._q = [], []
+
+    def fields(self, time_s: np.ndarray, observed: np.ndarray):
+        self._flush()
+        return self.full.fields(time_s, observed)
+
+
+_HELD: dict = {}  # the last reduction: the full system's matrices it came from, and the reduced system
+
+
+def passby_system(site, system: TrackSystem, integrate, dt: float, progress=None) -> TrackSystem:
+    """The system a 3D pass-by of ``site`` runs on: ``system`` itself unless solid3d.reduction
+    asks for the reduced model. That is built once per full system (matched by its matrices,
+    contact dofs, mode count and time step) and checked on the pass-by it is for
+    (``integrate(reduced, on_step=...)``, ``enrich_for_passby``), then given the full system's
+    gaps: the settlement loop, which changes only the gaps, reuses its basis unchecked."""
+    s3 = site.solid3d
+    if s3.reduction == "none" or system.reduction is not None:
+        return system
+    key = (system.K, system.M, system.C, system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail)
+    held = _HELD.get("key")
+    if held is None or any(a is not b for a, b in zip(held, key, strict=True)) \
+            or _HELD.get("setting") != (s3.reduction_modes, dt):
+        _HELD.clear()  # the old basis goes before the new one is made
+        basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
+        checked = enrich_for_passby(system, basis, lu, lambda reduced, on_step: integrate(reduced, on_step=on_step),
+                                    dt)
+        _HELD.update(key=key, setting=(s3.reduction_modes, dt), system=checked)
+    return _HELD["system"].with_gap(system.unilateral.gap)

@@ -1,0 +1,105 @@
+"""The reduced-order 3D pass-by (fe3d/reduction.py, issue 35) against the full model it reduces,
+on a small mesh: the basis keeps the contacts and the pads' seats exact, the static state is the
+full model's, and the pass-by's quantities agree with the full pass-by's in the same run."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+
+from tz3d.fe3d.reduction import CHECK_TOLERANCE, reduce_system  # noqa: E402
+from tz3d.params import default_site  # noqa: E402
+from tz3d.simulate import assemble, simulate_passby, train_induced  # noqa: E402
+from tz3d.solvers import solve_static  # noqa: E402
+
+# 9.6 m of ballasted track and 2.4 m of slab on the default (calibrated) trackbed, 0.3 m elements:
+# 22 048 dofs, 372 contact elements
+SMALL = dict(layout={"ballasted_length_m": 9.6, "slab_length_m": 2.4}, analysis={"lead_in_m": 0.5, "lead_out_m": 0.5},
+             solid3d={"lateral_extent_m": 3.0, "soil_1_thickness_m": 1.0, "soil_2_thickness_m": 1.5,
+                      "mesh_size_m": 0.3})
+CHANNELS = ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment", "sleeper_displacement_centre")
+
+
+@pytest.fixture(scope="module")
+def runs(mesh_cache):
+    site = default_site().replace(**SMALL)
+    full = assemble(site, "3d")
+    reduced_site = site.replace(solid3d={"reduction": "constraint_modes"})
+    return {"site": reduced_site, "full": full, "reference": simulate_passby(site, "3d", system=full),
+            "reduced": simulate_passby(reduced_site, "3d", system=full)}
+
+
+def peak_and_rms_errors(ref, red, name):
+    """Per channel (those whose train-induced peak is at least a fifth of the largest): the
+    relative error of the peak, and the RMS of the difference over the peak."""
+    a, b = train_induced(ref, name).values, train_induced(red, name).values
+    keep = np.isfinite(a).all(axis=0)
+    a, b = a[:, keep], b[:, keep]
+    peak = np.abs(a).max(axis=0)
+    big = peak >= 0.2 * peak.max()
+    return (np.abs(np.abs(b).max(axis=0) - peak)[big] / peak[big],
+            np.sqrt(np.mean((a - b) ** 2, axis=0))[big] / peak[big])
+
+
+def test_the_basis_keeps_every_contact_and_seat_exact(runs):
+    """E^T V = [I 0]: the first coordinates are the contact elements' relative displacements
+    and the seats' and probes' displacements, the others leave them at zero."""
+    reduced = reduce_system(runs["full"], 20)
+    basis = reduced.reduction
+    ETV = basis.E.T @ basis.V
+    nc = basis.n_constraints
+    assert np.abs(ETV[:, :nc] - np.eye(nc)).max() < 1e-9
+    assert np.abs(ETV[:, nc:]).max() < 1e-9
+    assert reduced.unilateral.size == runs["full"].unilateral.size
+
+
+def test_the_static_state_is_the_full_models(runs):
+    """Every static load enters through an exact coordinate or is the gravity vector of the
+    basis, so the gravity state (with its contact state) is the full model's."""
+    full = runs["full"]
+    reduced = reduce_system(full, 20)
+    u_full = solve_static(full).u
+    u_red = reduced.reduction.expand(solve_static(reduced).u)
+    assert np.abs(u_red - u_full).max() < 1e-8 * np.abs(u_full).max()
+
+
+@pytest.mark.parametrize("name", CHANNELS)
+def test_the_reduced_passby_agrees_with_the_full_one(runs, name):
+    """Issue 35, item 4, on a small mesh: peaks within 2 %, histories within 2 % RMS of the peak."""
+    peak, rms = peak_and_rms_errors(runs["reference"], runs["reduced"], name)
+    assert peak.max() < 0.02, f"{name}: peak error {peak.max():.2%}"
+    assert rms.max() < 0.02, f"{name}: RMS error {rms.max():.2%} of the peak"
+
+
+def test_the_settlement_stresses_agree(runs):
+    """p_am and q_am of the geomaterial elements (those above a tenth of the largest): 95 % of
+    them within 3 %, none beyond 15 % (the elements beside the contact, where the basis is
+    coarsest)."""
+    for name in ("p_am", "q_am"):
+        a, b = runs["reference"][name].values, runs["reduced"][name].values
+        big = a >= 0.1 * a.max()
+        err = np.abs(b[big] - a[big]) / a[big]
+        assert np.percentile(err, 95) < 0.03, f"{name}: 95th percentile {np.percentile(err, 95):.2%}"
+        assert err.max() < 0.15, f"{name}: largest error {err.max():.2%}"
+
+
+def test_the_a_posteriori_check_enriched_the_basis_until_it_passed(runs):
+    """The reduced pass-by ran on a basis the check enriched: its first estimate (20 modes, no
+    enrichment) above the tolerance, its last within it."""
+    checks = runs["reduced"].attrs["reduction_check_estimates"]
+    assert checks.size >= 2, checks
+    assert checks[0] > CHECK_TOLERANCE and checks[-1] <= CHECK_TOLERANCE, checks
+
+
+def test_a_basis_truncated_too_far_is_caught(runs):
+    """Without the check's vectors and the low modes the basis keeps the statics only: the
+    sleeper displacement's peaks miss by more than the 2 % the agreement test allows, so that
+    test fails on it; with the check (the product's path) it is enriched and passes."""
+    full = runs["full"]
+    site = runs["site"].replace(solid3d={"reduction_modes": 0})
+    truncated = simulate_passby(site, "3d", system=reduce_system(full, 0))
+    peak, _ = peak_and_rms_errors(runs["reference"], truncated, "sleeper_displacement")
+    assert peak.max() > 0.02
+    checked = simulate_passby(site, "3d", system=full)
+    peak, _ = peak_and_rms_errors(runs["reference"], checked, "sleeper_displacement")
+    assert peak.max() < 0.02

@@ -635,6 +635,65 @@ def bench_passby3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def reduced3d_child(mesh_size: float) -> dict:
+    """One full and one reduced-order 3D pass-by of the default site at ``mesh_size``, in this
+    process one after the other (issue 35, items 4-5): times, and the reduced pass-by's errors
+    against the full one (the agreement test's measures, tests/test_reduction.py)."""
+    import time as _t
+
+    import numpy as np
+
+    from tz3d.simulate import assemble, simulate_passby, train_induced
+
+    site = default_site().replace(solid3d={"mesh_size_m": mesh_size})
+    system = assemble(site, "3d")
+    t0 = _t.perf_counter()
+    ref = simulate_passby(site, "3d", system=system)
+    t_full = _t.perf_counter() - t0
+    reduced_site = site.replace(solid3d={"reduction": "constraint_modes"})
+    t0 = _t.perf_counter()
+    red = simulate_passby(reduced_site, "3d", system=system)
+    t_red = _t.perf_counter() - t0
+    out = {"dofs": system.n_dof, "full_s": t_full, "reduced_s": t_red, "build_s": red.attrs["reduction_build_s"],
+           "reduced_loop_s": red.attrs["step_loop_wall_time_s"], "full_loop_s": ref.attrs["step_loop_wall_time_s"],
+           "coordinates": int(red.attrs["reduced_coordinates"]),
+           "checks": [float(c) for c in red.attrs["reduction_check_estimates"]]}
+    for name in ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"):
+        a, b = train_induced(ref, name).values, train_induced(red, name).values
+        keep = np.isfinite(a).all(axis=0)
+        a, b = a[:, keep], b[:, keep]
+        peak = np.abs(a).max(axis=0)
+        big = peak >= 0.2 * peak.max()
+        out[name] = (float(np.max(np.abs(np.abs(b).max(axis=0) - peak)[big] / peak[big])),
+                     float(np.max(np.sqrt(np.mean((a - b) ** 2, axis=0))[big] / peak[big])))
+    for name in ("p_am", "q_am"):
+        a, b = ref[name].values, red[name].values
+        big = a >= 0.1 * a.max()
+        err = np.abs(b[big] - a[big]) / a[big]
+        out[name] = (float(np.percentile(err, 95)), float(err.max()))
+    return out
+
+
+def bench_reduced3d() -> list[tuple[str, float, str, str]]:
+    import json
+    import subprocess
+
+    r = subprocess.run([sys.executable, __file__, "--reduced3d-child", "0.3"], capture_output=True, text=True)
+    if r.returncode != 0:
+        return [("3D pass-by, reduced-order model", float("nan"), "-", "failed: " + r.stderr.strip()[-300:])]
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    errors = "; ".join(f"{k} peak {d[k][0]:.2%}, RMS {d[k][1]:.2%}" for k in
+                       ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"))
+    return [(f"3D pass-by, 48 m, h=0.3 m, {d['dofs']} dofs: the full model (baseline)", d["full_s"], "-",
+             f"its steps {d['full_loop_s']:.1f} s"),
+            (f"the same pass-by on the reduced-order model ({d['coordinates']} coordinates)", d["reduced_s"],
+             ">= 10x faster than the full, basis included",
+             f"{d['full_s'] / d['reduced_s']:.2f}x; basis and checks {d['build_s']:.0f} s, its steps "
+             f"{d['reduced_loop_s']:.1f} s; check estimates {', '.join(f'{c:.2%}' for c in d['checks'])}; "
+             f"{errors}; p_am 95 % within {d['p_am'][0]:.2%} (largest {d['p_am'][1]:.2%}), q_am "
+             f"{d['q_am'][0]:.2%} ({d['q_am'][1]:.2%})")]
+
+
 def petsc_child(mesh_size: float, methods: list[str], passby_m: float) -> dict:
     """One configuration of the PETSc backend (run under mpiexec by bench_petsc3d): the default
     site's closed-contact K u = f_gravity by each method, with setup, solve, Krylov iterations
@@ -861,7 +920,8 @@ CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_r
          "passby3d": bench_passby3d, "convergence3d": bench_convergence3d, "calibrate3d": bench_calibrate3d,
          "validate3d": bench_validate3d,
          "validate3d_default_mesh": lambda: bench_validate3d(default_site().solid3d.mesh_size_m),
-         "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d, "static1m": bench_static1m}
+         "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d, "static1m": bench_static1m,
+         "reduced3d": bench_reduced3d}
 
 
 def main() -> int:
@@ -869,6 +929,7 @@ def main() -> int:
     parser.add_argument("cases", nargs="*", default=list(CASES), help=f"subset of {list(CASES)}")
     parser.add_argument("--fe3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--passby3d-child", help=argparse.SUPPRESS)
+    parser.add_argument("--reduced3d-child", help=argparse.SUPPRESS)
     parser.add_argument("--convergence-child", help=argparse.SUPPRESS)
     parser.add_argument("--petsc-child", help=argparse.SUPPRESS)
     parser.add_argument("--static-child", help=argparse.SUPPRESS)
@@ -904,6 +965,11 @@ def main() -> int:
 
         h, dt = args.passby3d_child.split(":")
         print(json.dumps(passby3d_child(float(h), float(dt))))
+        return 0
+    if args.reduced3d_child:
+        import json
+
+        print(json.dumps(reduced3d_child(float(args.reduced3d_child))))
         return 0
     rows = []
     for name in args.cases:

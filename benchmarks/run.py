@@ -913,6 +913,35 @@ def bench_settlement3d() -> list[tuple[str, float, str, str]]:
     return rows
 
 
+def bench_settlement3d_reduced() -> list[tuple[str, float, str, str]]:
+    """The 12 MGT 3D settlement loop at the default mesh on the full model (the baseline) and on
+    the reduced-order model (issue 35, items 3-5), in this run: times and the settlement's
+    difference."""
+    from tz3d.settlement.loop3d import settle_3d_loop
+
+    site = default_site()
+    t_full, full = timed(lambda: settle_3d_loop(site, 12.0, None, log=lambda m: print("full:", m, flush=True)),
+                         repeat=1)
+    reduced_site = site.replace(solid3d={"reduction": "constraint_modes"})
+    t_red, red = timed(lambda: settle_3d_loop(reduced_site, 12.0, None, log=lambda m: print("reduced:", m, flush=True)),
+                       repeat=1)
+    rows = []
+    for name, t, ds in (("full model (baseline)", t_full, full), ("reduced-order model", t_red, red)):
+        steps = json.loads(ds.attrs["passby_wall_times_s"])
+        s12 = ds.settlement.isel(traffic_mgt=-1)
+        rows.append((f"3D settlement loop to 12 MGT, default mesh, {name}", t, "reduced: < 180 s",
+                     f"{ds.attrs['steps']} steps, pass-bys {', '.join(f'{v:.0f}' for v in steps)} s; 12 MGT: "
+                     f"{float(s12.sel(sleeper=5)) * 1e3:.3f} / {float(s12.sel(sleeper=11)) * 1e3:.3f} mm at sleepers "
+                     f"5 / 11"))
+    a, b = full.settlement.isel(traffic_mgt=-1).values, red.settlement.isel(traffic_mgt=-1).values
+    same_steps = full.traffic_mgt.size == red.traffic_mgt.size
+    rows.append(("reduced against full at 12 MGT", float("nan"), "within 3 %",
+                 f"largest difference {np.nanmax(np.abs(b - a)) * 1e3:.3f} mm, {np.nanmax(np.abs(b - a) / np.nanmax(a)):.2%} "
+                 f"of the largest settlement; {t_full / t_red:.2f}x faster"
+                 + ("" if same_steps else f" (steps differ: {full.traffic_mgt.size} against {red.traffic_mgt.size})")))
+    return rows
+
+
 CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_receptance,
          "receptance3d": bench_receptance3d, "settlement": bench_settlement,
          "diagnosis": bench_diagnosis, "diagnosis2": lambda: bench_diagnosis(two=True), "acceptance": bench_acceptance,
@@ -921,7 +950,7 @@ CASES = {"startup": bench_startup, "passby": bench_passby, "receptance": bench_r
          "validate3d": bench_validate3d,
          "validate3d_default_mesh": lambda: bench_validate3d(default_site().solid3d.mesh_size_m),
          "settlement3d": bench_settlement3d, "petsc3d": bench_petsc3d, "static1m": bench_static1m,
-         "reduced3d": bench_reduced3d}
+         "reduced3d": bench_reduced3d, "settlement3d_reduced": bench_settlement3d_reduced}
 
 
 def main() -> int:

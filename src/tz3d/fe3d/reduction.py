@@ -18,13 +18,16 @@ These constraints are the columns of a selector E (n_S x n_e), so ``E^T V = [I 0
    static load enters through E or is this vector;
 3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed) with
    their constraint values removed (phi - Psi E^T phi), so that the interface stays exact:
-   the dynamics of the interior the static modes miss.
+   the dynamics of the interior the static modes miss;
+4. the a-posteriori check's vectors (``enrich_for_passby``): the reduced pass-by is run, the full
+   model's residual at sampled steps (``residual_check``) gives the corrections the basis
+   misses, and their leading singular vectors join it until the estimate is within
+   CHECK_TOLERANCE.
 
 The reduced system is a TrackSystem like the full one (K_r = T^T K T, M_r, C_r for T =
 blockdiag(I_rail, V), the contact elements acting on their own coordinate against ground), so
 that the same Newmark-Newton solver runs on it and the contact stays exactly as in the full model.
-Only the interior's dynamics is approximated; ``residual_check`` measures it against the full
-model's equations of motion at sampled steps. The model's other outputs (sleeper centres, the
+Only the interior's dynamics is approximated. The model's other outputs (sleeper centres, the
 settlement law's stresses, frames) are read from the full displacement ``T q``, expanded in
 blocks of steps (``ReducedObserver``).
 """
@@ -32,6 +35,7 @@ blocks of steps (``ReducedObserver``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from dataclasses import dataclass
 
@@ -41,6 +45,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from tz3d.solvers.linear import factorize
+from tz3d.solvers.newmark import rayleigh_rest
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 
 EXPAND_BLOCK = 64  # steps expanded to the full displacement at once for the full model's observer
@@ -79,6 +84,21 @@ class ReducedBasis:
         out = np.zeros((self.n_full,) + q.shape[1:])
         out[self.rail] = q[:nr]
         out[self.solid] = self.V @ q[nr:]
+        return out
+
+    @functools.cached_property
+    def V_single(self) -> np.ndarray:
+        """V in single precision, for expanding displacement increments (``expand_increment``)."""
+        return self.V.astype(np.float32)
+
+    def expand_increment(self, dq: np.ndarray) -> np.ndarray:
+        """T dq for increments dq (r, k) from a reference state, in single precision (half the
+        time of ``expand``; relative error about 1e-7 of the increment, far below what an
+        observer of stresses reads)."""
+        nr = self.rail.size
+        out = np.zeros((self.n_full, dq.shape[1]))
+        out[self.rail] = dq[:nr]
+        out[self.solid] = self.V_single @ dq[nr:].astype(np.float32)
         return out
 
     def project_rows(self, A: sp.spmatrix) -> sp.csr_matrix:
@@ -185,8 +205,6 @@ def solid_blocks(system: TrackSystem, basis: ReducedBasis, G: np.ndarray) -> tup
     Psi^T K Psi = G^-1 E^T K^-1 E G^-1 = G^-1 and Psi^T K W = G^-1 E^T W = 0. C's: with the
     system's Rayleigh pair, C = alpha M + beta K + D and only D's rows (other materials, the
     absorbing boundaries) are projected anew (newmark.rayleigh_rest)."""
-    from tz3d.solvers.newmark import rayleigh_rest
-
     s, V, nc = basis.solid, basis.V, basis.n_constraints
     K, M, C = (sp.csr_matrix(A[s][:, s]) for A in (system.K, system.M, system.C))
     W = V[:, nc:]
@@ -236,7 +254,7 @@ def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
     full_observer = system.passby_observer
 
     def observer(reduced, u_gravity, n_steps, frames=0):
-        return ReducedObserver(full_observer(system, basis.expand(u_gravity), n_steps, frames), basis)
+        return ReducedObserver(full_observer(system, basis.expand(u_gravity), n_steps, frames), basis, u_gravity)
 
     return dataclasses.replace(
         system, K=K, M=M, C=C, f_gravity=f, rail=rail, unilateral=uni_r, probes=probes, solid=None,
@@ -305,10 +323,12 @@ def enrich_for_passby(system: TrackSystem, basis: ReducedBasis, lu, run, dt: flo
 
 class ReducedObserver:
     """The full model's pass-by observer fed with the full displacement T q, expanded in blocks
-    of EXPAND_BLOCK steps (one matrix product each rather than one per step)."""
+    of EXPAND_BLOCK steps (one matrix product each rather than one per step) as the increment
+    from the gravity state ``q_gravity`` (``ReducedBasis.expand_increment``)."""
 
-    def __init__(self, full, basis: ReducedBasis) -> None:
+    def __init__(self, full, basis: ReducedBasis, q_gravity: np.ndarray) -> None:
         self.full, self.basis = full, basis
+        self.q_gravity, self.u_gravity = q_gravity.copy(), basis.expand(q_gravity)
         self.rows = basis.project_rows(full.rows)
         self.attrs = {**full.attrs, "reduction": "constraint_modes (fe3d/reduction.py)",
                       "reduced_coordinates": basis.size, "reduced_modes": int(basis.mode_hz.size),
@@ -327,7 +347,8 @@ class ReducedObserver:
     def _flush(self) -> None:
         if not self._steps:
             return
-        U = np.ascontiguousarray(self.basis.expand(np.stack(self._q, axis=1)).T)
+        dq = np.stack(self._q, axis=1) - self.q_gravity[:, None]
+        U = np.ascontiguousarray((self.basis.expand_increment(dq) + self.u_gravity[:, None]).T)
         for k, u in zip(self._steps, U, strict=True):
             self.full(k, u)
         self._steps, self._q = [], []

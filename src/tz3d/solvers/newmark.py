@@ -422,7 +422,7 @@ class Stepper:
             self.history_mass = None
         elif self.D is not None:  # the history's M a through the predictor's mass product (the 3D model's nodal mass)
             self.history_mass = self.mass
-        elif self.M_dense is not None:  # (history_load reads M_dense itself)
+        elif self.M_dense is not None:  # one product by the dense matrix (two vectors at once are slower)
             self.history_mass = self.M_dense.__matmul__
         else:
             self.history_mass = kept("csr", lambda: (M.tocsr(), C.tocsr()))[0].__matmul__
@@ -487,9 +487,8 @@ class Stepper:
     def _predictor(self, system: TrackSystem, compiled: bool, kept) -> None:
         a0, a1, a2, a3, a4, a5 = self.am
         M, C, K = system.M, system.C, system.K
-        self.M_dense = self.C_dense = self.Mx_next = None
-        if system.reduction is not None:  # a reduced-order model: dense over its solid coordinates, M and
-            # C read once each per step (the history load's M a beside the predictor's M x: history_load)
+        self.M_dense = self.C_dense = None
+        if system.reduction is not None:  # a reduced-order model: dense over its solid coordinates
             self.M_dense, self.C_dense = kept("dense", lambda: (M.toarray(), C.toarray()))
         self.H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
             if self.n <= SPLIT_INERTIA_DOFS and not compiled and self.M_dense is None else None
@@ -525,10 +524,9 @@ class Stepper:
         a0, a1, a2, a3, a4, a5 = self.am
         u, v, acc = self.u, self.v, self.acc
         f = self.f_ext if self.g is None else self.f_ext + self.g  # generalised-alpha: + the history load
-        if self.M_dense is not None:  # a reduced-order model: M x_m perhaps made with the history load
-            x_m = self.Mx_next if self.Mx_next is not None else self.M_dense @ (a0 * u + a2 * v + a3 * acc)
-            self.Mx_next = None
-            return self.lu.solve(f + x_m + self.C_dense @ (a1 * u + a4 * v + a5 * acc))
+        if self.M_dense is not None:  # a reduced-order model: two dense products (not one over [u; v; a])
+            return self.lu.solve(f + self.M_dense @ (a0 * u + a2 * v + a3 * acc)
+                                 + self.C_dense @ (a1 * u + a4 * v + a5 * acc))
         if self.H is not None:
             return self.lu.solve(f + self.H @ self.z)
         if self.D is None:
@@ -674,13 +672,7 @@ class Stepper:
         """Generalised-alpha's load of the next step from this one: g = kappa M a - rho_f g, the
         vehicle's likewise (NewmarkConstants.history)."""
         kappa, rho_f = self.nc.history
-        if self.M_dense is not None:  # with the next predictor's M x_m, in one pass over M
-            a0, a1, a2, a3, a4, a5 = self.am
-            both = self.M_dense @ np.column_stack([self.acc, a0 * self.u + a2 * self.v + a3 * self.acc])
-            self.g = kappa * both[:, 0] - rho_f * self.g
-            self.Mx_next = both[:, 1]
-        else:
-            self.g = kappa * self.history_mass(self.acc) - rho_f * self.g
+        self.g = kappa * self.history_mass(self.acc) - rho_f * self.g
         self.gv = kappa * (self.Mv @ self.qdd) - rho_f * self.gv
 
 

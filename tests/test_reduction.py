@@ -7,6 +7,7 @@ import pytest
 
 pytest.importorskip("skfem")
 
+from tz3d.fe3d import reduction  # noqa: E402
 from tz3d.fe3d.reduction import CHECK_TOLERANCE, reduce_system  # noqa: E402
 from tz3d.params import default_site  # noqa: E402
 from tz3d.simulate import assemble, simulate_passby, train_induced  # noqa: E402
@@ -83,23 +84,32 @@ def test_the_settlement_stresses_agree(runs):
         assert err.max() < 0.15, f"{name}: largest error {err.max():.2%}"
 
 
-def test_the_a_posteriori_check_enriched_the_basis_until_it_passed(runs):
-    """The reduced pass-by ran on a basis the check enriched: its first estimate (20 modes, no
-    enrichment) above the tolerance, its last within it."""
-    checks = runs["reduced"].attrs["reduction_check_estimates"]
-    assert checks.size >= 2, checks
-    assert checks[0] > CHECK_TOLERANCE and checks[-1] <= CHECK_TOLERANCE, checks
+def test_the_pass_by_passed_its_a_posteriori_check(runs):
+    """The estimate of the full model's residual that the basis misses is in the result, within
+    the tolerance."""
+    attrs = runs["reduced"].attrs
+    assert 0 < attrs["reduction_check_estimate"] <= CHECK_TOLERANCE, attrs["reduction_check_estimate"]
+
+
+def test_a_failed_check_enriches_the_basis_and_runs_again(runs, monkeypatch):
+    """With a tolerance no basis meets, the check enriches the basis once (CHECK_ROUNDS = 1),
+    the pass-by runs again on it, and the estimate falls."""
+    monkeypatch.setattr(reduction, "CHECK_TOLERANCE", 1e-9)
+    monkeypatch.setattr(reduction, "CHECK_ROUNDS", 1)
+    reduction._HELD.clear()
+    site = runs["site"].replace(solid3d={"reduction_modes": 5})
+    ds = simulate_passby(site, "3d", system=runs["full"])
+    assert ds.attrs["reduction_enrichments"] == 1
+    first = reduction._HELD["system"].reduction.checks[0]
+    assert ds.attrs["reduction_check_estimate"] < 0.5 * first, (first, ds.attrs["reduction_check_estimate"])
+    assert ds.attrs["reduced_coordinates"] > reduce_system(runs["full"], 5).n_dof
+    reduction._HELD.clear()
 
 
 def test_a_basis_truncated_too_far_is_caught(runs):
-    """Without the check's vectors and the low modes the basis keeps the statics only: the
-    sleeper displacement's peaks miss by more than the 2 % the agreement test allows, so that
-    test fails on it; with the check (the product's path) it is enriched and passes."""
-    full = runs["full"]
-    site = runs["site"].replace(solid3d={"reduction_modes": 0})
-    truncated = simulate_passby(site, "3d", system=reduce_system(full, 0))
+    """With the static modes and the gravity vector alone (no modes, no inertia vectors, no
+    check) the sleeper displacement's peaks miss by more than the 2 % the agreement test allows,
+    so that test fails on such a basis."""
+    truncated = simulate_passby(runs["site"], "3d", system=reduce_system(runs["full"], 0, inertia=False))
     peak, _ = peak_and_rms_errors(runs["reference"], truncated, "sleeper_displacement")
     assert peak.max() > 0.02
-    checked = simulate_passby(site, "3d", system=full)
-    peak, _ = peak_and_rms_errors(runs["reference"], checked, "sleeper_displacement")
-    assert peak.max() < 0.02

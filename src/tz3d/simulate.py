@@ -74,33 +74,21 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
                                       rho_inf=s.spectral_radius_infinity, observe=observe, observe_acc=observe_acc,
                                       progress=progress, on_step=on_step, reuse=reuse)
 
-    if (reduce := model_entry(model).passby_system) is not None:  # the 3D model's reduced-order pass-by
-        system = reduce(site, system, integrate, dt)
+    entry = model_entry(model)
+    if entry.passby_system is not None:  # the 3D model's reduced-order pass-by (solid3d.reduction)
+        system = entry.passby_system(site, system)
+    while True:  # once, unless a reduced model's check asks for the pass-by again on a richer basis
+        observe, sel, at_points, observer, u_gravity = _observation(site, system, rail_points, frames, x_start - x_end,
+                                                                    dt)
+        h = integrate(system, observe=observe, observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
+        if entry.passby_check is None or (richer := entry.passby_check(system, observer, dt)) is None:
+            break
+        system = richer
     pr = system.probes
     n = system.n_dof
     ns = pr.sleeper.size
-    rail = system.rail
-    mid = midspan_x(system)
-    sel = sp.csr_matrix((np.ones(ns), (np.arange(ns), pr.sleeper_dof)), shape=(ns, n))
     points = np.asarray(rail_points, dtype=float)
-    at_points = sp.vstack([rail.shape_matrix(points, n), rail.moment_matrix(points, n)]).tocsr() if points.size \
-        else sp.csr_matrix((0, n))
-    observe = sp.vstack([
-        sel,
-        rail.shape_matrix(pr.sleeper_x, n),
-        rail.shape_matrix(mid, n),
-        rail.moment_matrix(pr.sleeper_x, n),
-        rail.moment_matrix(mid, n),
-        at_points,
-    ]).tocsr()
-    u_gravity = solve_static(system).u
-    observer = None
-    n_own = observe.shape[0]
-    if system.passby_observer is not None:  # the model's extra outputs (3D: stresses, frames)
-        n_steps = int(np.ceil((x_start - x_end) / (site.vehicle.speed_m_per_s * dt) - 1e-9))
-        observer = system.passby_observer(system, u_gravity, n_steps, frames)
-        observe = sp.vstack([observe, observer.rows]).tocsr()
-    h = integrate(system, observe=observe, observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
+    n_own = observe.shape[0] - (observer.rows.shape[0] if observer is not None else 0)
     o = h.observed
     parts = {name: o[:, k * ns:(k + 1) * ns] for k, name in enumerate(
         ["sleeper_displacement", "rail_displacement", "rail_displacement_midspan",
@@ -142,6 +130,30 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         initial_state="static equilibrium under gravity with the vehicle at its start position",
         **(observer.attrs if observer is not None else {})))
     return annotate(ds)
+
+
+def _observation(site: Site, system: TrackSystem, rail_points, frames: int, travel_m: float, dt: float):
+    """A pass-by's observation rows over ``system``'s dofs (the sleepers, the rail at the sleepers
+    and midspans, ``rail_points``, then the model's observer's rows), the sleepers' selector,
+    the rail points' rows, the model's observer and the gravity state."""
+    pr = system.probes
+    n = system.n_dof
+    ns = pr.sleeper.size
+    rail = system.rail
+    mid = midspan_x(system)
+    sel = sp.csr_matrix((np.ones(ns), (np.arange(ns), pr.sleeper_dof)), shape=(ns, n))
+    points = np.asarray(rail_points, dtype=float)
+    at_points = sp.vstack([rail.shape_matrix(points, n), rail.moment_matrix(points, n)]).tocsr() if points.size \
+        else sp.csr_matrix((0, n))
+    observe = sp.vstack([sel, rail.shape_matrix(pr.sleeper_x, n), rail.shape_matrix(mid, n),
+                         rail.moment_matrix(pr.sleeper_x, n), rail.moment_matrix(mid, n), at_points]).tocsr()
+    u_gravity = solve_static(system).u
+    observer = None
+    if system.passby_observer is not None:  # the model's extra outputs (3D: stresses, frames)
+        n_steps = int(np.ceil(travel_m / (site.vehicle.speed_m_per_s * dt) - 1e-9))
+        observer = system.passby_observer(system, u_gravity, n_steps, frames)
+        observe = sp.vstack([observe, observer.rows]).tocsr()
+    return observe, sel, at_points, observer, u_gravity
 
 
 GRAVITY_STATE_OF = ("sleeper_displacement", "rail_displacement", "rail_displacement_midspan",

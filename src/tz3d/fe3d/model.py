@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tz3d.fe3d.assemble import assemble_track_3d
-from tz3d.fe3d.reduction import passby_system
+from tz3d.fe3d.reduction import check_passby, passby_system
 from tz3d.fe3d.resolution import describe_resolution, resolved_band_hz
 from tz3d.fe3d.stress import static_fields
 from tz3d.params import Site
@@ -47,6 +47,6 @@ MODEL_3D = register_model(ModelEntry(
     resolution=lambda site, system: (resolved_band_hz(site, system.solid.tmesh),
                                      describe_resolution(site, system.solid.tmesh)),
     outputs=("sleeper_centre_displacement", "p_ini", "q_ini", "p_am", "q_am", "q_max", "frames"),
-    passby_system=passby_system,
+    passby_system=passby_system, passby_check=check_passby,
     refuses="2D-model devices (ballast_shear_coupling): the continuum couples the sleepers already",
 ))

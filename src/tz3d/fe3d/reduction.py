@@ -16,13 +16,14 @@ These constraints are the columns of a selector E (n_S x n_e), so ``E^T V = [I 0
 2. the gravity load's static answer with the constraints held at zero, so that the static
    state (gravity, the contact state, the wheels standing) is exactly the full model's: every
    static load enters through E or is this vector;
-3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed) with
-   their constraint values removed (phi - Psi E^T phi), so that the interface stays exact:
-   the dynamics of the interior the static modes miss;
-4. the a-posteriori check's vectors (``enrich_for_passby``): the reduced pass-by is run, the full
+3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed) and
+   the seats' inertia vectors K_SS^-1 M_SS Psi_seat (the next moment of the static answer to
+   the pads' forces: the interior's inertia as the track moves under the wheels), with their
+   constraint values removed (phi - Psi E^T phi), so that the interface stays exact;
+4. the a-posteriori check's vectors (``check_passby``): after each reduced pass-by the full
    model's residual at sampled steps (``residual_check``) gives the corrections the basis
-   misses, and their leading singular vectors join it until the estimate is within
-   CHECK_TOLERANCE.
+   misses; while the estimate exceeds CHECK_TOLERANCE their leading singular vectors join the
+   basis and the pass-by runs again.
 
 The reduced system is a TrackSystem like the full one (K_r = T^T K T, M_r, C_r for T =
 blockdiag(I_rail, V), the contact elements acting on their own coordinate against ground), so
@@ -49,6 +50,7 @@ from tz3d.solvers.newmark import rayleigh_rest
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 
 EXPAND_BLOCK = 64  # steps expanded to the full displacement at once for the full model's observer
+STATIC_MODE_BLOCK = 128  # static modes solved for at once
 
 
 @dataclass(frozen=True)
@@ -60,7 +62,8 @@ class ReducedBasis:
     how many of V's columns are static modes (the exact coordinates), then the gravity vector,
     the modes and the a-posteriori check's vectors; ``mode_hz``: the modes' frequencies; ``E``
     and ``G`` = E^T K_SS^-1 E; ``where``: the contact elements' and the unit dofs' coordinates;
-    ``checks``: the a-posteriori estimate of each round (``enrich_for_passby``)."""
+    ``checks``: the a-posteriori estimates that led to each of its ``enrichments``
+    (``check_passby``)."""
 
     n_full: int
     rail: np.ndarray
@@ -72,7 +75,8 @@ class ReducedBasis:
     E: sp.csc_matrix
     G: np.ndarray
     where: dict
-    checks: tuple[float, ...] = ()
+    checks: tuple[float, ...] = ()  # the estimates that led to each enrichment
+    enrichments: int = 0
 
     @property
     def size(self) -> int:
@@ -123,7 +127,8 @@ class ReducedBasis:
         old = self.V[:, self.n_constraints:]
         new = vectors - old @ np.linalg.lstsq(old, vectors, rcond=None)[0]
         V = np.hstack([self.V, self.constraint_free(new)])
-        return dataclasses.replace(self, V=V, build_s=self.build_s + seconds, checks=(*self.checks, estimate))
+        return dataclasses.replace(self, V=V, build_s=self.build_s + seconds, checks=(*self.checks, estimate),
+                                   enrichments=self.enrichments + 1)
 
 
 def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray) -> tuple[sp.csc_matrix, dict]:
@@ -152,10 +157,12 @@ def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray
     return E, {"contact": np.arange(m), "dof": dof_coord}
 
 
-def reduced_basis(system: TrackSystem, n_modes: int, *, progress=None) -> tuple[ReducedBasis, object]:
+def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
+                  progress=None) -> tuple[ReducedBasis, object]:
     """The basis of the module docstring for ``system`` (the full 3D model): static modes,
-    the gravity vector, ``n_modes`` low modes with their constraint values removed; with the
-    factor of K_SS (for the a-posteriori check's corrections)."""
+    the gravity vector, ``n_modes`` low modes and (``inertia``) the seats' inertia vectors with
+    their constraint values removed; with the factor of K_SS (for the a-posteriori check's
+    corrections)."""
     t0 = time.perf_counter()
     n = system.n_dof
     rail = np.unique(np.concatenate([system.rail.w_dof, system.rail.theta_dof]))
@@ -167,12 +174,15 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, progress=None) -> tuple[
     if progress:
         progress(f"reduction: {E.shape[1]} exact coordinates, {n_modes} modes, {solid.size} solid dofs")
     lu = factorize(K_ss, system.backend, **system.solver_options)
-    X = lu.solve(E.toarray())  # K_SS^-1 E
-    X = X.reshape(solid.size, -1)
+    m = E.shape[1]
+    X = np.empty((solid.size, m))  # K_SS^-1 E, in blocks of columns (one n x m array in memory)
+    for j in range(0, m, STATIC_MODE_BLOCK):
+        cols = slice(j, min(j + STATIC_MODE_BLOCK, m))
+        X[:, cols] = lu.solve(E[:, cols].toarray()).reshape(solid.size, -1)
     G = E.T @ X  # the interface flexibility E^T K^-1 E, SPD
     G = 0.5 * (G + G.T)
-    c = sla.cho_factor(G)
-    Psi = sla.cho_solve(c, X.T).T  # X G^-1: E^T Psi = I
+    # Psi = X G^-1 (E^T Psi = I), in X's memory: X^T is Fortran-ordered, LAPACK solves over it
+    Psi = sla.cho_solve(sla.cho_factor(G), X.T, overwrite_b=True, check_finite=False).T
     del X
     extra = [lu.solve(system.f_gravity[solid])[:, None]]
     mode_hz = np.zeros(0)
@@ -182,9 +192,17 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, progress=None) -> tuple[
         order = np.argsort(lam)
         mode_hz = np.sqrt(np.maximum(lam[order], 0.0)) / (2 * np.pi)
         extra.append(phi[:, order])
+    if inertia:  # K_SS^-1 M_SS Psi_seat without its part along E
+        extra.append(lu.solve(along_E_removed(E, M_ss @ Psi[:, system.unilateral.size:])))
     statics = ReducedBasis(n, rail, solid, Psi, E.shape[1], mode_hz, 0.0, E, G, where)
     V = np.hstack([Psi, statics.constraint_free(np.hstack(extra))])
     return dataclasses.replace(statics, V=V, build_s=time.perf_counter() - t0), lu
+
+
+def along_E_removed(E: sp.spmatrix, R: np.ndarray) -> np.ndarray:
+    """R without its part along E's columns (orthogonal to each other: each contact pair's and
+    each unit dof's own dofs): the forces the reduced model carries exactly."""
+    return R - E @ ((E.T @ R) / np.asarray((E.T @ E).diagonal())[:, None])
 
 
 def _coupled(A: sp.spmatrix, basis: ReducedBasis, solid_block: np.ndarray) -> sp.csc_matrix:
@@ -223,11 +241,11 @@ def solid_blocks(system: TrackSystem, basis: ReducedBasis, G: np.ndarray) -> tup
     return Kr, Mr, Cr
 
 
-def reduce_system(system: TrackSystem, n_modes: int, *, progress=None) -> TrackSystem:
-    """The reduced TrackSystem of a full 3D one (module docstring) without the a-posteriori
-    check (``enrich_for_passby`` adds it); its ``reduction`` is the basis, its observer the full
-    model's fed with expanded displacements."""
-    return reduced_system(system, reduced_basis(system, n_modes, progress=progress)[0])
+def reduce_system(system: TrackSystem, n_modes: int, *, inertia: bool = True, progress=None) -> TrackSystem:
+    """The reduced TrackSystem of a full 3D one (module docstring), outside the a-posteriori
+    check (which runs on ``passby_system``'s); its ``reduction`` is the basis, its observer the
+    full model's fed with expanded displacements."""
+    return reduced_system(system, reduced_basis(system, n_modes, inertia=inertia, progress=progress)[0])
 
 
 def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
@@ -273,7 +291,7 @@ def residual_check(system: TrackSystem, basis: ReducedBasis, lu, u_samples: np.n
     """The a-posteriori check of a reduced pass-by against the full model's equations of motion.
 
     ``u_samples`` (r, 3 m): the reduced states at steps k - 1, then k, then k + 1 of m sampled
-    steps (``sampled_states``; the first step's k - 1 stands for the start). The full model's
+    steps (``ReducedObserver.check_states``; the first step's k - 1 stands for the start). The full model's
     residual R = f - M a - C v - K u over the solid dofs (v, a by central differences of T q),
     without its part along E (the contact and pad forces, which the reduced model carries
     exactly), gives the correction du = K_SS^-1 R the basis misses. Returns the estimate
@@ -284,47 +302,17 @@ def residual_check(system: TrackSystem, basis: ReducedBasis, lu, u_samples: np.n
     vel, acc = (after - before) / (2 * dt), (after - 2 * now + before) / dt**2
     s, E = basis.solid, basis.E
     R = (system.f_gravity[:, None] - system.M @ acc - system.C @ vel - system.K @ now)[s]
-    R -= E @ ((E.T @ R) / np.asarray((E.T @ E).diagonal())[:, None])
-    du = lu.solve(R).reshape(s.size, -1)
+    du = lu.solve(along_E_removed(E, R)).reshape(s.size, -1)
     du -= basis.V[:, :basis.n_constraints] @ (E.T @ du)
     moved = np.abs(now[s] - before[s, :1]).max()
     return float(np.abs(du).max() / max(moved, 1e-300)), du
 
 
-def sampled_states(reduced: TrackSystem, run) -> np.ndarray:
-    """The reduced pass-by's states at steps k - 1, k, k + 1 for every CHECK_EVERY-th step k,
-    in the column order ``residual_check`` reads (``run(reduced, on_step)`` runs it)."""
-    states: dict[int, np.ndarray] = {}
-
-    def keep(k, u):
-        if k % CHECK_EVERY in (CHECK_EVERY - 1, 0, 1) and k >= CHECK_EVERY - 1:
-            states[k] = u.copy()
-
-    run(dataclasses.replace(reduced, passby_observer=None), keep)
-    centres = [k for k in sorted(states) if k % CHECK_EVERY == 0 and k - 1 in states and k + 1 in states]
-    return np.stack([states[k + o] for o in (-1, 0, 1) for k in centres], axis=1)
-
-
-def enrich_for_passby(system: TrackSystem, basis: ReducedBasis, lu, run, dt: float) -> TrackSystem:
-    """The reduced system, enriched until the a-posteriori check passes: ``run(reduced, on_step)``
-    runs the pass-by the reduced model is for; the check samples it (``residual_check``), and
-    while its estimate exceeds CHECK_TOLERANCE (at most CHECK_ROUNDS times) the corrections'
-    leading singular vectors join the basis and the pass-by runs again."""
-    for _ in range(CHECK_ROUNDS + 1):
-        reduced = reduced_system(system, basis)
-        t0 = time.perf_counter()
-        estimate, du = residual_check(system, basis, lu, sampled_states(reduced, run), dt)
-        if estimate <= CHECK_TOLERANCE or len(basis.checks) >= CHECK_ROUNDS:
-            return reduced_system(system, dataclasses.replace(basis, checks=(*basis.checks, estimate)))
-        vectors, sv, _ = np.linalg.svd(du, full_matrices=False)
-        basis = basis.extended(vectors[:, sv > CHECK_SINGULAR_SHARE * sv[0]], estimate, time.perf_counter() - t0)
-    raise AssertionError("unreachable")
-
-
 class ReducedObserver:
     """The full model's pass-by observer fed with the full displacement T q, expanded in blocks
     of EXPAND_BLOCK steps (one matrix product each rather than one per step) as the increment
-    from the gravity state ``q_gravity`` (``ReducedBasis.expand_increment``)."""
+    from the gravity state ``q_gravity`` (``ReducedBasis.expand_increment``). It keeps the
+    states the a-posteriori check reads: steps k - 1, k, k + 1 of every CHECK_EVERY-th step k."""
 
     def __init__(self, full, basis: ReducedBasis, q_gravity: np.ndarray) -> None:
         self.full, self.basis = full, basis
@@ -333,16 +321,24 @@ class ReducedObserver:
         self.attrs = {**full.attrs, "reduction": "constraint_modes (fe3d/reduction.py)",
                       "reduced_coordinates": basis.size, "reduced_modes": int(basis.mode_hz.size),
                       "reduced_exact_coordinates": basis.n_constraints + basis.rail.size,
-                      "reduction_build_s": basis.build_s,
-                      "reduction_check_estimates": np.asarray(basis.checks, dtype=float)}
+                      "reduction_build_s": basis.build_s, "reduction_enrichments": basis.enrichments}
         self._steps: list[int] = []
         self._q: list[np.ndarray] = []
+        self.samples: dict[int, np.ndarray] = {}
 
     def __call__(self, k: int, u: np.ndarray) -> None:
+        if k % CHECK_EVERY in (CHECK_EVERY - 1, 0, 1) and k >= CHECK_EVERY - 1:
+            self.samples[k] = u.copy()
         self._steps.append(k)
         self._q.append(u.copy())
         if len(self._steps) >= EXPAND_BLOCK:
             self._flush()
+
+    def check_states(self) -> np.ndarray:
+        """(r, 3 m): the kept states at k - 1, then k, then k + 1 (``residual_check``)."""
+        kept = self.samples
+        centres = [k for k in sorted(kept) if k % CHECK_EVERY == 0 and k - 1 in kept and k + 1 in kept]
+        return np.stack([kept[k + o] for o in (-1, 0, 1) for k in centres], axis=1)
 
     def _flush(self) -> None:
         if not self._steps:
@@ -358,25 +354,44 @@ class ReducedObserver:
         return self.full.fields(time_s, observed)
 
 
-_HELD: dict = {}  # the last reduction: the full system's matrices it came from, and the reduced system
+_HELD: dict = {}  # the last reduction: its key, the full system, the factor of K_SS, the reduced system
 
 
-def passby_system(site, system: TrackSystem, integrate, dt: float, progress=None) -> TrackSystem:
+def passby_system(site, system: TrackSystem, progress=None) -> TrackSystem:
     """The system a 3D pass-by of ``site`` runs on: ``system`` itself unless solid3d.reduction
-    asks for the reduced model. That is built once per full system (matched by its matrices,
-    contact dofs, mode count and time step) and checked on the pass-by it is for
-    (``integrate(reduced, on_step=...)``, ``enrich_for_passby``), then given the full system's
-    gaps: the settlement loop, which changes only the gaps, reuses its basis unchecked."""
+    asks for the reduced model. That is built once per full system (matched by the identity of
+    its matrices, rail and contact dofs, and by the mode count) and given the full system's
+    gaps, so that the settlement loop, which changes only the gaps, reuses its basis; every
+    pass-by on it is checked afterwards (``check_passby``)."""
     s3 = site.solid3d
     if s3.reduction == "none" or system.reduction is not None:
         return system
     key = (system.K, system.M, system.C, system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail)
     held = _HELD.get("key")
-    if held is None or any(a is not b for a, b in zip(held, key, strict=True)) \
-            or _HELD.get("setting") != (s3.reduction_modes, dt):
+    if held is None or any(a is not b for a, b in zip(held, key, strict=True)) or _HELD["modes"] != s3.reduction_modes:
         _HELD.clear()  # the old basis goes before the new one is made
         basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
-        checked = enrich_for_passby(system, basis, lu, lambda reduced, on_step: integrate(reduced, on_step=on_step),
-                                    dt)
-        _HELD.update(key=key, setting=(s3.reduction_modes, dt), system=checked)
+        _HELD.update(key=key, modes=s3.reduction_modes, full=system, lu=lu, system=reduced_system(system, basis))
     return _HELD["system"].with_gap(system.unilateral.gap)
+
+
+def check_passby(reduced: TrackSystem, observer, dt: float) -> TrackSystem | None:
+    """The a-posteriori check of a pass-by just run on the reduced system ``passby_system`` gave
+    (``residual_check`` on the states its observer kept). None when the estimate is within
+    CHECK_TOLERANCE, or after CHECK_ROUNDS enrichments (the estimate is in the result's
+    attributes either way); else the reduced system with the corrections' leading singular
+    vectors in its basis, for the caller to run the pass-by again. Systems reduced by the caller
+    (``reduce_system``) are not checked."""
+    held = _HELD.get("system")
+    if held is None or reduced.reduction is not held.reduction or not isinstance(observer, ReducedObserver):
+        return None
+    t0 = time.perf_counter()
+    basis = held.reduction
+    estimate, du = residual_check(_HELD["full"], basis, _HELD["lu"], observer.check_states(), dt)
+    observer.attrs["reduction_check_estimate"] = estimate
+    if estimate <= CHECK_TOLERANCE or basis.enrichments >= CHECK_ROUNDS:
+        return None
+    vectors, sv, _ = np.linalg.svd(du, full_matrices=False)
+    basis = basis.extended(vectors[:, sv > CHECK_SINGULAR_SHARE * sv[0]], estimate, time.perf_counter() - t0)
+    _HELD["system"] = reduced_system(_HELD["full"], basis)
+    return _HELD["system"].with_gap(reduced.unilateral.gap)

@@ -40,8 +40,10 @@ class ModelEntry:
     - ``outputs``: result variables beyond the shared schema;
     - ``resolution(site, system)``: the highest frequency the discretisation resolves (Hz) and
       a line saying why (the 3D mesh: elements per shear wavelength; None: not limited);
-    - ``passby_system(site, system, progress)``: the system a pass-by runs on (the 3D model: its
-      reduced-order model when solid3d.reduction asks for it; None: the system itself);
+    - ``passby_system(site, system)``: the system a pass-by runs on (the 3D model: its
+      reduced-order model when solid3d.reduction asks for it; None: the system itself), and
+      ``passby_check(system, observer, dt)``, run after each pass-by: None, or a system to run
+      that pass-by again on (the reduced model's a-posteriori check enriched its basis);
     - ``refuses``: what it refuses, in words (the effects it does not model are refused by
       ``assemble`` with a message naming them).
     """
@@ -65,6 +67,7 @@ class ModelEntry:
     resolution: Callable | None = None
     outputs: tuple[str, ...] = ()
     passby_system: Callable | None = None
+    passby_check: Callable | None = None
     refuses: str = ""
     extra: dict = field(default_factory=dict)
 

@@ -657,7 +657,8 @@ def reduced3d_child(mesh_size: float) -> dict:
     out = {"dofs": system.n_dof, "full_s": t_full, "reduced_s": t_red, "build_s": red.attrs["reduction_build_s"],
            "reduced_loop_s": red.attrs["step_loop_wall_time_s"], "full_loop_s": ref.attrs["step_loop_wall_time_s"],
            "coordinates": int(red.attrs["reduced_coordinates"]),
-           "checks": [float(c) for c in red.attrs["reduction_check_estimates"]]}
+           "enrichments": int(red.attrs["reduction_enrichments"]),
+           "check": float(red.attrs["reduction_check_estimate"])}
     for name in ("sleeper_displacement", "sleeper_ballast_force", "rail_bending_moment"):
         a, b = train_induced(ref, name).values, train_induced(red, name).values
         keep = np.isfinite(a).all(axis=0)
@@ -688,8 +689,8 @@ def bench_reduced3d() -> list[tuple[str, float, str, str]]:
              f"its steps {d['full_loop_s']:.1f} s"),
             (f"the same pass-by on the reduced-order model ({d['coordinates']} coordinates)", d["reduced_s"],
              ">= 10x faster than the full, basis included",
-             f"{d['full_s'] / d['reduced_s']:.2f}x; basis and checks {d['build_s']:.0f} s, its steps "
-             f"{d['reduced_loop_s']:.1f} s; check estimates {', '.join(f'{c:.2%}' for c in d['checks'])}; "
+             f"{d['full_s'] / d['reduced_s']:.2f}x; basis with its enrichments {d['build_s']:.0f} s, its steps "
+             f"{d['reduced_loop_s']:.1f} s; {d['enrichments']} enrichment(s), check estimate {d['check']:.2%}; "
              f"{errors}; p_am 95 % within {d['p_am'][0]:.2%} (largest {d['p_am'][1]:.2%}), q_am "
              f"{d['q_am'][0]:.2%} ({d['q_am'][1]:.2%})")]
 

@@ -113,3 +113,21 @@ def test_a_basis_truncated_too_far_is_caught(runs):
     truncated = simulate_passby(runs["site"], "3d", system=reduce_system(runs["full"], 0, inertia=False))
     peak, _ = peak_and_rms_errors(runs["reference"], truncated, "sleeper_displacement")
     assert peak.max() > 0.02
+
+
+def test_a_system_that_differs_only_in_its_gaps_shares_the_basis(runs):
+    """A void candidate assembled anew (new matrices, equal to the first's; other gaps) finds the
+    held basis by its content and runs with its own gaps; a soft spot (other matrices) does not."""
+    from tz3d.fe3d.reduction import passby_system
+    from tz3d.params import Effect
+
+    site = runs["site"]
+    first = passby_system(site, runs["full"])
+    voided = site.with_effects(Effect("voided_sleepers", {"sleepers": [8], "gaps_m": [1e-3]}))
+    other = assemble(voided, "3d")
+    assert other.K is not runs["full"].K
+    again = passby_system(voided, other)
+    assert again.reduction is first.reduction
+    assert np.array_equal(again.unilateral.gap, other.unilateral.gap) and again.unilateral.gap.max() == 1e-3
+    soft = site.with_effects(Effect("support_stiffness_variation", {"sleepers": [8], "factor": 0.5}))
+    assert passby_system(soft, assemble(soft, "3d")).reduction is not first.reduction

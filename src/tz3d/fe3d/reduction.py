@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import time
 from dataclasses import dataclass
 
@@ -272,7 +273,9 @@ def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
     full_observer = system.passby_observer
 
     def observer(reduced, u_gravity, n_steps, frames=0):
-        return ReducedObserver(full_observer(system, basis.expand(u_gravity), n_steps, frames), basis, u_gravity)
+        every = CHECK_EVERY_HELD if _HELD.get("passed") is basis else CHECK_EVERY
+        return ReducedObserver(full_observer(system, basis.expand(u_gravity), n_steps, frames), basis, u_gravity,
+                               every)
 
     return dataclasses.replace(
         system, K=K, M=M, C=C, f_gravity=f, rail=rail, unilateral=uni_r, probes=probes, solid=None,
@@ -280,7 +283,8 @@ def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
         passby_observer=None if full_observer is None else observer, rayleigh=None, H=None, reduction=basis)
 
 
-CHECK_EVERY = 8  # the a-posteriori check samples every this many steps of the pass-by
+CHECK_EVERY = 8  # the a-posteriori check samples every this many steps of a basis's first pass-by
+CHECK_EVERY_HELD = 32  # ... and of the later pass-bys on a basis that passed (a settlement loop's: 4x cheaper)
 CHECK_TOLERANCE = 0.005  # enrich while the estimated error exceeds this share of the largest displacement
 CHECK_ROUNDS = 3  # at most this many enrichments
 CHECK_SINGULAR_SHARE = 1e-2  # enrichment vectors: the corrections' singular vectors above this share of the first
@@ -312,10 +316,10 @@ class ReducedObserver:
     """The full model's pass-by observer fed with the full displacement T q, expanded in blocks
     of EXPAND_BLOCK steps (one matrix product each rather than one per step) as the increment
     from the gravity state ``q_gravity`` (``ReducedBasis.expand_increment``). It keeps the
-    states the a-posteriori check reads: steps k - 1, k, k + 1 of every CHECK_EVERY-th step k."""
+    states the a-posteriori check reads: steps k - 1, k, k + 1 of every ``every``-th step k."""
 
-    def __init__(self, full, basis: ReducedBasis, q_gravity: np.ndarray) -> None:
-        self.full, self.basis = full, basis
+    def __init__(self, full, basis: ReducedBasis, q_gravity: np.ndarray, every: int = CHECK_EVERY) -> None:
+        self.full, self.basis, self.every = full, basis, every
         self.q_gravity, self.u_gravity = q_gravity.copy(), basis.expand(q_gravity)
         self.rows = basis.project_rows(full.rows)
         self.attrs = {**full.attrs, "reduction": "constraint_modes (fe3d/reduction.py)",
@@ -327,7 +331,7 @@ class ReducedObserver:
         self.samples: dict[int, np.ndarray] = {}
 
     def __call__(self, k: int, u: np.ndarray) -> None:
-        if k % CHECK_EVERY in (CHECK_EVERY - 1, 0, 1) and k >= CHECK_EVERY - 1:
+        if k % self.every in (self.every - 1, 0, 1) and k >= self.every - 1:
             self.samples[k] = u.copy()
         self._steps.append(k)
         self._q.append(u.copy())
@@ -337,7 +341,7 @@ class ReducedObserver:
     def check_states(self) -> np.ndarray:
         """(r, 3 m): the kept states at k - 1, then k, then k + 1 (``residual_check``)."""
         kept = self.samples
-        centres = [k for k in sorted(kept) if k % CHECK_EVERY == 0 and k - 1 in kept and k + 1 in kept]
+        centres = [k for k in sorted(kept) if k % self.every == 0 and k - 1 in kept and k + 1 in kept]
         return np.stack([kept[k + o] for o in (-1, 0, 1) for k in centres], axis=1)
 
     def _flush(self) -> None:
@@ -360,19 +364,40 @@ _HELD: dict = {}  # the last reduction: its key, the full system, the factor of 
 def passby_system(site, system: TrackSystem, progress=None) -> TrackSystem:
     """The system a 3D pass-by of ``site`` runs on: ``system`` itself unless solid3d.reduction
     asks for the reduced model. That is built once per full system (matched by the identity of
-    its matrices, rail and contact dofs, and by the mode count) and given the full system's
-    gaps, so that the settlement loop, which changes only the gaps, reuses its basis; every
-    pass-by on it is checked afterwards (``check_passby``)."""
+    its matrices, rail and contact dofs, else by their content: ``basis_digest``; and by the
+    mode count) and given the full system's gaps, so that the settlement loop and a diagnosis's
+    void candidates, which change only gaps, reuse its basis; every pass-by on it is checked
+    afterwards (``check_passby``)."""
     s3 = site.solid3d
     if s3.reduction == "none" or system.reduction is not None:
         return system
-    key = (system.K, system.M, system.C, system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail)
-    held = _HELD.get("key")
-    if held is None or any(a is not b for a, b in zip(held, key, strict=True)) or _HELD["modes"] != s3.reduction_modes:
-        _HELD.clear()  # the old basis goes before the new one is made
-        basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
-        _HELD.update(key=key, modes=s3.reduction_modes, full=system, lu=lu, system=reduced_system(system, basis))
+    objects = (system.K, system.M, system.C, system.f_gravity, system.unilateral.dof_top,
+               system.unilateral.dof_bottom, system.rail)
+    held = _HELD.get("objects")
+    same = held is not None and all(a is b for a, b in zip(held, objects, strict=True))
+    if not same or _HELD["modes"] != s3.reduction_modes:
+        key = (basis_digest(system), s3.reduction_modes)
+        if _HELD.get("key") != key:  # not the same objects, nor equal ones (a system assembled anew)
+            _HELD.clear()  # the old basis goes before the new one is made
+            basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
+            _HELD.update(key=key, full=system, lu=lu, system=reduced_system(system, basis))
+        _HELD.update(objects=objects, modes=s3.reduction_modes)
     return _HELD["system"].with_gap(system.unilateral.gap)
+
+
+def basis_digest(system: TrackSystem) -> str:
+    """What the basis depends on, as one digest: K, M, C, the gravity load, the contact
+    elements' and the rail's dofs. The gaps are not in it, so systems that differ only in
+    their gaps (a settlement step, a void candidate of a diagnosis) share a basis."""
+    h = hashlib.sha1()
+    for A in (system.K, system.M, system.C):
+        A = sp.csc_matrix(A)
+        for part in (A.indptr, A.indices, A.data):
+            h.update(np.ascontiguousarray(part).tobytes())
+    for part in (system.f_gravity, system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail.w_dof,
+                 system.rail.theta_dof):
+        h.update(np.ascontiguousarray(part).tobytes())
+    return h.hexdigest()
 
 
 def check_passby(reduced: TrackSystem, observer, dt: float) -> TrackSystem | None:
@@ -390,6 +415,8 @@ def check_passby(reduced: TrackSystem, observer, dt: float) -> TrackSystem | Non
     estimate, du = residual_check(_HELD["full"], basis, _HELD["lu"], observer.check_states(), dt)
     observer.attrs["reduction_check_estimate"] = estimate
     if estimate <= CHECK_TOLERANCE or basis.enrichments >= CHECK_ROUNDS:
+        if estimate <= CHECK_TOLERANCE:
+            _HELD["passed"] = basis  # its later pass-bys sample CHECK_EVERY_HELD
         return None
     vectors, sv, _ = np.linalg.svd(du, full_matrices=False)
     basis = basis.extended(vectors[:, sv > CHECK_SINGULAR_SHARE * sv[0]], estimate, time.perf_counter() - t0)

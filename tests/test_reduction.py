@@ -131,3 +131,13 @@ def test_a_system_that_differs_only_in_its_gaps_shares_the_basis(runs):
     assert np.array_equal(again.unilateral.gap, other.unilateral.gap) and again.unilateral.gap.max() == 1e-3
     soft = site.with_effects(Effect("support_stiffness_variation", {"sleepers": [8], "factor": 0.5}))
     assert passby_system(soft, assemble(soft, "3d")).reduction is not first.reduction
+
+
+def test_the_reduction_refuses_a_backend_it_cannot_factorise_with(runs):
+    import dataclasses
+
+    from tz3d.fe3d.reduction import passby_system
+
+    amg = dataclasses.replace(runs["full"], backend="amg")
+    with pytest.raises(ValueError, match="solid3d.reduction.*amg backend.*--reduction none"):
+        passby_system(runs["site"], amg)

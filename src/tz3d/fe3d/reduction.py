@@ -52,6 +52,7 @@ from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 
 EXPAND_BLOCK = 64  # steps expanded to the full displacement at once for the full model's observer
 STATIC_MODE_BLOCK = 128  # static modes solved for at once
+DIRECT_BACKENDS = ("pardiso", "superlu")  # the backends the reduction factorises K_SS with (not petsc, amg)
 
 
 @dataclass(frozen=True)
@@ -279,7 +280,7 @@ def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
 
     return dataclasses.replace(
         system, K=K, M=M, C=C, f_gravity=f, rail=rail, unilateral=uni_r, probes=probes, solid=None,
-        solver_options={}, backend="superlu" if system.backend == "petsc" else system.backend,
+        solver_options={}, backend=system.backend if system.backend in DIRECT_BACKENDS else "superlu",
         passby_observer=None if full_observer is None else observer, rayleigh=None, H=None, reduction=basis)
 
 
@@ -371,6 +372,11 @@ def passby_system(site, system: TrackSystem, progress=None) -> TrackSystem:
     s3 = site.solid3d
     if s3.reduction == "none" or system.reduction is not None:
         return system
+    if system.backend not in DIRECT_BACKENDS:
+        raise ValueError(f"solid3d.reduction = {s3.reduction!r} needs a direct solver on one process (solid3d."
+                         f"linear_solver: {', '.join(DIRECT_BACKENDS)}, or auto); the {system.backend} backend is "
+                         "not supported by the reduction: set solid3d.reduction = none (--reduction none) to run the "
+                         "full model on it")
     objects = (system.K, system.M, system.C, system.f_gravity, system.unilateral.dof_top,
                system.unilateral.dof_bottom, system.rail)
     held = _HELD.get("objects")

@@ -141,3 +141,18 @@ def test_the_reduction_refuses_a_backend_it_cannot_factorise_with(runs):
     amg = dataclasses.replace(runs["full"], backend="amg")
     with pytest.raises(ValueError, match="solid3d.reduction.*amg backend.*--reduction none"):
         passby_system(runs["site"], amg)
+
+
+def test_an_enriched_basis_projects_only_its_new_columns_to_the_same_matrices(runs):
+    """The blocks of an enriched basis, grown from those of its first columns, are the blocks
+    projected anew."""
+    import dataclasses
+
+    from tz3d.fe3d.reduction import reduced_system, solid_blocks
+
+    first = reduce_system(runs["full"], 5).reduction
+    extra = np.random.default_rng(0).standard_normal((first.solid.size, 3))
+    grown = first.extended(extra, 0.0, 0.0)
+    fresh = solid_blocks(runs["full"], dataclasses.replace(grown, blocks=None))
+    for a, b in zip(reduced_system(runs["full"], grown).reduction.blocks, fresh, strict=True):
+        assert np.abs(a - b).max() <= 1e-9 * np.abs(b).max()

@@ -79,6 +79,7 @@ class ReducedBasis:
     where: dict
     checks: tuple[float, ...] = ()  # the estimates that led to each enrichment
     enrichments: int = 0
+    blocks: tuple[np.ndarray, ...] | None = None  # V^T K V, V^T M V, V^T C V over its first columns (solid_blocks)
 
     @property
     def size(self) -> int:
@@ -130,7 +131,7 @@ class ReducedBasis:
         new = vectors - old @ np.linalg.lstsq(old, vectors, rcond=None)[0]
         V = np.hstack([self.V, self.constraint_free(new)])
         return dataclasses.replace(self, V=V, build_s=self.build_s + seconds, checks=(*self.checks, estimate),
-                                   enrichments=self.enrichments + 1)
+                                   enrichments=self.enrichments + 1, blocks=self.blocks)
 
 
 def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray) -> tuple[sp.csc_matrix, dict]:
@@ -220,27 +221,45 @@ def _coupled(A: sp.spmatrix, basis: ReducedBasis, solid_block: np.ndarray) -> sp
     return sp.bmat([[A[r][:, r], rs], [sr, sp.csr_matrix(0.5 * (solid_block + solid_block.T))]], format="csc")
 
 
-def solid_blocks(system: TrackSystem, basis: ReducedBasis, G: np.ndarray) -> tuple[np.ndarray, ...]:
+def solid_blocks(system: TrackSystem, basis: ReducedBasis) -> tuple[np.ndarray, ...]:
     """V^T K V, V^T M V, V^T C V over the solid. K's: blockdiag(G^-1, W^T K W), since
     Psi^T K Psi = G^-1 E^T K^-1 E G^-1 = G^-1 and Psi^T K W = G^-1 E^T W = 0. C's: with the
     system's Rayleigh pair, C = alpha M + beta K + D and only D's rows (other materials, the
-    absorbing boundaries) are projected anew (newmark.rayleigh_rest)."""
+    absorbing boundaries) are projected anew (newmark.rayleigh_rest). Where the basis carries
+    the blocks of its first columns (``ReducedBasis.blocks``: an enriched basis), only the new
+    columns' products are made."""
     s, V, nc = basis.solid, basis.V, basis.n_constraints
     K, M, C = (sp.csr_matrix(A[s][:, s]) for A in (system.K, system.M, system.C))
+    r = V.shape[1]
+    old = 0 if basis.blocks is None else basis.blocks[0].shape[0]
     W = V[:, nc:]
-    Kr = np.zeros((V.shape[1], V.shape[1]))
-    Kr[:nc, :nc] = np.linalg.inv(G)
+    Kr = np.zeros((r, r))
+    Kr[:nc, :nc] = basis.blocks[0][:nc, :nc] if old else np.linalg.inv(basis.G)
     Kr[nc:, nc:] = W.T @ (K @ W)
-    Mr = V.T @ (M @ V)
+    Mr = _grown(basis.blocks[1] if old else None, V, M)
     D = rayleigh_rest(K, M, C, *system.rayleigh) if system.rayleigh else None
     if D is None:
-        Cr = V.T @ (C @ V)
+        alpha = beta = 0.0
+        Vd, Dd = V, C
     else:
         alpha, beta = system.rayleigh
         rows = np.unique(D.tocoo().row)
-        Vj = V[rows]
-        Cr = alpha * Mr + beta * Kr + Vj.T @ (D[rows][:, rows] @ Vj)
+        Vd, Dd = V[rows], D[rows][:, rows]
+    known_d = basis.blocks[2] - alpha * basis.blocks[1] - beta * basis.blocks[0] if old else None
+    Cr = alpha * Mr + beta * Kr + _grown(known_d, Vd, Dd)
     return Kr, Mr, Cr
+
+
+def _grown(known: np.ndarray | None, V: np.ndarray, A: sp.spmatrix) -> np.ndarray:
+    """V^T A V for a symmetric A, given ``known`` = its block over V's first columns (or None)."""
+    if known is None:
+        return V.T @ (A @ V)
+    old, r = known.shape[0], V.shape[1]
+    out = np.empty((r, r))
+    out[:old, :old] = known
+    out[:, old:] = V.T @ (A @ V[:, old:])
+    out[old:, :old] = out[:old, old:].T
+    return out
 
 
 def reduce_system(system: TrackSystem, n_modes: int, *, inertia: bool = True, progress=None) -> TrackSystem:
@@ -253,8 +272,9 @@ def reduce_system(system: TrackSystem, n_modes: int, *, inertia: bool = True, pr
 def reduced_system(system: TrackSystem, basis: ReducedBasis) -> TrackSystem:
     """The TrackSystem of ``system`` in the coordinates of ``basis``."""
     nr = basis.rail.size
-    K, M, C = (_coupled(A, basis, block) for A, block in zip((system.K, system.M, system.C),
-                                                             solid_blocks(system, basis, basis.G), strict=True))
+    blocks = solid_blocks(system, basis)
+    basis = dataclasses.replace(basis, blocks=blocks)
+    K, M, C = (_coupled(A, basis, block) for A, block in zip((system.K, system.M, system.C), blocks, strict=True))
     f = np.concatenate([system.f_gravity[basis.rail], basis.V.T @ system.f_gravity[basis.solid]])
     rail_index = -np.ones(system.n_dof, dtype=int)
     rail_index[basis.rail] = np.arange(nr)

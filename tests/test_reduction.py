@@ -156,3 +156,12 @@ def test_an_enriched_basis_projects_only_its_new_columns_to_the_same_matrices(ru
     fresh = solid_blocks(runs["full"], dataclasses.replace(grown, blocks=None))
     for a, b in zip(reduced_system(runs["full"], grown).reduction.blocks, fresh, strict=True):
         assert np.abs(a - b).max() <= 1e-9 * np.abs(b).max()
+
+
+def test_a_check_still_failing_after_its_enrichments_is_warned_of(runs):
+    from tz3d.reports.runs import plausibility
+
+    ds = runs["reduced"].copy()
+    assert not [w for w in plausibility(ds, runs["site"]) if "a-posteriori" in w]
+    ds.attrs["reduction_check_estimate"] = 2 * ds.attrs["reduction_check_tolerance"]
+    assert [w for w in plausibility(ds, runs["site"]) if "a-posteriori" in w and "--reduction none" in w]

@@ -380,6 +380,15 @@ def declared(section: str, key: str, kind: type = float):
     return parse
 
 
+def declared_choices(section: str, key: str) -> tuple[str, ...]:
+    """The choices a site key declares (params/), for the option that sets it."""
+    import dataclasses
+
+    from tz3d.params.site import Site
+
+    return {f.name: f.metadata for f in dataclasses.fields(getattr(Site(), section))}[key]["choices"]
+
+
 def bounded(kind: type, low: float, high: float, unit: str = "", name: str = "") -> Callable[[str], float]:
     """An argparse type: ``kind`` within [low, high] (nan refused), the range in the message."""
     shown = f"{low:g} to {high:g}" if kind is int else f"[{low:g}, {high:g}]"
@@ -407,7 +416,7 @@ def mesh_size_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mesh-size", type=declared("solid3d", "mesh_size_m"), default=None, metavar="H",
                    help="3D model: target element edge along the track [m] (default: solid3d.mesh_size_m, "
                         "the mesh make demo uses)")
-    p.add_argument("--reduction", choices=("none", "constraint_modes"), default=None,
+    p.add_argument("--reduction", choices=declared_choices("solid3d", "reduction"), default=None,
                    help="3D pass-bys: none (the full model) or constraint_modes (the reduced-order model that keeps "
                         "the rail and every contact exact; default: solid3d.reduction)")
 

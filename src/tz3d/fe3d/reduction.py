@@ -439,7 +439,7 @@ def check_passby(reduced: TrackSystem, observer, dt: float) -> TrackSystem | Non
     t0 = time.perf_counter()
     basis = held.reduction
     estimate, du = residual_check(_HELD["full"], basis, _HELD["lu"], observer.check_states(), dt)
-    observer.attrs["reduction_check_estimate"] = estimate
+    observer.attrs.update(reduction_check_estimate=estimate, reduction_check_tolerance=CHECK_TOLERANCE)
     if estimate <= CHECK_TOLERANCE or basis.enrichments >= CHECK_ROUNDS:
         if estimate <= CHECK_TOLERANCE:
             _HELD["passed"] = basis  # its later pass-bys sample CHECK_EVERY_HELD

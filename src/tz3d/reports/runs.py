@@ -60,7 +60,8 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
     MAX_SLEEPER_DISPLACEMENT_M under the train, a wheel off the rail for longer than
     MAX_CONTACT_LOSS_S (each naming the likely cause), sleepers faster than
     MAX_SLEEPER_VELOCITY_M_PER_S (stiff modes growing before the displacements show it), more
-    than MAX_UNSETTLED_SHARE of the steps with their contact state kept unsettled."""
+    than MAX_UNSETTLED_SHARE of the steps with their contact state kept unsettled, a reduced-order
+    pass-by whose a-posteriori check still failed."""
     out = []
     disp = float(np.nanmax(np.abs(train_induced(ds, "sleeper_displacement").values)))
     if disp > MAX_SLEEPER_DISPLACEMENT_M:
@@ -78,6 +79,13 @@ def plausibility(ds: xr.Dataset, site) -> list[str]:
                    f"{steps} steps and was kept as it was (contact chatter; "
                    "a spectral radius at infinity below 1 damps the modes that feed it: "
                    "analysis.spectral_radius_infinity for the 2D model, solid3d.spectral_radius_infinity for the 3D)")
+    estimate = float(ds.attrs.get("reduction_check_estimate", 0.0))
+    tolerance = float(ds.attrs.get("reduction_check_tolerance", np.inf))
+    if estimate > tolerance:  # the reduced model's check still failed after its enrichments
+        out.append(f"the reduced-order model's a-posteriori check estimates {estimate:.2%} of the largest displacement "
+                   f"change missed by its basis (accepted: {tolerance:.1%}) after "
+                   f"{int(ds.attrs.get('reduction_enrichments', 0))} enrichments; raise solid3d.reduction_modes or run "
+                   "the full model (solid3d.reduction = none, --reduction none)")
     dt = float(ds.attrs.get("dt_s", 0.0)) or 1.0
     for w in ds.wheel.values:
         off = ds.wheel_rail_force.sel(wheel=w).values <= 0

@@ -348,3 +348,81 @@ def test_the_3d_stage_refits_a_runner_up_only_when_the_2d_ranking_is_close():
     refused = kinds(fit("ballast_shear_coupling", 1.0, True), fit("voided_sleepers", 3.0))
     assert refused == ["voided_sleepers"]  # shear coupling is refused in 3D; the next kind leads
     assert kinds() == []
+
+
+def test_the_3d_stage_screens_a_local_candidates_place_with_the_3d_model(monkeypatch):
+    """``locate_in_3d`` on a stand-in "3D" model whose error is least with the spot two sleepers
+    past the 2D place (the 2D stage's 9-11 for a spot at 10-12, one further): it runs the 2D
+    place and both neighbours, walks on while the error falls, stops at the first rise, and the
+    magnitude refit starts from the best place's run instead of running it again. A dip moves by
+    half a sleeper spacing; a place off the track (before sleeper 1) is skipped; a candidate the
+    model does not see stays where it is after three runs; a kind without ``moved`` keeps its 2D
+    place unrun."""
+    import tz3d.compare.diagnose3d as d3
+    from tz3d.compare.predict import Prediction
+    from tz3d.params.contract import get
+
+    t = np.linspace(0.0, 1.0, 40)
+    calls = []
+
+    def fake_predict(site, bundle, fidelity, model):
+        calls.append(model)
+        eff = site.effects[-1]
+        place = np.mean(eff.parameters["sleepers"]) if "sleepers" in eff.parameters else eff.parameters["center_x_m"]
+        strength = eff.parameters.get("factor", 0.5)
+        p = Prediction()
+        p.t["th"], p.y["th"] = t, np.full(t.size, place + strength)
+        return p
+
+    class Scored:
+        def __init__(self, total):
+            self.total = total
+
+    truth = {"support_stiffness_variation": 12.0 + 0.5, "rail_irregularity": 4.05 + 0.5}
+    kind_of = {}
+
+    def fake_compare(bundle, p):
+        return Scored(abs(p.y["th"][0] - truth[kind_of["k"]]) + 0.1)
+
+    monkeypatch.setattr(d3, "predict", fake_predict)
+    monkeypatch.setattr(d3, "compare_prediction", fake_compare)
+    site = default_site()
+    kind_of["k"] = "support_stiffness_variation"
+    step, placed, first, places = d3.locate_in_3d(site, None, "support_stiffness_variation",
+                                                  {"sleepers": [9, 10, 11], "factor": 0.5})
+    assert (step, placed["sleepers"]) == (2, [11, 12, 13])  # the stand-in's optimum: centre 12
+    assert [s for s, _ in places] == [-1, 0, 1, 2, 3] and calls.count("3d") == 5
+    assert first.y["th"][0] == pytest.approx(12.5)
+    spot = (step, places)
+    calls.clear()
+    r = d3.refit_in_3d(site, None, "support_stiffness_variation", placed, places[3][1], first=first)
+    assert r.runs[0][1] == pytest.approx(0.1) and calls.count("3d") == len(r.runs) - 1
+    # at sleeper 1 the move towards the slab leaves the track: the other way only
+    calls.clear()
+    step, placed, _, places = d3.locate_in_3d(site, None, "support_stiffness_variation", {"sleepers": [1, 2],
+                                                                                           "factor": 0.5})
+    assert [s for s, _ in places] == [0, 1, 2, 3] and step == 3 and placed["sleepers"] == [4, 5]
+    # a dip moves by half a spacing (0.3 m): from 3.5 m to 4.1 m, the nearest to 4.05
+    kind_of["k"] = "rail_irregularity"
+    step, placed, _, _ = d3.locate_in_3d(site, None, "rail_irregularity",
+                                         {"center_x_m": 3.5, "length_m": 0.6, "depth_m": 0.002})
+    assert step == 2 and placed["center_x_m"] == pytest.approx(4.1)
+    # a candidate the "3D" model does not see (a flat error) is not walked along the track
+    monkeypatch.setattr(d3, "compare_prediction", lambda bundle, p: Scored(2.162 + 1e-9 * p.y["th"][0]))
+    calls.clear()
+    step, _, _, places = d3.locate_in_3d(site, None, "rail_irregularity",
+                                         {"center_x_m": 3.5, "length_m": 0.6, "depth_m": 0.002})
+    assert step == 0 and [s for s, _ in places] == [-1, 0, 1] and calls.count("3d") == 3
+    calls.clear()  # ... and not moved at all where it leaves the error of the site without it as it was
+    assert d3.locate_in_3d(site, None, "rail_irregularity", {"center_x_m": 3.5, "length_m": 0.6, "depth_m": 0.002},
+                           2.162)[::3] == (0, [(0, pytest.approx(2.162))]) and calls == ["3d"]
+    assert get("stiffness_transition_wedge").moved is None
+    calls.clear()
+    assert d3.locate_in_3d(site, None, "stiffness_transition_wedge", {"factor": 2.0, "length_m": 3.6})[::3] == (0, [])
+    assert calls == []
+    # the report's 3D section lists each place's error and marks the kept one
+    from tz3d.reports.diagnosis_report import section_3d
+
+    r.place_step, r.places = spot
+    html_text = section_3d(d3.Diagnosis3D(None, 0.6, 2.0, [r], 0.0))
+    assert "-1: 3.100, +0: 2.100, +1: 1.100, *+2: 0.100, +3: 1.100" in html_text

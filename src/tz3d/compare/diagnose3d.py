@@ -5,7 +5,9 @@ The best ones are then refitted in the 3D model, one at a time on the site as gi
 magnitude (the kind's ``magnitude_key``, every entry scaled alike) and the nuisance factors their
 2D fit is confounded with (the ones its refinement refitted that have a 3D counterpart, at most
 N_NUISANCE_3D: the rail pads themselves, the layer moduli for the 2D ballast and subgrade
-springs, the slab's support for its bed), the location kept from 2D.
+springs, the slab's support for its bed). A local candidate's place is screened first in 3D
+(``locate_in_3d``: its 2D place and the neighbours, a sleeper or half a spacing apart, at the 2D
+magnitude), and the refit runs at the best.
 The refit is an output space mapping (Bandler et al. 2004; the 2D model as the coarse model):
 one 3D run at the 2D magnitude and the nominal nuisance, then the 3D prediction at any other
 point (scale, factors) is taken as that run plus the 2D model's change between the two points
@@ -65,6 +67,9 @@ class Refit3D:
     mapped: list[tuple[float, float]] = field(default_factory=list)  # (scale, its mapped error) before each 3D run
     wall_time_s: float = 0.0
     nuisance: dict = field(default_factory=dict)  # the best run's nuisance factors (2D keys; COUNTERPARTS_3D in 3D)
+    # (places moved from the 2D one, 3D error at the 2D magnitude) of each run of the place screening
+    places: list[tuple[int, float]] = field(default_factory=list)
+    place_step: int = 0  # the place kept, in places moved from the 2D one
 
     @property
     def scale(self) -> float:
@@ -198,11 +203,64 @@ class Mapping:
         return self._prediction(self.coarse(x) + c)
 
 
+MAX_PLACE_STEPS = 3  # the 3D stage moves a local candidate at most this many places either way
+PLACE_GAIN = 1e-3  # ... and on only while each move lowers the 3D error by this share at least
+
+
+def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float = math.inf
+                 ) -> tuple[int, dict, Prediction | None, list[tuple[int, float]]]:
+    """The place of a local candidate (a kind with ``moved``) screened with the 3D model itself,
+    at its 2D magnitude: the 2D place and one place either side, then on in the better direction
+    while each move lowers the 3D error by PLACE_GAIN at least, MAX_PLACE_STEPS at most (a
+    candidate the 3D model barely sees is not walked along the track; one that changes the 3D
+    error ``error_before`` of the site without it by less than that share at its 2D place is
+    not moved at all). Returns the best place
+    (places moved; the 2D place unless a move gains that share), its parameters and 3D
+    prediction, and (places moved, 3D error) of each run; a kind without ``moved`` keeps its 2D
+    place, unrun (step 0, no prediction)."""
+    entry = get(kind)
+    if entry.moved is None:
+        return 0, dict(parameters), None, []
+    runs: dict[int, tuple[float, dict, Prediction] | None] = {}
+
+    def at(step: int) -> float:
+        if step not in runs:
+            p = entry.moved(dict(parameters), step, site.layout.sleeper_spacing_m) if step else dict(parameters)
+            try:
+                model_site = None if p is None else site.with_effects(Effect(kind, _typed(kind, p)))
+            except ValueError:  # moved off the track
+                model_site = None
+            runs[step] = None
+            if model_site is not None:
+                pred = predict(model_site, bundle, FIDELITY_3D, "3d")
+                e = compare_prediction(bundle, pred).total
+                log(f"diagnose --model 3d: {kind} at {entry.location(p)} (moved {step:+d}): 3D error {e:.3f}")
+                runs[step] = (e, p, pred)
+        return math.inf if runs[step] is None else runs[step][0]
+
+    def better(a: int, b: int) -> bool:
+        return errors[a] < (1.0 - PLACE_GAIN) * errors[b]
+
+    errors = {0: at(0)}
+    if runs[0] is not None and abs(errors[0] - error_before) < PLACE_GAIN * error_before:
+        return 0, runs[0][1], runs[0][2], [(0, errors[0])]  # unseen in 3D: no place is better
+    errors |= {step: at(step) for step in (-1, 1)}
+    direction = min((-1, 1), key=errors.get)
+    step = direction
+    while better(step, step - direction) and abs(step) < MAX_PLACE_STEPS:
+        step += direction
+        errors[step] = at(step)
+    best = min((s for s in runs if runs[s] is not None), key=lambda s: runs[s][0])
+    best = best if runs[0] is None or better(best, 0) else 0  # a move must gain, or the 2D place stays
+    return best, runs[best][1], runs[best][2], sorted((s, r[0]) for s, r in runs.items() if r is not None)
+
+
 def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float,
-                nuisance_keys: tuple[str, ...] = ()) -> Refit3D:
+                nuisance_keys: tuple[str, ...] = (), first: Prediction | None = None) -> Refit3D:
     """The kind's magnitude and the nuisance factors it is confounded with (``nuisance_keys``,
     2D keys with COUNTERPARTS_3D) refitted by two or three 3D runs, by output space mapping on
-    the 2D model (module docstring)."""
+    the 2D model (module docstring). ``first``: the 3D prediction at ``parameters`` and the
+    nominal nuisance, when the place screening already made it."""
     t0 = time.perf_counter()
     keys = tuple(nuisance_keys)
 
@@ -223,7 +281,7 @@ def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_b
     runs, mapped_log, mapping = [], [], None
     x = point(1.0)
     for step in range(1 + MAPPING_STEPS):
-        p3 = run(x, "3d")
+        p3 = first if step == 0 and first is not None else run(x, "3d")
         e = compare_prediction(bundle, p3).total
         factors = {k: float(math.exp(v)) for k, v in zip(keys, x[1:], strict=True)}
         log(f"diagnose --model 3d: {kind} x {math.exp(x[0]):.3g}"
@@ -306,8 +364,12 @@ def diagnose_3d(site: Site, bundle: Bundle, diag: Diagnosis, *, n_candidates: in
     chosen = candidates_3d(diag, n_candidates)
     refits = []
     for f in chosen:
-        r = refit_in_3d(site, bundle, f.kind, f.parameters, base, tuple(confounded_3d(f, diag.baseline)))
+        t_place = time.perf_counter()
+        step, placed, first, places = locate_in_3d(site, bundle, f.kind, f.parameters, base)
+        r = refit_in_3d(site, bundle, f.kind, placed, base, tuple(confounded_3d(f, diag.baseline)), first)
         r.parameters.pop("kind", None)
+        r.parameters_2d, r.places, r.place_step = dict(f.parameters), places, step
+        r.wall_time_s = time.perf_counter() - t_place  # the place screening included
         refits.append(r)
     return Diagnosis3D(diag, site.solid3d.mesh_size_m, base, refits, time.perf_counter() - t0)
 

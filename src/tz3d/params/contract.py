@@ -232,6 +232,10 @@ class EffectKind:
     # given, the refinement starts from the best of up to refine_n modes, not the best's neighbours
     distinct: Callable[[dict, dict], bool] | None = None
     repeatable: bool = False  # local: may occur twice (a second void elsewhere)
+    # (parameters, step, sleeper spacing [m]) -> the parameters moved ``step`` places along the
+    # track (a sleeper each, or half a spacing for a kind placed by x), or None where that leaves
+    # the track: the 3D stage of a diagnosis screens a candidate's place with it
+    moved: Callable[[dict, int, float], dict | None] | None = None
     periodic: bool = False  # its signature is periodic: a time history may count by its best frequency band
     cost_rank: int = 99  # lower: costlier, scheduled first on Dask
     screened_by_default: bool = True  # in diagnose() without --kinds
@@ -256,6 +260,13 @@ def sleepers_location(p: dict) -> str:
     """Where a kind located by ``sleepers`` is, for tables: "sleeper 5", "sleepers 6-8"."""
     s = p["sleepers"]
     return f"sleepers {s[0]}-{s[-1]}" if len(s) > 1 else f"sleeper {s[0]}"
+
+
+def sleepers_moved(p: dict, step: int, spacing: float) -> dict | None:
+    """A kind placed by ``sleepers`` moved ``step`` sleepers along the track (None before sleeper 1;
+    past the last one the site's validation refuses it)."""
+    s = [int(i) + step for i in p["sleepers"]]
+    return None if min(s) < 1 else {**p, "sleepers": s}
 
 
 # ---------------------------------------------------------------------------------------------

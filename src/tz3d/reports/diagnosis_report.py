@@ -86,6 +86,13 @@ def describe_nuisance_3d(factors: dict) -> str:
     return "; ".join(f"{', '.join(COUNTERPARTS_3D[k])} x {f:.2f}" for k, f in factors.items()) or "none"
 
 
+def describe_places_3d(r) -> str:
+    """The 3D place screening of one refit: each place's 3D error, the kept one marked."""
+    if not r.places:
+        return "kept from 2D"
+    return ", ".join(f"{'*' if step == r.place_step else ''}{step:+d}: {e:.3f}" for step, e in r.places)
+
+
 def section_3d(d3) -> str:
     """The 3D stage of ``diagnose --model 3d``: the 3D model's error before and after each refit."""
     if d3 is None:
@@ -94,7 +101,8 @@ def section_3d(d3) -> str:
         f"<tr><td>{html.escape(r.kind)}</td><td>{html.escape(describe_parameters(r.kind, r.parameters_2d))}</td>"
         f"<td>{html.escape(describe_parameters(r.kind, r.parameters))} (x {r.scale:.2f})</td>"
         f"<td>{html.escape(describe_nuisance_3d(r.nuisance))}</td><td>{r.error_before:.3f}</td>"
-        f"<td>{r.error_nominal:.3f}</td><td>{r.error_after:.3f}</td><td>{len(r.runs)}</td>"
+        f"<td>{html.escape(describe_places_3d(r))}</td>"
+        f"<td>{r.error_nominal:.3f}</td><td>{r.error_after:.3f}</td><td>{len(r.runs) + max(len(r.places) - 1, 0)}</td>"
         f"<td>{r.wall_time_s:.0f} s</td></tr>"
         for r in d3.refits)
     best = d3.best
@@ -105,11 +113,14 @@ def section_3d(d3) -> str:
     return (f"<h2>3D model (mesh {d3.mesh_size_m:g} m)</h2>{verdict}<p>Each candidate's magnitude refitted by 3D "
             "runs (one at the 2D value, then where the 2D model's change from there, added to that run, puts the "
             "least error: output space mapping), with the nuisance factors its 2D fit is confounded with (on their "
-            "3D counterparts, from the site as given), its location kept from 2D. The kinds are ranked by their "
+            "3D counterparts, from the site as given). A local candidate's place is screened first in 3D at its 2D "
+            "magnitude: the 2D place, one either side, then on while the 3D error falls (places moved: a sleeper, or "
+            "half a spacing for a rail dip). The kinds are ranked by their "
             "error with the magnitude alone (the same nuisance for every kind). Error: "
             "<code>tz3d compare --model 3d</code>'s total.</p>"
             "<table><tr><th>effect</th><th>2D fit</th><th>3D refit</th><th>nuisance refitted in 3D</th>"
-            "<th>3D error without</th><th>with (magnitude alone)</th><th>with (and nuisance)</th>"
+            "<th>3D error without</th><th>places screened in 3D (moved: error)</th>"
+            "<th>with (magnitude alone)</th><th>with (and nuisance)</th>"
             f"<th>3D runs</th><th>time</th></tr>{rows}</table>")
 
 

@@ -115,6 +115,7 @@ KIND = register(EffectKind(
     irregularity=irregularity, level="rail",
     in_3d="the wheel-rail contact penetration, as in 2D (the vehicle and contact code is shared)",
     channels=("time_history",), scan=scan, refine_n=3, distinct=distinct, repeatable=True, cost_rank=0,
+    moved=lambda p, step, spacing: {**p, "center_x_m": p["center_x_m"] + 0.5 * step * spacing},
     # within one bay, and a dip for a dip, a bump for a bump (judged so from 2026-12-24, SECOND_EFFECTS)
     near=lambda f, t, L: abs(f["center_x_m"] - t["center_x_m"]) <= L and f["depth_m"] * t["depth_m"] > 0,
 ))

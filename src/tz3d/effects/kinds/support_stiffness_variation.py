@@ -8,7 +8,7 @@ import numpy as np
 
 from tz3d.effects.proposals import Proposal, sensed_sleepers
 from tz3d.params import Effect
-from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location
+from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location, sleepers_moved
 
 SPOT_LENGTHS = tuple(range(1, 8))  # soft or hard spots over 1-7 sleepers
 SPOT_BASIS_FACTOR = 0.5  # the per-sleeper basis runs halve one sleeper's support
@@ -86,6 +86,7 @@ KIND = register(EffectKind(
     describe=_describe, magnitude_key="factor", location=sleepers_location,
     track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the Young's moduli of the ballast, sub-ballast and first soil layer under those sleepers' bays",
-    scan=scan, refine_n=3, repeatable=True, cost_rank=2,  # extents differ little in the linear screening: refine three
+    # extents differ little in the linear screening: refine three
+    scan=scan, refine_n=3, repeatable=True, moved=sleepers_moved, cost_rank=2,
     near=lambda f, t, L: abs(float(np.mean(f["sleepers"])) - float(np.mean(t["sleepers"]))) <= 1.0,
 ))

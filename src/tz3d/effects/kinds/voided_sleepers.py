@@ -6,7 +6,7 @@ import numpy as np
 
 from tz3d.effects.proposals import Proposal, scaled, sensed_sleepers
 from tz3d.params import Effect
-from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location
+from tz3d.params.contract import EffectKind, KeySpec, Solid3D, Track2D, register, sleepers_location, sleepers_moved
 
 
 def track_2d(p: dict, t: Track2D) -> None:
@@ -51,6 +51,6 @@ KIND = register(EffectKind(
     magnitude_key="gaps_m", location=sleepers_location, validate=validate,
     track_2d=track_2d, solid_3d=solid_3d,
     in_3d="the initial gap of every contact element under the sleeper",
-    propose=propose, repeatable=True, cost_rank=3,
+    propose=propose, repeatable=True, moved=sleepers_moved, cost_rank=3,
     near=lambda f, t, L: abs(float(np.mean(f["sleepers"])) - float(np.mean(t["sleepers"]))) <= 1.0,
 ))

@@ -402,6 +402,13 @@ def test_the_3d_stage_screens_a_local_candidates_place_with_the_3d_model(monkeyp
     step, placed, _, places = d3.locate_in_3d(site, None, "support_stiffness_variation", {"sleepers": [1, 2],
                                                                                            "factor": 0.5})
     assert [s for s, _ in places] == [0, 1, 2, 3] and step == 3 and placed["sleepers"] == [4, 5]
+    # ... and past the last sleeper (48 on the default site) the site's check refuses the move
+    n = site.n_sleepers
+    truth["support_stiffness_variation"] = n + 5.0
+    step, placed, _, places = d3.locate_in_3d(site, None, "support_stiffness_variation", {"sleepers": [n - 1, n],
+                                                                                           "factor": 0.5})
+    assert [s for s, _ in places] == [-1, 0] and step == 0
+    truth["support_stiffness_variation"] = 12.5
     # a dip moves by half a spacing (0.3 m): from 3.5 m to 4.1 m, the nearest to 4.05
     kind_of["k"] = "rail_irregularity"
     step, placed, _, _ = d3.locate_in_3d(site, None, "rail_irregularity",

@@ -40,6 +40,7 @@ from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 from tz3d.params.contract import get
 from tz3d.params.models import model as model_entry
+from tz3d.params.site import check_site
 
 N_CANDIDATES_3D = 2  # the 2D ranking's best kinds refitted in 3D, at most
 RUNNER_UP_SHARE = 0.5  # a kind the 2D stage did not select is refitted if it removes this share of the best's 2D error
@@ -214,10 +215,9 @@ def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_
     while each move lowers the 3D error by PLACE_GAIN at least, MAX_PLACE_STEPS at most (a
     candidate the 3D model barely sees is not walked along the track; one that changes the 3D
     error ``error_before`` of the site without it by less than that share at its 2D place is
-    not moved at all). Returns the best place
-    (places moved; the 2D place unless a move gains that share), its parameters and 3D
-    prediction, and (places moved, 3D error) of each run; a kind without ``moved`` keeps its 2D
-    place, unrun (step 0, no prediction)."""
+    not moved at all). Returns the best place (places moved; the 2D place unless a move gains
+    that share), its parameters and 3D prediction, and (places moved, 3D error) of each run; a
+    kind without ``moved`` keeps its 2D place, unrun (step 0, no prediction)."""
     entry = get(kind)
     if entry.moved is None:
         return 0, dict(parameters), None, []
@@ -227,8 +227,9 @@ def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_
         if step not in runs:
             p = entry.moved(dict(parameters), step, site.layout.sleeper_spacing_m) if step else dict(parameters)
             try:
-                model_site = None if p is None else site.with_effects(Effect(kind, _typed(kind, p)))
-            except ValueError:  # moved off the track
+                model_site = None if p is None else check_site(site.with_effects(Effect(kind, _typed(kind, p))),
+                                                               "diagnose --model 3d")
+            except ValueError:  # moved off the track (past the last sleeper: the site's check)
                 model_site = None
             runs[step] = None
             if model_site is not None:

@@ -84,6 +84,10 @@ A kind gives:
   `channels` (a kind a hammer test cannot see is screened on time histories only), `refine_n`,
   `distinct(a, b)` (two screened parameter sets are different modes: the refinement then starts
   from up to `refine_n` modes, not the best's neighbours), `repeatable` (may occur twice),
+  `moved(parameters, step, spacing)` (the parameters moved `step` places along the track, or
+  None off the track: `diagnose --model 3d` screens a candidate's place with the 3D model
+  through it; `sleepers_moved` in `tz3d.params.contract` moves a kind placed by `sleepers`, a
+  sleeper per place; a kind without it keeps its 2D place in 3D),
   `cost_rank` (Dask scheduling), `screened_by_default`, and `near` (at the truth's place, for
   the acceptance tables).
 

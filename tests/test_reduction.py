@@ -93,13 +93,15 @@ def test_the_pass_by_passed_its_a_posteriori_check(runs):
 
 def test_a_failed_check_enriches_the_basis_and_runs_again(runs, monkeypatch):
     """With a tolerance no basis meets, the check enriches the basis once (CHECK_ROUNDS = 1),
-    the pass-by runs again on it, and the estimate falls."""
+    the pass-by runs again on it (and says so, once), and the estimate falls."""
     monkeypatch.setattr(reduction, "CHECK_TOLERANCE", 1e-9)
     monkeypatch.setattr(reduction, "CHECK_ROUNDS", 1)
     reduction._HELD.clear()
     site = runs["site"].replace(solid3d={"reduction_modes": 5})
-    ds = simulate_passby(site, "3d", system=runs["full"])
+    said = []
+    ds = simulate_passby(site, "3d", system=runs["full"], log=said.append)
     assert ds.attrs["reduction_enrichments"] == 1
+    assert len(said) == 1 and "enriched and the pass-by runs again" in said[0], said
     first = reduction._HELD["system"].reduction.checks[0]
     assert ds.attrs["reduction_check_estimate"] < 0.5 * first, (first, ds.attrs["reduction_check_estimate"])
     assert ds.attrs["reduced_coordinates"] > reduce_system(runs["full"], 5).n_dof

@@ -62,7 +62,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     entry = model_entry(args.model)
     frames = args.frames if args.frames is not None else entry.passby_frames
     try:
-        ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames)
+        ds = simulate_passby(site, args.model, system=system, dt=args.dt, progress=bar, frames=frames,
+                             log=lambda m: log(args, m))
     except PassbyDiverged as exc:  # a wrong answer is not delivered as a result
         raise RuntimeError(f"{exc} Nothing was written. The site's parameter furthest from the default site's: "
                            f"{likely_cause(site)}") from exc

@@ -46,7 +46,8 @@ def passby_span(site: Site) -> tuple[float, float]:
 def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None = None,
                     dt: float | None = None, x_lead_end: float | None = None,
                     progress: Callable[[int, int], None] | None = None, frames: int = 0,
-                    rail_points: tuple[float, ...] = (), reuse=None) -> xr.Dataset:
+                    rail_points: tuple[float, ...] = (), reuse=None,
+                    log: Callable[[str], None] | None = None) -> xr.Dataset:
     """One pass-by of the two bogies from the ballasted to the slab side; result schema Dataset.
 
     ``x_lead_end`` stops the run early (leading-wheel x); default: ``lead_out_m`` before the
@@ -57,7 +58,8 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
     ``frames`` > 0, that many snapshots of the nodal displacement increment (for renders).
     ``reuse`` (``newmark.PassbyReuse``) keeps the time integration's set-up for the next pass-by
     over the same matrices (the 3D settlement loop). With solid3d.reduction the 3D pass-by runs
-    on the reduced-order model (fe3d/reduction.py), built once for the full ``system``.
+    on the reduced-order model (fe3d/reduction.py), built once for the full ``system``; ``log``
+    (a message callable) hears when its check asks for the pass-by again on a richer basis.
     """
     t0 = time.perf_counter()
     system = assemble(site, model) if system is None else system
@@ -83,6 +85,11 @@ def simulate_passby(site: Site, model: str = "2d", *, system: TrackSystem | None
         h = integrate(system, observe=observe, observe_acc=sel, progress=progress, on_step=observer, reuse=reuse)
         if entry.passby_check is None or (richer := entry.passby_check(system, observer, dt)) is None:
             break
+        if log is not None:
+            estimate = observer.attrs.get("reduction_check_estimate", float("nan"))
+            log(f"{model} pass-by: the reduced-order check estimates {estimate:.2%} of the largest displacement "
+                f"change missed (tolerance {observer.attrs.get('reduction_check_tolerance', float('nan')):.2%}): "
+                "the basis is enriched and the pass-by runs again")
         system = richer
     pr = system.probes
     n = system.n_dof

@@ -142,7 +142,7 @@ def settle_3d_loop(site: Site, traffic_mgt: float, out: Path | None, *, dt: floa
             break
         t_pb = time.perf_counter()
         settled = settled_system(system, gap0, np.asarray(hist["settlement"][-1]))
-        pb = simulate_passby(site, "3d", system=settled, dt=dt, progress=progress, reuse=reuse)
+        pb = simulate_passby(site, "3d", system=settled, dt=dt, progress=progress, reuse=reuse, log=log)
         passbys += 1
         E, denom = passby_strain(site, pb, [np.inf])  # the asymptote at this pass-by's stresses
         E = E[0]

@@ -260,7 +260,7 @@ def settle_3d(site: Site, traffic_mgt: float, out: Path | None, *, dt: float | N
             raise ValueError(f"{ckpt} belongs to another site, mesh or time step (or to a tz3d "
                              "before q_max); use --restart to discard it")
     if passby is None:
-        passby = simulate_passby(site, "3d", system=system, dt=dt, progress=progress)
+        passby = simulate_passby(site, "3d", system=system, dt=dt, progress=progress, log=log)
         passby.attrs["mesh_digest"] = system.solid.tmesh.digest
         passby.attrs["passby_digest"] = passby_digest(site)
         if ckpt is not None:

@@ -239,18 +239,16 @@ def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_
                 runs[step] = (e, p, pred)
         return math.inf if runs[step] is None else runs[step][0]
 
-    def better(a: int, b: int) -> bool:
-        return errors[a] < (1.0 - PLACE_GAIN) * errors[b]
+    def better(a: int, b: int) -> bool:  # at() runs each place once; the walk reads them again
+        return at(a) < (1.0 - PLACE_GAIN) * at(b)
 
-    errors = {0: at(0)}
-    if runs[0] is not None and abs(errors[0] - error_before) < PLACE_GAIN * error_before:
-        return 0, runs[0][1], runs[0][2], [(0, errors[0])]  # unseen in 3D: no place is better
-    errors |= {step: at(step) for step in (-1, 1)}
-    direction = min((-1, 1), key=errors.get)
+    e0 = at(0)
+    if runs[0] is not None and abs(e0 - error_before) < PLACE_GAIN * error_before:
+        return 0, runs[0][1], runs[0][2], [(0, e0)]  # unseen in 3D: no place is better
+    direction = min((-1, 1), key=at)
     step = direction
     while better(step, step - direction) and abs(step) < MAX_PLACE_STEPS:
         step += direction
-        errors[step] = at(step)
     best = min((s for s in runs if runs[s] is not None), key=lambda s: runs[s][0])
     best = best if runs[0] is None or better(best, 0) else 0  # a move must gain, or the 2D place stays
     return best, runs[best][1], runs[best][2], sorted((s, r[0]) for s, r in runs.items() if r is not None)

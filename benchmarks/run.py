@@ -147,22 +147,30 @@ def bench_startup() -> list[tuple[str, float, str, str]]:
                                          text=True, check=True).stdout) for _ in range(2)),
               key=lambda r: r["wall_time_s"])
     ref_per_m = ref["wall_time_s"] / ref["travel_m"]
-    walls = []
+    program = [str(Path(sys.executable).parent / "tz3d")]
+    # the same command through cli.main, which leaves Dask visible to xarray (before 2026-12-25 the
+    # program did too): the start-up that hiding it saves, measured in the same run
+    with_dask = [sys.executable, "-c", "import sys; from tz3d.cli import main; sys.exit(main())"]
+    walls: dict[str, list[float]] = {"program": [], "with_dask": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for k in range(3):
-            out = Path(tmp) / f"run{k}"
-            t0 = time.perf_counter()
-            subprocess.run([str(Path(sys.executable).parent / "tz3d"), "run", "--model", "2d", "--out", str(out),
-                            "--quiet"], check=True)
-            walls.append(time.perf_counter() - t0)
+        for k in range(3):  # alternated, so that a slower minute hits both
+            for name, cmd in (("program", program), ("with_dask", with_dask)):
+                out = Path(tmp) / f"{name}{k}"
+                t0 = time.perf_counter()
+                subprocess.run([*cmd, "run", "--model", "2d", "--out", str(out), "--quiet"], check=True)
+                walls[name].append(time.perf_counter() - t0)
         travel = json.loads((out / "summary.json").read_text())["travel_m"]
-    wall = min(walls)
+    wall, wall_dask = min(walls["program"]), min(walls["with_dask"])
     ratio = wall / travel / ref_per_m
     return [("reference 2D pass-by (SciPy splu, Newton on 4 contacts, dt 0.1 ms), time loop", ref["wall_time_s"],
              "baseline", f"{ref['travel_m']:g} m travel, {ref['steps']} steps, {ref['dofs']} dofs: "
                          f"{ref_per_m:.3f} s/m"),
-            ("`tz3d run --model 2d`, whole process", wall, "<= 0.25x the reference per metre",
-             f"{travel:.1f} m travel: {wall / travel:.3f} s/m = {ratio:.2f}x the reference")]
+            ("`tz3d run --model 2d` through cli.main, Dask visible to xarray", wall_dask, "baseline",
+             f"{wall_dask / travel:.3f} s/m = {wall_dask / travel / ref_per_m:.2f}x the reference"),
+            ("`tz3d run --model 2d`, whole process", wall, "<= 0.25x the reference per metre; 0.040 s/m",
+             f"{travel:.1f} m travel: {wall / travel:.3f} s/m = {ratio:.2f}x the reference; best of 3 "
+             f"({', '.join(f'{w:.2f}' for w in walls['program'])} s; through cli.main "
+             f"{', '.join(f'{w:.2f}' for w in walls['with_dask'])} s)")]
 
 
 def bench_receptance3d() -> list[tuple[str, float, str, str]]:

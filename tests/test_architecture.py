@@ -12,7 +12,7 @@ PACKAGE = Path(tz3d.__file__).parent
 
 # bottom first; a module may import its own package and the layers below its own
 LAYERS = ("_version", "results", "params", "layout", "vehicle", "effects", "system", "solvers", "track2d", "fe3d",
-          "simulate", "settlement", "measurements", "compare", "reports", "workflows", "cli", "__init__")
+          "simulate", "settlement", "measurements", "compare", "reports", "workflows", "cli", "__main__", "__init__")
 
 
 def _module_name(path: Path, root: Path) -> str:
@@ -146,7 +146,9 @@ def test_only_workflows_and_the_cli_use_the_report_writers():
 
 
 def test_nothing_imports_the_command_line():
-    assert [name for name, imports in _modules().items() if _uses(imports, "tz3d.cli") and name != "tz3d.cli"] == []
+    """Only the program (``tz3d.__main__``, the ``tz3d`` command) runs it."""
+    assert [name for name, imports in _modules().items()
+            if _uses(imports, "tz3d.cli") and name not in ("tz3d.cli", "tz3d.__main__")] == []
 
 
 def test_the_contracts_import_no_tz3d_code():

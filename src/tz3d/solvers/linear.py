@@ -65,10 +65,11 @@ class SuperLUFactor:
         return self._lu.solve(b)
 
 
-def spd_lu_arrays(A: sp.spmatrix) -> tuple[np.ndarray, ...]:
-    """SuperLU's factors Pr A Pc = L U of an SPD matrix as arrays for a compiled triangular
-    solve (``newmark_kernel.lu_solve``): L's and U's CSC indptr, indices and data (int64,
-    float64, rows sorted), then perm_r and perm_c. Minimum degree on A^T + A, no pivoting."""
+def spd_lu_arrays(A: sp.spmatrix) -> tuple[spla.SuperLU, tuple[np.ndarray, ...]]:
+    """SuperLU's factorisation Pr A Pc = L U of an SPD matrix (minimum degree on A^T + A, no
+    pivoting), and its factors as arrays for a compiled triangular solve
+    (``newmark_kernel.lu_solve``): L's and U's CSC indptr, indices and data (int64, float64,
+    rows sorted), then perm_r and perm_c."""
     f = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                   options={"SymmetricMode": True})
     out = []
@@ -76,7 +77,7 @@ def spd_lu_arrays(A: sp.spmatrix) -> tuple[np.ndarray, ...]:
         T = sp.csc_matrix(T)
         T.sort_indices()
         out += [T.indptr.astype(np.int64), T.indices.astype(np.int64), np.ascontiguousarray(T.data, dtype=np.float64)]
-    return (*out, f.perm_r.astype(np.int64), f.perm_c.astype(np.int64))
+    return f, (*out, f.perm_r.astype(np.int64), f.perm_c.astype(np.int64))
 
 
 class BandedCholeskyFactor:

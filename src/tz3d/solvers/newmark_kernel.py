@@ -43,32 +43,18 @@ def lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, out):
         out[j] = work[perm_c[j]]
 
 
-@njit(cache=True)
-def lu_solve_columns(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, B):
-    """A^-1 B for a matrix B (n, k) of right-hand sides, column by column."""
-    n, k = B.shape
-    out = np.empty((n, k))
-    b = np.empty(n)
-    x = np.empty(n)
-    work = np.empty(n)
-    for j in range(k):
-        b[:] = B[:, j]
-        lu_solve(Lp, Li, Lx, Up, Ui, Ux, perm_r, perm_c, b, work, x)
-        out[:, j] = x
-    return out
-
-
 class CompiledFactor:
-    """K_eff factorised once by SuperLU (``linear.spd_lu_arrays``) and solved by the compiled
-    sweeps: the one factor of a compiled pass-by, for its columns (``solve``) and its steps
-    (``arrays``, passed to ``newmark_steps``)."""
+    """K_eff factorised once by SuperLU (``linear.spd_lu_arrays``): the one factor of a compiled
+    pass-by. Its columns (``solve``, a few hundred right-hand sides once) are SuperLU's own
+    solves, its steps' solves the compiled sweeps over the same factors (``arrays``, passed to
+    ``newmark_steps``): a compiled solver of the columns cost a second kernel to load at every
+    start (0.2 s of a 2.5 s ``tz3d run --model 2d``) to save nothing."""
 
     def __init__(self, A) -> None:
-        self.arrays = spd_lu_arrays(A)
+        self._superlu, self.arrays = spd_lu_arrays(A)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.asarray(b, dtype=np.float64)
-        return lu_solve_columns(*self.arrays, b.reshape(b.shape[0], -1)).reshape(b.shape)
+        return self._superlu.solve(np.asarray(b, dtype=np.float64))
 
 
 @njit(cache=True)

@@ -239,7 +239,8 @@ def test_the_3d_refit_by_space_mapping_lands_near_the_3d_optimum(monkeypatch):
     monkeypatch.setattr(d3, "compare_prediction", fake_compare)
     site = default_site()
     e0 = fake_compare(None, response("3d", 1.0)).total
-    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0)
+    without = 2 * e0  # the site's 3D error without the candidate (a stand-in: the candidate is seen)
+    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, without)
     print(r.runs, r.mapped)
     assert calls.count("3d") == len(r.runs) <= 3
     assert abs(np.log(r.scale / 1.7)) < 0.1, r.runs
@@ -294,9 +295,10 @@ def test_the_3d_refit_moves_a_confounded_nuisance_factor_with_the_magnitude(monk
     monkeypatch.setattr(d3, "compare_prediction", fake_compare)
     site = default_site()
     e0 = fake_compare(None, response("3d", 1.0, 1.0)).total
-    alone = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0)
+    without = 2 * e0  # the site's 3D error without the candidate (a stand-in: the candidate is seen)
+    alone = d3.refit_in_3d(site, None, "support_stiffness_variation", base, without)
     calls.clear()
-    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, e0, (key,))
+    r = d3.refit_in_3d(site, None, "support_stiffness_variation", base, without, (key,))
     print(alone.runs, r.runs, r.mapped)
     assert calls.count("3d") == len(r.runs) <= 3
     assert abs(np.log(r.scale / 1.7)) < 0.1, r.runs
@@ -356,8 +358,8 @@ def test_the_3d_stage_screens_a_local_candidates_place_with_the_3d_model(monkeyp
     place and both neighbours, walks on while the error falls, stops at the first rise, and the
     magnitude refit starts from the best place's run instead of running it again. A dip moves by
     half a sleeper spacing; a place off the track (before sleeper 1) is skipped; a candidate the
-    model does not see stays where it is after three runs; a kind without ``moved`` keeps its 2D
-    place unrun."""
+    model does not see stays where it is after three runs, and one that leaves the site's 3D error
+    as it was is neither moved nor refitted; a kind without ``moved`` keeps its 2D place unrun."""
     import tz3d.compare.diagnose3d as d3
     from tz3d.compare.predict import Prediction
     from tz3d.params.contract import get
@@ -423,6 +425,12 @@ def test_the_3d_stage_screens_a_local_candidates_place_with_the_3d_model(monkeyp
     calls.clear()  # ... and not moved at all where it leaves the error of the site without it as it was
     assert d3.locate_in_3d(site, None, "rail_irregularity", {"center_x_m": 3.5, "length_m": 0.6, "depth_m": 0.002},
                            2.162)[::3] == (0, [(0, pytest.approx(2.162))]) and calls == ["3d"]
+    # ... nor refitted: that run is all the 3D stage spends on it, with no 2D run for a mapping
+    _, placed, first, _ = d3.locate_in_3d(site, None, "rail_irregularity",
+                                          {"center_x_m": 3.5, "length_m": 0.6, "depth_m": 0.002}, 2.162)
+    calls.clear()
+    unseen = d3.refit_in_3d(site, None, "rail_irregularity", placed, 2.162, first=first)
+    assert calls == [] and len(unseen.runs) == 1 and unseen.mapped == []
     assert get("stiffness_transition_wedge").moved is None
     calls.clear()
     assert d3.locate_in_3d(site, None, "stiffness_transition_wedge", {"factor": 2.0, "length_m": 3.6})[::3] == (0, [])

@@ -16,7 +16,8 @@ nuisance sensitivities). The point that minimises this mapped error (the scale g
 bounded search over scale and factors with the nuisance prior) is run in 3D; with two runs the
 3D-minus-2D correction is interpolated along the line through them and the mapping made once
 more. So a candidate costs two or three 3D runs, and the 2D model's form difference enters only
-through a difference of its own responses. The 3D model's total error (``tz3d compare --model
+through a difference of its own responses. A candidate whose first run leaves the site's 3D error
+within UNSEEN_SHARE is not seen by the 3D model: that one run is all it costs. The 3D model's total error (``tz3d compare --model
 3d``'s score, at 16 receptance frequencies per channel: FIDELITY_3D) is reported before and
 after each. The 2D nuisance values themselves are not carried over (they compensate the 2D
 model's form; the refit starts from the site as given, whose 3D materials ``tz3d calibrate
@@ -206,6 +207,13 @@ class Mapping:
 
 MAX_PLACE_STEPS = 3  # the 3D stage moves a local candidate at most this many places either way
 PLACE_GAIN = 1e-3  # ... and on only while each move lowers the 3D error by this share at least
+# a candidate that changes the site's 3D error by less than this share at its 2D place and
+# magnitude is not seen by the 3D model: it is neither moved nor refitted (one 3D run)
+UNSEEN_SHARE = 1e-3
+
+
+def unseen_in_3d(error: float, error_before: float) -> bool:
+    return abs(error - error_before) < UNSEEN_SHARE * error_before
 
 
 def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_before: float = math.inf
@@ -243,8 +251,8 @@ def locate_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_
         return at(a) < (1.0 - PLACE_GAIN) * at(b)
 
     e0 = at(0)
-    if runs[0] is not None and abs(e0 - error_before) < PLACE_GAIN * error_before:
-        return 0, runs[0][1], runs[0][2], [(0, e0)]  # unseen in 3D: no place is better
+    if runs[0] is not None and unseen_in_3d(e0, error_before):
+        return 0, runs[0][1], runs[0][2], [(0, e0)]  # no place is better
     direction = min((-1, 1), key=at)
     step = direction
     while better(step, step - direction) and abs(step) < MAX_PLACE_STEPS:
@@ -272,9 +280,6 @@ def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_b
         return np.array([math.log(scale), *(np.zeros(len(keys)) if lnf is None else lnf)])
 
     grid = sorted({1.0, *(float(s) for s in MAPPED_GRID)})
-    p2_grid = [run(point(s), "2d") for s in grid]
-    p2_nominal = p2_grid[grid.index(1.0)]
-    sens = [run(point(1.0, NUISANCE_STEP * np.eye(len(keys))[i]), "2d") for i in range(len(keys))]
     lo = np.array([math.log(SCALE_BOUNDS[0]), *[math.log(NUISANCE_BOUNDS[0])] * len(keys)])
     hi = np.array([math.log(SCALE_BOUNDS[1]), *[math.log(NUISANCE_BOUNDS[1])] * len(keys)])
     runs, mapped_log, mapping = [], [], None
@@ -286,8 +291,14 @@ def refit_in_3d(site: Site, bundle: Bundle, kind: str, parameters: dict, error_b
         log(f"diagnose --model 3d: {kind} x {math.exp(x[0]):.3g}"
             + "".join(f", {k} x {f:.3g}" for k, f in factors.items()) + f": 3D error {e:.3f}")
         runs.append((float(math.exp(x[0])), e, factors))
-        if mapping is None:
-            mapping = Mapping(p3, grid, p2_grid, sens, p2_nominal)
+        if step == 0 and unseen_in_3d(e, error_before):
+            log(f"diagnose --model 3d: {kind} changes the 3D error by less than {UNSEEN_SHARE:.1%} at its 2D "
+                "magnitude: not seen by the 3D model, not refitted")
+            break
+        if mapping is None:  # the 2D model's runs of the mapping, made once the 3D model sees the candidate
+            p2_grid = [run(point(s), "2d") for s in grid]
+            sens = [run(point(1.0, NUISANCE_STEP * np.eye(len(keys))[i]), "2d") for i in range(len(keys))]
+            mapping = Mapping(p3, grid, p2_grid, sens, p2_grid[grid.index(1.0)])
         mapping.add(x, p3)
         if step == MAPPING_STEPS:
             break

@@ -58,10 +58,11 @@ def test_receptance_error_gradient_matches_finite_differences(small, bundle):
     from tz3d.fe3d import assemble_track_3d, transition_mesh
     from tz3d.solvers import solve_static
 
-    # linear (pad damping, slab support) and nonlinear (the ballast modulus also sets the contact
-    # penalty in series with the pads and the Lysmer dashpots; the pads) dependences
+    # linear (pad damping, slab support, block pads) and nonlinear (the ballast modulus also sets the
+    # contact penalty in series with the pads and the Lysmer dashpots; the pads) dependences
     names = ("materials3d.ballast_youngs_modulus_pa", "ballasted.rail_pad_damping_ns_per_m",
-             "solid3d.under_sleeper_pad_stiffness_n_per_m", "solid3d.slab_support_modulus_factor")
+             "solid3d.under_sleeper_pad_stiffness_n_per_m", "solid3d.slab_support_modulus_factor",
+             "materials3d.block_pad_youngs_modulus_pa")
     params = parameters_for(bundle, names)
     small = small.replace(solid3d={"mesh_size_m": 0.6})
     tmesh = transition_mesh(small)

@@ -53,9 +53,12 @@ CALIBRATION_3D = (
     ("slab", "rail_pad_stiffness_n_per_m", 5e6, 1000e6),
     ("slab", "rail_pad_damping_ns_per_m", 2e3, 1000e3),
     ("solid3d", "slab_support_modulus_factor", 0.05, 20.0),
+    # the top blocks ring on their pads (the slab receptance's second peak moves as the square root
+    # of this modulus; Table 2's 0.25 MPa puts it at 62 Hz against the measured 90; docs/model3d.md)
+    ("materials3d", "block_pad_youngs_modulus_pa", 0.025e6, 2.5e6),
 )
 SLAB_ONLY = {("slab", "rail_pad_stiffness_n_per_m"), ("slab", "rail_pad_damping_ns_per_m"),
-             ("solid3d", "slab_support_modulus_factor")}
+             ("solid3d", "slab_support_modulus_factor"), ("materials3d", "block_pad_youngs_modulus_pa")}
 SOIL = {("materials3d", "soil_1_youngs_modulus_pa"), ("materials3d", "soil_2_youngs_modulus_pa")}
 BALLASTED_ONLY = {("ballasted", "rail_pad_stiffness_n_per_m"), ("ballasted", "rail_pad_damping_ns_per_m"),
                   ("solid3d", "under_sleeper_pad_stiffness_n_per_m")}

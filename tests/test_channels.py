@@ -3,7 +3,7 @@ behaviour table holds every kind."""
 
 import pytest
 
-from tz3d.compare import evidence, metrics
+from tz3d.compare import evidence, metrics, predict
 from tz3d.measurements import bundle
 from tz3d.params.channels import CHANNEL_KINDS, channel_kind, kinds_where
 
@@ -14,6 +14,7 @@ def test_every_kind_has_its_reader_checks_and_metric():
         assert name in bundle.ROW_CHECKS
         assert name in metrics.CHANNEL_ERRORS
     assert bundle.KINDS == tuple(CHANNEL_KINDS)
+    assert tuple(predict.PREDICTORS) == tuple(CHANNEL_KINDS)  # predicted in the kinds' order
     # the unexplained report covers the fitted kinds
     assert set(kinds_where(fitted=True)) <= set(evidence.UNEXPLAINED_WHERE)
 

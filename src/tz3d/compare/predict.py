@@ -101,60 +101,91 @@ def receptance_frequencies(ch: Channel, max_n: int) -> np.ndarray:
     return idx
 
 
+class _Run:
+    """What a bundle's channels share in one prediction: the site (with the bundle's train), the
+    model and its assembled system, the fidelity, and the pass-by, made once when a channel
+    first asks for it (the time histories, and the 3D settlement from the same stresses)."""
+
+    def __init__(self, site: Site, model: str, fidelity: Fidelity, bundle: Bundle) -> None:
+        self.site, self.model, self.fidelity, self.bundle = site, model, fidelity, bundle
+        self.entry = model_entry(model)
+        self.system = assemble(site, model)
+        self._passby = None
+
+    def passby(self):
+        """The pass-by over the whole span: near the transition the track still responds while
+        the wheels run on the slab, and the data's window is unknown. The rail is observed at
+        every channel's x."""
+        if self._passby is None:
+            points = tuple(sorted({float(c.location["x_m"]) for c in self.bundle.channels
+                                   if c.location and "x_m" in c.location}))
+            self._passby = simulate_passby(self.site, self.model, system=self.system,
+                                           dt=None if self.entry.own_time_step else self.fidelity.dt,
+                                           rail_points=points)
+        return self._passby
+
+
+def _predict_receptances(run: _Run, rec: list[Channel], pred: Prediction) -> None:
+    """One harmonic sweep for every receptance channel: one excitation vector per distinct
+    excitation point, at the union of the channels' frequencies."""
+    system, lay = run.system, run.system.layout
+    n = system.n_dof
+    exc_x = sorted({lay.point_x(c.excitation) for c in rec})
+    resp_x = sorted({lay.point_x(c.response) for c in rec})
+    max_n = run.fidelity.max_frequencies
+    if run.entry.receptance_limit is not None:
+        max_n = min(max_n, run.entry.receptance_limit(run.site))
+    idx = {c.id: receptance_frequencies(c, max_n) for c in rec}
+    freqs = np.unique(np.concatenate([c.x[idx[c.id]] for c in rec]))
+    forces = system.rail.shape_matrix(exc_x, n).T.toarray()  # one column per excitation point
+    obs = system.rail.shape_matrix(resp_x, n)
+    H = np.abs(harmonic_response(system, freqs, forces, obs))  # (response, frequency, excitation)
+    for c in rec:
+        f = c.x[idx[c.id]]
+        h = H[resp_x.index(lay.point_x(c.response)), :, exc_x.index(lay.point_x(c.excitation))]
+        pred.x[c.id] = f
+        pred.y[c.id] = np.interp(f, freqs, h)
+
+
+def _predict_time_histories(run: _Run, th: list[Channel], pred: Prediction) -> None:
+    ds = run.passby()
+    for c in th:
+        pred.t[c.id] = ds.time.values
+        pred.y[c.id] = model_time_history(ds, c, run.system.layout)
+
+
+def _predict_settlement(run: _Run, st: list[Channel], pred: Prediction) -> None:
+    """The model's settlement law: the stress-based one from the pass-by's stresses (3D), the
+    threshold law's loop otherwise; nothing where the fidelity leaves settlement out."""
+    if not run.fidelity.settlement:
+        return
+    if run.entry.settlement_law == "stress_based":
+        traffic = np.unique(np.concatenate([[0.0], *[c.x for c in st]]))
+        sds = settlement_3d(run.site, run.passby(), run.system.solid.tmesh, traffic)
+    else:
+        mgt = max(float(c.x[-1]) for c in st)
+        sds = accumulate_settlement(run.site.replace(**SETTLEMENT_FIDELITY), mgt, model=run.model)
+    for c in st:
+        pred.x[c.id] = c.x
+        pred.y[c.id] = sds.settlement.sel(sleeper=c.sleeper).interp(traffic_mgt=c.x).values
+
+
+# how each channel kind is predicted (params/channels.py: one entry per kind), in the kinds' order
+PREDICTORS = {"receptance": _predict_receptances, "time_history": _predict_time_histories,
+              "settlement": _predict_settlement}
+
+
 def predict(site: Site, bundle: Bundle, fidelity: Fidelity = Fidelity(), model: str = "2d") -> Prediction:
-    """The channels' predictions. The 3D model (mesh solid3d.mesh_size_m) runs
-    at its own time step (``solid3d.time_step_s``), at most ``solid3d.receptance_points``
-    frequencies per receptance channel, and predicts settlement with the stress-based model
-    from the same pass-by."""
-    site = site_for_bundle(site, bundle)
-    system = assemble(site, model)
-    lay = system.layout
+    """The channels' predictions, kind by kind (PREDICTORS). The 3D model (mesh
+    solid3d.mesh_size_m) runs at its own time step (``solid3d.time_step_s``), at most
+    ``solid3d.receptance_points`` frequencies per receptance channel, and predicts settlement
+    with the stress-based model from the same pass-by."""
+    run = _Run(site_for_bundle(site, bundle), model, fidelity, bundle)
     pred = Prediction()
-    entry = model_entry(model)
-
-    rec = bundle.of_kind("receptance")
-    if rec:
-        n = system.n_dof
-        exc_x = sorted({lay.point_x(c.excitation) for c in rec})
-        resp_x = sorted({lay.point_x(c.response) for c in rec})
-        max_n = fidelity.max_frequencies
-        if entry.receptance_limit is not None:
-            max_n = min(max_n, entry.receptance_limit(site))
-        idx = {c.id: receptance_frequencies(c, max_n) for c in rec}
-        freqs = np.unique(np.concatenate([c.x[idx[c.id]] for c in rec]))
-        forces = system.rail.shape_matrix(exc_x, n).T.toarray()  # one column per excitation point
-        obs = system.rail.shape_matrix(resp_x, n)
-        H = np.abs(harmonic_response(system, freqs, forces, obs))  # (response, frequency, excitation)
-        for c in rec:
-            f = c.x[idx[c.id]]
-            h = H[resp_x.index(lay.point_x(c.response)), :, exc_x.index(lay.point_x(c.excitation))]
-            pred.x[c.id] = f
-            pred.y[c.id] = np.interp(f, freqs, h)
-
-    th = bundle.of_kind("time_history")
-    st = bundle.of_kind("settlement") if fidelity.settlement else []
-    ds = None
-    stress_based = entry.settlement_law == "stress_based"  # from the same pass-by's stresses
-    if th or (st and stress_based):
-        # the whole span: near the transition the track still responds while the wheels run
-        # on the slab, and the data's window is unknown
-        points = tuple(sorted({float(c.location["x_m"]) for c in th if "x_m" in c.location}))
-        ds = simulate_passby(site, model, system=system, dt=None if entry.own_time_step else fidelity.dt,
-                             rail_points=points)
-        for c in th:
-            pred.t[c.id] = ds.time.values
-            pred.y[c.id] = model_time_history(ds, c, lay)
-
-    if st:
-        if stress_based:
-            traffic = np.unique(np.concatenate([[0.0], *[c.x for c in st]]))
-            sds = settlement_3d(site, ds, system.solid.tmesh, traffic)
-        else:
-            mgt = max(float(c.x[-1]) for c in st)
-            sds = accumulate_settlement(site.replace(**SETTLEMENT_FIDELITY), mgt, model=model)
-        for c in st:
-            pred.x[c.id] = c.x
-            pred.y[c.id] = sds.settlement.sel(sleeper=c.sleeper).interp(traffic_mgt=c.x).values
+    for kind, predict_kind in PREDICTORS.items():
+        channels = bundle.of_kind(kind)
+        if channels:
+            predict_kind(run, channels, pred)
     return pred
 
 

@@ -4,7 +4,8 @@ A bundle's channel has one of these kinds (``../shared/spec/measurements.md``). 
 what its CSV holds, how a model predicts it, how it is compared and what the reports call it;
 the layers above ask the entry's properties rather than test the kind's name. The behaviour a
 layer owns for a kind (the bundle reader's checks, the metric) sits in that layer, in a table
-keyed by the kind (``measurements.bundle.MANIFEST_READERS``, ``compare.metrics.CHANNEL_ERRORS``),
+keyed by the kind (``measurements.bundle.MANIFEST_READERS``, ``compare.predict.PREDICTORS``,
+``compare.metrics.CHANNEL_ERRORS``),
 and ``tests/test_channels.py`` checks that every kind here has its entry in each.
 
 This module imports no other tz3d code.

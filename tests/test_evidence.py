@@ -327,3 +327,30 @@ def test_a_kind_keeps_its_refinement_of_most_evidence_not_of_least_misfit():
     alone = [make("support_stiffness_variation", edge.per_channel, "sleepers 1-1")]  # no other refinement: kept
     choose_refinements(base, alone)
     assert alone[0].location == "sleepers 1-1"
+
+
+def test_a_site_that_does_not_match_the_data_is_named_by_its_factors_at_the_bounds():
+    """The baseline nuisance of the 3D-form no-effect record none-d2 (docs/acceptance/
+    2026-12-24-3d-form): four factors at the bounds, the others inside. The diagnosis names
+    exactly those four in its JSON and its report; a baseline inside its bounds gets no warning."""
+    from tz3d.compare.diagnose import Diagnosis, Fit
+    from tz3d.reports.diagnosis_report import at_bounds_sentence
+
+    recorded = {"ballasted.ballast_damping_ns_per_m": 0.765, "ballasted.rail_pad_damping_ns_per_m": 1.5,
+                "ballasted.rail_pad_stiffness_n_per_m": 0.65, "ballasted.subgrade_stiffness_n_per_m": 0.958,
+                "slab.foundation_bed_modulus_n_per_m3": 0.6500001, "slab.foundation_damping_ns_per_m2": 1.4999,
+                "ballasted.ballast_mass_kg": 1.098}
+    base = Fit("baseline", {}, 1.0, {"a": 1.0}, recorded, len(recorded), 0, 0.0, J_data=1.0)
+    diag = Diagnosis(base, [], 1, 0.0, None)
+    assert diag.at_bounds == {"ballasted.rail_pad_damping_ns_per_m": "upper",
+                              "ballasted.rail_pad_stiffness_n_per_m": "lower",
+                              "slab.foundation_bed_modulus_n_per_m3": "lower",
+                              "slab.foundation_damping_ns_per_m2": "upper"}
+    assert diag.to_json()["nuisance_at_bounds"] == diag.at_bounds
+    words = at_bounds_sentence(diag)
+    assert "does not match these data" in words and "tz3d calibrate" in words
+    assert all(k in words for k in diag.at_bounds) and "ballast_mass_kg" not in words
+
+    inside = Fit("baseline", {}, 1.0, {"a": 1.0}, {k: 1.2 for k in recorded}, len(recorded), 0, 0.0, J_data=1.0)
+    quiet = Diagnosis(inside, [], 1, 0.0, None)
+    assert quiet.at_bounds == {} and at_bounds_sentence(quiet) == ""

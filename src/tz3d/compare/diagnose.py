@@ -73,6 +73,8 @@ SPREAD_EVIDENCE = {
 }
 NOISE_FLOOR = ev.NOISE_FLOOR
 MAX_EFFECTS = 3  # forward selection stops after this many effects
+# a baseline nuisance factor within this share (in ln factor) of NUISANCE_BOUNDS sits at its bound
+AT_BOUND_SHARE = 0.02
 DIAGNOSIS_FIDELITY = Fidelity(dt=2e-3, max_frequencies=80, settlement=False)
 
 
@@ -126,6 +128,23 @@ class _NuisanceResidual:
         r = np.concatenate([self.obj.residual(Nuisance(self.keys, v).apply(self.site)), prior_residual(v)])
         self._last = (np.array(v, dtype=float, copy=True), r.copy())
         return r
+
+
+def factors_at_bounds(factors: dict[str, float]) -> dict[str, str]:
+    """The nuisance factors that sit at a bound of NUISANCE_BOUNDS ("lower" or "upper"):
+    the data ask more of them than an uncertain nominal value allows, so the site's nominal
+    values do not match these data and the residual model-form error is what effects then
+    compete with (docs/diagnosis.md, "A site that does not match the data")."""
+    lo, hi = (math.log(b) for b in NUISANCE_BOUNDS)
+    tol = AT_BOUND_SHARE * (hi - lo)
+    out = {}
+    for k, v in factors.items():
+        x = math.log(v)
+        if x <= lo + tol:
+            out[k] = "lower"
+        elif x >= hi - tol:
+            out[k] = "upper"
+    return out
 
 
 def fit_baseline(site: Site, obj: Objective, client=None) -> tuple[Nuisance, Fit, np.ndarray]:
@@ -682,6 +701,11 @@ class Diagnosis:
         return chain
 
     @property
+    def at_bounds(self) -> dict[str, str]:
+        """The baseline's nuisance factors at their bounds (factors_at_bounds)."""
+        return factors_at_bounds(self.baseline.nuisance)
+
+    @property
     def hints(self) -> list[Fit]:
         """Below significance but worth a look (Fit.hint); never applied."""
         return [f for f in self.fits if f.hint and not f.significant]
@@ -697,6 +721,7 @@ class Diagnosis:
                 "hints": [{"kind": f.kind, "location": f.location, "parameters": f.parameters, "evidence": f.evidence,
                            "channel": f.best_share[0], "share": f.best_share[1]} for f in self.hints],
                 "unexplained": self.unexplained,
+                "nuisance_at_bounds": self.at_bounds,
                 "unexplained_levels": self.unexplained_levels,
                 "discrepancy_levels": self.discrepancy,
                 "baseline": asdict(self.baseline),
@@ -750,6 +775,10 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
             base.error = math.sqrt(base.J_data / obj.n_channels)
             log(f"diagnose: baseline error {base.error:.2f} (noise units) after {base.evaluations} runs, "
                 f"{base.wall_time_s:.0f} s")
+            if at := factors_at_bounds(base.nuisance):
+                log(f"diagnose: warning: {len(at)} nuisance factor(s) at their bounds {NUISANCE_BOUNDS} "
+                    f"({', '.join(f'{k} {b}' for k, b in at.items())}): the site does not match these data; "
+                    "calibrate it first (tz3d calibrate)")
         todo = tuple(k for k in kinds if k not in kept)
         new = dict(zip(todo, fit_kinds(todo, site, bundle, nuis, jac, fidelity, client), strict=True))
         for f in new.values():

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from tz3d.compare.diagnose import MIN_EVIDENCE as min_evidence
 from tz3d.compare.diagnose import SPREAD_EVIDENCE, spread_threshold
+from tz3d.compare.objective import NUISANCE_BOUNDS
 from tz3d.fe3d.model import COUNTERPARTS_3D
 from tz3d.params.contract import get, kinds
 from tz3d.reports.compare_report import provenance
@@ -159,6 +160,22 @@ def undecided_sentence(u: dict) -> str:
     return text
 
 
+def at_bounds_sentence(diag) -> str:
+    """The warning that the site does not match the data (Diagnosis.at_bounds), or nothing."""
+    at = diag.at_bounds
+    if not at:
+        return ""
+    names = ", ".join(f"{html.escape(k)} ({'lowest' if b == 'lower' else 'highest'})" for k, b in at.items())
+    lo, hi = NUISANCE_BOUNDS
+    return (f"<p><b>The site does not match these data.</b> {len(at)} of the baseline's nuisance factors sit at "
+            f"the bound of what an uncertain nominal value may be (x {lo:g}-{hi:g}): {names}. The model-form error "
+            "that remains is what every effect competes with, so small effects may hide in it and a global kind "
+            "may shave it. Calibrate the site on these data first (<code>tz3d calibrate</code>), or check the "
+            "site file's values for these parameters, then diagnose again. A factor of the ballasted track at "
+            "its bound can also be a missing effect's doing (under-sleeper pads, in series with the ballast, "
+            "pull its stiffness down).</p>")
+
+
 def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "diagnosis.json", diag.to_json() if d3 is None else d3.to_json())
@@ -189,6 +206,7 @@ def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> No
         "is below significance: the data hold it in too few channels to claim it. A sensor at the neighbouring "
         "sleepers, or a second pass-by, would decide.</p>" for f in diag.hints)
 
+    words += at_bounds_sentence(diag)
     nuis = "".join(f"<tr><td>{html.escape(k)}</td><td>{v:.3f}</td></tr>" for k, v in diag.baseline.nuisance.items())
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>diagnosis</title>
 <style>body{{font-family:sans-serif;max-width:1100px;margin:2em auto}}table{{border-collapse:collapse}}

@@ -159,3 +159,25 @@ def test_calibrate_lowers_the_receptance_error(tmp_path):
 
             lo, hi = TABLE4_BOUNDS[key.split(".")[1]]
             assert lo * (1 - 1e-9) <= value <= hi * (1 + 1e-9)
+
+
+def test_calibrate_only_fits_the_parameters_named(tmp_path):
+    """--only slab: the slab's four parameters move, the ballasted track keeps the site's values;
+    a name outside the list is refused with the allowed ones."""
+    from tz3d.workflows.compare import calibrate
+
+    chans = [c for c in default_channels() if c.kind == "receptance"]
+    path = synthesize(default_site(), [], tmp_path / "rec", noise=0.02, seed=5, channels=chans,
+                      parameter_spread=0.4)
+    site = default_site()
+    new, summary = calibrate(site, path, tmp_path / "cal", max_evaluations=40, only=("slab",))
+    assert sorted(summary["parameters"]) == ["slab.foundation_bed_modulus_n_per_m3", "slab.foundation_damping_ns_per_m2",
+                                             "slab.rail_pad_damping_ns_per_m", "slab.rail_pad_stiffness_n_per_m"]
+    assert new.ballasted == site.ballasted and new.slab != site.slab
+    assert summary["objective_after"] < summary["objective_before"]
+    with pytest.raises(ValueError, match="unknown parameter.*ballasted.rail_pad_stiffness_n_per_m"):
+        calibrate(site, path, tmp_path / "bad", only=("ballast.k",))
+    assert main(["calibrate", "--data", str(path), "--out", str(tmp_path / "cli"), "--max-evaluations", "10",
+                 "--only", "slab.rail_pad_stiffness_n_per_m", "--quiet"]) == 0
+    assert list(json.loads((tmp_path / "cli" / "calibration.json").read_text())["parameters"]) == [
+        "slab.rail_pad_stiffness_n_per_m"]

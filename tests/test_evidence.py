@@ -350,6 +350,11 @@ def test_a_site_that_does_not_match_the_data_is_named_by_its_factors_at_the_boun
     words = at_bounds_sentence(diag)
     assert "does not match these data" in words and "tz3d calibrate" in words
     assert all(k in words for k in diag.at_bounds) and "ballast_mass_kg" not in words
+    assert "next to the transition" in words  # slab factors among them
+
+    pads = Fit("baseline", {}, 1.0, {"a": 1.0}, {"ballasted.ballast_stiffness_n_per_m": 0.65}, 1, 0, 0.0, J_data=1.0)
+    words = at_bounds_sentence(Diagnosis(pads, [], 1, 0.0, None))
+    assert "ballast_stiffness_n_per_m (lowest)" in words and "next to the transition" not in words
 
     inside = Fit("baseline", {}, 1.0, {"a": 1.0}, {k: 1.2 for k in recorded}, len(recorded), 0, 0.0, J_data=1.0)
     quiet = Diagnosis(inside, [], 1, 0.0, None)

@@ -261,7 +261,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
                       + ("the data demand it (the intervals do not overlap)" if inv["demanded_by_data"] else
                          "the data do not demand it (the intervals overlap) even with the layers above tied"))
         return 0
-    _new, summary = calibrate(site, args.data, Path(args.out), max_evaluations=args.max_evaluations)
+    _new, summary = calibrate(site, args.data, Path(args.out), max_evaluations=args.max_evaluations,
+                              only=None if args.only is None else tuple(args.only))
     log(args, f"receptance error {summary['objective_before']:.3g} -> {summary['objective_after']:.3g} in "
               f"{summary['evaluations']} runs -> {args.out}/calibrated_site.toml")
     return 0
@@ -532,6 +533,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="3D: the fitted band [Hz], from 0.1 to 5000 (default: from 20 Hz up to what the mesh resolves, "
                         "at most 500; a band given is fitted as given, beyond the mesh if it says so; data from a "
                         "model may start lower)")
+    p.add_argument("--only", nargs="+", default=None, metavar="NAME",
+                   help="2D: fit only these parameters (section.key, e.g. slab.rail_pad_stiffness_n_per_m) or "
+                        "sections (ballasted, slab); the others keep the site's values")
     commands["calibrate"] = cmd_calibrate
 
     p = sub.add_parser("effects", help="list the physical effects (tz-effects/1)")

@@ -133,7 +133,7 @@ class _NuisanceResidual:
 def factors_at_bounds(factors: dict[str, float]) -> dict[str, str]:
     """The nuisance factors that sit at a bound of NUISANCE_BOUNDS ("lower" or "upper"):
     the data ask more of them than an uncertain nominal value allows, so the site's nominal
-    values do not match these data and the residual model-form error is what effects then
+    values do not match these data, and the model-form error left is what effects then
     compete with (docs/diagnosis.md, "A site that does not match the data")."""
     lo, hi = (math.log(b) for b in NUISANCE_BOUNDS)
     tol = AT_BOUND_SHARE * (hi - lo)
@@ -777,8 +777,8 @@ def diagnose(site: Site, bundle: Bundle | str, *, kinds: tuple[str, ...] | None 
                 f"{base.wall_time_s:.0f} s")
             if at := factors_at_bounds(base.nuisance):
                 log(f"diagnose: warning: {len(at)} nuisance factor(s) at their bounds {NUISANCE_BOUNDS} "
-                    f"({', '.join(f'{k} {b}' for k, b in at.items())}): the site does not match these data; "
-                    "calibrate it first (tz3d calibrate)")
+                    f"({', '.join(f'{k} {b}' for k, b in at.items())}): the site does not match these data "
+                    "(docs/diagnosis.md, 'A site that does not match the data')")
         todo = tuple(k for k in kinds if k not in kept)
         new = dict(zip(todo, fit_kinds(todo, site, bundle, nuis, jac, fidelity, client), strict=True))
         for f in new.values():

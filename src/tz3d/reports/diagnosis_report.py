@@ -167,13 +167,17 @@ def at_bounds_sentence(diag) -> str:
         return ""
     names = ", ".join(f"{html.escape(k)} ({'lowest' if b == 'lower' else 'highest'})" for k, b in at.items())
     lo, hi = NUISANCE_BOUNDS
+    slab = [k for k in at if k.startswith("slab.")]
+    near = (" Where they are the slab's, a fit next to the transition (the first sleepers, a dip over the slab) "
+            "may shave that mismatch rather than show an effect." if slab else "")
     return (f"<p><b>The site does not match these data.</b> {len(at)} of the baseline's nuisance factors sit at "
             f"the bound of what an uncertain nominal value may be (x {lo:g}-{hi:g}): {names}. The model-form error "
-            "that remains is what every effect competes with, so small effects may hide in it and a global kind "
-            "may shave it. Calibrate the site on these data first (<code>tz3d calibrate</code>), or check the "
-            "site file's values for these parameters, then diagnose again. A factor of the ballasted track at "
-            "its bound can also be a missing effect's doing (under-sleeper pads, in series with the ballast, "
-            "pull its stiffness down).</p>")
+            f"that remains is what every effect competes with, so small effects may hide in it and a global kind "
+            f"may shave it.{near} Check the site file's values for these parameters. A calibration on these data "
+            "(<code>tz3d calibrate</code>, <code>--only slab</code> for the slab's) lowers the baseline error but "
+            "leaves the mismatch's form: on data of the 3D model it made a no-effect bundle's false positive "
+            "stronger (docs/diagnosis.md). A factor of the ballasted track at its bound can also be a missing "
+            "effect's doing (under-sleeper pads, in series with the ballast, pull its stiffness down).</p>")
 
 
 def write_diagnosis(diag, bundle, out: Path, site_name: str = "", d3=None) -> None:

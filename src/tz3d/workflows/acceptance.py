@@ -293,6 +293,20 @@ DECIDING_MEASUREMENT = (
     with_hammer_test(_case(REFINEMENT_CHOICE, "soft-r3"), 13),
     with_hammer_test(Case("none-x1", (), 1201, form="timoshenko"), 11),
 )
+# Issue 32, items 6 and 7 (2026-12-25): data of the 3D model again, fresh seeds, diagnosed with
+# today's rules (nothing changed in them since REFINEMENT_CHOICE and DECIDING_MEASUREMENT but
+# the at-bounds warning, which selects nothing). Frozen before any of it was diagnosed. A
+# protocol that calibrates first (``tz3d calibrate``, all parameters or the slab's alone) was
+# tried on the seen none-d2 before and dropped: it raised that null's false positive
+# (docs/diagnosis.md, "Calibrating first on data of the 3D model"), so this set runs without it.
+# Sensors at sleepers 2, 5, 11, 20.
+THREED_FORM_3 = (
+    Case("none-c1", (), 1301, COARSE_3D, form="3d"),
+    Case("soft-c3", (_e("support_stiffness_variation", sleepers=(9, 10, 11), factor=0.5),), 1303, COARSE_3D,
+         form="3d"),
+    Case("wedge-c4", (_e("stiffness_transition_wedge", factor=2.5, length_m=3.6),), 1304, COARSE_3D, form="3d"),
+    Case("void-c5", (_e("voided_sleepers", sleepers=(20,), gaps_m=(0.0015,)),), 1305, COARSE_3D, form="3d"),
+)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

@@ -103,9 +103,12 @@ def receptance_objective(site: Site, bundle: Bundle) -> float:
     return total
 
 
-def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: int = 400) -> tuple[Site, dict]:
+def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: int = 400,
+              only: tuple[str, ...] | None = None) -> tuple[Site, dict]:
     """The source's procedure: Nelder-Mead in the bounds of its Table 4 (ballasted track), and
-    the slab's pad and foundation within a factor 5, on the receptance error."""
+    the slab's pad and foundation within a factor 5, on the receptance error. ``only``: the
+    parameters fitted ("section.key" of that list, or a section's name for all of its ones);
+    the others keep the site's values."""
     import dataclasses
 
     from scipy.optimize import minimize
@@ -121,6 +124,13 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
                     "foundation_bed_modulus_n_per_m3", "foundation_damping_ns_per_m2"):
             v = getattr(site.slab, key)
             params.append(("slab", key, v / 5, v * 5))
+    if only is not None:
+        names = [f"{s}.{k}" for s, k, *_ in params]
+        unknown = [n for n in only if n not in names and n not in {s for s, *_ in params}]
+        if unknown:
+            raise ValueError(f"calibrate --only: unknown parameter(s) {unknown}; allowed: {', '.join(names)}, or a "
+                             "section (ballasted, slab)")
+        params = [p for p, n in zip(params, names, strict=True) if n in only or p[0] in only]
     x0 = np.array([math.log(max(getattr(getattr(site, s), k), lo)) for s, k, lo, _ in params])
     bounds = [(math.log(lo), math.log(hi)) for *_, lo, hi in params]
 

@@ -621,6 +621,7 @@ MEASURED = (
     MeasuredSet("SECOND_EFFECTS", SECOND_EFFECTS, "2026-12-24-second", "2de80de", True),
     MeasuredSet("REFINEMENT_CHOICE", REFINEMENT_CHOICE, "2026-12-24-refinement", "59643e9", True),
     MeasuredSet("DECIDING_MEASUREMENT", DECIDING_MEASUREMENT, "2026-12-24-deciding", "c0e9987", True),
+    MeasuredSet("THREED_FORM_3", THREED_FORM_3, "2026-12-25-3d-form-3", "55db52a", True),
 )
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 

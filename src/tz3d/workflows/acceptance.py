@@ -307,6 +307,11 @@ THREED_FORM_3 = (
     Case("wedge-c4", (_e("stiffness_transition_wedge", factor=2.5, length_m=3.6),), 1304, COARSE_3D, form="3d"),
     Case("void-c5", (_e("voided_sleepers", sleepers=(20,), gaps_m=(0.0015,)),), 1305, COARSE_3D, form="3d"),
 )
+# Issue 32, items 2 and 7 (2026-12-25): the measurement that decides, on data of the 3D model.
+# THREED_FORM_3's void-c5 came out as a spot over 19-20, undecided against the void at 20
+# (separation 0.57), and decide.py named a hammer test over sleeper 20 (forecast 8.9). The same
+# bundle, value for value, with that hammer test; frozen before it was diagnosed, no rule changed.
+DECIDING_3D = (with_hammer_test(_case(THREED_FORM_3, "void-c5"), 20),)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

@@ -126,11 +126,14 @@ def calibrate(site: Site, bundle_path: str | Path, out: Path, max_evaluations: i
             params.append(("slab", key, v / 5, v * 5))
     if only is not None:
         names = [f"{s}.{k}" for s, k, *_ in params]
-        unknown = [n for n in only if n not in names and n not in {s for s, *_ in params}]
+        sections = sorted({s for s, *_ in params})  # the slab's only when the bundle has a slab receptance
+        unknown = [n for n in only if n not in names and n not in sections]
         if unknown:
-            raise ValueError(f"calibrate --only: unknown parameter(s) {unknown}; allowed: {', '.join(names)}, or a "
-                             "section (ballasted, slab)")
+            raise ValueError(f"calibrate --only: unknown parameter(s) {unknown} for {bundle.path}; allowed: "
+                             f"{', '.join(names)}, or a section ({', '.join(sections)})")
         params = [p for p, n in zip(params, names, strict=True) if n in only or p[0] in only]
+        if not params:
+            raise ValueError(f"calibrate --only: no parameter selected; allowed: {', '.join(names)}")
     x0 = np.array([math.log(max(getattr(getattr(site, s), k), lo)) for s, k, lo, _ in params])
     bounds = [(math.log(lo), math.log(hi)) for *_, lo, hi in params]
 

@@ -627,6 +627,7 @@ MEASURED = (
     MeasuredSet("REFINEMENT_CHOICE", REFINEMENT_CHOICE, "2026-12-24-refinement", "59643e9", True),
     MeasuredSet("DECIDING_MEASUREMENT", DECIDING_MEASUREMENT, "2026-12-24-deciding", "c0e9987", True),
     MeasuredSet("THREED_FORM_3", THREED_FORM_3, "2026-12-25-3d-form-3", "55db52a", True),
+    MeasuredSet("DECIDING_3D", DECIDING_3D, "2026-12-25-deciding-3d", "e118f89", True),
 )
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 

@@ -26,8 +26,14 @@ def profile(site, model: str) -> tuple[float, dict[int, float]]:
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mesh-size", type=float, default=0.6)
+    ap.add_argument("--bed-factor", type=float, default=1.0)
+    ap.add_argument("--2d-only", dest="only_2d", action="store_true")
     args = ap.parse_args()
     site = default_site()
-    for model, s in (("2d", site), ("3d", site.replace(solid3d={"mesh_size_m": args.mesh_size}))):
+    bed = {"foundation_bed_modulus_n_per_m3": args.bed_factor * site.slab.foundation_bed_modulus_n_per_m3}
+    runs = [("2d", site.replace(slab=bed))]
+    if not args.only_2d:
+        runs.append(("3d", site.replace(solid3d={"mesh_size_m": args.mesh_size})))
+    for model, s in runs:
         far, rel = profile(s, model)
         print(f"{model}: far field {far * 1e3:.3f} mm; " + ", ".join(f"{k}: {v:.3f}" for k, v in rel.items()))

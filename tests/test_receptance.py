@@ -55,3 +55,21 @@ def test_transfer_receptance_in_a_bundle_is_the_models(site, tmp_path):
     assert "railseat_s28" in ds.response.values
     np.testing.assert_allclose(ds.receptance_magnitude.sel(response="cross_railseat"),
                                compute_receptance(site, 25).receptance_magnitude.sel(response="cross_railseat"))
+
+
+def test_slab_soil_mass_is_inertia_only(site):
+    """slab.foundation_mass_kg_per_m moves with the base slab without weighing on its bed: the
+    static state stays the massless bed's, and the slab's first resonance falls as
+    sqrt(m / (m + m_f)) of the slab's own mass per metre (top blocks and base slab)."""
+    from tz3d.simulate import compute_static
+
+    s = site.slab
+    m_slab = s.top_block_mass_per_length_kg_per_m + s.base_slab_mass_per_length_kg_per_m
+    heavy = site.replace(slab={"foundation_mass_kg_per_m": 3 * m_slab})
+    w0 = compute_static(site)["static_sleeper_displacement"].values
+    w1 = compute_static(heavy)["static_sleeper_displacement"].values
+    np.testing.assert_allclose(w1, w0, rtol=1e-9, atol=1e-12)
+    f = np.arange(5.0, 40.0, 0.25)
+    peak = [receptance_peaks(f, compute_receptance(x, -16, freqs=f).receptance_magnitude.sel(response="point").values)[0]
+            for x in (site, heavy)]
+    assert 0.4 < peak[1] / peak[0] < 0.6, peak  # sqrt(1/4) = 0.5, the rail and pads aside

@@ -99,6 +99,8 @@ PROPERTIES: tuple[Property, ...] = (
     Property("2d", "base", "m", "kg/m", "base-slab beam element", "slab", "base-slab mass per length"),
     Property("2d", "bed", "k_f", "N/m^3", "base-slab node", "slab", "foundation (Winkler) bed modulus"),
     Property("2d", "bed", "c_f", "N s/m^2", "base-slab node", "slab", "foundation damping per length"),
+    Property("2d", "bed", "m_f", "kg/m", "base-slab node", "slab",
+             "soil mass moving with the base slab per length (inertia only)"),
     Property("3d", "elements", "modulus_factor", "-", "hexahedron", "under_sleeper",
              "factor on the element's Young's modulus (every layer; the slab's concrete too)"),
     Property("3d", "contact", "k", "N/m", "sleeper-bottom node", "under_sleeper", "contact normal stiffness"),

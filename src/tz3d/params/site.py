@@ -78,6 +78,11 @@ class Slab:
     base_slab_width_m: float = quantity(0.6, "m", "base slab width b", low=0, low_open=True)
     foundation_bed_modulus_n_per_m3: float = quantity(20e6, "N/m^3", "Winkler bed modulus (tuned value)", low=0, low_open=True)
     foundation_damping_ns_per_m2: float = quantity(10e3, "N s/m^2", "Winkler damping per metre of slab", low=0)
+    foundation_mass_kg_per_m: float = quantity(
+        0.0, "kg/m", "soil mass moving in phase with the base slab, per metre (inertia only, its weight is the "
+        "soil's own): the added mass of a lumped half-space model, which lets the bed be stiff enough for the "
+        "continuum's static support and still resonate as low as the slab receptance does; 0 = the source's "
+        "massless Winkler bed (docs/model2d.md, 'The slab's foundation')", low=0)
 
 
 @dataclass(frozen=True)
@@ -336,5 +341,5 @@ NUISANCE = (
     ("ballasted", "subgrade_damping_ns_per_m"), ("ballasted", "shear_stiffness_n_per_m"),
     ("ballasted", "shear_damping_ns_per_m"), ("slab", "rail_pad_stiffness_n_per_m"),
     ("slab", "rail_pad_damping_ns_per_m"), ("slab", "foundation_bed_modulus_n_per_m3"),
-    ("slab", "foundation_damping_ns_per_m2"),
+    ("slab", "foundation_damping_ns_per_m2"), ("slab", "foundation_mass_kg_per_m"),
 )

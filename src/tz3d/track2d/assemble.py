@@ -7,7 +7,8 @@ the ballast mass (m_b); shear spring-damper (k_w, c_w) between adjacent ballast 
 subgrade spring-damper (k_sb, c_sb) to ground.
 
 Slab side (3MB): rail pads at the rail seats onto non-interacting top-block beams, block pads
-node by node onto a continuous base-slab beam, and a Winkler bed under the base slab.
+node by node onto a continuous base-slab beam, and a Winkler bed under the base slab
+(optionally with a soil mass moving with it, slab.foundation_mass_kg_per_m).
 The rail ends sit at midspan; by default their slope is fixed (symmetry: an infinite
 periodic track under gravity), optionally their deflection too (``rail_end_condition``).
 """
@@ -65,7 +66,8 @@ def properties_2d(site: Site) -> Track2D:
                   "m": full(n_base, slab.base_slab_mass_per_length_kg_per_m)},
                  -site.layout.slab_length_m + (np.arange(n_base) + 0.5) * h),
         "bed": ({"k_f": full(n_base + 1 if nr else 0, slab.foundation_bed_modulus_n_per_m3),
-                 "c_f": full(n_base + 1 if nr else 0, slab.foundation_damping_ns_per_m2)},
+                 "c_f": full(n_base + 1 if nr else 0, slab.foundation_damping_ns_per_m2),
+                 "m_f": full(n_base + 1 if nr else 0, slab.foundation_mass_kg_per_m)},
                 -site.layout.slab_length_m + np.arange(n_base + 1 if nr else 0) * h),
     })
     for e in site.effects:  # each kind changes the tables as its entry says
@@ -165,6 +167,8 @@ def _slab_side(t: Triplets, rw: np.ndarray, lay, props: Track2D, h: float, width
     trib[[0, -1]] = h / 2
     t.spring(base[:, 0], np.full(slab_nodes.size, -1), props.bed["k_f"] * widths.base_slab_width_m * trib,
              props.bed["c_f"] * trib)
+    if props.bed["m_f"].any():  # the soil moving with the slab: inertia, not weight (its own soil carries that)
+        t.mass(base[:, 0], props.bed["m_f"] * trib, 0.0)
     top = _continuous_top_slab if continuous else _top_blocks
     block_w_at_node = top(t, base[:, 0], blocks, el_per_block, h, widths.top_block_width_m)
     seat_nodes = lay.node_at(lay.sleeper_x[lay.sleeper < 0])

@@ -70,6 +70,9 @@ class Case:
     # sleepers over which a hammer test (synth.hammer_test) was measured later: the bundle of the
     # same seed without them, value for value, plus those receptances (synthesize(added=...))
     hammer_tests: tuple[int, ...] = ()
+    # a site file (repository path) whose values the diagnosis fits with, over the generating
+    # site: what a user who derived part of the 2D model elsewhere would diagnose with
+    fit_config: str = ""
 
 
 def _e(kind: str, **p) -> tuple[str, dict]:
@@ -312,6 +315,21 @@ THREED_FORM_3 = (
 # (separation 0.57), and decide.py named a hammer test over sleeper 20 (forecast 8.9). The same
 # bundle, value for value, with that hammer test; frozen before it was diagnosed, no rule changed.
 DECIDING_3D = (with_hammer_test(_case(THREED_FORM_3, "void-c5"), 20),)
+# Issue 32, items 6 and 7 (2026-12-25): data of the 3D model, diagnosed with the 2D slab derived
+# from the 3D model (examples/sites/slab_from_3d.toml, scripts/slab_foundation_from_3d.py at the
+# 3D model's default 0.3 m mesh; the bundles are made at 0.6 m). The form difference behind
+# THREED_FORM_3's fits next to the transition is the 2D slab's Winkler bed (docs/model3d.md,
+# "Next to the transition"); this set measures the diagnosis with it removed. Fresh seeds,
+# chosen and frozen before any was diagnosed; the diagnosis's rules as in THREED_FORM_3.
+SLAB_FROM_3D = "examples/sites/slab_from_3d.toml"
+THREED_FORM_4 = tuple(dataclasses.replace(c, fit_config=SLAB_FROM_3D) for c in (
+    Case("none-e1", (), 1401, COARSE_3D, form="3d"),
+    Case("none-e2", (), 1402, COARSE_3D, form="3d"),
+    Case("soft-e3", (_e("support_stiffness_variation", sleepers=(2, 3, 4), factor=0.5),), 1403, COARSE_3D, form="3d"),
+    Case("hard-e4", (_e("support_stiffness_variation", sleepers=(4, 5, 6), factor=2.5),), 1404, COARSE_3D, form="3d"),
+    Case("void-e5", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),), 1405, COARSE_3D, form="3d"),
+    Case("wedge-e6", (_e("stiffness_transition_wedge", factor=2.5, length_m=3.6),), 1406, COARSE_3D, form="3d"),
+))
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -416,9 +434,21 @@ def case_bundle(case: Case, folder: Path) -> tuple:
     return site, path
 
 
+def fit_site(case: Case, site):
+    """The site the case's diagnosis fits with: the generating ``site`` with the values of the
+    case's ``fit_config`` file (a partial site file: only the keys it sets) over it."""
+    if not case.fit_config:
+        return site
+    import tomllib
+
+    data = tomllib.loads((ACCEPTANCE_RECORDS.parents[1] / case.fit_config).read_text(encoding="utf-8"))
+    return site.replace(**{k: v for k, v in data.items() if isinstance(v, dict)})
+
+
 def run_case(case: Case, folder: Path) -> dict:
     """Make the case's bundle, diagnose it, apply the selection and score before and after."""
     site, path = case_bundle(case, folder)
+    site = fit_site(case, site)
     t0 = time.perf_counter()
     diag = diagnose(site, path, kinds=shipped_kinds())
     return case_record(case, site, path, diag, time.perf_counter() - t0)
@@ -432,6 +462,7 @@ def rejudge_case(case: Case, record: dict, folder: Path) -> dict:
     Jacobian seeds the later rounds). The record's ``wall_time_s`` becomes that of the first
     round as recorded plus today's judgement."""
     site0, path = case_bundle(case, folder)
+    site0 = fit_site(case, site0)
     t0 = time.perf_counter()
     bundle = read_bundle(path)
     site = site_for_bundle(site0, bundle)
@@ -486,6 +517,7 @@ def undecided_of_record(case: Case, record: dict, folder: Path) -> list[dict]:
     case's bundle (made again in ``folder`` if absent). Raises ValueError when the record's
     selection cannot be read back from its fits."""
     site0, path = case_bundle(case, folder)
+    site0 = fit_site(case, site0)
     bundle = read_bundle(path)
     site = site_for_bundle(site0, bundle)
     d = record["diagnosis"]

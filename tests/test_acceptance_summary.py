@@ -22,3 +22,15 @@ def test_case_classes():
     far = {c.name: c for c in next(m for m in MEASURED if m.name == "FAR_AND_FOREIGN").cases}
     assert [case_class(far[n]) for n in ("none-u1", "void-u1", "pads-u3", "void-u5+dip-u5")] == [
         "null", "single", "foreign", "two"]
+
+
+def test_a_case_fits_with_its_fit_config_over_the_generating_site():
+    from tz3d.params import default_site
+    from tz3d.workflows.acceptance import THREED_FORM_3, THREED_FORM_4, fit_site
+
+    site = default_site().replace(solid3d={"mesh_size_m": 0.6})
+    derived = fit_site(THREED_FORM_4[0], site)
+    assert derived.slab.foundation_mass_kg_per_m == 315.0
+    assert derived.slab.foundation_bed_modulus_n_per_m3 == 1.34e8
+    assert derived.solid3d.mesh_size_m == 0.6 and derived.ballasted == site.ballasted  # only the file's keys
+    assert fit_site(THREED_FORM_3[0], site) is site

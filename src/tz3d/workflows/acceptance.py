@@ -330,6 +330,10 @@ THREED_FORM_4 = tuple(dataclasses.replace(c, fit_config=SLAB_FROM_3D) for c in (
     Case("void-e5", (_e("voided_sleepers", sleepers=(11,), gaps_m=(0.0015,)),), 1405, COARSE_3D, form="3d"),
     Case("wedge-e6", (_e("stiffness_transition_wedge", factor=2.5, length_m=3.6),), 1406, COARSE_3D, form="3d"),
 ))
+# ... and its control: the same bundles, value for value, diagnosed with the default site (the
+# source's Winkler slab), as THREED_FORM_3 was. Defined after THREED_FORM_4 was frozen and before
+# either was diagnosed; no rule changed.
+THREED_FORM_4_SOURCE_SLAB = tuple(dataclasses.replace(c, fit_config="") for c in THREED_FORM_4)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 
@@ -691,8 +695,8 @@ def case_passed(record: dict) -> bool:
 def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCEPTANCE_RECORDS) -> dict:
     """Item 7's counts over every measured set whose records are present, per class and form
     (2d: the independent and Timoshenko forms; 3d; "+ hammer test" where the bundle holds one
-    the default sensors lack, Case.hammer_tests), with the wall times; each set judged by
-    today's judge."""
+    the default sensors lack, Case.hammer_tests; "fitted with" the site file the diagnosis fitted
+    with, Case.fit_config), with the wall times; each set judged by today's judge."""
     out: dict = {"sets": [], "classes": {}}
     for ms in sets:
         folder = Path(root) / ms.records
@@ -702,7 +706,8 @@ def measured_summary(sets: tuple[MeasuredSet, ...] = MEASURED, root: Path = ACCE
         out["sets"].append(ms.name)
         for case in ms.cases:
             rec = json.loads(recs[case.name].read_text())
-            form = ("3d" if case.form == "3d" else "2d") + (" + hammer test" if case.hammer_tests else "")
+            form = ("3d" if case.form == "3d" else "2d") + (" + hammer test" if case.hammer_tests else "") + \
+                (f", fitted with {Path(case.fit_config).stem}" if case.fit_config else "")
             entry = out["classes"].setdefault(case_class(case), {}).setdefault(form, {"n": 0, "passed": 0,
                                                                                        "times_s": [], "failed": []})
             entry["n"] += 1

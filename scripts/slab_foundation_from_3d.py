@@ -1,8 +1,8 @@
-"""The 2D slab's foundation derived from the 3D model (docs/model2d.md, 'The slab's foundation').
+"""The 2D slab's foundation fitted to the 3D model (docs/model3d.md, 'Next to the transition').
 
 The source's 2D slab rests on a massless Winkler bed. Tuned to the slab receptance's first
 resonance, that bed is about five times softer than the continuum under a passing train: the 2D
-slab's rail seats move 2.4-3.5 times the ballasted far field's peak, the 3D model's 1.03-1.15,
+slab's rail seats move 2.4-3.5 times the ballasted far field's peak, the 3D model's 1.0-1.15,
 and the first ballasted sleepers 1.54 / 1.20 / 1.06 times against 1.13 / 1.04 / 0.99. A soil
 mass moving with the base slab (slab.foundation_mass_kg_per_m: the added mass of a lumped
 half-space model) lets the bed be stiff and still resonate low. This script fits the bed

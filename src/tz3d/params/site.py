@@ -82,7 +82,7 @@ class Slab:
         0.0, "kg/m", "soil mass moving in phase with the base slab, per metre (inertia only, its weight is the "
         "soil's own): the added mass of a lumped half-space model, which lets the bed be stiff enough for the "
         "continuum's static support and still resonate as low as the slab receptance does; 0 = the source's "
-        "massless Winkler bed (docs/model2d.md, 'The slab's foundation')", low=0)
+        "massless Winkler bed (docs/assumptions.md, 'Slab side')", low=0)
 
 
 @dataclass(frozen=True)

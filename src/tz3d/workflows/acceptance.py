@@ -334,6 +334,10 @@ THREED_FORM_4 = tuple(dataclasses.replace(c, fit_config=SLAB_FROM_3D) for c in (
 # source's Winkler slab), as THREED_FORM_3 was. Defined after THREED_FORM_4 was frozen and before
 # either was diagnosed; no rule changed.
 THREED_FORM_4_SOURCE_SLAB = tuple(dataclasses.replace(c, fit_config="") for c in THREED_FORM_4)
+# THREED_FORM_4's void-e5 came out as a spot over 11-12, undecided against the void at 11
+# (separation 0.51), and decide.py named a hammer test over sleeper 11 (forecast 9.3). The same
+# bundle, value for value, with that hammer test; frozen before it was diagnosed, no rule changed.
+DECIDING_3D_2 = (with_hammer_test(_case(THREED_FORM_4, "void-e5"), 11),)
 THRESHOLD_FLOOR = 1.0  # the threshold never goes below the hint level
 THRESHOLD_STEP = 0.25  # ... and is the calibration nulls' largest statistic rounded up to this
 

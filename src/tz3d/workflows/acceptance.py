@@ -668,6 +668,10 @@ MEASURED = (
     MeasuredSet("DECIDING_MEASUREMENT", DECIDING_MEASUREMENT, "2026-12-24-deciding", "c0e9987", True),
     MeasuredSet("THREED_FORM_3", THREED_FORM_3, "2026-12-25-3d-form-3", "55db52a", True),
     MeasuredSet("DECIDING_3D", DECIDING_3D, "2026-12-25-deciding-3d", "e118f89", True),
+    MeasuredSet("THREED_FORM_4", THREED_FORM_4, "2026-12-25-3d-form-4", "5b9552b", True),
+    MeasuredSet("THREED_FORM_4_SOURCE_SLAB", THREED_FORM_4_SOURCE_SLAB, "2026-12-25-3d-form-4-source-slab", "7c91776",
+                True),
+    MeasuredSet("DECIDING_3D_2", DECIDING_3D_2, "2026-12-25-deciding-3d-2", "9761101", True),
 )
 ACCEPTANCE_RECORDS = Path(__file__).resolve().parents[3] / "docs" / "acceptance"
 

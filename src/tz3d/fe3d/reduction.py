@@ -16,10 +16,12 @@ These constraints are the columns of a selector E (n_S x n_e), so ``E^T V = [I 0
 2. the gravity load's static answer with the constraints held at zero, so that the static
    state (gravity, the contact state, the wheels standing) is exactly the full model's: every
    static load enters through E or is this vector;
-3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed) and
-   the seats' inertia vectors K_SS^-1 M_SS Psi_seat (the next moment of the static answer to
-   the pads' forces: the interior's inertia as the track moves under the wheels), with their
-   constraint values removed (phi - Psi E^T phi), so that the interface stays exact;
+3. ``n_modes`` low modes of the solid (K_SS phi = omega^2 M_SS phi, every contact closed), the
+   seats' inertia vectors K_SS^-1 M_SS Psi_seat (the next moment of the static answer to the
+   pads' forces: the interior's inertia as the track moves under the wheels) and their damping
+   vectors K_SS^-1 D_SS Psi_seat (the same for the damping the undamped modes miss: the
+   absorbing boundaries', ``damping_rest``), with their constraint values removed (phi - Psi
+   E^T phi), so that the interface stays exact;
 4. the a-posteriori check's vectors (``check_passby``): after each reduced pass-by the full
    model's residual at sampled steps (``residual_check``) gives the corrections the basis
    misses; while the estimate exceeds CHECK_TOLERANCE their leading singular vectors join the
@@ -163,8 +165,8 @@ def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray
 def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
                   progress=None) -> tuple[ReducedBasis, object]:
     """The basis of the module docstring for ``system`` (the full 3D model): static modes,
-    the gravity vector, ``n_modes`` low modes and (``inertia``) the seats' inertia vectors with
-    their constraint values removed; with the factor of K_SS (for the a-posteriori check's
+    the gravity vector, ``n_modes`` low modes and (``inertia``) the seats' inertia and damping
+    vectors with their constraint values removed; with the factor of K_SS (for the a-posteriori check's
     corrections)."""
     t0 = time.perf_counter()
     n = system.n_dof
@@ -195,11 +197,26 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
         order = np.argsort(lam)
         mode_hz = np.sqrt(np.maximum(lam[order], 0.0)) / (2 * np.pi)
         extra.append(phi[:, order])
-    if inertia:  # K_SS^-1 M_SS Psi_seat without its part along E
-        extra.append(lu.solve(along_E_removed(E, M_ss @ Psi[:, system.unilateral.size:])))
+    if inertia:  # K_SS^-1 M_SS Psi_seat and K_SS^-1 D_SS Psi_seat without their parts along E
+        seats = Psi[:, system.unilateral.size:]
+        extra.append(lu.solve(along_E_removed(E, M_ss @ seats)))
+        D = damping_rest(system, solid, K_ss, M_ss)
+        if D.nnz:
+            extra.append(lu.solve(along_E_removed(E, D @ seats)))
     statics = ReducedBasis(n, rail, solid, Psi, E.shape[1], mode_hz, 0.0, E, G, where)
     V = np.hstack([Psi, statics.constraint_free(np.hstack(extra))])
     return dataclasses.replace(statics, V=V, build_s=time.perf_counter() - t0), lu
+
+
+def damping_rest(system: TrackSystem, solid: np.ndarray, K_ss: sp.spmatrix, M_ss: sp.spmatrix) -> sp.csr_matrix:
+    """The solid's damping that is not proportional to its K and M (the Lysmer dashpots and
+    viscous-spring bottom, materials of other Rayleigh pairs): C_SS - alpha M_SS - beta K_SS,
+    or C_SS itself without a Rayleigh pair. The modes, computed undamped, miss its answer."""
+    C_ss = sp.csr_matrix(system.C[solid][:, solid])
+    if not system.rayleigh:
+        return C_ss
+    D = rayleigh_rest(K_ss, M_ss, C_ss, *system.rayleigh)
+    return C_ss if D is None else D
 
 
 def along_E_removed(E: sp.spmatrix, R: np.ndarray) -> np.ndarray:

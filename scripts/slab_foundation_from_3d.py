@@ -15,7 +15,8 @@ and its peak sleeper displacements over the far field at the slab's seats -6..-1
     .venv/bin/python scripts/slab_foundation_from_3d.py [--config SITE.toml] [--mesh-size 0.6]
         [--out slab_on_continuum.toml] [--cache DIR]
 
-The 3D runs (one receptance, one pass-by: about 3 min at 0.6 m on 2 cores) are kept in --cache.
+The 3D runs (one receptance, one pass-by: about 1.5 min at 0.6 m and 4.6 min at 0.3 m on 2 cores)
+are kept in --cache.
 """
 
 import argparse
@@ -95,10 +96,9 @@ if __name__ == "__main__":
     x0 = np.log([s.foundation_bed_modulus_n_per_m3 * 5, s.foundation_damping_ns_per_m2 * 5,
                  max(s.foundation_mass_kg_per_m, 4 * m_slab), s.block_pad_bed_modulus_n_per_m3,
                  s.block_pad_damping_ns_per_m2])
-    before = residual(site.replace(slab={"foundation_mass_kg_per_m": s.foundation_mass_kg_per_m}),
-                      np.log([s.foundation_bed_modulus_n_per_m3, s.foundation_damping_ns_per_m2,
-                              max(s.foundation_mass_kg_per_m, 1e-6), s.block_pad_bed_modulus_n_per_m3,
-                              s.block_pad_damping_ns_per_m2]), f, h3, p3)
+    before = residual(site, np.log([s.foundation_bed_modulus_n_per_m3, s.foundation_damping_ns_per_m2,
+                                    max(s.foundation_mass_kg_per_m, 1e-6), s.block_pad_bed_modulus_n_per_m3,
+                                    s.block_pad_damping_ns_per_m2]), f, h3, p3)
     fit = least_squares(lambda x: residual(site, x, f, h3, p3), x0, x_scale=1.0, diff_step=1e-3, max_nfev=60,
                         bounds=(np.log([1e6, 1e2, 1.0, 1e7, 1e2]), np.log([2e9, 1e7, 1e5, 1e11, 1e7])))
     new = with_foundation(site, fit.x)

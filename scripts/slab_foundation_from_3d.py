@@ -101,6 +101,7 @@ if __name__ == "__main__":
                                     s.block_pad_damping_ns_per_m2]), f, h3, p3)
     fit = least_squares(lambda x: residual(site, x, f, h3, p3), x0, x_scale=1.0, diff_step=1e-3, max_nfev=60,
                         bounds=(np.log([1e6, 1e2, 1.0, 1e7, 1e2]), np.log([2e9, 1e7, 1e5, 1e11, 1e7])))
+    print(f"least squares: {fit.nfev} evaluations, {fit.message}")
     new = with_foundation(site, fit.x)
     nr = f.size
     for name, r in (("source's Winkler bed", before), ("fitted", fit.fun)):

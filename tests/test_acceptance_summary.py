@@ -34,3 +34,19 @@ def test_a_case_fits_with_its_fit_config_over_the_generating_site():
     assert derived.slab.foundation_bed_modulus_n_per_m3 == 1.34e8
     assert derived.solid3d.mesh_size_m == 0.6 and derived.ballasted == site.ballasted  # only the file's keys
     assert fit_site(THREED_FORM_3[0], site) is site
+
+
+def test_a_bad_fit_config_is_named(tmp_path, monkeypatch):
+    import dataclasses
+
+    import pytest
+
+    from tz3d.params import SiteError
+    from tz3d.workflows import acceptance
+    from tz3d.workflows.acceptance import THREED_FORM_4, fit_site
+
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "bad.toml").write_text("[slab]\nfoundation_mass_kg_per_m = -1.0\n")
+    monkeypatch.setattr(acceptance, "ACCEPTANCE_RECORDS", tmp_path / "docs" / "acceptance")
+    with pytest.raises(SiteError, match="bad.toml.*foundation_mass_kg_per_m"):
+        fit_site(dataclasses.replace(THREED_FORM_4[0], fit_config="bad.toml"), acceptance.default_site())

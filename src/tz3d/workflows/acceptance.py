@@ -46,7 +46,7 @@ from tz3d.compare.objective import Objective, full_comparison
 from tz3d.compare.parallel import dask_client
 from tz3d.compare.predict import Fidelity, model_time_history, site_for_bundle
 from tz3d.measurements import Channel, read_bundle
-from tz3d.params import Effect, default_site
+from tz3d.params import Effect, default_site, load_site
 from tz3d.params.channels import channel_kind
 from tz3d.params.contract import get, use_effects_files
 from tz3d.params.contract import kinds as registered_kinds
@@ -449,7 +449,9 @@ def fit_site(case: Case, site):
         return site
     import tomllib
 
-    data = tomllib.loads((ACCEPTANCE_RECORDS.parents[1] / case.fit_config).read_text(encoding="utf-8"))
+    path = ACCEPTANCE_RECORDS.parents[1] / case.fit_config
+    load_site(path)  # the file's own check: a bad key or value is named with the file
+    data = tomllib.loads(path.read_text(encoding="utf-8"))
     return site.replace(**{k: v for k, v in data.items() if isinstance(v, dict)})
 
 

@@ -167,3 +167,52 @@ def test_a_check_still_failing_after_its_enrichments_is_warned_of(runs):
     assert not [w for w in plausibility(ds, runs["site"]) if "a-posteriori" in w]
     ds.attrs["reduction_check_estimate"] = 2 * ds.attrs["reduction_check_tolerance"]
     assert [w for w in plausibility(ds, runs["site"]) if "a-posteriori" in w and "--reduction none" in w]
+
+
+def test_the_projection_and_the_orthonormal_basis_match_their_plain_forms():
+    """_grown (the upper triangle in blocks, from a known leading block or none) is V^T A V;
+    orthonormal (Cholesky QR twice, Householder QR for nearly dependent columns) spans W's
+    columns with orthonormal ones."""
+    import scipy.sparse as sp
+
+    from tz3d.fe3d.reduction import PROJECTION_BLOCK, _grown, orthonormal
+
+    rng = np.random.default_rng(3)
+    n, r = 2000, PROJECTION_BLOCK + 150
+    A = sp.random(n, n, 0.01, random_state=3)
+    A = (A + A.T + sp.eye(n)).tocsr()
+    V = rng.standard_normal((n, r))
+    plain = V.T @ (A @ V)
+    for old in (0, 100, PROJECTION_BLOCK + 20):
+        known = plain[:old, :old] if old else None
+        assert np.abs(_grown(known, V, A) - plain).max() <= 1e-12 * np.abs(plain).max()
+    for W in (rng.standard_normal((n, 40)) * np.logspace(0, 6, 40),  # scaled columns: Cholesky QR
+              np.hstack([V[:, :20], V[:, :20] + 1e-9 * V[:, 20:40]])):  # nearly dependent: Householder
+        Q = orthonormal(W)
+        assert np.abs(Q.T @ Q - np.eye(W.shape[1])).max() < 1e-10
+        coef = np.linalg.lstsq(Q, W, rcond=None)[0]
+        assert np.abs(Q @ coef - W).max() <= 1e-8 * np.abs(W).max()
+
+
+def test_the_single_precision_predictor_keeps_the_start_in_double():
+    """The reduced model's predictor (solvers/newmark.reduced_predictor): the change from the
+    start in single precision, the start's part in double; against the double-precision
+    products, about 1e-7 of the change's own part."""
+    import scipy.sparse as sp
+
+    from tz3d.solvers.newmark import reduced_predictor, single_precision_dense
+
+    rng = np.random.default_rng(4)
+    n = 300
+    X = rng.standard_normal((n, n))
+    M, C = sp.csr_matrix(X @ X.T / n + np.eye(n)), sp.csr_matrix(0.01 * np.eye(n))
+    am = (4e6, 4e3, 4e3, 1.0, 1.0, 0.0)
+    u_ref = 1e-3 * rng.standard_normal(n)  # the static state: far larger than its change
+    du, v, acc = 1e-7 * rng.standard_normal(n), 1e-4 * rng.standard_normal(n), 1e-1 * rng.standard_normal(n)
+    a0, a1, a2, a3, a4, a5 = am
+    u = u_ref + du
+    exact = M @ (a0 * u + a2 * v + a3 * acc) + C @ (a1 * u + a4 * v + a5 * acc)
+    change = M @ (a0 * du + a2 * v + a3 * acc) + C @ (a1 * du + a4 * v + a5 * acc)
+    rhs_ref = M @ (a0 * u_ref) + C @ (a1 * u_ref)
+    got = reduced_predictor(*single_precision_dense(M, C), rhs_ref, du, v, acc, am)
+    assert np.abs(got - exact).max() <= 1e-5 * np.abs(change).max()

@@ -48,12 +48,16 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from tz3d.solvers.fused import csr_times_dense
 from tz3d.solvers.linear import factorize
 from tz3d.solvers.newmark import rayleigh_rest
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 
 EXPAND_BLOCK = 64  # steps expanded to the full displacement at once for the full model's observer
 STATIC_MODE_BLOCK = 128  # static modes solved for at once
+CONSTRAINT_ROUNDOFF = 1e-10  # constraint values of an orthonormal vector left by round-off that are removed again
+PSI_ROW_BLOCK = 8192  # rows of the static modes made from K_SS^-1 E at once (in place)
+PROJECTION_BLOCK = 384  # columns of V^T A V made at once (_grown: the upper triangle only)
 DIRECT_BACKENDS = ("pardiso", "superlu")  # the backends the reduction factorises K_SS with (not petsc, amg)
 
 
@@ -82,6 +86,7 @@ class ReducedBasis:
     checks: tuple[float, ...] = ()  # the estimates that led to each enrichment
     enrichments: int = 0
     blocks: tuple[np.ndarray, ...] | None = None  # V^T K V, V^T M V, V^T C V over its first columns (solid_blocks)
+    damping: tuple = ()  # (solid_damping_rest's answer,) once made
 
     @property
     def size(self) -> int:
@@ -97,17 +102,19 @@ class ReducedBasis:
 
     @functools.cached_property
     def V_single(self) -> np.ndarray:
-        """V in single precision, for expanding displacement increments (``expand_increment``)."""
+        """V in single precision, for expanding displacement increments (``expand_rows``)."""
         return self.V.astype(np.float32)
 
-    def expand_increment(self, dq: np.ndarray) -> np.ndarray:
-        """T dq for increments dq (r, k) from a reference state, in single precision (half the
-        time of ``expand``; relative error about 1e-7 of the increment, far below what an
-        observer of stresses reads)."""
+    def expand_rows(self, dq: np.ndarray, u_ref: np.ndarray) -> np.ndarray:
+        """(k, n_full): row j is u_ref + T dq_j, for increments dq (r, k) from the reference state
+        whose full displacement is u_ref; T dq in single precision (half the time of ``expand``;
+        relative error about 1e-7 of the increment, far below what an observer of stresses
+        reads). Rows, so that each step's displacement is contiguous for the observer."""
         nr = self.rail.size
-        out = np.zeros((self.n_full, dq.shape[1]))
-        out[self.rail] = dq[:nr]
-        out[self.solid] = self.V_single @ dq[nr:].astype(np.float32)
+        out = np.empty((dq.shape[1], self.n_full))
+        out[:, self.rail] = dq[:nr].T
+        out[:, self.solid] = dq[nr:].T.astype(np.float32) @ self.V_single.T  # BLAS reads V^T in place
+        out += u_ref
         return out
 
     def project_rows(self, A: sp.spmatrix) -> sp.csr_matrix:
@@ -121,9 +128,10 @@ class ReducedBasis:
         """W with its constraint values removed (E^T W = 0), orthogonalised (conditioning only)
         and scaled so that each coordinate is the largest displacement its vector makes (m)."""
         Psi = self.V[:, :self.n_constraints]
-        W = W - Psi @ (self.E.T @ W)
-        W, _ = np.linalg.qr(W)
-        W -= Psi @ (self.E.T @ W)
+        W = orthonormal(W - Psi @ (self.E.T @ W))
+        left = self.E.T @ W  # round-off only (about 1e-13): removed again where it is not
+        if np.abs(left).max(initial=0.0) > CONSTRAINT_ROUNDOFF:
+            W -= Psi @ left
         return W / np.abs(W).max(axis=0)
 
     def extended(self, vectors: np.ndarray, estimate: float, seconds: float) -> ReducedBasis:
@@ -134,6 +142,23 @@ class ReducedBasis:
         V = np.hstack([self.V, self.constraint_free(new)])
         return dataclasses.replace(self, V=V, build_s=self.build_s + seconds, checks=(*self.checks, estimate),
                                    enrichments=self.enrichments + 1, blocks=self.blocks)
+
+
+def orthonormal(W: np.ndarray) -> np.ndarray:
+    """An orthonormal basis of W's columns: Cholesky QR twice (four products over W's rows,
+    several times faster than Householder QR for a tall W), or Householder QR where W's
+    columns are too near to dependent for it (its R's diagonal spans more than 1e7)."""
+    W = W / np.linalg.norm(W, axis=0)
+    try:
+        for _ in range(2):
+            R = sla.cholesky(W.T @ W, lower=False, check_finite=False)
+            d = np.abs(np.diag(R))
+            if d.min() < 1e-7 * d.max():
+                raise np.linalg.LinAlgError("nearly dependent columns")
+            W = sla.solve_triangular(R, W.T, trans="T", check_finite=False).T  # W R^-1
+    except np.linalg.LinAlgError:
+        W = np.linalg.qr(W)[0]
+    return np.ascontiguousarray(W)
 
 
 def constraint_selector(system: TrackSystem, rail: np.ndarray, solid: np.ndarray) -> tuple[sp.csc_matrix, dict]:
@@ -180,15 +205,22 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
         progress(f"reduction: {E.shape[1]} exact coordinates, {n_modes} modes, {solid.size} solid dofs")
     lu = factorize(K_ss, system.backend, **system.solver_options)
     m = E.shape[1]
-    X = np.empty((solid.size, m))  # K_SS^-1 E, in blocks of columns (one n x m array in memory)
+    rest = solid_damping_rest(system, solid, K_ss, M_ss)
+    D = damping_rest(system, solid, rest)
+    n_extra = 1 + n_modes + (m - system.unilateral.size) * (int(inertia) + int(inertia and D.nnz > 0))
+    # V in one array from the start: X = K_SS^-1 E in its first m columns, solved for in blocks
+    V = np.empty((solid.size, m + n_extra))
     for j in range(0, m, STATIC_MODE_BLOCK):
         cols = slice(j, min(j + STATIC_MODE_BLOCK, m))
-        X[:, cols] = lu.solve(E[:, cols].toarray()).reshape(solid.size, -1)
-    G = E.T @ X  # the interface flexibility E^T K^-1 E, SPD
+        V[:, cols] = lu.solve(E[:, cols].toarray()).reshape(solid.size, -1)
+    Et = sp.csr_matrix(E.T)  # one or two entries a row: E^T X gathers rows of X
+    G = np.add.reduceat(Et.data[:, None] * V[Et.indices, :m], Et.indptr[:-1], axis=0)  # E^T K^-1 E, SPD
     G = 0.5 * (G + G.T)
-    # Psi = X G^-1 (E^T Psi = I), in X's memory: X^T is Fortran-ordered, LAPACK solves over it
-    Psi = sla.cho_solve(sla.cho_factor(G), X.T, overwrite_b=True, check_finite=False).T
-    del X
+    factor = sla.cho_factor(G)
+    for i in range(0, solid.size, PSI_ROW_BLOCK):  # Psi = X G^-1 (E^T Psi = I), in place, a block of rows at a time
+        rows = slice(i, min(i + PSI_ROW_BLOCK, solid.size))
+        V[rows, :m] = sla.cho_solve(factor, V[rows, :m].T, check_finite=False).T
+    Psi = V[:, :m]
     extra = [lu.solve(system.f_gravity[solid])[:, None]]
     mode_hz = np.zeros(0)
     if n_modes > 0:
@@ -200,23 +232,28 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
     if inertia:  # K_SS^-1 M_SS Psi_seat and K_SS^-1 D_SS Psi_seat without their parts along E
         seats = Psi[:, system.unilateral.size:]
         extra.append(lu.solve(along_E_removed(E, M_ss @ seats)))
-        D = damping_rest(system, solid, K_ss, M_ss)
         if D.nnz:
             extra.append(lu.solve(along_E_removed(E, D @ seats)))
-    statics = ReducedBasis(n, rail, solid, Psi, E.shape[1], mode_hz, 0.0, E, G, where)
-    V = np.hstack([Psi, statics.constraint_free(np.hstack(extra))])
-    return dataclasses.replace(statics, V=V, build_s=time.perf_counter() - t0), lu
+    statics = ReducedBasis(n, rail, solid, V, m, mode_hz, 0.0, E, G, where, damping=(rest,))
+    V[:, m:] = statics.constraint_free(np.hstack(extra))
+    return dataclasses.replace(statics, build_s=time.perf_counter() - t0), lu
 
 
-def damping_rest(system: TrackSystem, solid: np.ndarray, K_ss: sp.spmatrix, M_ss: sp.spmatrix) -> sp.csr_matrix:
-    """The solid's damping that is not proportional to its K and M (the Lysmer dashpots and
-    viscous-spring bottom, materials of other Rayleigh pairs): C_SS - alpha M_SS - beta K_SS,
-    or C_SS itself without a Rayleigh pair. The modes, computed undamped, miss its answer."""
-    C_ss = sp.csr_matrix(system.C[solid][:, solid])
+def solid_damping_rest(system: TrackSystem, solid: np.ndarray, K_ss: sp.spmatrix,
+                       M_ss: sp.spmatrix) -> sp.csr_matrix | None:
+    """The solid's C_SS - alpha M_SS - beta K_SS for the system's Rayleigh pair
+    (newmark.rayleigh_rest), or None: no pair, or a rest not sparser than C_SS."""
     if not system.rayleigh:
-        return C_ss
-    D = rayleigh_rest(K_ss, M_ss, C_ss, *system.rayleigh)
-    return C_ss if D is None else D
+        return None
+    return rayleigh_rest(sp.csr_matrix(K_ss), sp.csr_matrix(M_ss), sp.csr_matrix(system.C[solid][:, solid]),
+                         *system.rayleigh)
+
+
+def damping_rest(system: TrackSystem, solid: np.ndarray, rest: sp.csr_matrix | None) -> sp.csr_matrix:
+    """The solid's damping that is not proportional to its K and M (the Lysmer dashpots and
+    viscous-spring bottom, materials of other Rayleigh pairs): ``rest`` (solid_damping_rest),
+    or C_SS itself without one. The modes, computed undamped, miss its answer."""
+    return sp.csr_matrix(system.C[solid][:, solid]) if rest is None else rest
 
 
 def along_E_removed(E: sp.spmatrix, R: np.ndarray) -> np.ndarray:
@@ -252,9 +289,9 @@ def solid_blocks(system: TrackSystem, basis: ReducedBasis) -> tuple[np.ndarray, 
     W = V[:, nc:]
     Kr = np.zeros((r, r))
     Kr[:nc, :nc] = basis.blocks[0][:nc, :nc] if old else np.linalg.inv(basis.G)
-    Kr[nc:, nc:] = W.T @ (K @ W)
+    Kr[nc:, nc:] = W.T @ csr_times_dense(K, W)
     Mr = _grown(basis.blocks[1] if old else None, V, M)
-    D = rayleigh_rest(K, M, C, *system.rayleigh) if system.rayleigh else None
+    D = basis.damping[0] if basis.damping else solid_damping_rest(system, s, K, M)
     if D is None:
         alpha = beta = 0.0
         Vd, Dd = V, C
@@ -268,13 +305,19 @@ def solid_blocks(system: TrackSystem, basis: ReducedBasis) -> tuple[np.ndarray, 
 
 
 def _grown(known: np.ndarray | None, V: np.ndarray, A: sp.spmatrix) -> np.ndarray:
-    """V^T A V for a symmetric A, given ``known`` = its block over V's first columns (or None)."""
-    if known is None:
-        return V.T @ (A @ V)
-    old, r = known.shape[0], V.shape[1]
-    out = np.empty((r, r))
-    out[:old, :old] = known
-    out[:, old:] = V.T @ (A @ V[:, old:])
+    """V^T A V for a symmetric A, given ``known`` = its block over V's first columns (or None).
+    Only the upper triangle is multiplied out, in column blocks of PROJECTION_BLOCK (the
+    product over n rows is the basis's largest cost after its solves; this halves it)."""
+    r = V.shape[1]
+    old = 0 if known is None else known.shape[0]
+    out = np.zeros((r, r))
+    if old:
+        out[:old, :old] = known
+    for j in range(old, r, PROJECTION_BLOCK):
+        cols = slice(j, min(j + PROJECTION_BLOCK, r))
+        out[:cols.stop, cols] = V[:, :cols.stop].T @ csr_times_dense(A, V[:, cols])
+    block = np.triu(out[old:, old:])  # the new columns' own block: its upper triangle was made
+    out[old:, old:] = block + np.triu(block, 1).T
     out[old:, :old] = out[:old, old:].T
     return out
 
@@ -343,7 +386,8 @@ def residual_check(system: TrackSystem, basis: ReducedBasis, lu, u_samples: np.n
     before, now, after = U[:, :m], U[:, m:2 * m], U[:, 2 * m:]
     vel, acc = (after - before) / (2 * dt), (after - 2 * now + before) / dt**2
     s, E = basis.solid, basis.E
-    R = (system.f_gravity[:, None] - system.M @ acc - system.C @ vel - system.K @ now)[s]
+    R = (system.f_gravity[:, None] - csr_times_dense(system.M, acc) - csr_times_dense(system.C, vel)
+         - csr_times_dense(system.K, now))[s]
     du = lu.solve(along_E_removed(E, R)).reshape(s.size, -1)
     du -= basis.V[:, :basis.n_constraints] @ (E.T @ du)
     moved = np.abs(now[s] - before[s, :1]).max()
@@ -353,7 +397,7 @@ def residual_check(system: TrackSystem, basis: ReducedBasis, lu, u_samples: np.n
 class ReducedObserver:
     """The full model's pass-by observer fed with the full displacement T q, expanded in blocks
     of EXPAND_BLOCK steps (one matrix product each rather than one per step) as the increment
-    from the gravity state ``q_gravity`` (``ReducedBasis.expand_increment``). It keeps the
+    from the gravity state ``q_gravity`` (``ReducedBasis.expand_rows``). It keeps the
     states the a-posteriori check reads: steps k - 1, k, k + 1 of every ``every``-th step k."""
 
     def __init__(self, full, basis: ReducedBasis, q_gravity: np.ndarray, every: int = CHECK_EVERY) -> None:
@@ -386,8 +430,7 @@ class ReducedObserver:
         if not self._steps:
             return
         dq = np.stack(self._q, axis=1) - self.q_gravity[:, None]
-        U = np.ascontiguousarray((self.basis.expand_increment(dq) + self.u_gravity[:, None]).T)
-        for k, u in zip(self._steps, U, strict=True):
+        for k, u in zip(self._steps, self.basis.expand_rows(dq, self.u_gravity), strict=True):
             self.full(k, u)
         self._steps, self._q = [], []
 

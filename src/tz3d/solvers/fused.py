@@ -20,6 +20,9 @@ The Newmark update of a 3D step (``newmark_advance``): the new displacement, the
 of the four wheels added, and the new velocity and acceleration in one pass over the track's
 state instead of a gather of 16 rows and half a dozen vector expressions.
 
+A sparse matrix times a block of dense columns (``csr_times_dense``, the reduced-order model's
+projections V^T A V): the same sum as SciPy's, over the rows on every core.
+
 Measured and not kept: M x + C y in one parallel pass over their union pattern took 9.0 ms
 against SciPy's 9.4 ms for the two products (memory-bound; docs/solvers.md).
 """
@@ -214,3 +217,21 @@ class NodalMass:
         _nodal_mass(self.indptr, self.indices, self.data, self.node_dofs, np.ascontiguousarray(x, dtype=float),
                     self._X, y)
         return y
+
+
+@njit(parallel=True, cache=True)
+def _csr_dense(indptr, indices, data, X, Y):  # pragma: no cover - compiled
+    for i in prange(Y.shape[0]):
+        for k in range(indptr[i], indptr[i + 1]):
+            j, a = indices[k], data[k]
+            for c in range(X.shape[1]):
+                Y[i, c] += a * X[j, c]
+
+
+def csr_times_dense(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
+    """A X for a sparse A and a dense block X (n x k), over A's rows in parallel (SciPy's
+    product of a sparse matrix and several vectors runs on one core)."""
+    A = sp.csr_matrix(A)
+    Y = np.zeros((A.shape[0], X.shape[1]))
+    _csr_dense(A.indptr, A.indices, np.ascontiguousarray(A.data, dtype=float), np.ascontiguousarray(X, dtype=float), Y)
+    return Y

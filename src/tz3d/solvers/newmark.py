@@ -172,6 +172,27 @@ def mass_product(system: TrackSystem, M: sp.csr_matrix):
     return NodalMass(solid.scalar_mass, node_dofs, rest).product if rest.nnz < M.nnz // 10 else M.__matmul__
 
 
+def single_precision_dense(M: sp.spmatrix, C: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
+    """A reduced-order model's M and C as dense single-precision arrays, for the predictor's
+    products (``reduced_predictor``): they are read once or twice a step and their reading is
+    the step's floor, which single precision halves (default mesh: 2.4 -> 0.9 ms a product)."""
+    return M.toarray().astype(np.float32), C.toarray().astype(np.float32)
+
+
+def reduced_predictor(M32: np.ndarray, C32: np.ndarray, rhs_ref: np.ndarray, du: np.ndarray, v: np.ndarray,
+                      acc: np.ndarray, am: tuple[float, ...]) -> np.ndarray:
+    """M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a) for u = u_ref + du, with the start's part
+    ``rhs_ref`` = M a0 u_ref + C a1 u_ref in double precision and the change's in single: the
+    round-off is about 1e-7 of the pass-by's own motion, not of the static state's."""
+    a0, a1, a2, a3, a4, a5 = am
+    x = (a0 * du + a2 * v + a3 * acc).astype(np.float32)
+    y = (a1 * du + a4 * v + a5 * acc).astype(np.float32)
+    out = (M32 @ x).astype(np.float64)
+    out += C32 @ y
+    out += rhs_ref
+    return out
+
+
 def elements_along(system: TrackSystem, x_lo: float, x_hi: float) -> np.ndarray:
     """The unilateral elements under the sleepers whose centre lies in [x_lo, x_hi]."""
     uni, pr = system.unilateral, system.probes
@@ -423,7 +444,7 @@ class Stepper:
         elif self.D is not None:  # the history's M a through the predictor's mass product (the 3D model's nodal mass)
             self.history_mass = self.mass
         elif self.M_dense is not None:  # one product by the dense matrix (two vectors at once are slower)
-            self.history_mass = self.M_dense.__matmul__
+            self.history_mass = lambda a: (self.M_dense @ a.astype(np.float32)).astype(np.float64)
         else:
             self.history_mass = kept("csr", lambda: (M.tocsr(), C.tocsr()))[0].__matmul__
         # prefetched: the sleepers along the wheels' path and the elements open from the start (a
@@ -489,7 +510,10 @@ class Stepper:
         M, C, K = system.M, system.C, system.K
         self.M_dense = self.C_dense = None
         if system.reduction is not None:  # a reduced-order model: dense over its solid coordinates
-            self.M_dense, self.C_dense = kept("dense", lambda: (M.toarray(), C.toarray()))
+            self.M_dense, self.C_dense = kept("dense", lambda: single_precision_dense(M, C))
+            # the predictor's products act on the state's change from the start (reduced_predictor)
+            self.u_ref = self.u.copy()
+            self.rhs_ref = M @ (a0 * self.u_ref) + C @ (a1 * self.u_ref)
         self.H = sp.hstack([a0 * M + a1 * C, a2 * M + a4 * C, a3 * M + a5 * C]).tocsr() \
             if self.n <= SPLIT_INERTIA_DOFS and not compiled and self.M_dense is None else None
         self.Mr, self.Cr = kept("csr", lambda: (M.tocsr(), C.tocsr())) if self.H is None else (None, None)
@@ -525,8 +549,8 @@ class Stepper:
         u, v, acc = self.u, self.v, self.acc
         f = self.f_ext if self.g is None else self.f_ext + self.g  # generalised-alpha: + the history load
         if self.M_dense is not None:  # a reduced-order model: two dense products (not one over [u; v; a])
-            return self.lu.solve(f + self.M_dense @ (a0 * u + a2 * v + a3 * acc)
-                                 + self.C_dense @ (a1 * u + a4 * v + a5 * acc))
+            return self.lu.solve(f + reduced_predictor(self.M_dense, self.C_dense, self.rhs_ref, u - self.u_ref, v,
+                                                       acc, self.am))
         if self.H is not None:
             return self.lu.solve(f + self.H @ self.z)
         if self.D is None:

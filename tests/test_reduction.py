@@ -216,3 +216,19 @@ def test_the_single_precision_predictor_keeps_the_start_in_double():
     rhs_ref = M @ (a0 * u_ref) + C @ (a1 * u_ref)
     got = reduced_predictor(*single_precision_dense(M, C), rhs_ref, du, v, acc, am)
     assert np.abs(got - exact).max() <= 1e-5 * np.abs(change).max()
+
+
+def test_a_basis_too_large_for_the_machine_is_refused_before_it_is_made(runs, monkeypatch):
+    """The basis's memory is estimated from its column count before any of it is made; above
+    what is free the reduction refuses, naming the full model and a coarser mesh."""
+    from tz3d.fe3d.reduction import basis_memory_bytes, reduced_basis
+    from tz3d.solvers.linear import FactorMemoryError
+
+    full = runs["full"]
+    need = basis_memory_bytes(20000, 600, 150)
+    assert need == pytest.approx(8.0 * 20000 * (1.5 * 750 + 450 + 768 + 6 * 137))
+    monkeypatch.setattr(reduction, "available_memory_bytes", lambda: 1e6)
+    with pytest.raises(FactorMemoryError, match=r"solid3d.reduction.*GB.*--reduction none.*--mesh-size"):
+        reduced_basis(full, 5)
+    monkeypatch.setenv("TZ3D_MEMORY_CHECK", "off")
+    reduction.check_basis_memory(20000, 600, 150)  # the override lets it through

@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import os
 import time
 from dataclasses import dataclass
 
@@ -48,8 +49,9 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from tz3d.solvers.columns import available_memory_bytes
 from tz3d.solvers.fused import csr_times_dense
-from tz3d.solvers.linear import factorize
+from tz3d.solvers.linear import MEMORY_CHECK_ENV, FactorMemoryError, factorize
 from tz3d.solvers.newmark import rayleigh_rest
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 
@@ -203,11 +205,12 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
     M_ss = sp.csc_matrix(system.M[solid][:, solid])
     if progress:
         progress(f"reduction: {E.shape[1]} exact coordinates, {n_modes} modes, {solid.size} solid dofs")
-    lu = factorize(K_ss, system.backend, **system.solver_options)
     m = E.shape[1]
     rest = solid_damping_rest(system, solid, K_ss, M_ss)
     D = damping_rest(system, solid, rest)
     n_extra = 1 + n_modes + (m - system.unilateral.size) * (int(inertia) + int(inertia and D.nnz > 0))
+    check_basis_memory(solid.size, m, n_extra)  # before the factor: the basis is the larger
+    lu = factorize(K_ss, system.backend, **system.solver_options)
     # V in one array from the start: X = K_SS^-1 E in its first m columns, solved for in blocks
     V = np.empty((solid.size, m + n_extra))
     for j in range(0, m, STATIC_MODE_BLOCK):
@@ -237,6 +240,33 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
     statics = ReducedBasis(n, rail, solid, V, m, mode_hz, 0.0, E, G, where, damping=(rest,))
     V[:, m:] = statics.constraint_free(np.hstack(extra))
     return dataclasses.replace(statics, build_s=time.perf_counter() - t0), lu
+
+
+def basis_memory_bytes(n_solid: int, n_constraints: int, n_extra: int) -> float:
+    """The reduced model's peak memory beyond the full model's [bytes]: V dense over the solid
+    (double, and single for the observer), the interior vectors and their orthonormalisation,
+    the projections' blocks of columns and the a-posteriori check's states and corrections."""
+    r = n_constraints + n_extra
+    columns = 1.5 * r + 3 * n_extra + 2 * PROJECTION_BLOCK + 6 * (STEPS_CHECKED_AT_MOST // CHECK_EVERY)
+    return 8.0 * n_solid * columns
+
+
+STEPS_CHECKED_AT_MOST = 1100  # the memory estimate's pass-by length for the check's states (the default site's 1 101 steps)
+
+
+def check_basis_memory(n_solid: int, n_constraints: int, n_extra: int) -> None:
+    """Refuse a basis whose estimated memory (basis_memory_bytes) exceeds what is free, before
+    any of it is made: its columns grow with the contact elements, which grow with the mesh's
+    refinement (1 438 at the default 0.3 m mesh)."""
+    need, free = basis_memory_bytes(n_solid, n_constraints, n_extra), available_memory_bytes()
+    if os.environ.get(MEMORY_CHECK_ENV, "").lower() == "off" or need <= free:
+        return
+    raise FactorMemoryError(
+        f"solid3d.reduction: the reduced model's basis over {n_solid} solid dofs and {n_constraints} exact "
+        f"coordinates (every contact element, seat and probe) needs about {need / 1e9:.1f} GB, and this machine has "
+        f"{free / 1e9:.1f} GB free: run the full model (solid3d.reduction = none, --reduction none), which needs only "
+        f"its factor, or use a coarser mesh (--mesh-size, solid3d.mesh_size_m); or set {MEMORY_CHECK_ENV}=off to "
+        "try anyway")
 
 
 def solid_damping_rest(system: TrackSystem, solid: np.ndarray, K_ss: sp.spmatrix,

@@ -242,6 +242,9 @@ def reduced_basis(system: TrackSystem, n_modes: int, *, inertia: bool = True,
     return dataclasses.replace(statics, build_s=time.perf_counter() - t0), lu
 
 
+STEPS_CHECKED_AT_MOST = 1100  # the memory estimate's pass-by length for the check's states (the default site's 1 101 steps)
+
+
 def basis_memory_bytes(n_solid: int, n_constraints: int, n_extra: int) -> float:
     """The reduced model's peak memory beyond the full model's [bytes]: V dense over the solid
     (double, and single for the observer), the interior vectors and their orthonormalisation,
@@ -251,13 +254,10 @@ def basis_memory_bytes(n_solid: int, n_constraints: int, n_extra: int) -> float:
     return 8.0 * n_solid * columns
 
 
-STEPS_CHECKED_AT_MOST = 1100  # the memory estimate's pass-by length for the check's states (the default site's 1 101 steps)
-
-
 def check_basis_memory(n_solid: int, n_constraints: int, n_extra: int) -> None:
     """Refuse a basis whose estimated memory (basis_memory_bytes) exceeds what is free, before
     any of it is made: its columns grow with the contact elements, which grow with the mesh's
-    refinement (1 438 at the default 0.3 m mesh)."""
+    refinement (1 614 exact coordinates at the default 0.3 m mesh, 3 690 at 0.15 m)."""
     need, free = basis_memory_bytes(n_solid, n_constraints, n_extra), available_memory_bytes()
     if os.environ.get(MEMORY_CHECK_ENV, "").lower() == "off" or need <= free:
         return
@@ -336,8 +336,9 @@ def solid_blocks(system: TrackSystem, basis: ReducedBasis) -> tuple[np.ndarray, 
 
 def _grown(known: np.ndarray | None, V: np.ndarray, A: sp.spmatrix) -> np.ndarray:
     """V^T A V for a symmetric A, given ``known`` = its block over V's first columns (or None).
-    Only the upper triangle is multiplied out, in column blocks of PROJECTION_BLOCK (the
-    product over n rows is the basis's largest cost after its solves; this halves it)."""
+    Only the upper triangle is multiplied out, in column blocks of PROJECTION_BLOCK: about 0.6
+    of the plain product's flops, though the thin blocks run slower per flop (default mesh:
+    17.5 s against 19.1 s), and A V is never held whole (2 GB there)."""
     r = V.shape[1]
     old = 0 if known is None else known.shape[0]
     out = np.zeros((r, r))

@@ -175,15 +175,18 @@ def mass_product(system: TrackSystem, M: sp.csr_matrix):
 def single_precision_dense(M: sp.spmatrix, C: sp.spmatrix) -> tuple[np.ndarray, np.ndarray]:
     """A reduced-order model's M and C as dense single-precision arrays, for the predictor's
     products (``reduced_predictor``): they are read once or twice a step and their reading is
-    the step's floor, which single precision halves (default mesh: 2.4 -> 0.9 ms a product)."""
+    the step's floor, which single precision more than halves (3 267 coordinates: 2.4 -> 0.9 ms
+    a product)."""
     return M.toarray().astype(np.float32), C.toarray().astype(np.float32)
 
 
 def reduced_predictor(M32: np.ndarray, C32: np.ndarray, rhs_ref: np.ndarray, du: np.ndarray, v: np.ndarray,
                       acc: np.ndarray, am: tuple[float, ...]) -> np.ndarray:
     """M (a0 u + a2 v + a3 a) + C (a1 u + a4 v + a5 a) for u = u_ref + du, with the start's part
-    ``rhs_ref`` = M a0 u_ref + C a1 u_ref in double precision and the change's in single: the
-    round-off is about 1e-7 of the pass-by's own motion, not of the static state's."""
+    ``rhs_ref`` = M a0 u_ref + C a1 u_ref in double precision and the change's in single, so
+    that the round-off scales with the pass-by's own motion, not with the static state: the
+    pass-by then differs from double-precision products by at most 2.5e-5 of a channel's peak
+    (the small mesh of tests/test_reduction.py)."""
     a0, a1, a2, a3, a4, a5 = am
     x = (a0 * du + a2 * v + a3 * acc).astype(np.float32)
     y = (a1 * du + a4 * v + a5 * acc).astype(np.float32)

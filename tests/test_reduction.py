@@ -132,7 +132,11 @@ def test_a_system_that_differs_only_in_its_gaps_shares_the_basis(runs):
     assert again.reduction is first.reduction
     assert np.array_equal(again.unilateral.gap, other.unilateral.gap) and again.unilateral.gap.max() == 1e-3
     soft = site.with_effects(Effect("support_stiffness_variation", {"sleepers": [8], "factor": 0.5}))
-    assert passby_system(soft, assemble(soft, "3d")).reduction is not first.reduction
+    soft_system = assemble(soft, "3d")
+    with reduction.reuse_only():  # a one-off system (the 3D diagnosis's candidates): the full model, no basis
+        assert passby_system(soft, soft_system) is soft_system
+        assert passby_system(voided, other).reduction is first.reduction
+    assert passby_system(soft, soft_system).reduction is not first.reduction
 
 
 def test_the_reduction_refuses_a_backend_it_cannot_factorise_with(runs):

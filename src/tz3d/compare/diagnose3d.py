@@ -37,6 +37,7 @@ from tz3d.compare.metrics import compare_prediction
 from tz3d.compare.objective import NUISANCE_BOUNDS, NUISANCE_PRIOR_SIGMA, full_comparison
 from tz3d.compare.predict import Fidelity, Prediction, predict
 from tz3d.fe3d.model import COUNTERPARTS_3D
+from tz3d.fe3d.reduction import reuse_only
 from tz3d.measurements import Bundle
 from tz3d.params import Effect, Site
 from tz3d.params.contract import get
@@ -373,14 +374,15 @@ def diagnose_3d(site: Site, bundle: Bundle, diag: Diagnosis, *, n_candidates: in
     log(f"diagnose --model 3d: 3D error of the site as given {base:.3f}")
     chosen = candidates_3d(diag, n_candidates)
     refits = []
-    for f in chosen:
-        t_place = time.perf_counter()
-        step, placed, first, places = locate_in_3d(site, bundle, f.kind, f.parameters, base)
-        r = refit_in_3d(site, bundle, f.kind, placed, base, tuple(confounded_3d(f, diag.baseline)), first)
-        r.parameters.pop("kind", None)
-        r.parameters_2d, r.places, r.place_step = dict(f.parameters), places, step
-        r.wall_time_s = time.perf_counter() - t_place  # the place screening included
-        refits.append(r)
+    with reuse_only():  # with solid3d.reduction: the baseline's basis serves the candidates that change only gaps
+        for f in chosen:
+            t_place = time.perf_counter()
+            step, placed, first, places = locate_in_3d(site, bundle, f.kind, f.parameters, base)
+            r = refit_in_3d(site, bundle, f.kind, placed, base, tuple(confounded_3d(f, diag.baseline)), first)
+            r.parameters.pop("kind", None)
+            r.parameters_2d, r.places, r.place_step = dict(f.parameters), places, step
+            r.wall_time_s = time.perf_counter() - t_place  # the place screening included
+            refits.append(r)
     return Diagnosis3D(diag, site.solid3d.mesh_size_m, base, refits, time.perf_counter() - t0)
 
 

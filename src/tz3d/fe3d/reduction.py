@@ -37,6 +37,7 @@ blocks of steps (``ReducedObserver``).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import hashlib
@@ -494,12 +495,32 @@ def passby_system(site, system: TrackSystem, progress=None) -> TrackSystem:
     same = held is not None and all(a is b for a, b in zip(held, objects, strict=True))
     if not same or _HELD["modes"] != s3.reduction_modes:
         key = (basis_digest(system), s3.reduction_modes)
+        if _HELD.get("key") != key and _REUSE_ONLY["on"] and "system" in _HELD:
+            return system  # a one-off system: its own basis would cost more than the full pass-by (reuse_only)
         if _HELD.get("key") != key:  # not the same objects, nor equal ones (a system assembled anew)
             _HELD.clear()  # the old basis goes before the new one is made
             basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
             _HELD.update(key=key, full=system, lu=lu, system=reduced_system(system, basis))
         _HELD.update(objects=objects, modes=s3.reduction_modes)
     return _HELD["system"].with_gap(system.unilateral.gap)
+
+
+_REUSE_ONLY = {"on": False}
+
+
+@contextlib.contextmanager
+def reuse_only():
+    """Within it, a 3D pass-by whose matrices differ from the held basis's runs on the full
+    model instead of building a basis of its own. For a sequence of one-off pass-bys (the 3D
+    diagnosis's candidates): a basis pays only where pass-bys share it, and a new one costs
+    more than the full pass-by (0.6 m mesh: 66 s a run against 58 s; on a held basis 35 s).
+    Systems that differ from the held one only in their gaps still reuse it."""
+    before = _REUSE_ONLY["on"]
+    _REUSE_ONLY["on"] = True
+    try:
+        yield
+    finally:
+        _REUSE_ONLY["on"] = before
 
 
 def basis_digest(system: TrackSystem) -> str:

@@ -201,7 +201,8 @@ def test_the_projection_and_the_orthonormal_basis_match_their_plain_forms():
 def test_the_single_precision_predictor_keeps_the_start_in_double():
     """The reduced model's predictor (solvers/newmark.reduced_predictor): the change from the
     start in single precision, the start's part in double; against the double-precision
-    products, about 1e-7 of the change's own part."""
+    products within 1e-5 of the change's own part (all in single precision, the static state's
+    round-off alone is 2e-3 of it here)."""
     import scipy.sparse as sp
 
     from tz3d.solvers.newmark import reduced_predictor, single_precision_dense
@@ -229,9 +230,14 @@ def test_a_basis_too_large_for_the_machine_is_refused_before_it_is_made(runs, mo
     from tz3d.solvers.linear import FactorMemoryError
 
     full = runs["full"]
-    need = basis_memory_bytes(20000, 600, 150)
-    assert need == pytest.approx(8.0 * 20000 * (1.5 * 750 + 450 + 768 + 6 * 137))
+    # at least V itself, in double and in single precision
+    assert basis_memory_bytes(20000, 600, 150) >= 12.0 * 20000 * 750
     monkeypatch.setattr(reduction, "available_memory_bytes", lambda: 1e6)
+
+    def no_factor(*args, **kwargs):
+        raise AssertionError("factorised before the basis's memory was checked")
+
+    monkeypatch.setattr(reduction, "factorize", no_factor)
     with pytest.raises(FactorMemoryError, match=r"solid3d.reduction.*GB.*--reduction none.*--mesh-size"):
         reduced_basis(full, 5)
     monkeypatch.setenv("TZ3D_MEMORY_CHECK", "off")

@@ -64,7 +64,9 @@ def test_receptance_error_gradient_matches_finite_differences(small, bundle):
              "solid3d.under_sleeper_pad_stiffness_n_per_m", "solid3d.slab_support_modulus_factor",
              "materials3d.block_pad_youngs_modulus_pa")
     params = parameters_for(bundle, names)
-    small = small.replace(solid3d={"mesh_size_m": 0.6})
+    # double-precision factors: the central differences below (step 1e-5) need residuals to 1e-10,
+    # and mixed precision refines them to 1e-6 only (its own test follows)
+    small = small.replace(solid3d={"mesh_size_m": 0.6, "factor_precision": "double"})
     tmesh = transition_mesh(small)
     state = solve_static(assemble_track_3d(small, tmesh=tmesh))
     cal = Calibration3D(small, bundle, params, tmesh, receptance_data(small, bundle, 4), state)
@@ -79,6 +81,41 @@ def test_receptance_error_gradient_matches_finite_differences(small, bundle):
         r = cal.residual(x)
         exact = 2 * float(r @ J[:, k])
         assert exact == pytest.approx(fd, rel=1e-4, abs=1e-9 * abs(float(r @ r))), params[k].name
+
+
+def test_mixed_precision_residual_and_jacobian_are_double_precisions(small, bundle):
+    """solid3d.factor_precision = mixed (single-precision factors, solves refined in double)
+    against double: the receptance residual and its Jacobian agree to a few 1e-6 of their
+    largest entries, and the mixed solves were refined (not fallen back to double)."""
+    from tz3d.compare.calibrate3d import Calibration3D, parameters_for, receptance_data
+    from tz3d.fe3d import assemble_track_3d, transition_mesh
+    from tz3d.solvers import linear, solve_static
+
+    params = parameters_for(bundle, FIT)
+    out = {}
+    made = []
+    original = linear.MixedPrecisionFactor.__init__
+
+    def spy(self, *a, **k):
+        original(self, *a, **k)
+        made.append(self)
+
+    for precision in ("double", "mixed"):
+        site = small.replace(solid3d={"mesh_size_m": 0.6, "factor_precision": precision})
+        tmesh = transition_mesh(site)
+        state = solve_static(assemble_track_3d(site, tmesh=tmesh))
+        cal = Calibration3D(site, bundle, params, tmesh, receptance_data(site, bundle, 6), state)
+        x = np.array([math.log(p.value(site)) for p in params])
+        linear.MixedPrecisionFactor.__init__ = spy
+        try:
+            out[precision] = (cal.residual(x), cal.jacobian(x))
+        finally:
+            linear.MixedPrecisionFactor.__init__ = original
+    (r_d, J_d), (r_m, J_m) = out["double"], out["mixed"]
+    assert np.abs(r_m - r_d).max() <= 1e-5 * np.abs(r_d).max()
+    assert np.abs(J_m - J_d).max() <= 1e-4 * np.abs(J_d).max()
+    assert made and sum(f.refinements for f in made) > 0 and sum(f.fallbacks for f in made) == 0
+    assert np.abs(r_m - r_d).max() > 0  # the mixed path did run: not double's numbers
 
 
 def test_calibration_recovers_three_perturbed_inputs(small, bundle):

@@ -364,11 +364,12 @@ def test_soft_spots_and_pads_in_3d_change_the_track_where_they_are(small_3d):
                  .replace(solid3d={"mesh_size_m": 0.3}), "3d")
 
 
-@pytest.mark.parametrize("backend", ["pardiso", "superlu"])
-def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend):
+@pytest.mark.parametrize("backend, precision", [("pardiso", "double"), ("pardiso", "mixed"), ("superlu", "mixed")])
+def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend, precision):
     """A frequency sweep on one analysed pattern (PARDISO refactorises numerically) gives the
-    direct solution of K + i w C - w^2 M at every frequency; a factor replaced by a later one
-    of the same sweep refuses to solve, one made with keep=True does not."""
+    direct solution of K + i w C - w^2 M at every frequency (to 1e-9 in double; in mixed
+    precision to the refinement's 1e-6 of the right-hand side, which superlu ignores); a factor
+    replaced by a later one of the same sweep refuses to solve, one made with keep=True does not."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -381,7 +382,8 @@ def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend):
     free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
     K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
     b = np.random.default_rng(0).standard_normal((K.shape[0], 2))
-    sweep = DynamicStiffness(K, C, M, backend)
+    sweep = DynamicStiffness(K, C, M, backend, precision)
+    tol = 1e-5 if (backend, precision) == ("pardiso", "mixed") else 1e-9
     kept = sweep.factor(2 * np.pi * 35.0, keep=True)
     first = sweep.factor(2 * np.pi * 5.0)
     for f in (5.0, 80.0, 400.0):
@@ -389,13 +391,44 @@ def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend):
         fac = first if f == 5.0 else sweep.factor(w)
         x = fac.solve(b)
         ref = spla.spsolve(sp.csc_matrix(K + 1j * w * C - w * w * M), b.astype(complex))
-        assert np.linalg.norm(x - ref) < 1e-9 * np.linalg.norm(ref)
+        assert np.linalg.norm(x - ref) < tol * np.linalg.norm(ref)
     w = 2 * np.pi * 35.0
     ref = spla.spsolve(sp.csc_matrix(K + 1j * w * C - w * w * M), b.astype(complex))
-    assert np.linalg.norm(kept.solve(b) - ref) < 1e-9 * np.linalg.norm(ref)
+    assert np.linalg.norm(kept.solve(b) - ref) < tol * np.linalg.norm(ref)
     if backend == "pardiso":
         with pytest.raises(RuntimeError, match="replaced by a later one"):
             first.solve(b)
+
+
+def test_mixed_precision_factor_refines_to_its_tolerance_and_falls_back_to_double():
+    """A single-precision factor leaves a residual of about 1e-7 to 1e-4 of the right-hand side; the mixed
+    factor refines each column until it is within rtol, and where rtol cannot be reached
+    (below double's own rounding) it solves with a double factor instead and counts it."""
+    import scipy.sparse as sp
+
+    from tz3d.solvers.linear import MixedPrecisionFactor, PardisoFactor, pardiso_available
+
+    if not pardiso_available():
+        pytest.skip("PARDISO (pypardiso) is not installed")
+    n = 12
+    lap = sp.diags([-1.0, 2.0, -1.0], [-1, 0, 1], shape=(n, n))
+    eye = sp.identity(n)
+    L = (sp.kron(sp.kron(lap, eye), eye) + sp.kron(sp.kron(eye, lap), eye) + sp.kron(sp.kron(eye, eye), lap)).tocsr()
+    rng = np.random.default_rng(5)
+    for A in (L + 1e-3 * sp.identity(n**3), L - 0.3 * sp.identity(n**3) + 0.02j * sp.identity(n**3)):
+        A = sp.csr_matrix(A)
+        b = rng.standard_normal((n**3, 3))
+        single = PardisoFactor(A, single=True).solve(b)
+        raw = np.linalg.norm(A @ single - b, axis=0) / np.linalg.norm(b, axis=0)
+        assert np.all(raw > 1e-9)  # the single factor alone is not double-accurate
+        f = MixedPrecisionFactor(A, rtol=1e-10)
+        x = f.solve(b)
+        assert np.all(np.linalg.norm(A @ x - b, axis=0) <= 1e-10 * np.linalg.norm(b, axis=0))
+        assert f.refinements >= 1 and f.fallbacks == 0
+        strict = MixedPrecisionFactor(A, rtol=1e-30)
+        x = strict.solve(b[:, 0])
+        assert strict.fallbacks == 1
+        assert np.linalg.norm(A @ x - b[:, 0]) < 1e-12 * np.linalg.norm(b[:, 0])
 
 
 def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():

@@ -30,7 +30,9 @@ def test_3d_static_rail_deflection_within_30_percent_of_2d(mesh_cache):
 
 
 def _ballasted_peaks(site, at, mesh_size, freqs):
-    ds = compute_receptance(site, at, "3d", system=assemble(site.replace(solid3d={"mesh_size_m": mesh_size}), "3d"), freqs=freqs)
+    """``mesh_size``: None for the site's own mesh."""
+    meshed = site if mesh_size is None else site.replace(solid3d={"mesh_size_m": mesh_size})
+    ds = compute_receptance(site, at, "3d", system=assemble(meshed, "3d"), freqs=freqs)
     mag = ds.receptance_magnitude.sel(response="point").values
     return receptance_peaks(freqs, mag), mag
 

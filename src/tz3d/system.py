@@ -166,6 +166,7 @@ class TrackSystem:
     backend: str = "superlu"  # sparse direct solver for this system's size (solvers.linear)
     solid: Any = None  # the 3D model's mesh and dof maps (fe3d.assemble.SolidModel); None in 2D
     solver_options: dict = dataclasses.field(default_factory=dict)  # extra arguments of the backend
+    factor_precision: str = "double"  # of the harmonic (complex) factorisations: solid3d.factor_precision in 3D
     banded: bool = False  # narrow-banded matrices (a beam model): banded solvers for time steps and sweeps
     time_step_s: float = 1e-3  # the model's pass-by time step unless a run asks for another
     spectral_radius_infinity: float = 1.0  # generalised-alpha's rho_inf of the model's pass-by (1: average acceleration)

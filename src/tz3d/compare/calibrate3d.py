@@ -198,7 +198,7 @@ class Calibration3D:
         rhs = np.hstack([F, obs.T.toarray()]).astype(complex)
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
         sols = []
-        sweep = DynamicStiffness(K, C, M, system.backend)
+        sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision)
         for k, f in enumerate(self.data.freqs):
             sol = sweep.factor(2 * math.pi * f).solve(rhs)
             self.factorisations += 1

@@ -502,7 +502,8 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
                        scalar_mass=Ms[nodal[0]][:, nodal[0]].tocsr())  # the x-x block (each component's)
     largest = props[MATERIALS[int(np.argmax(np.bincount(tmesh.material_of_element)))]]
     return TrackSystem("3d", K, M, C, f_free, rail, uni, probes, lay, backend=backend, solid=solid, H=H,
-                       solver_options=options, time_step_s=site.solid3d.time_step_s,
+                       solver_options=options, factor_precision=site.solid3d.factor_precision,
+                       time_step_s=site.solid3d.time_step_s,
                        spectral_radius_infinity=site.solid3d.spectral_radius_infinity,
                        passby_observer=SolidPassbyObserver,
                        rayleigh=(largest["rayleigh_alpha_per_s"], largest["rayleigh_beta_s"]))

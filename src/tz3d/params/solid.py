@@ -129,6 +129,13 @@ class Solid3D:
     receptance_points: int = quantity(200, "-", "log-spaced frequencies of the 3D receptance sweep (a reduced-order "
                                       "model from about 20 complex factorisations, checked by direct solves)",
                                       low=3, high=2000)
+    factor_precision: str = field(default="mixed", metadata={
+        "unit": "-", "doc": "precision of the 3D model's complex factorisations (receptances, calibration): mixed "
+        "(PARDISO's factor in single precision, each solve refined in double until every residual is within 1e-6 of "
+        "its right-hand side, else solved again with a double factor; 0.6-0.7x the time and half the factor's "
+        "memory, the receptances within about 3e-6 of double's) or double. Pass-bys and static solves factorise "
+        "in double either way; other solvers than PARDISO always do (docs/solvers.md)",
+        "choices": ("mixed", "double")})
     linear_solver: str = field(default="auto", metadata={
         "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, amg "
         "(smoothed-aggregation AMG + CG, for meshes too large to factorise; static solves), or petsc (PETSc "

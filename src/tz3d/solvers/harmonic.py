@@ -115,7 +115,7 @@ def harmonic_response(system: TrackSystem, frequencies: np.ndarray, force: np.nd
             band = BandedSweep(K, C, M)
             solve = band.solve
         else:
-            sweep = DynamicStiffness(K, C, M, system.backend)
+            sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision)
 
             def solve(w, b):
                 return sweep.factor(w).solve(b)
@@ -240,7 +240,7 @@ def reduced_harmonic_response(system: TrackSystem, frequencies: np.ndarray, forc
     info = ReducedSweep()
     Kc, Cc, Mc = (sp.csc_matrix(A, dtype=complex) for A in (K, C, M))
 
-    sweep = DynamicStiffness(K, C, M, system.backend)
+    sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision)
 
     def direct(w: float, keep: bool = False) -> tuple[np.ndarray, object]:
         """The response at w and its factor (``keep``: one that outlives the next factorisation)."""

@@ -120,20 +120,26 @@ class PardisoFactor:
     """
 
     def __init__(self, A: sp.spmatrix, indefinite: bool = False, upper: bool = False,
-                 analysis_only: bool = False) -> None:
+                 analysis_only: bool = False, single: bool = False) -> None:
         """``upper``: A is already its upper triangle, CSR with sorted indices. The analysis
         (phase 11) predicts the factorisation's memory (``memory_bytes``); one that would not
         fit in the free memory is refused (FactorMemoryError) before it starts.
-        ``analysis_only``: stop after the analysis (pardiso_memory_estimate)."""
+        ``analysis_only``: stop after the analysis (pardiso_memory_estimate). ``single``: the
+        factor in single precision (iparm(28) = 1): half the memory, and 0.55-0.6x the time of a
+        complex factorisation at 62 000-134 000 dofs; its solves are accurate to about 1e-4 of
+        the right-hand side only, and come back in double (MixedPrecisionFactor refines them)."""
         try:
             from pypardiso import PyPardisoSolver
         except ImportError:
             raise RuntimeError("the 'pardiso' backend needs pypardiso (pip install 'tz3d[fe3d]')") from None
         self.dtype = complex if np.iscomplexobj(A.data if sp.issparse(A) else A) else float
+        # the factor's own precision (the data PARDISO reads and writes)
+        self._fdtype = (np.complex64 if self.dtype is complex else np.float32) if single else self.dtype
+        self.single = single
         if upper:
-            self._A = A if A.dtype == self.dtype else A.astype(self.dtype)
+            self._A = A if A.dtype == self._fdtype else A.astype(self._fdtype)
         else:
-            self._A = sp.triu(A, format="csr").astype(self.dtype)
+            self._A = sp.triu(A, format="csr").astype(self._fdtype)
             self._A.sort_indices()
         # PARDISO's 1-based index arrays, made once (pypardiso's call makes them anew every time:
         # 5 ms per back-substitution at the default 3D mesh)
@@ -144,8 +150,13 @@ class PardisoFactor:
         # pypardiso searches the whole environment for libmkl_rt on every solver it creates (0.1-0.2 s);
         # its documented PYPARDISO_MKL_RT variable, set to the library it found, makes that once per process
         os.environ.setdefault("PYPARDISO_MKL_RT", self._ps.libmkl._name)
+        if single:  # iparm(28) is read by the analysis only, and only with iparm(1) = 1: PARDISO's defaults first
+            self._ps.libmkl.pardisoinit(self._ps.pt.ctypes.data_as(ctypes.POINTER(self._ps._pt_type[0])),
+                                        ctypes.byref(ctypes.c_int32(mtype)),
+                                        self._ps.iparm.ctypes.data_as(ctypes.POINTER(ctypes.c_int32)))
+            self._ps.iparm[27] = 1
         self._ps.set_iparm(12, 0)
-        zero = np.zeros(self._A.shape[0], dtype=self.dtype)
+        zero = np.zeros(self._A.shape[0], dtype=self._fdtype)
         self._call(11, zero)
         iparm = self._ps.iparm
         self.memory_bytes = 1024.0 * max(int(iparm[14]), int(iparm[15]) + int(iparm[16]))
@@ -184,19 +195,89 @@ class PardisoFactor:
         triangle, CSR, sorted indices, as the first one."""
         if A.nnz != self._A.nnz or not np.array_equal(A.indices, self._A.indices):
             raise ValueError("refactor needs the pattern of the first factorisation")
-        self._A = A if A.dtype == self.dtype else A.astype(self.dtype)
-        self._call(22, np.zeros(self._A.shape[0], dtype=self.dtype))
+        self._A = A if A.dtype == self._fdtype else A.astype(self._fdtype)
+        self._call(22, np.zeros(self._A.shape[0], dtype=self._fdtype))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        return self._call(33, np.asfortranarray(np.asarray(b, dtype=self.dtype)))
+        x = self._call(33, np.asfortranarray(np.asarray(b, dtype=self._fdtype)))
+        return x.astype(self.dtype) if self.single else x
 
     def __del__(self) -> None:
         ps = getattr(self, "_ps", None)
         if ps is not None:
             try:
-                self._call(-1, np.zeros(self._A.shape[0], dtype=self.dtype))
+                self._call(-1, np.zeros(self._A.shape[0], dtype=self._fdtype))
             except Exception:  # noqa: BLE001 - interpreter shutdown
                 pass
+
+
+FACTOR_PRECISIONS = ("mixed", "double")
+
+#: a mixed-precision solve is refined until every column's residual is within this share of its
+#: right-hand side (2-norms): at 62 000 and 134 000 dofs one refinement step gets there at 25-240 Hz, and
+#: the solution then differs from the double-precision factor's by about 1e-6 of itself
+MIXED_RTOL = 1e-6
+MIXED_MAX_STEPS = 4  # refinement steps before the solve is made again with a double-precision factor
+
+
+def symmetric_product(U: sp.csr_matrix, diagonal: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A x for a symmetric (or complex symmetric: A = A^T, not Hermitian) A given by its upper
+    triangle U and its diagonal: U x + U^T x - D x."""
+    d = diagonal if x.ndim == 1 else diagonal[:, None]
+    return U @ x + U.T @ x - d * x
+
+
+class MixedPrecisionFactor:
+    """Mixed precision: a single-precision PARDISO factor whose solves are refined in double
+    against the double-precision matrix (iterative refinement, r = b - A x, x += A~^-1 r) until
+    each column's residual is within ``rtol`` of its right-hand side. A solve that does not get
+    there in MIXED_MAX_STEPS steps is made again by a double-precision factor, made once per
+    matrix (``fallbacks`` counts them; ``refinements`` the steps). The single factor costs
+    0.55-0.6x the double one's time and half its memory; each step costs a solve and a product
+    by A. ``A``: symmetric (real, or complex symmetric), or its upper triangle (``upper``: CSR,
+    sorted indices)."""
+
+    def __init__(self, A: sp.spmatrix, upper: bool = False, indefinite: bool = False,
+                 rtol: float = MIXED_RTOL) -> None:
+        self._indefinite, self.rtol = indefinite, rtol
+        self.refinements = self.fallbacks = 0
+        self._set(A, upper)
+        self._single = PardisoFactor(self._U, indefinite=indefinite, upper=True, single=True)
+
+    def _set(self, A: sp.spmatrix, upper: bool) -> None:
+        if upper:
+            self._U = sp.csr_matrix(A)
+        else:
+            self._U = sp.triu(A, format="csr")
+            self._U.sort_indices()
+        self._diagonal = self._U.diagonal()
+        self._double: PardisoFactor | None = None
+        self.dtype = complex if np.iscomplexobj(self._U.data) else float
+
+    @property
+    def memory_bytes(self) -> float:
+        return self._single.memory_bytes
+
+    def refactor(self, A: sp.csr_matrix) -> None:
+        """A new matrix on the same pattern (its upper triangle, CSR, sorted indices)."""
+        self._set(A, upper=True)
+        self._single.refactor(self._U.astype(self._single._fdtype))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        b = np.asarray(b, dtype=complex if np.iscomplexobj(b) or self.dtype is complex else float)
+        x = self._single.solve(b)
+        limit = self.rtol * np.linalg.norm(b, axis=0)
+        for step in range(MIXED_MAX_STEPS + 1):
+            r = b - symmetric_product(self._U, self._diagonal, x)
+            if np.all(np.linalg.norm(r, axis=0) <= limit):
+                return x
+            if step < MIXED_MAX_STEPS:
+                x += self._single.solve(r)
+                self.refinements += 1
+        self.fallbacks += 1
+        if self._double is None:
+            self._double = PardisoFactor(self._U, indefinite=self._indefinite, upper=True)
+        return self._double.solve(b)
 
 
 class _SweepFactor:
@@ -224,10 +305,17 @@ class DynamicStiffness:
     ``keep=True`` makes a factor of its own. Other backends factorise each frequency anew.
     """
 
-    def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, backend: str) -> None:
+    def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, backend: str,
+                 precision: str = "mixed") -> None:
+        """``precision`` (solid3d.factor_precision): ``mixed``, PARDISO's factor in single
+        precision with each solve refined in double (MixedPrecisionFactor), or ``double``.
+        Other backends factorise in double."""
+        if precision not in FACTOR_PRECISIONS:
+            raise ValueError(f"factor precision {precision!r}; allowed: {', '.join(FACTOR_PRECISIONS)}")
         self.backend = complex_backend(backend)
+        self.precision = precision
         self.generation = 0
-        self._pardiso: PardisoFactor | None = None
+        self._pardiso: PardisoFactor | MixedPrecisionFactor | None = None
         pattern = sp.triu(abs(sp.csr_matrix(K)) + abs(sp.csr_matrix(C)) + abs(sp.csr_matrix(M)), format="csr")
         pattern.sort_indices()
         n = pattern.shape[0]
@@ -251,11 +339,14 @@ class DynamicStiffness:
 
     def factor(self, w: float, keep: bool = False) -> Factor:
         A = self.matrix(w)
+        if self.backend == "pardiso" and keep and self.precision == "mixed":
+            return MixedPrecisionFactor(A, upper=True)
         if self.backend != "pardiso" or keep:
             full = A + sp.triu(A, k=1, format="csr").T
             return factorize(full.tocsc(), self.backend)
         if self._pardiso is None:
-            self._pardiso = PardisoFactor(A, upper=True)
+            self._pardiso = MixedPrecisionFactor(A, upper=True) if self.precision == "mixed" else \
+                PardisoFactor(A, upper=True)
         else:
             self._pardiso.refactor(A)
         self.generation += 1

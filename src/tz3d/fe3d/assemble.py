@@ -257,7 +257,8 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         lam, mu = lame(p["youngs_modulus_pa"], p["poisson_ratio"])
         rho = p["density_kg_per_m3"]
         scale = None if modulus_factor is None or np.all(modulus_factor[elems] == 1.0) else modulus_factor[elems]
-        fast = _box_assembly(mesh, nodal, elems, lam, mu, rho, n, scale, incompatible=name in incompatible)
+        unit = _unit_box_blocks(tmesh, nodal, elems, name, p["poisson_ratio"], n, scale, name in incompatible)
+        fast = None if unit is None else (p["youngs_modulus_pa"] * unit[0], rho * unit[1])
         if fast is None and name in incompatible:
             raise ValueError(f"solid3d.structural_element = incompatible_modes needs box elements, and the {name} "
                              "elements are not all axis-aligned boxes; set it to trilinear for this mesh")
@@ -300,6 +301,22 @@ def _mesh_memo(store: dict, tmesh, key: tuple, make, size: int):
         store.clear()
     store[full] = (tmesh, out)
     return out
+
+
+_UNIT_BLOCKS: dict = {}
+
+
+def _unit_box_blocks(tmesh: TransitionMesh, nodal: np.ndarray, elems: np.ndarray, name: str, nu: float, n: int,
+                     scale: np.ndarray | None, incompatible: bool):
+    """_box_assembly of one material's elements at E = 1 Pa and rho = 1 kg/m^3, remembered per
+    mesh: K is linear in E at fixed nu (Wilson's condensed modes too) and M in rho, so a site
+    that changes a modulus or a density scales these, and a calibration's Jacobian, which
+    changes one material per column, assembles none of the others again."""
+    import hashlib
+
+    key = (name, nu, incompatible, None if scale is None else hashlib.sha1(np.ascontiguousarray(scale).tobytes()).hexdigest())
+    return _mesh_memo(_UNIT_BLOCKS, tmesh, key, lambda: _box_assembly(tmesh.mesh, nodal, elems, *lame(1.0, nu), 1.0, n,
+                                                                        scale, incompatible=incompatible), 4 * len(MATERIALS))
 
 
 _BOUNDARY_FORMS: dict = {}

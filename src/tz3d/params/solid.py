@@ -132,9 +132,10 @@ class Solid3D:
     factor_precision: str = field(default="mixed", metadata={
         "unit": "-", "doc": "precision of the 3D model's complex factorisations (receptances, calibration): mixed "
         "(PARDISO's factor in single precision, each solve refined in double until every residual is within 1e-6 of "
-        "its right-hand side, else solved again with a double factor; 0.6-0.7x the time and half the factor's "
-        "memory, the receptances within about 3e-6 of double's) or double. Pass-bys and static solves factorise "
-        "in double either way; other solvers than PARDISO always do (docs/solvers.md)",
+        "its right-hand side, else solved again with a double factor; half the factor's memory; the 3D calibration "
+        "in 0.63x the time, the reduced-order receptance sweep in about the same, both within 3e-4 of double's) or "
+        "double. Pass-bys and static solves factorise in double either way; other solvers than PARDISO always do "
+        "(docs/solvers.md)",
         "choices": ("mixed", "double")})
     linear_solver: str = field(default="auto", metadata={
         "unit": "-", "doc": "linear solver: auto (PARDISO if installed, else SuperLU), pardiso, superlu, amg "

@@ -425,6 +425,8 @@ def test_mixed_precision_factor_refines_to_its_tolerance_and_falls_back_to_doubl
         x = f.solve(b)
         assert np.all(np.linalg.norm(A @ x - b, axis=0) <= 1e-10 * np.linalg.norm(b, axis=0))
         assert f.refinements >= 1 and f.fallbacks == 0
+        z = b[:, 1] + 2j * b[:, 2]  # a complex right-hand side: on a real factor, its two parts apart
+        assert np.linalg.norm(A @ f.solve(z) - z) <= 1e-9 * np.linalg.norm(z)
         strict = MixedPrecisionFactor(A, rtol=1e-30)
         x = strict.solve(b[:, 0])
         assert strict.fallbacks == 1

@@ -264,7 +264,9 @@ class MixedPrecisionFactor:
         self._single.refactor(self._U.astype(self._single._fdtype))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
-        b = np.asarray(b, dtype=complex if np.iscomplexobj(b) or self.dtype is complex else float)
+        if np.iscomplexobj(b) and self.dtype is float:  # a real factor: the two parts apart
+            return self.solve(np.real(b)) + 1j * self.solve(np.imag(b))
+        b = np.asarray(b, dtype=self.dtype)
         x = self._single.solve(b)
         limit = self.rtol * np.linalg.norm(b, axis=0)
         for step in range(MIXED_MAX_STEPS + 1):

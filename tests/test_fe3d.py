@@ -433,6 +433,37 @@ def test_mixed_precision_factor_refines_to_its_tolerance_and_falls_back_to_doubl
         assert np.linalg.norm(A @ x - b[:, 0]) < 1e-12 * np.linalg.norm(b[:, 0])
 
 
+def test_solid_matrices_scaled_from_unit_blocks_equal_a_fresh_integration(small_3d):
+    """Each material's box-element K and M are made once per mesh at E = 1 Pa, rho = 1 and
+    scaled (fe3d/assemble.py, _unit_box_blocks): after one material's modulus and another's
+    modulus and density change, with incompatible modes in one of them, the solid's K and M
+    equal the sums of every material's elements integrated at the new values, to rounding."""
+    from tz3d.fe3d import assemble as A
+    from tz3d.fe3d import transition_mesh
+    from tz3d.params.solid import MATERIALS
+
+    site, _ = small_3d
+    site = site.replace(solid3d={"mesh_size_m": 0.6})
+    tm = transition_mesh(site)
+    inc = ("sleeper",)
+    A.solid_matrices(tm, site.materials3d, incompatible=inc)  # remembers the unit blocks
+    m3 = site.materials3d
+    changed = site.replace(materials3d={"ballast_youngs_modulus_pa": 0.37 * m3.ballast_youngs_modulus_pa,
+                                        "sleeper_density_kg_per_m3": 1.9 * m3.sleeper_density_kg_per_m3,
+                                        "sleeper_youngs_modulus_pa": 0.6 * m3.sleeper_youngs_modulus_pa}).materials3d
+    nodal, K, M, *_ = A.solid_matrices(tm, changed, incompatible=inc)
+    K_ref, M_ref = 0 * K, 0 * M
+    for k, name in enumerate(MATERIALS):
+        elems = np.flatnonzero(tm.material_of_element == k)
+        if elems.size:
+            p = A.material(changed, name)
+            Ke, Me = A._box_assembly(tm.mesh, nodal, elems, *A.lame(p["youngs_modulus_pa"], p["poisson_ratio"]),
+                                     p["density_kg_per_m3"], K.shape[0], incompatible=name in inc)
+            K_ref, M_ref = K_ref + Ke, M_ref + Me
+    assert abs(K - K_ref).max() <= 1e-13 * abs(K_ref).max()
+    assert abs(M - M_ref).max() <= 1e-13 * abs(M_ref).max()
+
+
 def test_pardiso_solves_without_refinement_to_the_residual_of_a_direct_solve():
     """PARDISO's defaults refined every solve twice (two more back-substitutions,
     docs/solvers.md); with iparm(8) = 0 it makes no refinement step on an SPD matrix and the

@@ -254,14 +254,10 @@ class MixedPrecisionFactor:
         self._double: PardisoFactor | None = None
         self.dtype = complex if np.iscomplexobj(self._U.data) else float
 
-    @property
-    def memory_bytes(self) -> float:
-        return self._single.memory_bytes
-
     def refactor(self, A: sp.csr_matrix) -> None:
         """A new matrix on the same pattern (its upper triangle, CSR, sorted indices)."""
         self._set(A, upper=True)
-        self._single.refactor(self._U.astype(self._single._fdtype))
+        self._single.refactor(self._U)
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         if np.iscomplexobj(b) and self.dtype is float:  # a real factor: the two parts apart
@@ -311,10 +307,10 @@ class DynamicStiffness:
     """
 
     def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, backend: str,
-                 precision: str = "mixed") -> None:
-        """``precision`` (solid3d.factor_precision): ``mixed``, PARDISO's factor in single
-        precision with each solve refined in double (MixedPrecisionFactor), or ``double``.
-        Other backends factorise in double."""
+                 precision: str = "double") -> None:
+        """``precision`` (the system's factor_precision, solid3d.factor_precision in 3D):
+        ``mixed``, PARDISO's factor in single precision with each solve refined in double
+        (MixedPrecisionFactor), or ``double``. Other backends factorise in double."""
         if precision not in FACTOR_PRECISIONS:
             raise ValueError(f"factor precision {precision!r}; allowed: {', '.join(FACTOR_PRECISIONS)}")
         self.backend = complex_backend(backend)

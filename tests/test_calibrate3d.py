@@ -201,9 +201,9 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
 
     calls = []
 
-    def fake(site, bundle, names, max_iterations, n_freq, progress, start=None, band=None):
+    def fake(site, bundle, names, max_iterations, n_freq, progress, start=None, band=None, ftol=C.FTOL):
         mesh_size = site.solid3d.mesh_size_m
-        calls.append((mesh_size, max_iterations, start))
+        calls.append((mesh_size, max_iterations, start, ftol))
         coarse = start is None
         return {"site": f"optimum on {mesh_size}", "mesh_size_m": mesh_size, "objective_before": 12.0 if coarse else 9.6,
                 "objective_after": 9.5 if coarse else 9.3, "iterations": 12 if coarse else 3, "jacobians": 10 if coarse else 3,
@@ -214,14 +214,15 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
 
     monkeypatch.setattr(C, "_calibrate_on_mesh", fake)
     out = C.calibrate_3d(default_site(), None)  # the default mesh, 0.3 m
-    assert calls == [(C.COARSE_MESH_M, 12, None), (0.3, C.FINE_ITERATIONS, "optimum on 0.6")]
+    # the coarse stage stops sooner: its optimum only starts the target mesh's fit
+    assert calls == [(C.COARSE_MESH_M, 12, None, C.COARSE_FTOL), (0.3, C.FINE_ITERATIONS, "optimum on 0.6", C.FTOL)]
     assert out["site"] == "optimum on 0.3" and out["coarse"]["mesh_size_m"] == C.COARSE_MESH_M
     assert out["objective_before"] == 12.0 and out["objective_start_on_target_mesh"] == 9.6
     assert out["objective_after"] == 9.3 and out["iterations"] == 15 and out["factorisations"] == 390
     assert out["parameters_before"] == {"a": 1.0} and out["curves"]["c"]["before"] == [1.0]
     calls.clear()
     C.calibrate_3d(default_site().replace(solid3d={"mesh_size_m": 0.6}), None)  # not finer than the coarse mesh: one stage
-    assert calls == [(0.6, 12, None)]
+    assert calls == [(0.6, 12, None, C.FTOL)]
 
 
 def test_the_soil_moduli_are_fitted_only_when_named(bundle):
@@ -247,7 +248,7 @@ def test_an_inverted_layer_order_the_data_do_not_demand_is_fitted_again_with_the
     soil = ("materials3d.soil_1_youngs_modulus_pa", "materials3d.soil_2_youngs_modulus_pa")
     calls = []
 
-    def fake_fit(site, bundle, params, tmesh, data, state, begin, max_iterations, progress, demanded=False):
+    def fake_fit(site, bundle, params, tmesh, data, state, begin, max_iterations, progress, ftol=None, demanded=False):
         calls.append([(p.name, p.tied) for p in params])
         fitted = {n: 300e6 if len(calls) == 1 else 260e6 for p in params for n in (p.name, *p.tied)}
         if len(calls) == 1:

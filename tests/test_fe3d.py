@@ -400,6 +400,44 @@ def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend, precision):
             first.solve(b)
 
 
+@pytest.mark.parametrize("precision", ["mixed", "double"])
+def test_a_sweep_like_an_earlier_one_takes_over_its_pattern_and_analysis(precision):
+    """A sweep made ``like`` an earlier one on matrices of the same patterns (a calibration's new
+    moduli) shares its pattern and PARDISO analysis, solves its own matrices, and leaves the
+    earlier sweep without a factor; matrices of another pattern get a sweep of their own."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from tz3d.solvers.linear import DynamicStiffness, pardiso_available
+
+    if not pardiso_available():
+        pytest.skip("PARDISO (pypardiso) is not installed")
+    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
+    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
+    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    b = np.random.default_rng(1).standard_normal((K.shape[0], 2))
+    w = 2 * np.pi * 60.0
+    tol = 1e-5 if precision == "mixed" else 1e-9
+    first = DynamicStiffness(K, C, M, "pardiso", precision)
+    old = first.factor(w)
+    K2, C2 = 1.3 * K, 0.7 * C
+    second = DynamicStiffness(K2, C2, M, "pardiso", precision, like=first)
+    assert second._pattern is first._pattern and second._pardiso is not None
+    with pytest.raises(RuntimeError, match="replaced by a later one"):
+        old.solve(b)
+    ref = spla.spsolve(sp.csc_matrix(K2 + 1j * w * C2 - w * w * M), b.astype(complex))
+    assert np.linalg.norm(second.factor(w).solve(b) - ref) < tol * np.linalg.norm(ref)
+    # one more coupling entry: another pattern, a sweep of its own
+    n = K.shape[0]
+    assert K[0, n - 1] == 0
+    extra = sp.csr_matrix(([1e3, 1e3], ([0, n - 1], [n - 1, 0])), shape=K.shape)
+    third = DynamicStiffness(K2 + extra, C2, M, "pardiso", precision, like=second)
+    assert third._pattern is not second._pattern and second._pardiso is not None
+    ref = spla.spsolve(sp.csc_matrix(K2 + extra + 1j * w * C2 - w * w * M), b.astype(complex))
+    assert np.linalg.norm(third.factor(w).solve(b) - ref) < tol * np.linalg.norm(ref)
+
+
 def test_mixed_precision_factor_refines_to_its_tolerance_and_falls_back_to_double():
     """A single-precision factor leaves a residual of about 1e-7 to 1e-4 of the right-hand side; the mixed
     factor refines each column until it is within rtol, and where rtol cannot be reached

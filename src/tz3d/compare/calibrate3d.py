@@ -177,6 +177,8 @@ class Calibration3D:
         self.factorisations = 0
         self.assemblies = 0
         self._last: tuple | None = None
+        self._sweep: DynamicStiffness | None = None  # the last sweep: its pattern and analysis serve the next
+        self.evaluated: dict[bytes, np.ndarray] = {}  # H at every x evaluated (x.tobytes())
 
     def system(self, x: np.ndarray):
         self.assemblies += 1
@@ -198,7 +200,7 @@ class Calibration3D:
         rhs = np.hstack([F, obs.T.toarray()]).astype(complex)
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
         sols = []
-        sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision)
+        sweep = self._sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision, like=self._sweep)
         for k, f in enumerate(self.data.freqs):
             sol = sweep.factor(2 * math.pi * f).solve(rhs)
             self.factorisations += 1
@@ -217,6 +219,7 @@ class Calibration3D:
     def residual(self, x: np.ndarray) -> np.ndarray:
         H, sols, KC = self.solve(x)
         self._last = (x.copy(), H, sols, KC)
+        self.evaluated[np.asarray(x, dtype=float).tobytes()] = H
         return self.residual_of(H)
 
     def matrix_derivatives(self, x: np.ndarray, K: sp.spmatrix, C: sp.spmatrix) -> list[tuple[sp.spmatrix, sp.spmatrix]]:
@@ -256,6 +259,11 @@ class Calibration3D:
 
 COARSE_MESH_M = 0.6  # the coarse-to-fine start: calibrate on this mesh first when the target is finer ...
 FINE_ITERATIONS = 4  # ... then at most this many evaluations on the target mesh
+FTOL = 1e-5  # least squares stops when a step lowers Phi by less than this share ...
+# ... and the coarse stage at 1e-3: its optimum only starts the target mesh's fit, whose Phi
+# differs from the coarse one's by far more (8.5 against 10.3 at the same parameters, the
+# calibrate3d bench), so the coarse fit's last 0.1 % are not worth its evaluations
+COARSE_FTOL = 1e-3
 
 
 def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = None,
@@ -281,7 +289,7 @@ def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = 
         return _calibrate_on_mesh(site, bundle, names, max_iterations, n_freq, progress, band=band)
     t0 = time.perf_counter()
     coarse = _calibrate_on_mesh(site.replace(solid3d={"mesh_size_m": coarse_mesh_size}), bundle, names,
-                                max_iterations, n_freq, progress, band=band)
+                                max_iterations, n_freq, progress, band=band, ftol=COARSE_FTOL)
     fine = _calibrate_on_mesh(site, bundle, names, fine_iterations, n_freq, progress,
                               start=coarse["site"], band=band)
     fine["parameters_before"] = coarse["parameters_before"]
@@ -376,7 +384,7 @@ def tie_layers(params: list[Parameter], inversions: list[dict]) -> list[Paramete
 
 def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None,
                        max_iterations: int, n_freq: int, progress, start: Site | None = None,
-                       band: tuple[float, float] | None = None) -> dict:
+                       band: tuple[float, float] | None = None, ftol: float = FTOL) -> dict:
     """One least-squares fit on the site's mesh, from the parameters of ``start`` (default
     ``site``). Where it inverts the source's layer order and the data do not demand it (the
     two intervals overlap), the order is kept: the fit runs again with those layers tied
@@ -389,13 +397,15 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None
     params = parameters_for(bundle, names)
     state = solve_static(assemble_track_3d(site, tmesh=tmesh))
     data = receptance_data(site, bundle, n_freq, band)
-    out = _fit(site, bundle, params, tmesh, data, state, site if start is None else start, max_iterations, progress)
+    out = _fit(site, bundle, params, tmesh, data, state, site if start is None else start, max_iterations, progress,
+               ftol)
     loose = [i for i in out["layer_order_inverted"] if not i["demanded_by_data"]]
     if loose:
         if progress:
             progress("calibrate 3D: " + "; ".join(f"{i['lower']} fitted softer than {i['upper']}" for i in loose)
                      + ", which the data do not demand: fitting again with the order kept (the layers tied)")
-        kept = _fit(site, bundle, tie_layers(params, loose), tmesh, data, state, out["site"], max_iterations, progress)
+        kept = _fit(site, bundle, tie_layers(params, loose), tmesh, data, state, out["site"], max_iterations, progress,
+                    ftol)
         kept["layer_order_untied"] = {k: out[k] for k in ("objective_after", "parameters", "intervals",
                                                           "not_pinned", "layer_order_inverted", "iterations")}
         kept["objective_before"], kept["parameters_before"] = out["objective_before"], out["parameters_before"]
@@ -411,7 +421,7 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None
 
 
 def _fit(site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: ReceptanceData, state, begin: Site,
-         max_iterations: int, progress) -> dict:
+         max_iterations: int, progress, ftol: float = FTOL) -> dict:
     """Bounded least squares of ``params`` from their values in ``begin``; the summary's fit part."""
     from scipy.optimize import least_squares
 
@@ -432,10 +442,14 @@ def _fit(site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: Recep
         return r
 
     res = least_squares(fun, x0, jac=cal.jacobian, bounds=(lo, hi), method="trf", x_scale=1.0,
-                        max_nfev=max_iterations, xtol=1e-4, ftol=1e-5)
+                        max_nfev=max_iterations, xtol=1e-4, ftol=ftol)
     r0, H0 = first["r"], first["H"]
-    r1 = cal.residual(res.x) if not np.array_equal(cal._last[0], res.x) else cal.residual_of(cal._last[1])
-    H1 = cal._last[1]
+    # least squares returns a point it evaluated (its last may have been a rejected trial)
+    H1 = cal.evaluated.get(np.asarray(res.x, dtype=float).tobytes())
+    if H1 is None:
+        cal.residual(res.x)
+        H1 = cal._last[1]
+    r1 = cal.residual_of(H1)
     curves = {}
     for cid, (r, e), rows in zip(data.ids, data.pairs, data.rows, strict=True):
         curves[cid] = {"frequency_hz": data.freqs[rows].tolist(), "before": np.abs(H0[r, rows, e]).tolist(),

@@ -20,6 +20,10 @@ The Newmark update of a 3D step (``newmark_advance``): the new displacement, the
 of the four wheels added, and the new velocity and acceleration in one pass over the track's
 state instead of a gather of 16 rows and half a dozen vector expressions.
 
+A harmonic sweep's matrix A(w) = K + i w C - w^2 M on one pattern (``dynamic_data``): one
+pass over the three value arrays into a buffer the sweep keeps, 0.19 s a frequency at 134 000
+dofs as NumPy expressions (a fresh 70 MB array each time, half a dozen passes).
+
 A sparse matrix times a block of dense columns (``csr_times_dense``, the reduced-order model's
 projections V^T A V): the same sum as SciPy's, over the rows on every core.
 
@@ -235,3 +239,17 @@ def csr_times_dense(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
     Y = np.zeros((A.shape[0], X.shape[1]))
     _csr_dense(A.indptr, A.indices, np.ascontiguousarray(A.data, dtype=float), np.ascontiguousarray(X, dtype=float), Y)
     return Y
+
+
+@njit(parallel=True, cache=True)
+def _dynamic_data(Kd, Cd, Md, w, out):  # pragma: no cover - compiled
+    w2 = w * w
+    for k in prange(out.size):
+        out[k] = Kd[k] - w2 * Md[k] + 1j * (w * Cd[k])
+
+
+def dynamic_data(Kd: np.ndarray, Cd: np.ndarray, Md: np.ndarray, w: float, out: np.ndarray) -> np.ndarray:
+    """K + i w C - w^2 M entry by entry into ``out`` (complex): the values of three matrices on
+    one pattern (K real, or complex with hysteretic damping)."""
+    _dynamic_data(Kd, Cd, Md, w, out)
+    return out

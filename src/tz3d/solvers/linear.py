@@ -299,15 +299,22 @@ class DynamicStiffness:
     """A(w) = K + i w C - w^2 M for a sweep over frequencies on one sparsity pattern.
 
     The upper triangle of the pattern of K + C + M is built once, with each matrix's entries
-    on it, so a frequency's matrix is one vectorised combination of three arrays. With PARDISO
-    the ordering and symbolic factorisation (its phase 11: a fifth to a quarter of a complex
-    factorisation at 56 000-123 000 dofs) are also made once, and each frequency is a
-    numerical refactorisation (phase 22). ``factor(w)`` is then valid until the next one;
-    ``keep=True`` makes a factor of its own. Other backends factorise each frequency anew.
+    on it, so a frequency's matrix is one compiled pass over three arrays into a buffer the
+    sweep keeps (``fused.dynamic_data``). With PARDISO the ordering and symbolic factorisation
+    (its phase 11: a fifth to a quarter of a complex factorisation at 56 000-123 000 dofs) are
+    also made once, and each frequency is a numerical refactorisation (phase 22). ``factor(w)``
+    is then valid until the next one; ``keep=True`` makes a factor of its own.
+    Other backends factorise each frequency anew.
+
+    ``like``: an earlier sweep whose K, C and M had the same upper-triangle patterns (a fit that
+    changes the values on one mesh: calibrate --model 3d). Its pattern, the places of each
+    matrix's entries on it and its PARDISO analysis are taken over (3.5 s of a sweep's
+    26 factorisations at 134 000 dofs), and it can factorise no more; with other patterns it
+    is ignored.
     """
 
     def __init__(self, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, backend: str,
-                 precision: str = "double") -> None:
+                 precision: str = "double", like: DynamicStiffness | None = None) -> None:
         """``precision`` (the system's factor_precision, solid3d.factor_precision in 3D):
         ``mixed``, PARDISO's factor in single precision with each solve refined in double
         (MixedPrecisionFactor), or ``double``. Other backends factorise in double."""
@@ -317,42 +324,48 @@ class DynamicStiffness:
         self.precision = precision
         self.generation = 0
         self._pardiso: PardisoFactor | MixedPrecisionFactor | None = None
-        pattern = sp.triu(abs(sp.csr_matrix(K)) + abs(sp.csr_matrix(C)) + abs(sp.csr_matrix(M)), format="csr")
-        pattern.sort_indices()
-        n = pattern.shape[0]
-        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr))
-        keys = rows * n + pattern.indices
-        self._pattern = sp.csr_matrix((np.ones(keys.size, dtype=complex), pattern.indices, pattern.indptr),
-                                      shape=pattern.shape)
+        uppers = [_canonical_upper(A) for A in (K, C, M)]
+        if like is not None and like.precision == precision and like.backend == self.backend and all(
+                np.array_equal(U.indptr, p[0]) and np.array_equal(U.indices, p[1])
+                for U, p in zip(uppers, like._patterns, strict=True)):
+            self._pattern, self._patterns, self._places = like._pattern, like._patterns, like._places
+            self._pardiso, like._pardiso = like._pardiso, None
+            like.generation += 1  # the earlier sweep's factors are gone
+        else:
+            pattern = sp.triu(abs(sp.csr_matrix(K)) + abs(sp.csr_matrix(C)) + abs(sp.csr_matrix(M)), format="csr")
+            pattern.sort_indices()
+            n = pattern.shape[0]
+            keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr)) * n + pattern.indices
+            self._pattern = sp.csr_matrix((np.ones(keys.size, dtype=complex), pattern.indices, pattern.indptr),
+                                          shape=pattern.shape)
+            self._patterns = [(U.indptr, U.indices) for U in uppers]
+            self._places = [np.searchsorted(keys, np.repeat(np.arange(n, dtype=np.int64), np.diff(U.indptr)) * n
+                                            + U.indices) for U in uppers]
         self._data = []
-        for A in (K, C, M):  # K may be complex (hysteretic damping, K + i H)
-            T = sp.triu(A, format="coo")
-            d = np.zeros(keys.size, dtype=complex if np.iscomplexobj(T.data) else float)
-            np.add.at(d, np.searchsorted(keys, T.row.astype(np.int64) * n + T.col), T.data)
+        for U, places in zip(uppers, self._places, strict=True):  # K may be complex (hysteretic damping, K + i H)
+            d = np.zeros(self._pattern.nnz, dtype=complex if np.iscomplexobj(U.data) else float)
+            d[places] = U.data  # canonical: each entry once
             self._data.append(d)
+        self._buffer = np.empty(self._pattern.nnz, dtype=complex)
 
-    def matrix(self, w: float) -> sp.csr_matrix:
-        """The upper triangle of A(w) (complex, CSR, sorted indices; its index arrays are the
-        sweep's own, shared by every frequency: 0.39 -> 0.1 s a frequency at 134 000 dofs)."""
-        Kd, Cd, Md = self._data
-        data = np.empty(Kd.size, dtype=complex)
-        re = Md * (-w * w)
-        re += Kd.real
-        data.real = re
-        re = np.multiply(Cd, w, out=re)
-        if np.iscomplexobj(Kd):
-            re += Kd.imag
-        data.imag = re
+    def matrix(self, w: float, out: np.ndarray | None = None) -> sp.csr_matrix:
+        """The upper triangle of A(w) (complex, CSR, sorted indices), its values in ``out``
+        (a new array if None), its index arrays the sweep's own, shared by every frequency."""
+        data = np.empty(self._pattern.nnz, dtype=complex) if out is None else out
+        from tz3d.solvers.fused import dynamic_data
+
+        dynamic_data(*self._data, float(w), data)
         P = self._pattern
         return sp.csr_matrix((data, P.indices, P.indptr), shape=P.shape, copy=False)
 
     def factor(self, w: float, keep: bool = False) -> Factor:
-        A = self.matrix(w)
-        if self.backend == "pardiso" and keep and self.precision == "mixed":
-            return MixedPrecisionFactor(A, upper=True)
         if self.backend != "pardiso" or keep:
+            A = self.matrix(w)
+            if self.backend == "pardiso" and self.precision == "mixed":
+                return MixedPrecisionFactor(A, upper=True)
             full = A + sp.triu(A, k=1, format="csr").T
             return factorize(full.tocsc(), self.backend)
+        A = self.matrix(w, out=self._buffer)  # the factor holds it until the next frequency
         if self._pardiso is None:
             self._pardiso = MixedPrecisionFactor(A, upper=True) if self.precision == "mixed" else \
                 PardisoFactor(A, upper=True)
@@ -360,6 +373,13 @@ class DynamicStiffness:
             self._pardiso.refactor(A)
         self.generation += 1
         return _SweepFactor(self, self.generation)
+
+
+def _canonical_upper(A: sp.spmatrix) -> sp.csr_matrix:
+    """The upper triangle of A, CSR, sorted, each entry once."""
+    U = sp.triu(A, format="csr")
+    U.sum_duplicates()
+    return U
 
 
 class AMGSolver:

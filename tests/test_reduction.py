@@ -139,6 +139,23 @@ def test_a_system_that_differs_only_in_its_gaps_shares_the_basis(runs):
     assert passby_system(soft, soft_system).reduction is not first.reduction
 
 
+def test_a_gravity_load_equal_to_its_rounding_shares_the_basis(runs):
+    """The gravity load's geostatic part varies at 1e-15 between assemblies (a threaded
+    factorisation): within GRAVITY_RTOL the basis is shared, beyond it not."""
+    import dataclasses
+
+    from tz3d.fe3d.reduction import GRAVITY_RTOL, passby_system
+
+    site, full = runs["site"], runs["full"]
+    first = passby_system(site, full)
+    f = full.f_gravity
+    near = dataclasses.replace(full, f_gravity=f + 1e-3 * GRAVITY_RTOL * np.abs(f).max())
+    far = dataclasses.replace(full, f_gravity=f + 1e3 * GRAVITY_RTOL * np.abs(f).max())
+    with reduction.reuse_only():
+        assert passby_system(site, near).reduction is first.reduction
+        assert passby_system(site, far) is far
+
+
 def test_the_reduction_refuses_a_backend_it_cannot_factorise_with(runs):
     import dataclasses
 

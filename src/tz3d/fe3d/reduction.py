@@ -495,9 +495,10 @@ def passby_system(site, system: TrackSystem, progress=None) -> TrackSystem:
     same = held is not None and all(a is b for a, b in zip(held, objects, strict=True))
     if not same or _HELD["modes"] != s3.reduction_modes:
         key = (basis_digest(system), s3.reduction_modes)
-        if _HELD.get("key") != key and _REUSE_ONLY["on"] and "system" in _HELD:
+        equal = _HELD.get("key") == key and same_gravity(_HELD["full"].f_gravity, system.f_gravity)
+        if not equal and _REUSE_ONLY["on"] and "system" in _HELD:
             return system  # a one-off system: its own basis would cost more than the full pass-by (reuse_only)
-        if _HELD.get("key") != key:  # not the same objects, nor equal ones (a system assembled anew)
+        if not equal:  # not the same objects, nor equal ones (a system assembled anew)
             _HELD.clear()  # the old basis goes before the new one is made
             basis, lu = reduced_basis(system, s3.reduction_modes, progress=progress)
             _HELD.update(key=key, full=system, lu=lu, system=reduced_system(system, basis))
@@ -524,18 +525,29 @@ def reuse_only():
 
 
 def basis_digest(system: TrackSystem) -> str:
-    """What the basis depends on, as one digest: K, M, C, the gravity load, the contact
-    elements' and the rail's dofs. The gaps are not in it, so systems that differ only in
-    their gaps (a settlement step, a void candidate of a diagnosis) share a basis."""
+    """What the basis depends on, as one digest: K, M, C, the contact elements' and the rail's
+    dofs; the gravity load is compared apart (``same_gravity``). The gaps are not in it, so
+    systems that differ only in their gaps (a settlement step, a void candidate of a diagnosis)
+    share a basis."""
     h = hashlib.sha1()
     for A in (system.K, system.M, system.C):
         A = sp.csc_matrix(A)
         for part in (A.indptr, A.indices, A.data):
             h.update(np.ascontiguousarray(part).tobytes())
-    for part in (system.f_gravity, system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail.w_dof,
-                 system.rail.theta_dof):
+    for part in (system.unilateral.dof_top, system.unilateral.dof_bottom, system.rail.w_dof, system.rail.theta_dof):
         h.update(np.ascontiguousarray(part).tobytes())
     return h.hexdigest()
+
+
+# the gravity load holds the geostatic tractions, from a factorisation on two threads whose
+# rounding varies from run to run: two assemblies of one site differed by 1.3e-15 of the
+# largest entry in 5 of 6 tries (0.3 m test mesh), so a digest of it made equal systems unequal
+GRAVITY_RTOL = 1e-12
+
+
+def same_gravity(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two gravity loads equal to GRAVITY_RTOL of the largest entry."""
+    return a.shape == b.shape and bool(np.abs(a - b).max(initial=0.0) <= GRAVITY_RTOL * np.abs(a).max(initial=0.0))
 
 
 def check_passby(reduced: TrackSystem, observer, dt: float) -> TrackSystem | None:

@@ -25,6 +25,7 @@ from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
 from tz3d.fe3d.stress import SolidPassbyObserver
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
+from tz3d.solvers.fused import places_in, scatter_add
 from tz3d.params.contract import Solid3D, get, kinds, property_table
 from tz3d.params.solid import GEOMATERIALS, MATERIALS, STRUCTURAL, at_rest_ratios, material
 from tz3d.solvers.linear import factorize, resolve_backend
@@ -243,11 +244,11 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
     stiffness, mass = _forms()
     n = 3 * mesh.p.shape[1]
     nodal = np.arange(n).reshape(-1, 3).T  # scikit-fem's vector numbering: 3 node + component
-    K = sp.csr_matrix((n, n))
-    M = sp.csr_matrix((n, n))
-    C = sp.csr_matrix((n, n))
+    terms = _Terms()
     f = np.zeros(n)
     props = {}
+    ez = np.zeros(n)
+    ez[nodal[2]] = 1.0
     for k, name in enumerate(MATERIALS):
         elems = np.flatnonzero(tmesh.material_of_element == k)
         if elems.size == 0 or name not in materials:
@@ -258,35 +259,110 @@ def solid_matrices(tmesh: TransitionMesh, mats: object, absorbing=("lateral", "e
         rho = p["density_kg_per_m3"]
         scale = None if modulus_factor is None or np.all(modulus_factor[elems] == 1.0) else modulus_factor[elems]
         unit = _unit_box_blocks(tmesh, nodal, elems, name, p["poisson_ratio"], n, scale, name in incompatible)
-        fast = None if unit is None else (p["youngs_modulus_pa"] * unit[0], rho * unit[1])
-        if fast is None and name in incompatible:
+        if unit is None and name in incompatible:
             raise ValueError(f"solid3d.structural_element = incompatible_modes needs box elements, and the {name} "
                              "elements are not all axis-aligned boxes; set it to trilinear for this mesh")
-        if fast is None:
+        if unit is None:
             b = _vector_basis(mesh, elems)
             Km, Mm = asm(stiffness, b, lam=lam, mu=mu), asm(mass, b, rho=rho)
             if scale is not None:  # soft or hard spots on a mesh of other elements than boxes
                 for fac in np.unique(scale[scale != 1.0]):
                     Km = Km + (fac - 1.0) * asm(stiffness, _vector_basis(mesh, elems[scale == fac]), lam=lam, mu=mu)
-        else:
-            Km, Mm = fast
-        ez = np.zeros(n)
-        ez[nodal[2]] = 1.0
-        f += G * (Mm @ ez)  # consistent gravity load along +z (depth)
-        K = K + Km
-        M = M + Mm
-        C = C + p["rayleigh_alpha_per_s"] * Mm + p["rayleigh_beta_s"] * Km
+            k_unit, m_unit, e, r = Km, Mm, 1.0, 1.0
+        else:  # the unit blocks times the modulus and the density
+            k_unit, m_unit, e, r = unit[0], unit[1], p["youngs_modulus_pa"], rho
+        f += G * r * (m_unit @ ez)  # consistent gravity load along +z (depth)
+        terms.add("K", k_unit, e)
+        terms.add("M", m_unit, r)
+        terms.add("C", m_unit, r, p["rayleigh_alpha_per_s"])
+        terms.add("C", k_unit, e, p["rayleigh_beta_s"])
     for name, (Bn, Bt) in _boundary_forms(tmesh, tuple(absorbing)).items():  # Lysmer's dashpots
         p = props[name]
         cp, cs = wave_speeds(p["youngs_modulus_pa"], p["poisson_ratio"], p["density_kg_per_m3"])
-        C = C + p["density_kg_per_m3"] * (cp * Bn + cs * Bt)
+        terms.add("C", Bn, cp, p["density_kg_per_m3"])
+        terms.add("C", Bt, cs, p["density_kg_per_m3"])
     if spring_boundary is not None:
         where, distance = spring_boundary
         for name, (Bn, Bt) in _boundary_forms(tmesh, (where,)).items():
             k_n, k_t = viscous_spring_coefficients(props[name]["youngs_modulus_pa"], props[name]["poisson_ratio"],
                                                    distance)
-            K = K + k_n * Bn + k_t * Bt
-    return nodal, K.tocsr(), M.tocsr(), C.tocsr(), f, props
+            terms.add("K", Bn, k_n)
+            terms.add("K", Bt, k_t)
+    K, M, C = terms.sums(("K", "M", "C"), n)
+    return nodal, K, M, C, f, props
+
+
+class _Terms:
+    """Sums of scaled fixed matrices (``add(which, base, *scales)``: base times each scale in
+    turn), made on the union of their patterns (``OnePattern``, remembered while the bases are
+    the same objects: the unit blocks and boundary forms of one mesh) in one scatter each
+    instead of a sparse sum per term (47 of them for K, M and C: 0.84 s per assembly at
+    134 000 dofs)."""
+
+    def __init__(self) -> None:
+        self.bases: list = []
+        self.terms: dict[str, list[tuple[int, tuple[float, ...]]]] = {}
+
+    def add(self, which: str, base, *scales: float) -> None:
+        i = next((j for j, b in enumerate(self.bases) if b is base), None)
+        if i is None:
+            self.bases.append(base)
+            i = len(self.bases) - 1
+        self.terms.setdefault(which, []).append((i, scales))
+
+    def sums(self, which: tuple[str, ...], n: int) -> list[sp.csr_matrix]:
+        if not self.bases:
+            return [sp.csr_matrix((n, n)) for _ in which]
+        hit = _ONE_PATTERN.get(tuple(id(b) for b in self.bases))
+        if hit is None or any(a is not b for a, b in zip(hit.bases, self.bases, strict=True)):
+            hit = OnePattern(self.bases)
+            _ONE_PATTERN.clear()  # one mesh's at a time
+            _ONE_PATTERN[tuple(id(b) for b in self.bases)] = hit
+        return [hit.combine(self.terms.get(w, [])) for w in which]
+
+
+_ONE_PATTERN: dict = {}
+
+
+class OnePattern:
+    """Linear combinations of fixed sparse matrices (``bases``) on the union of their patterns:
+    each base's entries have their places on it once, so a combination is one scatter-add per
+    term, in the order of the terms (the same sums, in the same order, as adding the sparse
+    matrices one by one). Entries that sum to exactly zero are dropped, as a sparse sum does."""
+
+    def __init__(self, bases: list) -> None:
+        self.bases = list(bases)  # held: a memo compares them by identity
+        mats = []
+        for B in self.bases:
+            B = sp.csr_matrix(B)
+            if not B.has_canonical_format:
+                B = B.copy()
+                B.sum_duplicates()
+            mats.append(B)
+        def ones(B):  # the pattern, explicit zeros included (an element's mass between components)
+            return sp.csr_matrix((np.ones(B.indices.size), B.indices, B.indptr), shape=B.shape)
+
+        union = ones(mats[0])
+        for B in mats[1:]:
+            union = union + ones(B)
+        union = sp.csr_matrix(union)
+        union.sum_duplicates()
+        union.sort_indices()
+        self.shape, self.indptr, self.indices = union.shape, union.indptr, union.indices
+        self.data = [B.data for B in mats]
+        self.places = []
+        for j, B in enumerate(mats):
+            same = next((i for i in range(j) if np.array_equal(mats[i].indptr, B.indptr)
+                         and np.array_equal(mats[i].indices, B.indices)), None)  # a material's K and M
+            self.places.append(self.places[same] if same is not None else places_in(union, B))
+
+    def combine(self, terms: list[tuple[int, tuple[float, ...]]]) -> sp.csr_matrix:
+        out = np.zeros(self.indices.size)
+        for i, scales in terms:
+            scatter_add(out, self.places[i], self.data[i], scales)  # a base's places are distinct
+        A = sp.csr_matrix((out, self.indices.copy(), self.indptr.copy()), shape=self.shape)
+        A.eliminate_zeros()
+        return A
 
 
 def _mesh_memo(store: dict, tmesh, key: tuple, make, size: int):

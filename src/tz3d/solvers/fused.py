@@ -253,3 +253,38 @@ def dynamic_data(Kd: np.ndarray, Cd: np.ndarray, Md: np.ndarray, w: float, out: 
     one pattern (K real, or complex with hysteretic damping)."""
     _dynamic_data(Kd, Cd, Md, w, out)
     return out
+
+
+@njit(parallel=True, cache=True)
+def _places_in(indptr, indices, sub_indptr, sub_indices, out):  # pragma: no cover - compiled
+    for i in prange(sub_indptr.size - 1):
+        k, end = indptr[i], indptr[i + 1]
+        for m in range(sub_indptr[i], sub_indptr[i + 1]):
+            j = sub_indices[m]
+            while k < end and indices[k] != j:
+                k += 1
+            out[m] = k if k < end else -1
+
+
+def places_in(pattern: sp.csr_matrix, sub: sp.csr_matrix) -> np.ndarray:
+    """Where each entry of ``sub`` sits in ``pattern``'s entries (both CSR, sorted indices,
+    each entry once; ``sub``'s pattern inside ``pattern``'s): a merge along each row."""
+    out = np.empty(sub.indices.size, dtype=np.int64)
+    _places_in(pattern.indptr, pattern.indices, sub.indptr, sub.indices, out)
+    if out.size and out.min() < 0:
+        raise ValueError("places_in: an entry of the matrix is not in the pattern")
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _scatter_add(out, places, data, scales):  # pragma: no cover - compiled
+    for k in prange(places.size):
+        v = data[k]
+        for s in scales:
+            v = s * v
+        out[places[k]] += v
+
+
+def scatter_add(out: np.ndarray, places: np.ndarray, data: np.ndarray, scales: tuple[float, ...]) -> None:
+    """out[places] += data times each of ``scales`` in turn (``places`` distinct)."""
+    _scatter_add(out, places, data, np.asarray(scales, dtype=float))

@@ -25,9 +25,9 @@ from tz3d.fe3d.mesh import TransitionMesh, transition_mesh
 from tz3d.fe3d.stress import SolidPassbyObserver
 from tz3d.layout import build_layout
 from tz3d.params import G, Site
-from tz3d.solvers.fused import places_in, scatter_add
 from tz3d.params.contract import Solid3D, get, kinds, property_table
 from tz3d.params.solid import GEOMATERIALS, MATERIALS, STRUCTURAL, at_rest_ratios, material
+from tz3d.solvers.fused import places_in, scatter_add
 from tz3d.solvers.linear import factorize, resolve_backend
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints

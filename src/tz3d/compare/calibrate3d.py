@@ -197,14 +197,20 @@ class Calibration3D:
         n = system.n_dof
         F = system.rail.shape_matrix(self.data.exc_x, n).T.toarray()
         obs = system.rail.shape_matrix(self.data.resp_x, n)
-        rhs = np.hstack([F, obs.T.toarray()]).astype(complex)
+        # the adjoint of a response point that is also an excitation point is that point's
+        # solution (A is complex symmetric): only the other response points are solved for
+        own = [self.data.exc_x.index(x) if x in self.data.exc_x else None for x in self.data.resp_x]
+        extra = [r for r, e in enumerate(own) if e is None]
+        rhs = np.hstack([F, obs[extra].T.toarray()]).astype(complex)
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
         sols = []
         sweep = self._sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision, like=self._sweep)
         for k, f in enumerate(self.data.freqs):
             sol = sweep.factor(2 * math.pi * f).solve(rhs)
             self.factorisations += 1
-            u, lam = sol[:, :F.shape[1]], sol[:, F.shape[1]:]
+            u = sol[:, :F.shape[1]]
+            lam = np.stack([u[:, e] if e is not None else sol[:, F.shape[1] + extra.index(r)]
+                            for r, e in enumerate(own)], axis=1)
             H[:, k, :] = obs @ u
             sols.append((u, lam))
         return H, sols, (K, C)

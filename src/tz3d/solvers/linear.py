@@ -220,13 +220,6 @@ MIXED_RTOL = 1e-6
 MIXED_MAX_STEPS = 4  # refinement steps before the solve is made again with a double-precision factor
 
 
-def symmetric_product(U: sp.csr_matrix, diagonal: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """A x for a symmetric (or complex symmetric: A = A^T, not Hermitian) A given by its upper
-    triangle U and its diagonal: U x + U^T x - D x."""
-    d = diagonal if x.ndim == 1 else diagonal[:, None]
-    return U @ x + U.T @ x - d * x
-
-
 class MixedPrecisionFactor:
     """Mixed precision: a single-precision PARDISO factor whose solves are refined in double
     against the double-precision matrix (iterative refinement, r = b - A x, x += A~^-1 r) until
@@ -250,7 +243,6 @@ class MixedPrecisionFactor:
         else:
             self._U = sp.triu(A, format="csr")
             self._U.sort_indices()
-        self._diagonal = self._U.diagonal()
         self._double: PardisoFactor | None = None
         self.dtype = complex if np.iscomplexobj(self._U.data) else float
 
@@ -262,11 +254,13 @@ class MixedPrecisionFactor:
     def solve(self, b: np.ndarray) -> np.ndarray:
         if np.iscomplexobj(b) and self.dtype is float:  # a real factor: the two parts apart
             return self.solve(np.real(b)) + 1j * self.solve(np.imag(b))
+        from tz3d.solvers.fused import upper_symmetric_product  # Numba: compiled where a sweep runs
+
         b = np.asarray(b, dtype=self.dtype)
         x = self._single.solve(b)
         limit = self.rtol * np.linalg.norm(b, axis=0)
         for step in range(MIXED_MAX_STEPS + 1):
-            r = b - symmetric_product(self._U, self._diagonal, x)
+            r = b - upper_symmetric_product(self._U, x)
             if np.all(np.linalg.norm(r, axis=0) <= limit):
                 return x
             if step < MIXED_MAX_STEPS:

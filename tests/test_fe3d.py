@@ -658,3 +658,47 @@ def test_prefetched_contact_columns_equal_the_lazy_ones_and_respect_the_memory_s
     assert 4 * many.size >= nb and np.allclose(every.S_dot(many, r_many), S[:, many] @ r_many, rtol=1e-12, atol=1e-14)
     monkeypatch.setattr(columns, "PREFETCH_MEMORY_SHARE", 1e-12)
     assert columns.ContactColumns(lu, B, eager=False, prefetch=np.arange(12)).block.shape == (0, n)
+
+
+def test_the_free_restriction_is_scipys_embedding_sum_and_slicing():
+    """restrict_to_free (an assembly's K, M, C on the free dofs, the places found once per
+    pattern) gives SciPy's block_diag + triplets + [free][:, free]: the same pattern and values,
+    for repeated triplets, entries on constrained dofs and triplets that cancel; new values on
+    the remembered pattern, and another pattern, are right too."""
+    import scipy.sparse as sp
+
+    from tz3d.fe3d.assemble import restrict_to_free
+
+    rng = np.random.default_rng(4)
+    n_solid, n_full = 40, 46
+    A = sp.random(n_solid, n_solid, density=0.15, random_state=5, format="csr")
+    A = A + A.T
+    rows = rng.integers(0, n_full, 60)
+    cols = rng.integers(0, n_full, 60)
+    rows[:2], cols[:2] = [44, 44], [45, 45]  # two triplets that cancel
+    fixed = np.array([0, 7, 41])
+    index = -np.ones(n_full, dtype=int)
+    free = np.setdiff1d(np.arange(n_full), fixed)
+    index[free] = np.arange(free.size)
+
+    def scipy_way(A, vals):
+        extra = sp.csr_matrix((vals, (rows, cols)), shape=(n_full, n_full))
+        B = sp.block_diag([A, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr") + extra
+        out = B[free][:, free].tocsc()
+        out.sort_indices()
+        return out
+
+    for scale in (1.0, 2.5):  # the second: new values on the remembered pattern
+        vals = scale * rng.standard_normal(60)
+        vals[1] = -vals[0]
+        A_s = scale * A
+        got = restrict_to_free(A_s, [(rows[:30], cols[:30], vals[:30]), (rows[30:], cols[30:], vals[30:])],
+                               index, free.size)
+        ref = scipy_way(A_s, vals)
+        assert got.format == "csc" and got.shape == ref.shape
+        assert np.array_equal(got.indptr, ref.indptr) and np.array_equal(got.indices, ref.indices)
+        np.testing.assert_allclose(got.data, ref.data, rtol=1e-14, atol=1e-14)
+    other = sp.csr_matrix(sp.eye(n_solid))  # another pattern, no triplets
+    got = restrict_to_free(other, [], index, free.size)
+    ref = sp.block_diag([other, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr")[free][:, free]
+    assert got.nnz == n_solid - 2 and abs(got - ref).max() == 0

@@ -27,7 +27,7 @@ from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.params.contract import Solid3D, get, kinds, property_table
 from tz3d.params.solid import GEOMATERIALS, MATERIALS, STRUCTURAL, at_rest_ratios, material
-from tz3d.solvers.fused import places_in, scatter_add
+from tz3d.solvers.fused import add_kept, places_in, scatter_add
 from tz3d.solvers.linear import factorize, resolve_backend
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
@@ -573,10 +573,7 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
     free, index = free_dofs(n_full, _constraints(site, tmesh, nodal, rw, rth))
 
     def full(A, store):
-        extra = _coo(store, n_full)
-        A = sp.csr_matrix((A.data, A.indices, A.indptr), shape=(n_solid, n_solid))
-        A = sp.block_diag([A, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr") + extra
-        return A[free][:, free].tocsc()
+        return restrict_to_free(A, store, index, free.size)
 
     t.spring(contact.top, contact.bottom, contact.k, contact.c)  # unilateral normal contact: closed in K
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
@@ -760,13 +757,66 @@ def geostatic_load(K: sp.csc_matrix, f: np.ndarray, rollers: np.ndarray, backend
     return out
 
 
-def _coo(store: list, n: int) -> sp.csr_matrix:
-    if not store:
-        return sp.csr_matrix((n, n))
-    r = np.concatenate([s[0] for s in store])
-    c = np.concatenate([s[1] for s in store])
-    v = np.concatenate([s[2] for s in store])
-    return sp.csr_matrix((v, (r, c)), shape=(n, n))
+class FreeRestriction:
+    """The free-dof matrix (CSC) of a solid matrix (CSR over the first solid dofs) plus coupling
+    triplets (full numbering): each entry's place on the result's pattern (-1: a constrained
+    dof), found once per pattern; an assembly is then one pass over the values (``add_kept``)
+    instead of SciPy's embedding, sum and slicing (0.7 of 0.95 s an assembly at 134 000 dofs).
+    The same matrix as that sum, up to the order in which coinciding entries add (a pad and the
+    solid entry at its node: a last-digit difference); entries that sum to exactly zero are
+    dropped as a sparse sum drops them."""
+
+    def __init__(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray, n_free: int) -> None:
+        self.indptr_in, self.indices_in = A.indptr.copy(), A.indices.copy()
+        self.rows, self.cols, self.index = rows.copy(), cols.copy(), index.copy()
+        r = np.concatenate([np.repeat(np.arange(A.shape[0]), np.diff(A.indptr)), rows])
+        c = np.concatenate([A.indices, cols])
+        ri, ci = index[r], index[c]
+        kept = (ri >= 0) & (ci >= 0)
+        keys = ci[kept].astype(np.int64) * n_free + ri[kept]  # column-major: the CSC order
+        unique, inverse = np.unique(keys, return_inverse=True)
+        small = np.int32 if unique.size < 2**31 - 1 else np.int64
+        self.places = np.full(r.size, -1, dtype=small)
+        self.places[kept] = inverse
+        self.n_solid_entries = A.indices.size
+        self.indices = (unique % n_free).astype(np.int32)
+        counts = np.bincount((unique // n_free).astype(np.int64), minlength=n_free)
+        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        self.n_free = n_free
+
+    def matches(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray) -> bool:
+        return (np.array_equal(A.indptr, self.indptr_in) and np.array_equal(A.indices, self.indices_in)
+                and np.array_equal(rows, self.rows) and np.array_equal(cols, self.cols)
+                and np.array_equal(index, self.index))
+
+    def __call__(self, A: sp.csr_matrix, values: np.ndarray) -> sp.csc_matrix:
+        out = np.zeros(self.indices.size)
+        add_kept(out, self.places[:self.n_solid_entries], A.data, distinct=True)  # a canonical matrix's
+        add_kept(out, self.places[self.n_solid_entries:], values)
+        B = sp.csc_matrix((out, self.indices.copy(), self.indptr.copy()), shape=(self.n_free, self.n_free))
+        B.eliminate_zeros()
+        return B
+
+
+_FREE_RESTRICTIONS: list[FreeRestriction] = []  # the last few patterns (K, M, C, the hysteretic H)
+
+
+def restrict_to_free(A: sp.spmatrix, store: list, index: np.ndarray, n_free: int) -> sp.csc_matrix:
+    """The free-dof CSC matrix of the solid matrix ``A`` plus the triplets ``store`` (each
+    (rows, cols, values), full numbering; ``index``: each full dof's free index, -1 fixed)."""
+    A = sp.csr_matrix(A)
+    if not A.has_canonical_format:
+        A = A.copy()
+        A.sum_duplicates()
+    rows = np.concatenate([s[0] for s in store]).astype(np.int64) if store else np.zeros(0, dtype=np.int64)
+    cols = np.concatenate([s[1] for s in store]).astype(np.int64) if store else np.zeros(0, dtype=np.int64)
+    values = np.concatenate([s[2] for s in store]).astype(float) if store else np.zeros(0)
+    hit = next((f for f in _FREE_RESTRICTIONS if f.n_free == n_free and f.matches(A, rows, cols, index)), None)
+    if hit is None:
+        hit = FreeRestriction(A, rows, cols, index, n_free)
+        _FREE_RESTRICTIONS.insert(0, hit)
+        del _FREE_RESTRICTIONS[4:]
+    return hit(A, values)
 
 
 def _nodes_at(p: np.ndarray, pts: np.ndarray, tol: float = 1e-7) -> np.ndarray:

@@ -27,6 +27,11 @@ dofs as NumPy expressions (a fresh 70 MB array each time, half a dozen passes).
 A sparse matrix times a block of dense columns (``csr_times_dense``, the reduced-order model's
 projections V^T A V): the same sum as SciPy's, over the rows on every core.
 
+An assembly's restriction to the free dofs (``add_kept``, fe3d/assemble.py's ``FreeRestriction``):
+the solid's entries and the coupling triplets each go to their place on the free matrix's
+pattern, found once per pattern, in one pass (0.7 s an assembly at 134 000 dofs as SciPy's
+embedding, sum and double slicing).
+
 Measured and not kept: M x + C y in one parallel pass over their union pattern took 9.0 ms
 against SciPy's 9.4 ms for the two products (memory-bound; docs/solvers.md).
 """
@@ -288,6 +293,28 @@ def _scatter_add(out, places, data, scales):  # pragma: no cover - compiled
 def scatter_add(out: np.ndarray, places: np.ndarray, data: np.ndarray, scales: tuple[float, ...]) -> None:
     """out[places] += data times each of ``scales`` in turn (``places`` distinct)."""
     _scatter_add(out, places, data, np.asarray(scales, dtype=float))
+
+
+@njit(cache=True)
+def _add_kept(out, places, data):  # pragma: no cover - compiled
+    for k in range(places.size):
+        p = places[k]
+        if p >= 0:
+            out[p] += data[k]
+
+
+@njit(parallel=True, cache=True)
+def _add_kept_distinct(out, places, data):  # pragma: no cover - compiled
+    for k in prange(places.size):
+        p = places[k]
+        if p >= 0:
+            out[p] += data[k]
+
+
+def add_kept(out: np.ndarray, places: np.ndarray, data: np.ndarray, distinct: bool = False) -> None:
+    """out[places] += data in the order of the entries, -1 places dropped: np.add.at without
+    its cost. Repeated places on one core; ``distinct`` (each kept place once) on every core."""
+    (_add_kept_distinct if distinct else _add_kept)(out, places, data)
 
 
 @njit(parallel=True, cache=True)

@@ -702,3 +702,42 @@ def test_the_free_restriction_is_scipys_embedding_sum_and_slicing():
     got = restrict_to_free(other, [], index, free.size)
     ref = sp.block_diag([other, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr")[free][:, free]
     assert got.nnz == n_solid - 2 and abs(got - ref).max() == 0
+
+
+@pytest.mark.parametrize("backend", ["pardiso", "superlu"])
+def test_a_recycled_sweep_takes_only_solutions_its_residual_accepts(backend):
+    """RecycledSweep over a low, slowly varying band: some frequencies come from the basis
+    without a factorisation, and every solution, recycled or not, is the direct one to within
+    what its residual check allows; a tolerance no projection can meet factorises every
+    frequency and stops trying after RECYCLE_GIVE_UP."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from tz3d.solvers import harmonic
+    from tz3d.solvers.linear import DynamicStiffness, pardiso_available
+
+    if backend == "pardiso" and not pardiso_available():
+        pytest.skip("PARDISO (pypardiso) is not installed")
+    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
+    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
+    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    B = np.random.default_rng(2).standard_normal((K.shape[0], 2)).astype(complex)
+    freqs = np.linspace(1.0, 8.0, 15)
+    sweep = DynamicStiffness(K, C, M, backend, "mixed")
+    rec = harmonic.RecycledSweep(sweep, K, C, M, B)
+    for f in freqs:
+        w = 2 * np.pi * f
+        X = rec.solve(w)
+        A = sp.csc_matrix(K + 1j * w * C - w * w * M)
+        ref = spla.spsolve(A, B)
+        res = np.linalg.norm(B - A @ X, axis=0) / np.linalg.norm(B, axis=0)
+        assert res.max() <= harmonic.RECYCLE_RTOL * (1 + 1e-9)
+        assert np.linalg.norm(X - ref) < 1e-3 * np.linalg.norm(ref)
+    assert rec.projected >= 5 and rec.factorisations + rec.projected == freqs.size
+    assert max(rec.residuals) <= harmonic.RECYCLE_RTOL
+    never = harmonic.RecycledSweep(DynamicStiffness(K, C, M, backend, "mixed"), K, C, M, B, rtol=0.0)
+    for f in freqs:
+        never.solve(2 * np.pi * f)
+    assert never.projected == 0 and never.factorisations == freqs.size and not never.trying
+    assert never._r == 4 * B.shape[1] * harmonic.RECYCLE_GIVE_UP  # the basis stopped growing with the tries

@@ -207,6 +207,123 @@ class _Projection:
         return H
 
 
+#: a recycled sweep takes a frequency's solution from its basis when each column's residual is
+#: within this share of its right-hand side (2-norms), else it factorises; ten times the
+#: mixed-precision solves' MIXED_RTOL, the floor a basis of such solutions reaches (2-4e-6 at 0.6
+#: and 0.3 m): the observed responses then differ from the direct solve's by at most 6e-6 of
+#: themselves (2-31 Hz, the calibrate3d bench's receptances, 2026-12-25)
+RECYCLE_RTOL = 1e-5
+RECYCLE_MAX_BASIS = 256  # columns (the basis is n x this, real); beyond, every frequency is factorised
+#: after this many frequencies in a row that the basis did not give, the sweep stops trying (and
+#: adding to the basis): in a band of resonances each try costs a fifth of a factorisation
+RECYCLE_GIVE_UP = 3
+
+
+class RecycledSweep:
+    """Solutions of A(w) X = B for one B over a sweep of frequencies (ascending: the basis grows
+    from the low end, where the response changes slowly), from fewer factorisations.
+
+    Each frequency first tries the Galerkin projection on a real basis of the solutions so far
+    and their first frequency derivatives (A X' = -(i C - 2 w M) X, one more solve with the same
+    factor): the reduced system (K_r + i w C_r - w^2 M_r) y = V^T B (V real, so the reduced
+    matrix stays complex symmetric), X = V y, accepted when its residual B - A(w) X, computed
+    in double on the full matrix, is within ``rtol`` of B column by column. Otherwise the
+    frequency is factorised (``sweep``'s factor, refined as its precision says) and its
+    solution and derivative join the basis. An accepted frequency carries the same kind of
+    guarantee as a direct mixed-precision solve, at a looser residual (RECYCLE_RTOL). After
+    RECYCLE_GIVE_UP failed tries in a row every further frequency is factorised."""
+
+    def __init__(self, sweep: DynamicStiffness, K: sp.spmatrix, C: sp.spmatrix, M: sp.spmatrix, B: np.ndarray,
+                 rtol: float = RECYCLE_RTOL, max_basis: int = RECYCLE_MAX_BASIS) -> None:
+        self.sweep, self.rtol, self.max_basis = sweep, rtol, max_basis
+        self.B = np.asarray(B, dtype=complex)
+        self._mats = [sp.csr_matrix(A) for A in (K, C, M)]
+        self._norms = np.linalg.norm(self.B, axis=0)
+        n = self.B.shape[0]
+        self._V = np.empty((n, min(64, max_basis)))  # grown by doubling
+        self._r = 0
+        self._reduced = [np.zeros((max_basis, max_basis), dtype=complex) for _ in range(3)]
+        self._VB = np.zeros((max_basis, self.B.shape[1]), dtype=complex)
+        self._buffer: np.ndarray | None = None
+        self._failed = 0
+        self.factorisations = self.projected = 0
+        self.residuals: list[float] = []  # the worst column's relative residual of each accepted frequency
+
+    @property
+    def trying(self) -> bool:
+        return self._failed < RECYCLE_GIVE_UP
+
+    def _times(self, A: sp.csr_matrix, W: np.ndarray) -> np.ndarray:
+        from tz3d.solvers.fused import csr_times_dense
+
+        if np.iscomplexobj(A.data):  # K + i H (hysteretic damping)
+            return csr_times_dense(A.real, W) + 1j * csr_times_dense(A.imag, W)
+        return csr_times_dense(A, W)
+
+    def _complex_times(self, A: sp.csr_matrix, X: np.ndarray) -> np.ndarray:
+        k = X.shape[1]
+        Y = self._times(A, np.hstack([X.real, X.imag]))
+        return Y[:, :k] + 1j * Y[:, k:]
+
+    def _add(self, W: np.ndarray) -> None:
+        r = self._r
+        V = self._V[:, :r]
+        for _ in range(2):  # block Gram-Schmidt, twice is enough
+            W = W - V @ (V.T @ W)
+        U, s, _ = np.linalg.svd(W, full_matrices=False)
+        W = U[:, s > 1e-10 * max(s.max(initial=0.0), 1e-300)]
+        k = W.shape[1]
+        if r + k > self.max_basis:
+            return
+        if r + k > self._V.shape[1]:
+            grown = np.empty((self._V.shape[0], min(self.max_basis, max(2 * self._V.shape[1], r + k))))
+            grown[:, :r] = V
+            self._V = grown
+        for red, A in zip(self._reduced, self._mats, strict=True):
+            AW = self._times(A, W)
+            red[:r, r:r + k] = V.T @ AW
+            red[r:r + k, :r] = red[:r, r:r + k].T
+            red[r:r + k, r:r + k] = W.T @ AW
+        self._V[:, r:r + k] = W
+        self._VB[r:r + k] = W.T @ self.B.real + 1j * (W.T @ self.B.imag)
+        self._r = r + k
+
+    def _projected(self, w: float) -> np.ndarray | None:
+        from tz3d.solvers.fused import upper_symmetric_product  # Numba: compiled where a sweep runs
+
+        r = self._r
+        if r == 0 or not self.trying:
+            return None
+        Kr, Cr, Mr = (red[:r, :r] for red in self._reduced)
+        y = np.linalg.solve(Kr + 1j * w * Cr - w * w * Mr, self._VB[:r])
+        V = self._V[:, :r]
+        X = V @ y.real + 1j * (V @ y.imag)
+        if self._buffer is None:
+            self._buffer = np.empty(self.sweep._pattern.nnz, dtype=complex)
+        U = self.sweep.matrix(w, out=self._buffer)  # its own buffer: the sweep's factor keeps the sweep's
+        worst = float(np.max(np.linalg.norm(self.B - upper_symmetric_product(U, X), axis=0) / self._norms))
+        if worst > self.rtol:
+            self._failed += 1
+            return None
+        self._failed = 0
+        self.residuals.append(worst)
+        return X
+
+    def solve(self, w: float) -> np.ndarray:
+        X = self._projected(w)
+        if X is not None:
+            self.projected += 1
+            return X
+        fac = self.sweep.factor(w)
+        self.factorisations += 1
+        X = fac.solve(self.B)
+        if self.trying and self._r + 4 * X.shape[1] <= self.max_basis:
+            C, M = self._mats[1], self._mats[2]
+            dX = fac.solve(-(1j * self._complex_times(C, X) - 2 * w * self._complex_times(M, X)))
+            self._add(np.hstack([X.real, X.imag, dX.real, dX.imag]))
+        return X
+
+
 def _relative_change(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """|(|a| - |b|)| / |b| per frequency, the worst observed row and force (axis 1 is frequency)."""
     e = np.abs(np.abs(a) - np.abs(b)) / np.maximum(np.abs(b), 1e-300)

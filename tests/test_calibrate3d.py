@@ -207,8 +207,7 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
         coarse = start is None
         return {"site": f"optimum on {mesh_size}", "mesh_size_m": mesh_size, "objective_before": 12.0 if coarse else 9.6,
                 "objective_after": 9.5 if coarse else 9.3, "iterations": 12 if coarse else 3, "jacobians": 10 if coarse else 3,
-                "factorisations": 300 if coarse else 90, "projected_frequencies": 40 if coarse else 10,
-                "assemblies": 90 if coarse else 25,
+                "factorisations": 300 if coarse else 90, "assemblies": 90 if coarse else 25,
                 "parameters_before": {"a": 1.0} if coarse else {"a": 2.0}, "parameters": {"a": 2.0 if coarse else 2.1},
                 "wall_time_s": 700.0 if coarse else 900.0,
                 "curves": {"c": {"before": [1.0] if coarse else [2.0], "after": [2.0] if coarse else [2.1]}}}
@@ -220,7 +219,6 @@ def test_a_finer_mesh_is_calibrated_coarse_to_fine(monkeypatch):
     assert out["site"] == "optimum on 0.3" and out["coarse"]["mesh_size_m"] == C.COARSE_MESH_M
     assert out["objective_before"] == 12.0 and out["objective_start_on_target_mesh"] == 9.6
     assert out["objective_after"] == 9.3 and out["iterations"] == 15 and out["factorisations"] == 390
-    assert out["projected_frequencies"] == 50
     assert out["parameters_before"] == {"a": 1.0} and out["curves"]["c"]["before"] == [1.0]
     calls.clear()
     C.calibrate_3d(default_site().replace(solid3d={"mesh_size_m": 0.6}), None)  # not finer than the coarse mesh: one stage
@@ -260,8 +258,7 @@ def test_an_inverted_layer_order_the_data_do_not_demand_is_fitted_again_with_the
         return {"site": site_with(site, params, np.log([fitted[p.name] for p in params])), "objective_before": 2.0,
                 "objective_after": 1.0 if len(calls) == 1 else 1.1, "parameters_before": {}, "parameters": fitted,
                 "intervals": intervals, "not_pinned": [], "layer_order_inverted": c3.layer_order(fitted, intervals),
-                "iterations": 3, "jacobians": 3, "factorisations": 10, "projected_frequencies": 2, "assemblies": 4,
-                "curves": {}}
+                "iterations": 3, "jacobians": 3, "factorisations": 10, "assemblies": 4, "curves": {}}
 
     site = small.replace(solid3d={"mesh_size_m": 0.6})
     monkeypatch.setattr(c3, "_fit", fake_fit)

@@ -7,10 +7,7 @@ e = log10|H_data| - log10|H_model| and Q the extrema weights, by bounded least s
     A(w) u = f,  H = o^T u,  dH/dtheta = -(A^-1 o)^T (dK/dtheta + i w dC/dtheta) u
 
 (A complex symmetric), so each frequency costs one factorisation for the residual and its
-gradient together: the excitations and the observations are one multi-RHS solve. Or none: the
-frequencies go up in order, and one whose solution the sweep's basis of the lower ones (and
-their frequency derivatives) gives to a residual within RECYCLE_RTOL = 1e-5 takes that
-(solvers/harmonic.py, RecycledSweep): 8 of the 19 at 0.3 m in the bench's 2-31 Hz. The matrix
+gradient together: the excitations and the observations are one multi-RHS solve. The matrix
 derivatives dK/dtheta, dC/dtheta (theta = ln of the parameter) come from forward differences of
 the assembled matrices on the same mesh, one assembly per parameter (exact up to rounding where
 K is linear in the parameter, as for the moduli and the rail pads; first order in the step
@@ -37,7 +34,7 @@ from tz3d.layout import build_layout
 from tz3d.measurements import Bundle
 from tz3d.params import Site
 from tz3d.solvers import solve_static
-from tz3d.solvers.harmonic import RecycledSweep, linearised_matrices
+from tz3d.solvers.harmonic import linearised_matrices
 from tz3d.solvers.linear import DynamicStiffness
 
 # (section, key, lower, upper): the uncertain inputs of the 3D model (docs/model3d.md, calibration)
@@ -178,7 +175,6 @@ class Calibration3D:
         self.site, self.bundle, self.params, self.tmesh, self.data = site, bundle, params, tmesh, data
         self.state = state  # the gravity contact state (which elements are open): kept from the start
         self.factorisations = 0
-        self.projected = 0  # frequencies solved from the sweep's basis (RecycledSweep), not factorised
         self.assemblies = 0
         self._last: tuple | None = None
         self._sweep: DynamicStiffness | None = None  # the last sweep: its pattern and analysis serve the next
@@ -209,16 +205,14 @@ class Calibration3D:
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)
         sols = []
         sweep = self._sweep = DynamicStiffness(K, C, M, system.backend, system.factor_precision, like=self._sweep)
-        recycled = RecycledSweep(sweep, K, C, M, rhs)
-        for k, f in enumerate(self.data.freqs):  # ascending
-            sol = recycled.solve(2 * math.pi * f)
+        for k, f in enumerate(self.data.freqs):
+            sol = sweep.factor(2 * math.pi * f).solve(rhs)
+            self.factorisations += 1
             u = sol[:, :F.shape[1]]
             lam = np.stack([u[:, e] if e is not None else sol[:, F.shape[1] + extra.index(r)]
                             for r, e in enumerate(own)], axis=1)
             H[:, k, :] = obs @ u
             sols.append((u, lam))
-        self.factorisations += recycled.factorisations
-        self.projected += recycled.projected
         return H, sols, (K, C)
 
     def residual_of(self, H: np.ndarray) -> np.ndarray:
@@ -306,7 +300,7 @@ def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = 
                               start=coarse["site"], band=band)
     fine["parameters_before"] = coarse["parameters_before"]
     fine["coarse"] = {k: coarse[k] for k in ("mesh_size_m", "objective_before", "objective_after", "iterations",
-                                             "factorisations", "projected_frequencies", "parameters", "wall_time_s")}
+                                             "factorisations", "parameters", "wall_time_s")}
     # "before" is the nominal site, evaluated on the coarse mesh only (the target mesh starts from
     # the coarse optimum: its error there is "objective_start_on_target_mesh")
     fine["objective_start_on_target_mesh"] = fine["objective_before"]
@@ -317,7 +311,6 @@ def calibrate_3d(site: Site, bundle: Bundle, *, names: tuple[str, ...] | None = 
     fine["iterations"] += coarse["iterations"]
     fine["jacobians"] += coarse["jacobians"]
     fine["factorisations"] += coarse["factorisations"]
-    fine["projected_frequencies"] += coarse["projected_frequencies"]
     fine["assemblies"] += coarse["assemblies"]
     fine["wall_time_s"] = time.perf_counter() - t0
     return fine
@@ -424,7 +417,7 @@ def _calibrate_on_mesh(site: Site, bundle: Bundle, names: tuple[str, ...] | None
         kept["objective_before"], kept["parameters_before"] = out["objective_before"], out["parameters_before"]
         for cid, c in kept["curves"].items():
             c["before"] = out["curves"][cid]["before"]
-        for k in ("iterations", "jacobians", "factorisations", "projected_frequencies", "assemblies"):
+        for k in ("iterations", "jacobians", "factorisations", "assemblies"):
             kept[k] += out[k]
         out = kept
     out.update(mesh_size_m=tmesh.geometry.mesh_size, band_hz=list(band), resolved_hz=resolved,
@@ -486,7 +479,6 @@ def _fit(site: Site, bundle: Bundle, params: list[Parameter], tmesh, data: Recep
                                                                              if p.tied},
             "bounds": bounds, "at_bounds": at_bound,
             "iterations": int(res.nfev), "jacobians": int(res.njev), "factorisations": cal.factorisations,
-            "projected_frequencies": cal.projected,
             "assemblies": cal.assemblies, "frequencies": data.freqs.tolist(), "message": str(res.message),
             "curves": curves}
 

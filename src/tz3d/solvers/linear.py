@@ -251,11 +251,6 @@ class MixedPrecisionFactor:
         self._set(A, upper=True)
         self._single.refactor(self._U)
 
-    def unrefined_solve(self, b: np.ndarray) -> np.ndarray:
-        """The single-precision factor's solve alone (about 1e-4 of b in the residual at 134 000
-        dofs): for vectors whose accuracy is checked elsewhere, such as a basis's."""
-        return self._single.solve(np.asarray(b, dtype=self.dtype))
-
     def solve(self, b: np.ndarray) -> np.ndarray:
         if np.iscomplexobj(b) and self.dtype is float:  # a real factor: the two parts apart
             return self.solve(np.real(b)) + 1j * self.solve(np.imag(b))
@@ -292,12 +287,6 @@ class _SweepFactor:
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         return self._factor().solve(b)
-
-    def unrefined_solve(self, b: np.ndarray) -> np.ndarray:
-        """A solve without the mixed-precision refinement (MixedPrecisionFactor.unrefined_solve);
-        the full solve for a double-precision factor."""
-        f = self._factor()
-        return f.unrefined_solve(b) if isinstance(f, MixedPrecisionFactor) else f.solve(b)
 
 
 class DynamicStiffness:

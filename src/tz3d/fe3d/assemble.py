@@ -764,7 +764,9 @@ class FreeRestriction:
     instead of SciPy's embedding, sum and slicing (0.7 of 0.95 s an assembly at 134 000 dofs).
     The same matrix as that sum, up to the order in which coinciding entries add (a pad and the
     solid entry at its node: a last-digit difference); entries that sum to exactly zero are
-    dropped as a sparse sum drops them."""
+    dropped as a sparse sum drops them. Each remembered pattern holds about 12 bytes an entry
+    (the solid pattern to compare with, the places, the result's indices): 0.5 GB for K, M, C
+    and H at 134 000 dofs, as the mesh's unit blocks are kept for the next assembly too."""
 
     def __init__(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray, n_free: int) -> None:
         self.indptr_in, self.indices_in = A.indptr.copy(), A.indices.copy()

@@ -27,7 +27,7 @@ from tz3d.layout import build_layout
 from tz3d.params import G, Site
 from tz3d.params.contract import Solid3D, get, kinds, property_table
 from tz3d.params.solid import GEOMATERIALS, MATERIALS, STRUCTURAL, at_rest_ratios, material
-from tz3d.solvers.fused import add_kept, places_in, scatter_add
+from tz3d.solvers.fused import add_kept, places_in, places_on_free, scatter_add
 from tz3d.solvers.linear import factorize, resolve_backend
 from tz3d.system import Probes, Rail, TrackSystem, Unilateral
 from tz3d.track2d.elements import Triplets, free_dofs, rail_end_constraints
@@ -771,19 +771,19 @@ class FreeRestriction:
     def __init__(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray, n_free: int) -> None:
         self.indptr_in, self.indices_in = A.indptr.copy(), A.indices.copy()
         self.rows, self.cols, self.index = rows.copy(), cols.copy(), index.copy()
-        r = np.concatenate([np.repeat(np.arange(A.shape[0]), np.diff(A.indptr)), rows])
-        c = np.concatenate([A.indices, cols])
-        ri, ci = index[r], index[c]
-        kept = (ri >= 0) & (ci >= 0)
-        keys = ci[kept].astype(np.int64) * n_free + ri[kept]  # column-major: the CSC order
-        unique, inverse = np.unique(keys, return_inverse=True)
-        small = np.int32 if unique.size < 2**31 - 1 else np.int64
-        self.places = np.full(r.size, -1, dtype=small)
-        self.places[kept] = inverse
+        # the pattern: SciPy's embedding, sum and slicing, once, on ones (nothing cancels)
+        n_solid, n_full = A.shape[0], index.size
+        embedded = np.concatenate([A.indptr, np.full(n_full - n_solid, A.indptr[-1], dtype=A.indptr.dtype)])
+        B = sp.csr_matrix((np.ones(A.indices.size), A.indices, embedded), shape=(n_full, n_full))
+        if rows.size:
+            B = B + sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n_full, n_full))
+        free = np.flatnonzero(index >= 0)
+        P = B[free][:, free].tocsc()
+        P.sort_indices()
+        self.indptr, self.indices = P.indptr.astype(np.int32), P.indices.astype(np.int32)
+        places = places_on_free(P, index, A, rows, cols)
+        self.places = places.astype(np.int32) if P.nnz < 2**31 - 1 else places
         self.n_solid_entries = A.indices.size
-        self.indices = (unique % n_free).astype(np.int32)
-        counts = np.bincount((unique // n_free).astype(np.int64), minlength=n_free)
-        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
         self.n_free = n_free
 
     def matches(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray) -> bool:

@@ -296,6 +296,40 @@ def scatter_add(out: np.ndarray, places: np.ndarray, data: np.ndarray, scales: t
 
 
 @njit(cache=True)
+def _find(indices, lo, hi, r):  # pragma: no cover - compiled
+    while lo < hi:  # bisection in a sorted segment
+        mid = (lo + hi) // 2
+        if indices[mid] < r:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(parallel=True, cache=True)
+def _places_on_free(indptr, indices, index, a_indptr, a_indices, rows, cols, out):  # pragma: no cover - compiled
+    n_a = a_indices.size
+    for i in prange(a_indptr.size - 1):
+        ri = index[i]
+        for k in range(a_indptr[i], a_indptr[i + 1]):
+            ci = index[a_indices[k]]
+            out[k] = -1 if ri < 0 or ci < 0 else _find(indices, indptr[ci], indptr[ci + 1], ri)
+    for m in prange(rows.size):
+        ri, ci = index[rows[m]], index[cols[m]]
+        out[n_a + m] = -1 if ri < 0 or ci < 0 else _find(indices, indptr[ci], indptr[ci + 1], ri)
+
+
+def places_on_free(pattern: sp.csc_matrix, index: np.ndarray, A: sp.csr_matrix, rows: np.ndarray,
+                   cols: np.ndarray) -> np.ndarray:
+    """Where each entry of the CSR matrix ``A`` (over the first dofs), then each (rows, cols)
+    triplet, sits in the free-dof CSC ``pattern`` (sorted indices) after the renumbering
+    ``index`` (-1: a constrained dof, the entry dropped: place -1): a bisection in its column."""
+    out = np.empty(A.indices.size + rows.size, dtype=np.int64)
+    _places_on_free(pattern.indptr, pattern.indices, index, A.indptr, A.indices, rows, cols, out)
+    return out
+
+
+@njit(cache=True)
 def _add_kept(out, places, data):  # pragma: no cover - compiled
     for k in range(places.size):
         p = places[k]

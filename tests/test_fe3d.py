@@ -39,6 +39,15 @@ def facet_nodes(tm, *names):
     return np.unique(tm.mesh.facets[:, np.concatenate([tm.boundaries[n] for n in names])])
 
 
+def _damped_block_matrices():
+    """K, M, C of a small soil block with Lysmer dashpots on its sides and bottom, the bottom
+    fixed: a damped system for the complex sweeps' tests."""
+    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
+    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
+    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
+    return tuple(A.tocsr()[free][:, free] for A in (K, M, C))
+
+
 def test_patch_test_uniform_strain_is_exact():
     tm, mats = block_model(np.linspace(0, 1, 4), np.linspace(0, 1.5, 4), np.linspace(0, 2, 4), perturb=0.08)
     nodal, K, M, C, f, _ = solid_matrices(tm, mats, absorbing=())
@@ -377,10 +386,7 @@ def test_dynamic_stiffness_sweep_solves_as_fresh_factors(backend, precision):
 
     if backend == "pardiso" and not pardiso_available():
         pytest.skip("PARDISO (pypardiso) is not installed")
-    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
-    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
-    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
-    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    K, M, C = _damped_block_matrices()
     b = np.random.default_rng(0).standard_normal((K.shape[0], 2))
     sweep = DynamicStiffness(K, C, M, backend, precision)
     tol = 1e-5 if (backend, precision) == ("pardiso", "mixed") else 1e-9
@@ -412,10 +418,7 @@ def test_a_sweep_like_an_earlier_one_takes_over_its_pattern_and_analysis(precisi
 
     if not pardiso_available():
         pytest.skip("PARDISO (pypardiso) is not installed")
-    tm, mats = block_model([0, 1, 2], [0, 1], np.linspace(0, 3, 7))
-    nodal, K, M, C, *_ = solid_matrices(tm, mats, absorbing=("x0", "x1", "y0", "y1", "bottom"))
-    free = np.setdiff1d(np.arange(K.shape[0]), nodal[:, facet_nodes(tm, "bottom")].ravel())
-    K, M, C = (A.tocsr()[free][:, free] for A in (K, M, C))
+    K, M, C = _damped_block_matrices()
     b = np.random.default_rng(1).standard_normal((K.shape[0], 2))
     w = 2 * np.pi * 60.0
     tol = 1e-5 if precision == "mixed" else 1e-9

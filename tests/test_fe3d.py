@@ -696,12 +696,12 @@ def test_the_free_restriction_is_scipys_embedding_sum_and_slicing():
         vals[1] = -vals[0]
         A_s = scale * A
         got = restrict_to_free(A_s, [(rows[:30], cols[:30], vals[:30]), (rows[30:], cols[30:], vals[30:])],
-                               index, free.size)
+                               index)
         ref = scipy_way(A_s, vals)
         assert got.format == "csc" and got.shape == ref.shape
         assert np.array_equal(got.indptr, ref.indptr) and np.array_equal(got.indices, ref.indices)
         np.testing.assert_allclose(got.data, ref.data, rtol=1e-14, atol=1e-14)
     other = sp.csr_matrix(sp.eye(n_solid))  # another pattern, no triplets
-    got = restrict_to_free(other, [], index, free.size)
+    got = restrict_to_free(other, [], index)
     ref = sp.block_diag([other, sp.csr_matrix((n_full - n_solid, n_full - n_solid))], format="csr")[free][:, free]
     assert got.nnz == n_solid - 2 and abs(got - ref).max() == 0

@@ -199,7 +199,7 @@ class Calibration3D:
         obs = system.rail.shape_matrix(self.data.resp_x, n)
         # the adjoint of a response point that is also an excitation point is that point's
         # solution (A is complex symmetric): only the other response points are solved for
-        own = [self.data.exc_x.index(x) if x in self.data.exc_x else None for x in self.data.resp_x]
+        own = [self.data.exc_x.index(p) if p in self.data.exc_x else None for p in self.data.resp_x]
         extra = [r for r, e in enumerate(own) if e is None]
         rhs = np.hstack([F, obs[extra].T.toarray()]).astype(complex)
         H = np.empty((len(self.data.resp_x), self.data.freqs.size, F.shape[1]), dtype=complex)

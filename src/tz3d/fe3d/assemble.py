@@ -332,13 +332,7 @@ class OnePattern:
 
     def __init__(self, bases: list) -> None:
         self.bases = list(bases)  # held: a memo compares them by identity
-        mats = []
-        for B in self.bases:
-            B = sp.csr_matrix(B)
-            if not B.has_canonical_format:
-                B = B.copy()
-                B.sum_duplicates()
-            mats.append(B)
+        mats = [_canonical_csr(B) for B in self.bases]
         def ones(B):  # the pattern, explicit zeros included (an element's mass between components)
             return sp.csr_matrix((np.ones(B.indices.size), B.indices, B.indptr), shape=B.shape)
 
@@ -363,6 +357,15 @@ class OnePattern:
         A = sp.csr_matrix((out, self.indices.copy(), self.indptr.copy()), shape=self.shape)
         A.eliminate_zeros()
         return A
+
+
+def _canonical_csr(A: sp.spmatrix) -> sp.csr_matrix:
+    """A as CSR with sorted indices, each entry once (a copy only where A is not already)."""
+    A = sp.csr_matrix(A)
+    if not A.has_canonical_format:
+        A = A.copy()
+        A.sum_duplicates()
+    return A
 
 
 def _mesh_memo(store: dict, tmesh, key: tuple, make, size: int):
@@ -573,7 +576,7 @@ def assemble_track_3d(site: Site, *, tmesh: TransitionMesh | None = None,
     free, index = free_dofs(n_full, _constraints(site, tmesh, nodal, rw, rth))
 
     def full(A, store):
-        return restrict_to_free(A, store, index, free.size)
+        return restrict_to_free(A, store, index)
 
     t.spring(contact.top, contact.bottom, contact.k, contact.c)  # unilateral normal contact: closed in K
     K, M, C = full(Ks, t.k), full(Ms, t.m), full(Cs, t.c)
@@ -768,7 +771,7 @@ class FreeRestriction:
     (the solid pattern to compare with, the places, the result's indices): 0.5 GB for K, M, C
     and H at 134 000 dofs, as the mesh's unit blocks are kept for the next assembly too."""
 
-    def __init__(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray, n_free: int) -> None:
+    def __init__(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray) -> None:
         self.indptr_in, self.indices_in = A.indptr.copy(), A.indices.copy()
         self.rows, self.cols, self.index = rows.copy(), cols.copy(), index.copy()
         # the pattern: SciPy's embedding, sum and slicing, once, on ones (nothing cancels)
@@ -784,7 +787,6 @@ class FreeRestriction:
         places = places_on_free(P, index, A, rows, cols)
         self.places = places.astype(np.int32) if P.nnz < 2**31 - 1 else places
         self.n_solid_entries = A.indices.size
-        self.n_free = n_free
 
     def matches(self, A: sp.csr_matrix, rows: np.ndarray, cols: np.ndarray, index: np.ndarray) -> bool:
         return (np.array_equal(A.indptr, self.indptr_in) and np.array_equal(A.indices, self.indices_in)
@@ -795,7 +797,8 @@ class FreeRestriction:
         out = np.zeros(self.indices.size)
         add_kept(out, self.places[:self.n_solid_entries], A.data, distinct=True)  # a canonical matrix's
         add_kept(out, self.places[self.n_solid_entries:], values)
-        B = sp.csc_matrix((out, self.indices.copy(), self.indptr.copy()), shape=(self.n_free, self.n_free))
+        n_free = self.indptr.size - 1
+        B = sp.csc_matrix((out, self.indices.copy(), self.indptr.copy()), shape=(n_free, n_free))
         B.eliminate_zeros()
         return B
 
@@ -803,19 +806,16 @@ class FreeRestriction:
 _FREE_RESTRICTIONS: list[FreeRestriction] = []  # the last few patterns (K, M, C, the hysteretic H)
 
 
-def restrict_to_free(A: sp.spmatrix, store: list, index: np.ndarray, n_free: int) -> sp.csc_matrix:
+def restrict_to_free(A: sp.spmatrix, store: list, index: np.ndarray) -> sp.csc_matrix:
     """The free-dof CSC matrix of the solid matrix ``A`` plus the triplets ``store`` (each
     (rows, cols, values), full numbering; ``index``: each full dof's free index, -1 fixed)."""
-    A = sp.csr_matrix(A)
-    if not A.has_canonical_format:
-        A = A.copy()
-        A.sum_duplicates()
+    A = _canonical_csr(A)
     rows = np.concatenate([s[0] for s in store]).astype(np.int64) if store else np.zeros(0, dtype=np.int64)
     cols = np.concatenate([s[1] for s in store]).astype(np.int64) if store else np.zeros(0, dtype=np.int64)
     values = np.concatenate([s[2] for s in store]).astype(float) if store else np.zeros(0)
-    hit = next((f for f in _FREE_RESTRICTIONS if f.n_free == n_free and f.matches(A, rows, cols, index)), None)
+    hit = next((f for f in _FREE_RESTRICTIONS if f.matches(A, rows, cols, index)), None)
     if hit is None:
-        hit = FreeRestriction(A, rows, cols, index, n_free)
+        hit = FreeRestriction(A, rows, cols, index)
         _FREE_RESTRICTIONS.insert(0, hit)
         del _FREE_RESTRICTIONS[4:]
     return hit(A, values)

@@ -326,15 +326,17 @@ class DynamicStiffness:
             self._pardiso, like._pardiso = like._pardiso, None
             like.generation += 1  # the earlier sweep's factors are gone
         else:
-            pattern = sp.triu(abs(sp.csr_matrix(K)) + abs(sp.csr_matrix(C)) + abs(sp.csr_matrix(M)), format="csr")
-            pattern.sort_indices()
-            n = pattern.shape[0]
-            keys = np.repeat(np.arange(n, dtype=np.int64), np.diff(pattern.indptr)) * n + pattern.indices
-            self._pattern = sp.csr_matrix((np.ones(keys.size, dtype=complex), pattern.indices, pattern.indptr),
+            from tz3d.solvers.fused import places_in
+
+            # the union of the three patterns, on ones: nothing cancels, explicit zeros included
+            pattern = sum((sp.csr_matrix((np.ones(U.nnz), U.indices, U.indptr), shape=U.shape) for U in uppers[1:]),
+                          sp.csr_matrix((np.ones(uppers[0].nnz), uppers[0].indices, uppers[0].indptr),
+                                        shape=uppers[0].shape))
+            pattern.sum_duplicates()
+            self._pattern = sp.csr_matrix((np.ones(pattern.nnz, dtype=complex), pattern.indices, pattern.indptr),
                                           shape=pattern.shape)
             self._patterns = [(U.indptr, U.indices) for U in uppers]
-            self._places = [np.searchsorted(keys, np.repeat(np.arange(n, dtype=np.int64), np.diff(U.indptr)) * n
-                                            + U.indices) for U in uppers]
+            self._places = [places_in(pattern, U) for U in uppers]
         self._data = []
         for U, places in zip(uppers, self._places, strict=True):  # K may be complex (hysteretic damping, K + i H)
             d = np.zeros(self._pattern.nnz, dtype=complex if np.iscomplexobj(U.data) else float)
@@ -372,7 +374,7 @@ class DynamicStiffness:
 def _canonical_upper(A: sp.spmatrix) -> sp.csr_matrix:
     """The upper triangle of A, CSR, sorted, each entry once."""
     U = sp.triu(A, format="csr")
-    U.sum_duplicates()
+    U.sum_duplicates()  # sorts the indices too
     return U
 
 
